@@ -1,0 +1,1 @@
+"""Camera model, networks and losses of stereocal."""

@@ -1,0 +1,300 @@
+"""Camera geometry of stereocal: the only place where frames, K, R, P and the
+paper's back-projection are written down (DESIGN.md, "Conventions").
+
+Convention (every function below):
+- world / vehicle frame W: x forward, y left, z up, metres, right-handed;
+- camera FLU frame: the same axes attached to the camera;
+- optical frame (OpenCV): x right, y down, z forward, p_opt = A p_flu with
+  A = [[0,-1,0],[0,0,-1],[1,0,0]];
+- pitch: rotation about the camera's y (left) axis, positive looks down,
+  world_from_flu = R_y(pitch) = [[c,0,s],[0,1,0],[-s,0,c]];
+- K = [[fx,0,px],[0,fy,py],[0,0,1]] in pixels, pixel centres at integer
+  coordinates (OpenCV);
+- P = K [R | -R t] with R = A R_wc^T the world-to-optical rotation and t the
+  camera centre in W.
+
+All functions are pure torch, batch-first, and work in float32 and float64.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "FLU_TO_OPTICAL",
+    "intrinsics_matrix",
+    "matrix_to_intrinsics",
+    "pitch_to_rotation",
+    "euler_to_rotation",
+    "world_to_optical_rotation",
+    "projection_matrix",
+    "camera_projection_matrix",
+    "project_points",
+    "disparity_to_points",
+    "points_to_disparity",
+    "disparity_map_to_points",
+    "vanishing_points",
+    "world_origin_image",
+    "rescale_intrinsics",
+    "horizontal_fov_to_focal",
+    "carla_to_world",
+]
+
+FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
+
+
+def _flu_to_optical(like: Tensor) -> Tensor:
+    return torch.tensor(FLU_TO_OPTICAL, dtype=like.dtype, device=like.device)
+
+
+def _require(ok: bool, what: str, tensor: Tensor) -> None:
+    if not ok:
+        raise ValueError(f"{what}, got shape {tuple(tensor.shape)}")
+
+
+def intrinsics_matrix(fx: Tensor, fy: Tensor, px: Tensor, py: Tensor) -> Tensor:
+    """Pinhole intrinsics from the four parameters.
+
+    Args:
+        fx, fy: (B,) focal lengths in pixels.
+        px, py: (B,) principal point in pixels (pixel centres at integers).
+    Returns:
+        K: (B,3,3).
+    """
+    _require(fx.dim() == 1 and fx.shape == fy.shape == px.shape == py.shape, "fx, fy, px, py must be (B,)", fx)
+    zero, one = torch.zeros_like(fx), torch.ones_like(fx)
+    rows = [torch.stack([fx, zero, px], -1), torch.stack([zero, fy, py], -1), torch.stack([zero, zero, one], -1)]
+    return torch.stack(rows, -2)
+
+
+def matrix_to_intrinsics(K: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(fx, fy, px, py), each (B,), of K: (B,3,3) (inverse of intrinsics_matrix)."""
+    _require(K.dim() == 3 and K.shape[-2:] == (3, 3), "K must be (B,3,3)", K)
+    return K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]
+
+
+def pitch_to_rotation(pitch: Tensor) -> Tensor:
+    """world_from_flu rotation R_y(pitch) of a camera that is only pitched.
+
+    Args:
+        pitch: (B,) radians, positive looks down.
+    Returns:
+        R_y: (B,3,3) = [[c,0,s],[0,1,0],[-s,0,c]], maps FLU camera axes to W.
+    """
+    _require(pitch.dim() == 1, "pitch must be (B,)", pitch)
+    c, s = torch.cos(pitch), torch.sin(pitch)
+    zero, one = torch.zeros_like(pitch), torch.ones_like(pitch)
+    rows = [torch.stack([c, zero, s], -1), torch.stack([zero, one, zero], -1), torch.stack([-s, zero, c], -1)]
+    return torch.stack(rows, -2)
+
+
+def euler_to_rotation(roll: Tensor, pitch: Tensor, yaw: Tensor) -> Tensor:
+    """world_from_flu rotation R_z(yaw) R_y(pitch) R_x(roll).
+
+    Args:
+        roll: (B,) radians about x (forward), positive tilts the left side up.
+        pitch: (B,) radians about y (left), positive looks down.
+        yaw: (B,) radians about z (up), positive turns left.
+    Returns:
+        (B,3,3), maps FLU camera axes to W.
+    """
+    _require(roll.dim() == 1 and roll.shape == pitch.shape == yaw.shape, "roll, pitch, yaw must be (B,)", roll)
+    zero, one = torch.zeros_like(yaw), torch.ones_like(yaw)
+    cz, sz = torch.cos(yaw), torch.sin(yaw)
+    cx, sx = torch.cos(roll), torch.sin(roll)
+    r_z = torch.stack([torch.stack([cz, -sz, zero], -1), torch.stack([sz, cz, zero], -1),
+                       torch.stack([zero, zero, one], -1)], -2)
+    r_x = torch.stack([torch.stack([one, zero, zero], -1), torch.stack([zero, cx, -sx], -1),
+                       torch.stack([zero, sx, cx], -1)], -2)
+    return r_z @ pitch_to_rotation(pitch) @ r_x
+
+
+def world_to_optical_rotation(world_from_flu: Tensor) -> Tensor:
+    """R = A R_wc^T: rotates world vectors into the camera's optical frame.
+
+    Args:
+        world_from_flu: (B,3,3) camera orientation (e.g. pitch_to_rotation(pitch)).
+    Returns:
+        R: (B,3,3).
+    """
+    _require(world_from_flu.dim() == 3 and world_from_flu.shape[-2:] == (3, 3), "world_from_flu must be (B,3,3)",
+             world_from_flu)
+    return _flu_to_optical(world_from_flu) @ world_from_flu.transpose(-1, -2)
+
+
+def projection_matrix(K: Tensor, R: Tensor, t: Tensor) -> Tensor:
+    """P = K [R | -R t].
+
+    Args:
+        K: (B,3,3) intrinsics; R: (B,3,3) world-to-optical rotation; t: (B,3) camera centre in W.
+    Returns:
+        P: (B,3,4).
+    """
+    _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and R.shape == K.shape and t.shape == (K.shape[0], 3),
+             f"K, R must be (B,3,3) and t (B,3); R {tuple(R.shape)}, t {tuple(t.shape)}", K)
+    return K @ torch.cat([R, -(R @ t.unsqueeze(-1))], -1)
+
+
+def camera_projection_matrix(K: Tensor, pitch: Tensor, t: Tensor) -> Tensor:
+    """P of a camera with intrinsics K (B,3,3), pitch (B,) rad and centre t (B,3) in W: (B,3,4)."""
+    return projection_matrix(K, world_to_optical_rotation(pitch_to_rotation(pitch)), t)
+
+
+def project_points(P: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    """Project world points.
+
+    Args:
+        P: (B,3,4) projection matrix.
+        points: (B,N,3) points in W.
+    Returns:
+        uv: (B,N,2) pixels (pixel centres at integers); depth: (B,N) the third
+        homogeneous coordinate, which is the depth along the optical axis when
+        P = K [R | -R t] with K[2] = (0,0,1). Points with depth <= 0 are behind
+        the camera: their uv is returned as computed, callers mask them.
+    """
+    _require(P.dim() == 3 and P.shape[-2:] == (3, 4) and points.dim() == 3 and points.shape[0] == P.shape[0]
+             and points.shape[-1] == 3, f"P must be (B,3,4) and points (B,N,3); points {tuple(points.shape)}", P)
+    homog = points @ P[:, :, :3].transpose(-1, -2) + P[:, :, 3].unsqueeze(1)
+    depth = homog[..., 2]
+    return homog[..., :2] / depth.unsqueeze(-1), depth
+
+
+def disparity_to_points(uv: Tensor, disparity: Tensor, K: Tensor, baseline: Tensor, pitch: Tensor,
+                        t: Tensor) -> Tensor:
+    """The paper's back-projection (Cityscapes image_to_world) of pixels with disparity.
+
+    xCam = fx b / d, yCam = -(u - px) xCam / fx, zCam = (py - v) xCam / fy,
+    X = R_y(pitch) (xCam, yCam, zCam) + t.
+    Exact for a rectified pair, and for any pair when d := fx b / depth of the
+    pixel along the optical axis of the camera posed by (pitch, t).
+
+    Args:
+        uv: (B,N,2) pixels of that camera's image; disparity: (B,N) in pixels (> 0).
+        K: (B,3,3); baseline: (B,) metres; pitch: (B,) rad; t: (B,3) camera centre in W.
+    Returns:
+        points: (B,N,3) in W.
+    """
+    B = K.shape[0]
+    _require(uv.dim() == 3 and uv.shape[0] == B and uv.shape[-1] == 2 and disparity.shape == uv.shape[:2]
+             and baseline.shape == (B,) and pitch.shape == (B,) and t.shape == (B, 3),
+             f"uv must be (B,N,2), disparity (B,N), baseline and pitch (B,), t (B,3) with B={B}; "
+             f"disparity {tuple(disparity.shape)}", uv)
+    fx, fy, px, py = (c.unsqueeze(-1) for c in matrix_to_intrinsics(K))
+    x_cam = fx * baseline.unsqueeze(-1) / disparity
+    y_cam = -(uv[..., 0] - px) * x_cam / fx
+    z_cam = (py - uv[..., 1]) * x_cam / fy
+    cam = torch.stack([x_cam, y_cam, z_cam], -1)
+    return cam @ pitch_to_rotation(pitch).transpose(-1, -2) + t.unsqueeze(1)
+
+
+def points_to_disparity(points: Tensor, K: Tensor, baseline: Tensor, pitch: Tensor,
+                        t: Tensor) -> tuple[Tensor, Tensor]:
+    """Inverse of disparity_to_points: world points to (uv, d) with d = fx b / depth.
+
+    Args:
+        points: (B,N,3) in W; K: (B,3,3); baseline, pitch: (B,); t: (B,3).
+    Returns:
+        uv: (B,N,2) pixels; disparity: (B,N) pixels.
+    """
+    uv, depth = project_points(camera_projection_matrix(K, pitch, t), points)
+    return uv, K[:, 0, 0].unsqueeze(-1) * baseline.unsqueeze(-1) / depth
+
+
+def disparity_map_to_points(disparity: Tensor, K: Tensor, baseline: Tensor, pitch: Tensor,
+                            t: Tensor) -> tuple[Tensor, Tensor]:
+    """Dense back-projection of a whole disparity map (the paper's formula per pixel).
+
+    Args:
+        disparity: (B,H,W) pixels; values <= 0 or non-finite are invalid.
+        K: (B,3,3); baseline, pitch: (B,); t: (B,3).
+    Returns:
+        points: (B,H,W,3) in W (NaN where invalid); valid: (B,H,W) bool.
+    """
+    _require(disparity.dim() == 3 and disparity.shape[0] == K.shape[0], "disparity must be (B,H,W)", disparity)
+    B, H, W = disparity.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=disparity.dtype, device=disparity.device),
+                          torch.arange(W, dtype=disparity.dtype, device=disparity.device), indexing="ij")
+    uv = torch.stack([u, v], -1).reshape(1, H * W, 2).expand(B, -1, -1)
+    valid = torch.isfinite(disparity) & (disparity > 0)
+    safe = torch.where(valid, disparity, torch.ones_like(disparity))
+    points = disparity_to_points(uv, safe.reshape(B, H * W), K, baseline, pitch, t).reshape(B, H, W, 3)
+    return torch.where(valid.unsqueeze(-1), points, torch.full_like(points, float("nan"))), valid
+
+
+def _sign_aligned(P: Tensor) -> Tensor:
+    # P and -P are the same camera; fix the sign so that det(P[:, :3]) > 0
+    # (points in front have positive depth). This is continuous in the
+    # parameters, unlike aligning on the sign of w, which flips at pitch 0.
+    sign = torch.sign(torch.linalg.det(P[:, :, :3]))
+    sign = torch.where(sign == 0, torch.ones_like(sign), sign)
+    return P * sign.view(-1, 1, 1)
+
+
+def _unit(v: Tensor, dim: int, eps: float) -> Tensor:
+    return v / v.norm(dim=dim, keepdim=True).clamp_min(eps)
+
+
+def vanishing_points(P: Tensor, eps: float = 1e-12) -> Tensor:
+    """Homogeneous unit vanishing points of the world axes x, y, z.
+
+    Args:
+        P: (B,3,4).
+    Returns:
+        V: (B,3,3), column k the unit 3-vector of P's column k (P e_k), sign
+        aligned so that det(P[:, :3]) > 0. Finite when w = 0 (V_y always has
+        w = 0 for a pitch-only camera: world y is parallel to the image plane).
+    """
+    _require(P.dim() == 3 and P.shape[-2:] == (3, 4), "P must be (B,3,4)", P)
+    return _unit(_sign_aligned(P)[:, :, :3], dim=-2, eps=eps)
+
+
+def world_origin_image(P: Tensor, eps: float = 1e-12) -> Tensor:
+    """Homogeneous unit image of the world origin (P's column 4), sign aligned as vanishing_points.
+
+    Args:
+        P: (B,3,4).
+    Returns:
+        Wc: (B,3); the zero vector when the camera sits at the origin.
+    """
+    _require(P.dim() == 3 and P.shape[-2:] == (3, 4), "P must be (B,3,4)", P)
+    return _unit(_sign_aligned(P)[:, :, 3], dim=-1, eps=eps)
+
+
+def rescale_intrinsics(K: Tensor, scale_x: Tensor, scale_y: Tensor) -> Tensor:
+    """Intrinsics of an image resized by (scale_x, scale_y) = (W'/W, H'/H).
+
+    With pixel centres at integers, a resize maps u' = (u + 0.5) s - 0.5 (the
+    convention of cv2.resize), so px' = (px + 0.5) sx - 0.5 and fx' = fx sx.
+
+    Args:
+        K: (B,3,3); scale_x, scale_y: (B,).
+    Returns:
+        K': (B,3,3).
+    """
+    _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and scale_x.shape == scale_y.shape == K.shape[:1],
+             "K must be (B,3,3) and the scales (B,)", K)
+    fx, fy, px, py = matrix_to_intrinsics(K)
+    return intrinsics_matrix(fx * scale_x, fy * scale_y, (px + 0.5) * scale_x - 0.5, (py + 0.5) * scale_y - 0.5)
+
+
+def horizontal_fov_to_focal(fov: Tensor, width: Tensor) -> Tensor:
+    """Focal length in pixels, fx = W / (2 tan(fov / 2)), for a horizontal FoV (B,) in radians and width (B,)."""
+    _require(fov.dim() == 1 and width.shape == fov.shape, "fov and width must be (B,)", fov)
+    return width / (2.0 * torch.tan(fov / 2.0))
+
+
+def carla_to_world(position: Tensor, pitch_deg: Tensor) -> tuple[Tensor, Tensor]:
+    """CARLA's left-handed pose (x forward, y right, z up; pitch in degrees, positive nose-up) to W.
+
+    Args:
+        position: (B,3) metres in CARLA axes; pitch_deg: (B,) degrees.
+    Returns:
+        t: (B,3) in W (y = -y_carla); pitch: (B,) radians, positive looks down.
+    """
+    _require(position.dim() == 2 and position.shape[-1] == 3 and pitch_deg.shape == position.shape[:1],
+             "position must be (B,3) and pitch_deg (B,)", position)
+    flip = torch.tensor([1.0, -1.0, 1.0], dtype=position.dtype, device=position.device)
+    return position * flip, -pitch_deg * (math.pi / 180.0)

@@ -1,0 +1,3 @@
+"""stereocal pipeline: synth, ingest, shards and the command line."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,259 @@
+"""model/camera.py: known values, batch shapes, round trips, gradcheck, OpenCV as oracle."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from model import camera as cam
+
+
+def random_cameras(B, dtype=torch.float64, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda lo, hi: lo + (hi - lo) * torch.rand(B, generator=g, dtype=dtype)
+    K = cam.intrinsics_matrix(r(100, 400), r(100, 400), r(60, 90), r(60, 90))
+    pitch = r(-0.5, 0.5)
+    t = torch.stack([r(-1, 1), r(-1, 1), r(0, 2)], -1)
+    return K, pitch, t
+
+
+def points_in_front(K, pitch, t, N, seed=1):
+    """World points that lie in front of each camera, in its field of view."""
+    B = K.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    uv = torch.rand(B, N, 2, generator=g, dtype=K.dtype) * 150
+    disp = 2 + 30 * torch.rand(B, N, generator=g, dtype=K.dtype)
+    return cam.disparity_to_points(uv, disp, K, torch.full((B,), 0.5, dtype=K.dtype), pitch, t), uv, disp
+
+
+# --- known values -----------------------------------------------------------
+
+def test_intrinsics_and_pitch_known_values():
+    K = cam.intrinsics_matrix(*(torch.tensor([v]) for v in (100.0, 90.0, 70.0, 60.0)))
+    assert torch.equal(K[0], torch.tensor([[100.0, 0, 70], [0, 90, 60], [0, 0, 1]]))
+    R = cam.pitch_to_rotation(torch.tensor([math.pi / 2]))
+    # positive pitch looks down: the camera's forward axis maps to world -z
+    assert torch.allclose(R[0] @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 0, -1]), atol=1e-7)
+
+
+def test_world_to_optical_axes():
+    R = cam.world_to_optical_rotation(cam.pitch_to_rotation(torch.zeros(1)))[0]
+    # world forward -> optical z, world left -> optical -x, world up -> optical -y
+    assert torch.equal(R @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 0, 1]))
+    assert torch.equal(R @ torch.tensor([0.0, 1, 0]), torch.tensor([-1.0, 0, 0]))
+    assert torch.equal(R @ torch.tensor([0.0, 0, 1]), torch.tensor([0.0, -1, 0]))
+
+
+def test_euler_reduces_to_pitch_and_yaw_turns_left():
+    p = torch.tensor([0.3, -0.2])
+    z = torch.zeros(2)
+    assert torch.allclose(cam.euler_to_rotation(z, p, z), cam.pitch_to_rotation(p))
+    R = cam.euler_to_rotation(torch.zeros(1), torch.zeros(1), torch.tensor([math.pi / 2]))[0]
+    assert torch.allclose(R @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]), atol=1e-7)
+
+
+def test_point_ahead_projects_to_principal_point_and_left_goes_left():
+    K = cam.intrinsics_matrix(*(torch.tensor([v]) for v in (100.0, 100.0, 74.5, 74.5)))
+    P = cam.camera_projection_matrix(K, torch.zeros(1), torch.zeros(1, 3))
+    uv, depth = cam.project_points(P, torch.tensor([[[10.0, 0, 0], [10.0, 1, 1]]]))
+    assert torch.allclose(uv[0, 0], torch.tensor([74.5, 74.5]))
+    assert uv[0, 1, 0] < 74.5 and uv[0, 1, 1] < 74.5  # left and up
+    assert torch.allclose(depth, torch.tensor([[10.0, 10.0]]))
+
+
+def test_vanishing_points_finite_at_zero_pitch_and_known():
+    K = cam.intrinsics_matrix(*(torch.full((2,), v) for v in (100.0, 100.0, 70.0, 60.0)))
+    P = cam.camera_projection_matrix(K, torch.tensor([0.0, 0.2]), torch.tensor([[0.0, 0, 1.5], [1, 2, 3]]))
+    V = cam.vanishing_points(P)
+    assert torch.isfinite(V).all()
+    assert torch.allclose(V.norm(dim=1), torch.ones(2, 3))
+    # V_y is at infinity (w = 0) and points along -u: world left is image left
+    assert torch.allclose(V[:, :, 1], torch.tensor([[-1.0, 0, 0], [-1.0, 0, 0]]), atol=1e-6)
+    # V_x at pitch 0 is the principal point
+    vx = V[0, :, 0]
+    assert torch.allclose(vx[:2] / vx[2], torch.tensor([70.0, 60.0]))
+    # scaling P by a negative number is the same camera: same vanishing points
+    assert torch.allclose(cam.vanishing_points(-3 * P), V, atol=1e-6)
+    assert torch.allclose(cam.world_origin_image(-3 * P), cam.world_origin_image(P), atol=1e-6)
+
+
+def test_vanishing_point_continuous_through_zero_pitch():
+    # V_z has w = -sin(pitch): aligning on w would flip it at pitch 0
+    K = cam.intrinsics_matrix(*(torch.full((3,), v) for v in (100.0, 100.0, 70.0, 60.0)))
+    P = cam.camera_projection_matrix(K, torch.tensor([-1e-4, 0.0, 1e-4]), torch.zeros(3, 3))
+    vz = cam.vanishing_points(P)[:, :, 2]
+    assert (vz[1:] - vz[:-1]).abs().max() < 1e-3
+
+
+def test_world_origin_image_known_and_zero_at_origin():
+    K = cam.intrinsics_matrix(*(torch.full((2,), v) for v in (100.0, 100.0, 70.0, 60.0)))
+    P = cam.camera_projection_matrix(K, torch.zeros(2), torch.tensor([[-10.0, 0, 0], [0, 0, 0]]))
+    wc = cam.world_origin_image(P)
+    assert torch.allclose(wc[0, :2] / wc[0, 2], torch.tensor([70.0, 60.0]))
+    assert torch.equal(wc[1], torch.zeros(3))
+
+
+def test_rescale_intrinsics_matches_cv2_resize_convention():
+    K = cam.intrinsics_matrix(*(torch.tensor([v]) for v in (1000.0, 1000.0, 1023.5, 511.5)))
+    K2 = cam.rescale_intrinsics(K, torch.tensor([150 / 2048]), torch.tensor([150 / 1024]))
+    fx, fy, px, py = cam.matrix_to_intrinsics(K2)
+    assert torch.allclose(torch.stack([px, py]), torch.tensor([[74.5], [74.5]]))  # centre stays centre
+    assert torch.allclose(fx, torch.tensor([1000 * 150 / 2048])) and torch.allclose(fy, torch.tensor([1000 * 150 / 1024]))
+    # the centroid of a smooth blob at (px, py) lands where the formula says after cv2.resize
+    # (the naive px * s would be off by 0.25 px here)
+    yy, xx = np.mgrid[0:40, 0:60].astype(np.float64)
+    img = np.exp(-((xx - 30.0) ** 2 + (yy - 18.0) ** 2) / (2 * 3.0 ** 2))
+    small = cv2.resize(img, (30, 20), interpolation=cv2.INTER_AREA)
+    sy, sx = np.mgrid[0:20, 0:30]
+    K = cam.intrinsics_matrix(*(torch.tensor([v], dtype=torch.float64) for v in (1.0, 1.0, 30.0, 18.0)))
+    half = torch.tensor([0.5], dtype=torch.float64)
+    _, _, px, py = cam.matrix_to_intrinsics(cam.rescale_intrinsics(K, half, half))
+    assert abs((sx * small).sum() / small.sum() - px.item()) < 0.02
+    assert abs((sy * small).sum() / small.sum() - py.item()) < 0.02
+
+
+def test_horizontal_fov_and_carla_conversion():
+    f = cam.horizontal_fov_to_focal(torch.tensor([math.pi / 2]), torch.tensor([150.0]))
+    assert torch.allclose(f, torch.tensor([75.0]))
+    t, pitch = cam.carla_to_world(torch.tensor([[0.5, 0.3, 0.2]]), torch.tensor([10.0]))
+    assert torch.allclose(t, torch.tensor([[0.5, -0.3, 0.2]]))
+    assert torch.allclose(pitch, torch.tensor([-math.radians(10.0)]))  # CARLA nose-up is our negative pitch
+
+
+# --- batch shapes and shape checks --------------------------------------------
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_batch_shapes_and_dtypes(dtype):
+    B, N = 4, 7
+    K, pitch, t = random_cameras(B, dtype)
+    P = cam.camera_projection_matrix(K, pitch, t)
+    assert P.shape == (B, 3, 4) and P.dtype == dtype
+    X, _, _ = points_in_front(K, pitch, t, N)
+    uv, depth = cam.project_points(P, X)
+    assert uv.shape == (B, N, 2) and depth.shape == (B, N) and uv.dtype == dtype
+    assert cam.vanishing_points(P).shape == (B, 3, 3) and cam.world_origin_image(P).shape == (B, 3)
+    pts, valid = cam.disparity_map_to_points(torch.rand(B, 5, 6, dtype=dtype) + 0.1, K, torch.ones(B, dtype=dtype),
+                                             pitch, t)
+    assert pts.shape == (B, 5, 6, 3) and valid.shape == (B, 5, 6) and valid.all()
+
+
+@pytest.mark.parametrize("call", [
+    lambda: cam.intrinsics_matrix(torch.ones(2, 1), torch.ones(2, 1), torch.ones(2, 1), torch.ones(2, 1)),
+    lambda: cam.pitch_to_rotation(torch.ones(2, 2)),
+    lambda: cam.projection_matrix(torch.eye(3).expand(2, 3, 3), torch.eye(3).expand(2, 3, 3), torch.zeros(2, 4)),
+    lambda: cam.project_points(torch.zeros(2, 3, 4), torch.zeros(2, 5, 2)),
+    lambda: cam.disparity_to_points(torch.zeros(1, 5, 2), torch.ones(1, 4), torch.eye(3)[None], torch.ones(1),
+                                    torch.zeros(1), torch.zeros(1, 3)),
+    lambda: cam.vanishing_points(torch.zeros(2, 3, 3)),
+    lambda: cam.disparity_map_to_points(torch.ones(5, 6), torch.eye(3)[None], torch.ones(1), torch.zeros(1),
+                                        torch.zeros(1, 3)),
+    lambda: cam.carla_to_world(torch.zeros(3), torch.zeros(1)),
+])
+def test_shape_checks_fire_and_print_the_shape(call):
+    with pytest.raises(ValueError, match=r"got shape \("):
+        call()
+
+
+# --- round trips ----------------------------------------------------------------
+
+def test_back_projection_round_trip():
+    K, pitch, t = random_cameras(5)
+    X, uv, disp = points_in_front(K, pitch, t, 50)
+    uv2, disp2 = cam.points_to_disparity(X, K, torch.full((5,), 0.5, dtype=K.dtype), pitch, t)
+    assert torch.allclose(uv2, uv, atol=1e-9) and torch.allclose(disp2, disp, atol=1e-9)
+
+
+def test_dense_back_projection_matches_pointwise_and_marks_invalid():
+    K, pitch, t = random_cameras(2)
+    b = torch.tensor([0.2, 0.6], dtype=K.dtype)
+    disp = 1 + 20 * torch.rand(2, 4, 5, dtype=K.dtype)
+    disp[0, 1, 2] = 0
+    disp[1, 3, 4] = float("nan")
+    pts, valid = cam.disparity_map_to_points(disp, K, b, pitch, t)
+    assert valid.sum() == 2 * 4 * 5 - 2 and torch.isnan(pts[0, 1, 2]).all() and torch.isnan(pts[1, 3, 4]).all()
+    u, v = 3, 2
+    one = cam.disparity_to_points(torch.tensor([[[u, v]], [[u, v]]], dtype=K.dtype), disp[:, v, u].unsqueeze(1), K,
+                                  b, pitch, t)
+    assert torch.allclose(one[:, 0], pts[:, v, u])
+
+
+def test_cv2_decompose_projection_matrix_recovers_K_R_centre():
+    K, pitch, t = random_cameras(3)
+    P = cam.camera_projection_matrix(K, pitch, t)
+    R = cam.world_to_optical_rotation(cam.pitch_to_rotation(pitch))
+    for i in range(3):
+        K_cv, R_cv, c_h = cv2.decomposeProjectionMatrix(P[i].numpy())[:3]
+        np.testing.assert_allclose(K_cv / K_cv[2, 2], K[i].numpy(), atol=1e-8)
+        np.testing.assert_allclose(R_cv, R[i].numpy(), atol=1e-10)
+        np.testing.assert_allclose((c_h[:3] / c_h[3]).ravel(), t[i].numpy(), atol=1e-8)
+
+
+def test_cv2_project_points_agrees():
+    K, pitch, t = random_cameras(3)
+    X, _, _ = points_in_front(K, pitch, t, 40)
+    uv, _ = cam.project_points(cam.camera_projection_matrix(K, pitch, t), X)
+    R = cam.world_to_optical_rotation(cam.pitch_to_rotation(pitch))
+    for i in range(3):
+        rvec, _ = cv2.Rodrigues(R[i].numpy())
+        tvec = -(R[i] @ t[i]).numpy()
+        ref, _ = cv2.projectPoints(X[i].numpy(), rvec, tvec, K[i].numpy(), None)
+        np.testing.assert_allclose(ref.reshape(-1, 2), uv[i].numpy(), atol=1e-7)
+
+
+def test_cv2_reproject_image_to_3d_with_rectified_q():
+    """Dense paper back-projection vs OpenCV's reprojectImageTo3D for a rectified rig (pitch 0, t 0)."""
+    f, cx, cy, b = 120.0, 40.5, 30.25, 0.3
+    H, W = 48, 64
+    disp = (1.0 + 15.0 * np.random.default_rng(0).random((H, W))).astype(np.float32)
+    Q = np.array([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, f], [0, 0, 1 / b, 0]], np.float64)
+    ref = cv2.reprojectImageTo3D(disp, Q)  # optical frame: x right, y down, z forward
+    K = cam.intrinsics_matrix(*(torch.tensor([v], dtype=torch.float64) for v in (f, f, cx, cy)))
+    pts, _ = cam.disparity_map_to_points(torch.from_numpy(disp).double()[None], K, torch.tensor([b], dtype=torch.float64),
+                                         torch.zeros(1, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64))
+    flu = np.stack([ref[..., 2], -ref[..., 0], -ref[..., 1]], -1)
+    np.testing.assert_allclose(pts[0].numpy(), flu, rtol=1e-5, atol=1e-5)
+
+
+def test_vanishing_points_are_images_of_far_points():
+    K, pitch, t = random_cameras(4)
+    P = cam.camera_projection_matrix(K, pitch, t)
+    V = cam.vanishing_points(P)
+    for axis in (0, 2):  # x and z have finite vanishing points for |pitch| < 90 deg
+        d = torch.zeros(4, 1, 3, dtype=K.dtype)
+        d[..., axis] = 1e9
+        uv, _ = cam.project_points(P, d + t.unsqueeze(1))
+        v = V[:, :, axis]
+        assert torch.allclose(v[:, :2] / v[:, 2:], uv[:, 0], rtol=1e-5)
+
+
+# --- gradients ------------------------------------------------------------------
+
+def test_gradcheck_back_projection_and_projection():
+    K, pitch, t = random_cameras(2)
+    uv = torch.tensor([[[30.0, 120.0]], [[100.0, 110.0]]], dtype=torch.float64)
+    params = [c.clone().requires_grad_() for c in cam.matrix_to_intrinsics(K)]
+    b = torch.tensor([0.4, 0.7], dtype=torch.float64, requires_grad=True)
+    d = torch.tensor([[5.0], [12.0]], dtype=torch.float64, requires_grad=True)
+    p = pitch.clone().requires_grad_()
+    tt = t.clone().requires_grad_()
+
+    def back(fx, fy, px, py, b, d, p, tt):
+        return cam.disparity_to_points(uv, d, cam.intrinsics_matrix(fx, fy, px, py), b, p, tt)
+
+    assert torch.autograd.gradcheck(back, (*params, b, d, p, tt))
+
+    def proxies(fx, fy, px, py, p, tt):
+        P = cam.camera_projection_matrix(cam.intrinsics_matrix(fx, fy, px, py), p, tt)
+        return cam.vanishing_points(P), cam.world_origin_image(P), cam.project_points(P, back(fx, fy, px, py, b, d, p, tt))[0]
+
+    assert torch.autograd.gradcheck(proxies, (*params, p, tt))
+
+
+def test_gradient_of_vanishing_points_at_zero_pitch_is_finite():
+    K = cam.intrinsics_matrix(*(torch.full((1,), v, dtype=torch.float64) for v in (100.0, 100.0, 70.0, 60.0)))
+    pitch = torch.zeros(1, dtype=torch.float64, requires_grad=True)
+    V = cam.vanishing_points(cam.camera_projection_matrix(K, pitch, torch.zeros(1, 3, dtype=torch.float64)))
+    V.sum().backward()
+    assert torch.isfinite(pitch.grad).all() and pitch.grad.abs().item() > 0

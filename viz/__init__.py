@@ -1,0 +1,1 @@
+"""Writers for visual review (rerun .rrd, MCAP) and plots; filled by the review issue."""

@@ -1,0 +1,37 @@
+"""stereocal command line: `pipeline <command> ...`; `pipeline <command> --help` for each."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# command -> (module with main(argv), one-line help)
+COMMANDS = {
+    "synth": ("pipeline.synth.cli", "render a synthetic dataset in a raw layout (cvgl)"),
+    "ingest": ("pipeline.ingest", "convert a raw dataset into webdataset shards + parquet index + manifest"),
+    "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: pipeline <command> [options]", "", "commands:"]
+    lines += [f"  {name:<8} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Run `pipeline <command> --help` for the options of a command."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"pipeline: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""Write rendered episodes in the CVGL episode layout (DESIGN.md, "Raw layouts").
+
+<out>/<town>/episode_<n>/params.txt          CARLA convention: fov (deg), x y z (m, y right), pitch yaw roll (deg)
+<out>/<town>/episode_<n>/LeftRGB_<frame>.png / RightRGB_<frame>.png
+plus ground truth the real dataset lacks:
+<out>/<town>/episode_<n>/LeftDepth_<frame>.npy / RightDepth_<frame>.npy   float32 depth along the optical axis, m (inf: sky)
+<out>/<town>/episode_<n>/truth.json          the scene, K and every camera pose in the scene frame
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from model import camera
+from pipeline.synth import render
+from pipeline.synth import scene as sc
+
+# CVGL's camera ranges (updated CVGL release) and our rig motion; each key is sampled per episode.
+RIG_RANGES = {
+    "fov_deg": (50.0, 110.0),        # shared horizontal field of view
+    "right_x": (0.0, 0.8),           # m, right camera ahead of the left
+    "right_y": (0.2, 0.7),           # m, to the right (CARLA +y)
+    "right_z": (0.0, 0.5),           # m, above
+    "right_pitch_deg": (-30.0, 30.0),  # relative pitch, CARLA sign (positive nose-up)
+    "left_height": (1.3, 1.9),       # m above the road
+    "left_pitch_deg": (-2.0, 8.0),   # our sign (positive looks down)
+    "left_yaw_deg": (-4.0, 4.0),     # heading relative to the street
+    "lateral_jitter": (-0.4, 0.4),   # m around the lane centre
+    "step": (1.5, 4.0),              # m travelled between frames
+}
+
+
+def frame_name(kind: str, frame: int, ext: str = "png") -> str:
+    return f"{kind}_{frame:06d}.{ext}"
+
+
+def write_params(path: Path, params: dict) -> None:
+    path.write_text("".join(f"{k}: {params[k]:.6f}\n" for k in ("fov", "x", "y", "z", "pitch", "yaw", "roll")))
+
+
+def sample_episode(rng: np.random.Generator, overrides: dict | None = None) -> dict:
+    """Rig and motion of one episode; values rounded as params.txt stores them, so labels are exact."""
+    r = {k: float(rng.uniform(*v)) for k, v in RIG_RANGES.items()}
+    r.update(overrides or {})
+    params = {"fov": r["fov_deg"], "x": r["right_x"], "y": r["right_y"], "z": r["right_z"],
+              "pitch": r["right_pitch_deg"], "yaw": 0.0, "roll": 0.0}
+    r["params"] = {k: round(v, 6) for k, v in params.items()}
+    return r
+
+
+def _t(x) -> torch.Tensor:
+    return torch.tensor([x], dtype=torch.float64)
+
+
+def rig_poses(rig: dict, scene: sc.Scene, frames: int, x_start: float) -> list[dict]:
+    """Left and right camera poses (world_from_flu, centre) in the scene frame, per frame."""
+    p = rig["params"]
+    t_rel, pitch_rel = camera.carla_to_world(torch.tensor([[p["x"], p["y"], p["z"]]], dtype=torch.float64),
+                                             _t(p["pitch"]))
+    right_from_left = camera.pitch_to_rotation(pitch_rel)[0].numpy()
+    left_rot = camera.euler_to_rotation(_t(0.0), _t(math.radians(rig["left_pitch_deg"])),
+                                        _t(math.radians(rig["left_yaw_deg"])))[0].numpy()
+    heading = left_rot[:, 0] * np.array([1.0, 1.0, 0.0])
+    heading /= np.linalg.norm(heading)
+    start = np.array([x_start, sc.rig_lateral(scene) + rig["lateral_jitter"], rig["left_height"]])
+    poses = []
+    for i in range(frames):
+        centre = start + heading * rig["step"] * i
+        poses.append({"left_rot": left_rot, "left_centre": centre,
+                      "right_rot": left_rot @ right_from_left, "right_centre": centre + left_rot @ t_rel[0].numpy()})
+    return poses
+
+
+def intrinsics(fov_deg: float, size: int) -> np.ndarray:
+    f = camera.horizontal_fov_to_focal(_t(math.radians(fov_deg)), _t(float(size)))[0].item()
+    c = (size - 1) / 2.0
+    return np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
+
+
+def write_episode(out: Path, town: str, episode: int, frames: int, size: int, seed: int, supersample: int = 2,
+                  overrides: dict | None = None) -> Path:
+    """Render one episode; returns its folder. Deterministic in (town, episode, seed, overrides)."""
+    rng = np.random.default_rng([seed, episode])
+    rig = sample_episode(rng, overrides)
+    scene_seed = int(rng.integers(2**31))
+    x_start = float(rng.uniform(0.0, 20.0))
+    travel = rig["step"] * frames
+    scene = sc.build_scene(town, scene_seed, x_range=(-20.0, x_start + travel + 180.0))
+    K = intrinsics(rig["params"]["fov"], size)
+    folder = out / town / f"episode_{episode:04d}"
+    folder.mkdir(parents=True, exist_ok=True)
+    write_params(folder / "params.txt", rig["params"])
+    poses = rig_poses(rig, scene, frames, x_start)
+    for i, pose in enumerate(poses):
+        for side in ("Left", "Right"):
+            rgb, depth = render.render_view(scene, K, pose[f"{side.lower()}_rot"], pose[f"{side.lower()}_centre"],
+                                            size, size, supersample)
+            cv2.imwrite(str(folder / frame_name(f"{side}RGB", i)), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                        [cv2.IMWRITE_PNG_COMPRESSION, 3])
+            np.save(folder / frame_name(f"{side}Depth", i, "npy"), depth)
+    truth = {
+        "town": town, "style": scene.style["style"], "scene_seed": scene_seed, "episode": episode, "seed": seed,
+        "size": size, "K": K.tolist(), "params": rig["params"], "rig": {k: v for k, v in rig.items() if k != "params"},
+        "x_range": [-20.0, x_start + travel + 180.0],
+        "frames": [{k: np.asarray(v).tolist() for k, v in pose.items()} for pose in poses],
+    }
+    (folder / "truth.json").write_text(json.dumps(truth, indent=1, sort_keys=True))
+    return folder
+
+
+def scene_of(truth: dict) -> sc.Scene:
+    """Rebuild an episode's scene from its truth.json (for label checks)."""
+    return sc.build_scene(truth["town"], truth["scene_seed"], x_range=tuple(truth["x_range"]))

@@ -1,0 +1,253 @@
+"""Procedural street scenes: a street along world x made of planar quads.
+
+A scene is a flat list of convex planar quads (faces) with a material, a
+colour, an outward normal and a texture frame; the rasteriser in render.py
+draws them. Everything is deterministic given the style and the seed.
+
+Scene frame: x along the street, y left, z up, metres; the road is centred on
+y = 0 at z = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Materials: how render.shade textures a face.
+GROUND, SIDEWALK, FACADE, ROOF, POLE, TRUNK, FOLIAGE, CAR_BODY, CAR_GLASS, TIRE, GRASS = range(11)
+
+# Town styles (CVGL uses CARLA towns; ours are named the same way). Each key is
+# a knob of build_scene; comments say what it shapes.
+TOWN_STYLES = {
+    "Town01": dict(
+        style="downtown",
+        lanes=2,                  # driving lanes in total
+        lane_width=3.3,           # m
+        median=0.0,               # m of raised green median (0: a painted centre line)
+        sidewalk=(3.0, 4.5),      # m, range of sidewalk width
+        setback=(0.0, 0.5),       # m between sidewalk and facade
+        building_length=(10.0, 24.0),
+        building_gap=(0.0, 1.0),
+        building_height=(14.0, 45.0),
+        floor_height=3.2,         # m, window rows
+        window_spacing=(1.6, 2.6),
+        facade_colors=((150, 140, 130), (120, 120, 128), (170, 150, 120), (95, 90, 88), (185, 180, 170)),
+        yard=(110, 110, 112),     # colour of the ground between sidewalk and buildings
+        parked_car_spacing=(6.0, 14.0),
+        moving_cars=3,
+        pole_spacing=(18.0, 26.0),
+        tree_spacing=None,        # None: no trees
+        center_line=(235, 235, 235),
+        sky=((200, 215, 230), (110, 150, 210)),  # horizon, zenith
+    ),
+    "Town02": dict(
+        style="avenue",
+        lanes=6, lane_width=3.5, median=3.0, sidewalk=(4.0, 6.0), setback=(2.0, 6.0),
+        building_length=(18.0, 40.0), building_gap=(2.0, 8.0), building_height=(8.0, 22.0), floor_height=3.6,
+        window_spacing=(2.2, 3.5),
+        facade_colors=((200, 190, 170), (160, 170, 180), (210, 200, 190), (140, 120, 100)),
+        yard=(125, 120, 115),
+        parked_car_spacing=(12.0, 30.0), moving_cars=6, pole_spacing=(25.0, 35.0), tree_spacing=(9.0, 14.0),
+        center_line=(240, 200, 40), sky=((215, 220, 225), (130, 165, 215)),
+    ),
+    "Town03": dict(
+        style="suburban",
+        lanes=2, lane_width=3.0, median=0.0, sidewalk=(1.5, 2.5), setback=(6.0, 12.0),
+        building_length=(8.0, 14.0), building_gap=(6.0, 16.0), building_height=(4.5, 8.0), floor_height=2.8,
+        window_spacing=(2.5, 4.0),
+        facade_colors=((230, 225, 210), (200, 170, 140), (170, 190, 200), (220, 200, 170), (150, 100, 80)),
+        yard=(70, 125, 55),
+        parked_car_spacing=(15.0, 40.0), moving_cars=1, pole_spacing=(30.0, 45.0), tree_spacing=(6.0, 12.0),
+        center_line=(240, 240, 240), sky=((205, 220, 235), (90, 140, 210)),
+    ),
+}
+
+PARKING_LANE = 2.4  # m on each side of the driving lanes, where cars park
+
+CAR_COLORS = ((180, 20, 20), (20, 40, 140), (220, 220, 220), (30, 30, 30), (120, 120, 125), (200, 170, 30),
+              (30, 110, 60), (90, 30, 90))
+
+
+@dataclass
+class Scene:
+    """Faces of a street; (F, ...) arrays, one row per convex planar quad."""
+    style: dict
+    verts: np.ndarray        # (F,4,3) corners, in order around the quad
+    normal: np.ndarray       # (F,3) outward unit normal
+    material: np.ndarray     # (F,) int
+    color: np.ndarray        # (F,3) float RGB 0-255
+    tex_origin: np.ndarray   # (F,3) texture frame origin
+    tex_s: np.ndarray        # (F,3) texture axis s (unit, in the face)
+    tex_t: np.ndarray        # (F,3) texture axis t (unit, in the face)
+    tex_param: np.ndarray    # (F,2) material parameters (e.g. window spacing, floor height)
+    seed: int = 0
+    road_half_width: float = 0.0
+    markings: list = field(default_factory=list)  # (y, width, dashed, rgb) lane lines
+
+    def intersect(self, origin: np.ndarray, direction: np.ndarray) -> tuple[float, int]:
+        """Exact nearest hit of one ray with the faces: (distance along direction, face index) or (inf, -1).
+
+        A brute-force oracle for tests, independent of the rasteriser.
+        """
+        direction = direction / np.linalg.norm(direction)
+        denom = self.normal @ direction
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist = np.einsum("fk,fk->f", self.normal, self.verts[:, 0] - origin) / denom
+        hit = origin + dist[:, None] * direction
+        inside = np.isfinite(dist) & (dist > 1e-6)
+        for k in range(4):
+            edge = self.verts[:, (k + 1) % 4] - self.verts[:, k]
+            side = np.einsum("fk,fk->f", np.cross(edge, hit - self.verts[:, k]), self.normal)
+            inside &= side >= -1e-9
+        if not inside.any():
+            return float("inf"), -1
+        best = int(np.argmin(np.where(inside, dist, np.inf)))
+        return float(dist[best]), best
+
+
+class _Builder:
+    def __init__(self):
+        self.rows = []
+
+    def quad(self, corners, normal, material, color, tex_s=None, param=(0.0, 0.0)):
+        corners = np.asarray(corners, np.float64)
+        normal = np.asarray(normal, np.float64)
+        normal = normal / np.linalg.norm(normal)
+        # wind the corners counter-clockwise seen from the front (the normal side)
+        if np.dot(np.cross(corners[1] - corners[0], corners[2] - corners[0]), normal) < 0:
+            corners = corners[::-1].copy()
+        s = np.asarray(tex_s if tex_s is not None else corners[1] - corners[0], np.float64)
+        s = s - np.dot(s, normal) * normal
+        s /= np.linalg.norm(s)
+        t = np.cross(normal, s)
+        origin = corners.min(axis=0) if material in (FACADE,) else corners[0]
+        self.rows.append((corners, normal, material, np.asarray(color, np.float64), origin, s, t,
+                          np.asarray(param, np.float64)))
+
+    def box(self, lo, hi, materials, color, faces=("+x", "-x", "+y", "-y", "+z"), param=(0.0, 0.0)):
+        """Axis-aligned box from lo to hi; materials: one material or a dict face -> material."""
+        (x0, y0, z0), (x1, y1, z1) = lo, hi
+        spec = {
+            "+x": ([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)], (1, 0, 0), (0, 1, 0)),
+            "-x": ([(x0, y0, z0), (x0, y1, z0), (x0, y1, z1), (x0, y0, z1)], (-1, 0, 0), (0, 1, 0)),
+            "+y": ([(x0, y1, z0), (x1, y1, z0), (x1, y1, z1), (x0, y1, z1)], (0, 1, 0), (1, 0, 0)),
+            "-y": ([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)], (0, -1, 0), (1, 0, 0)),
+            "+z": ([(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)], (0, 0, 1), (1, 0, 0)),
+            "-z": ([(x0, y0, z0), (x1, y0, z0), (x1, y1, z0), (x0, y1, z0)], (0, 0, -1), (1, 0, 0)),
+        }
+        for name in faces:
+            corners, normal, tex_s = spec[name]
+            material = materials[name] if isinstance(materials, dict) else materials
+            self.quad(corners, normal, material, color, tex_s=tex_s, param=param)
+
+    def build(self, style, seed, **extra) -> Scene:
+        cols = list(zip(*self.rows))
+        return Scene(style=style, verts=np.stack(cols[0]), normal=np.stack(cols[1]),
+                     material=np.array(cols[2], np.int32), color=np.stack(cols[3]), tex_origin=np.stack(cols[4]),
+                     tex_s=np.stack(cols[5]), tex_t=np.stack(cols[6]), tex_param=np.stack(cols[7]), seed=seed,
+                     **extra)
+
+
+def _spaced(rng, start, stop, spacing):
+    x = start + rng.uniform(0, spacing[1])
+    while x < stop:
+        yield x
+        x += rng.uniform(*spacing)
+
+
+def _car(b: _Builder, rng, x, y, heading_sign=1.0):
+    color = CAR_COLORS[rng.integers(len(CAR_COLORS))]
+    length, width = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.95)
+    hx, hy = length / 2, width / 2
+    b.box((x - hx + 0.3, y - hy + 0.1, 0.0), (x + hx - 0.3, y + hy - 0.1, 0.35), TIRE, (25, 25, 25))
+    b.box((x - hx, y - hy, 0.3), (x + hx, y + hy, 1.0), CAR_BODY, color)
+    cab = rng.uniform(0.45, 0.6) * length / 2
+    off = -0.15 * heading_sign
+    glass = {"+x": CAR_GLASS, "-x": CAR_GLASS, "+y": CAR_GLASS, "-y": CAR_GLASS, "+z": CAR_BODY}
+    b.box((x + off - cab, y - hy + 0.08, 1.0), (x + off + cab, y + hy - 0.08, rng.uniform(1.45, 1.6)), glass, color)
+
+
+def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250.0)) -> Scene:
+    """A street of the given town style along x in `x_range` (m), closed by a building row at the far end."""
+    if town not in TOWN_STYLES:
+        raise ValueError(f"unknown town {town!r}; choose from {sorted(TOWN_STYLES)}")
+    st = TOWN_STYLES[town]
+    rng = np.random.default_rng(seed)
+    b = _Builder()
+    x_lo, x_hi = x_range
+    half = st["lanes"] * st["lane_width"] / 2 + st["median"] / 2 + PARKING_LANE
+    sidewalk = rng.uniform(*st["sidewalk"])
+    # the ground: road (with painted lines, textured in render.shade) and yards beyond
+    b.quad([(x_lo - 200, -400, 0), (x_hi + 200, -400, 0), (x_hi + 200, 400, 0), (x_lo - 200, 400, 0)], (0, 0, 1),
+           GROUND, st["yard"],
+           tex_s=(1, 0, 0))
+    markings = []
+    lanes_per_side = st["lanes"] // 2
+    for side in (-1, 1):
+        markings.append((side * (half - PARKING_LANE), 0.15, False, (235, 235, 235)))  # edge lines
+        for k in range(1, lanes_per_side):
+            markings.append((side * (st["median"] / 2 + k * st["lane_width"]), 0.15, True, (235, 235, 235)))
+    if st["median"] == 0:
+        markings.append((0.0, 0.15, st["style"] != "downtown", st["center_line"]))
+    else:
+        b.box((x_lo, -st["median"] / 2, 0), (x_hi, st["median"] / 2, 0.2), SIDEWALK, (140, 140, 135),
+              faces=("+y", "-y"))
+        b.box((x_lo, -st["median"] / 2 + 0.2, 0), (x_hi, st["median"] / 2 - 0.2, 0.21), GRASS, (70, 120, 50),
+              faces=("+z",))
+    for side in (-1, 1):
+        inner, outer = half, half + sidewalk
+        ys = sorted((side * inner, side * outer))
+        b.box((x_lo, ys[0], 0), (x_hi, ys[1], 0.15), SIDEWALK, (150, 148, 142),
+              faces=("+z", "-y" if side > 0 else "+y"), param=(rng.uniform(0.4, 0.8), 0.0))
+        # buildings
+        x = x_lo
+        while x < x_hi:
+            blen = rng.uniform(*st["building_length"])
+            setback = rng.uniform(*st["setback"])
+            depth = rng.uniform(10.0, 20.0)
+            height = rng.uniform(*st["building_height"])
+            front = outer + setback
+            ys = sorted((side * front, side * (front + depth)))
+            color = np.array(st["facade_colors"][rng.integers(len(st["facade_colors"]))]) * rng.uniform(0.85, 1.1)
+            spacing = rng.uniform(*st["window_spacing"])
+            face_street = "-y" if side > 0 else "+y"
+            b.box((x, ys[0], 0), (x + blen, ys[1], height), {face_street: FACADE, "+x": FACADE, "-x": FACADE,
+                                                             "+z": ROOF}, np.clip(color, 0, 255),
+                  faces=(face_street, "+x", "-x", "+z"), param=(spacing, st["floor_height"]))
+            x += blen + rng.uniform(*st["building_gap"])
+        # parked cars along the curb, street lights and trees on the sidewalk
+        for cx in _spaced(rng, x_lo, x_hi, st["parked_car_spacing"]):
+            _car(b, rng, cx, side * (half - PARKING_LANE / 2), heading_sign=-side)
+        for px in _spaced(rng, x_lo, x_hi, st["pole_spacing"]):
+            py = side * (inner + 0.5)
+            b.box((px - 0.1, py - 0.1, 0.15), (px + 0.1, py + 0.1, 7.0), POLE, (90, 92, 95))
+            arm_end = py - side * 1.8
+            ys = sorted((py, arm_end))
+            b.box((px - 0.08, ys[0], 6.8), (px + 0.08, ys[1], 7.0), POLE, (90, 92, 95))
+            b.box((px - 0.3, arm_end - 0.2, 6.6), (px + 0.3, arm_end + 0.2, 6.8), POLE, (230, 230, 200))
+        if st["tree_spacing"] is not None:
+            for tx in _spaced(rng, x_lo, x_hi, st["tree_spacing"]):
+                ty = side * (outer - 0.9)
+                trunk_h = rng.uniform(2.0, 3.5)
+                b.box((tx - 0.15, ty - 0.15, 0.15), (tx + 0.15, ty + 0.15, trunk_h), TRUNK, (90, 60, 35))
+                r = rng.uniform(1.2, 2.2)
+                green = np.array((60, 110, 45)) * rng.uniform(0.7, 1.2)
+                b.box((tx - r, ty - r, trunk_h), (tx + r, ty + r, trunk_h + rng.uniform(1.8, 3.5)), FOLIAGE,
+                      np.clip(green, 0, 255))
+    # the far end of the street: a row of buildings across it
+    end_color = np.array(st["facade_colors"][rng.integers(len(st["facade_colors"]))])
+    b.box((x_hi, -150, 0), (x_hi + 15, 150, rng.uniform(15, 30)), {"-x": FACADE, "+z": ROOF}, end_color,
+          faces=("-x", "+z"), param=(rng.uniform(*st["window_spacing"]), st["floor_height"]))
+    # moving traffic in the lanes
+    # (never in the rig's lane: rig_lateral)
+    lane_centres = [s * (st["median"] / 2 + (k + 0.5) * st["lane_width"]) for s in (-1, 1)
+                    for k in range(lanes_per_side) if (s, k) != (-1, 0)]
+    for _ in range(st["moving_cars"]):
+        _car(b, rng, rng.uniform(20, x_hi - 20), lane_centres[rng.integers(len(lane_centres))])
+    return b.build(dict(st, town=town), seed, road_half_width=half, markings=markings)
+
+
+def rig_lateral(scene: Scene) -> float:
+    """y of the centre of the rig's lane: the right-hand lane next to the centre."""
+    return -(scene.style["median"] / 2 + scene.style["lane_width"] / 2)

@@ -1,0 +1,439 @@
+"""`pipeline ingest cvgl`: a raw dataset to webdataset shards, one parquet index per split,
+manifest.json and rejects.parquet (DESIGN.md, "Stored data").
+
+Inputs are split by episode, sorted by key and cut into fixed chunks; chunk j
+of a split becomes shard j, built by one worker, written under a temporary
+name and renamed when complete, with a sidecar (_parts/<shard>.json) holding
+its rows, its rejects and the hash of its plan. A rerun reuses every shard
+whose plan and checksum match, so an interrupted ingest resumes and the
+output is byte-identical to an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import multiprocessing as mp
+import platform
+import sys
+import tomllib
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+from tqdm import tqdm
+
+from pipeline import __version__
+from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
+from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
+                                    write_parquet_atomic, write_tar_atomic)
+from pipeline.sources import cvgl
+from pipeline.transforms import (DERIVED, PARAMS, UNITS, VECTOR_LABELS, cvgl_camera, derived_labels,
+                                 reference_pixels, resize_image)
+
+# Ingest settings shared by the datasets; one comment per key. Unknown keys are errors.
+INGEST_DEFAULTS = {
+    "size": 150,                            # stored images are size x size pixels (the paper: 150)
+    "shard_size": 1000,                     # samples per shard
+    "workers": 1,                           # parallel worker processes, one shard each at a time
+    "ref_pixels": [[0.3, 0.85], [0.7, 0.85]],  # reference pixel targets (u/(W-1), v/(H-1)) in the labelled
+                                            # image: lower image, where the road is; the first gives d
+    "split": {"train": 0.7, "test": 0.3},   # fractions of episodes per split (train, val, test)
+    "test_towns": [],                       # split by town instead: these towns are test ...
+    "val_towns": [],                        # ... these val, the rest train
+    "seed": 0,                              # seed of the episode shuffle before splitting
+    "png_compression": 3,                   # zlib level of re-encoded PNGs (0-9)
+}
+# Settings of the CVGL reader; one comment per key.
+CVGL_DEFAULTS = {
+    "units": "m",                           # params.txt positions: m (CARLA 0.9, updated CVGL) or cm (CARLA 0.8)
+    "npy_convention": "carla",              # array release extrinsics: carla (y right, pitch deg nose-up) or world
+    "d_source": "auto",                     # auto: depth when present, released in the .npy release, else sgbm
+}
+SPLITS = ("train", "val", "test")
+PARTS = "_parts"
+EXTRINSICS = {
+    "cvgl": "W is the left camera's FLU frame (x forward, y left, z up); (tx, ty, tz, pitch) is the right camera's "
+            "pose relative to the left; b = |t|; labels, reference pixels and proxies describe the right camera",
+}
+
+
+class IngestError(Exception):
+    """A problem with the whole ingest (not one input): reported and exit code 2."""
+
+
+def make_config(overrides: dict) -> dict:
+    config = json.loads(json.dumps({**INGEST_DEFAULTS, **CVGL_DEFAULTS}))
+    unknown = sorted(set(overrides) - set(config))
+    if unknown:
+        raise IngestError(f"unknown config key(s) {unknown}; known: {sorted(config)}")
+    config.update(overrides)
+    if config["units"] not in cvgl.UNIT_SCALE:
+        raise IngestError(f"units must be one of {sorted(cvgl.UNIT_SCALE)}, got {config['units']!r}")
+    if config["npy_convention"] not in ("carla", "world"):
+        raise IngestError(f"npy_convention must be carla or world, got {config['npy_convention']!r}")
+    if config["d_source"] not in ("auto", "depth", "sgbm", "released"):
+        raise IngestError(f"d_source must be auto, depth, sgbm or released, got {config['d_source']!r}")
+    bad = sorted(set(config["split"]) - set(SPLITS))
+    if bad or not config["split"] or any(v < 0 for v in config["split"].values()):
+        raise IngestError(f"split must map {SPLITS} to fractions >= 0, got {config['split']}")
+    if not config["ref_pixels"] or any(len(p) != 2 or not all(0 <= c <= 1 for c in p) for p in config["ref_pixels"]):
+        raise IngestError(f"ref_pixels must be a list of (u, v) fractions in [0, 1], got {config['ref_pixels']}")
+    if config["shard_size"] < 1 or config["size"] < 8 or config["workers"] < 1:
+        raise IngestError("shard_size and workers must be >= 1 and size >= 8")
+    return config
+
+
+# --- one sample -----------------------------------------------------------------
+
+def make_sample(root: Path, item: cvgl.Item, config: dict, layout: str) -> tuple[dict, dict]:
+    """Read, label and encode one input: (webdataset sample, index row). Raises RejectError."""
+    loaded = cvgl.load(root, item)
+    height0, width0 = loaded["left"].shape[:2]
+    size = config["size"]
+    sx, sy = size / width0, size / height0
+    params = cvgl_camera(loaded["raw"], layout, config["units"], config["npy_convention"], width0, height0, sx, sy)
+    left = resize_image(loaded["left"], size, size)
+    right = resize_image(loaded["right"], size, size)
+    uv, ds, d_source = reference_pixels(config["ref_pixels"], loaded, params, (size, size), sx, sy,
+                                        config["d_source"], left, right)
+    if not np.all(np.isfinite(ds) & (ds > 0)):
+        raise RejectError("bad_disparity", f"{loaded['sources']['right']}: reference disparity {ds.tolist()} "
+                                           "is not finite and positive")
+    params["d"] = float(ds[0])
+    params = {k: params[k] for k in PARAMS}
+    derived = derived_labels(params, uv, ds)
+    resized = (width0, height0) != (size, size)
+    images = {}
+    for name, small in (("left", left), ("right", right)):
+        source = loaded[f"{name}_bytes"]
+        keep = source is not None and not resized and is_plain_rgb_png(source)
+        images[name] = source if keep else encode_png(small, config["png_compression"])
+    refs = [{"u": float(u), "v": float(v), "d": float(d), "X": p[0], "Y": p[1], "Z": p[2]}
+            for (u, v), d, p in zip(uv.tolist(), ds.tolist(), derived["points"])]
+    calib = {
+        "key": item.key, "dataset": "cvgl", "params": params, "units": {k: UNITS[k] for k in PARAMS},
+        "image_size": [size, size], "original_size": [width0, height0], "scale": [sx, sy],
+        "ref_pixels": refs, "d_source": d_source, "labelled_camera": "right",
+        "derived": {"X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"],
+                    **{n: derived[n] for n in VECTOR_LABELS}},
+        "town": item.town, "episode": item.episode, "frame": item.frame,
+        "source": loaded["sources"], "raw": loaded["raw"],
+        "raw_convention": {"episodes": f"CARLA (y right, pitch deg nose-up, positions in {config['units']})",
+                           "npy": f"array release ({config['npy_convention']})"}[layout],
+    }
+    row = {"key": item.key, "town": item.town, "episode": item.episode, "frame": item.frame, **params,
+           "u": refs[0]["u"], "v": refs[0]["v"], "X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"],
+           **{f"{n}_{k}": derived[n][k] for n in VECTOR_LABELS for k in range(3)},
+           **{f"ref_{c}": [r[c] for r in refs] for c in ("u", "v", "d", "X", "Y", "Z")},
+           "width": size, "height": size, "orig_width": width0, "orig_height": height0, "scale_x": sx, "scale_y": sy,
+           "d_source": d_source, "source_left": loaded["sources"]["left"], "source_right": loaded["sources"]["right"],
+           "left_sha256": sha256_bytes(images["left"])}
+    sample = {"__key__": item.key, "left.png": images["left"], "right.png": images["right"],
+              "calib.json": json.dumps(calib, sort_keys=True).encode()}
+    return sample, row
+
+
+# --- one shard ------------------------------------------------------------------
+
+def _init_worker() -> None:
+    import cv2
+    import torch
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def build_shard(task: dict) -> dict:
+    """Write one shard and its sidecar; returns the sidecar."""
+    root, out, name = Path(task["root"]), Path(task["out"]), task["name"]
+    rows, rejects = [], []
+
+    def samples():
+        for item in task["items"]:
+            try:
+                sample, row = make_sample(root, item, task["config"], task["layout"])
+            except RejectError as err:
+                rejects.append([item.key, item.file("left") or f"[{item.index}]", err.kind, err.reason])
+                continue
+            except Exception as err:  # an input we did not foresee must not stop the ingest or vanish
+                rejects.append([item.key, item.file("left") or f"[{item.index}]", "unexpected_error",
+                                f"{item.file('left') or item.key}: {type(err).__name__}: {err}"])
+                continue
+            rows.append({**row, "shard": name, "split": task["split"]})
+            yield sample
+
+    count, nbytes, sha = write_tar_atomic(out / name, samples())
+    part = {"plan": task["plan"], "shard": name, "split": task["split"], "samples": count, "bytes": nbytes,
+            "sha256": sha, "rows": rows, "rejects": rejects}
+    write_json_atomic(out / PARTS / f"{name}.json", part)
+    return part
+
+
+def reusable_part(out: Path, name: str, plan: str) -> dict | None:
+    """The sidecar of a complete shard made by the same plan, else None."""
+    part_path, shard = out / PARTS / f"{name}.json", out / name
+    if not (part_path.exists() and shard.exists()):
+        return None
+    try:
+        part = json.loads(part_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if part.get("plan") != plan or part.get("sha256") != sha256_file(shard):
+        return None
+    return part
+
+
+# --- planning -------------------------------------------------------------------
+
+def assign_splits(groups: dict[str, str], config: dict) -> dict[str, str]:
+    """Episode -> split. groups: episode -> town."""
+    if config["test_towns"] or config["val_towns"]:
+        towns = set(groups.values())
+        missing = sorted(set(config["test_towns"]) | set(config["val_towns"]) - towns)
+        if missing:
+            raise IngestError(f"town(s) {missing} not in the raw data (towns: {sorted(towns)})")
+        return {g: "test" if t in config["test_towns"] else "val" if t in config["val_towns"] else "train"
+                for g, t in groups.items()}
+    names = sorted(groups)
+    order = [names[i] for i in np.random.default_rng(config["seed"]).permutation(len(names))]
+    fractions = {s: config["split"].get(s, 0.0) for s in SPLITS}
+    total = sum(fractions.values())
+    exact = {s: f / total * len(names) for s, f in fractions.items()}
+    counts = {s: int(np.floor(v)) for s, v in exact.items()}
+    for s in sorted(SPLITS, key=lambda s: counts[s] - exact[s]):  # largest remainder first
+        if sum(counts.values()) >= len(names):
+            break
+        counts[s] += 1
+    for s in SPLITS:  # a split asked for gets at least one episode when there are enough
+        if fractions[s] > 0 and counts[s] == 0:
+            donor = max(SPLITS, key=lambda x: counts[x])
+            if counts[donor] > 1:
+                counts[donor] -= 1
+                counts[s] += 1
+    result, start = {}, 0
+    for s in SPLITS:
+        for g in order[start:start + counts[s]]:
+            result[g] = s
+        start += counts[s]
+    return result
+
+
+def _file_stamp(root: Path, rel: str) -> list:
+    st = (root / rel).stat()
+    return [rel, st.st_size, st.st_mtime_ns]
+
+
+def plan_hash(root: Path, items: list, config: dict, layout: str, split: str) -> str:
+    content_config = {k: v for k, v in config.items() if k != "workers"}
+    if layout == "npy":
+        stamps = [_file_stamp(root, f"{n}.npy") for n in cvgl.NPY_IMAGES + cvgl.NPY_LABELS]
+    else:
+        stamps = [_file_stamp(root, rel) for item in items for _, rel in item.files]
+    payload = {"version": __version__, "layout": layout, "split": split, "config": content_config,
+               "items": [[i.key, i.files, i.params, i.index] for i in items], "stamps": stamps}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def label_stats(rows: list[dict]) -> dict:
+    stats = {}
+    for col in PARAMS + DERIVED:
+        v = np.array([r[col] for r in rows], np.float64)
+        if len(v):
+            stats[col] = {"mean": float(v.mean()), "std": float(v.std()), "min": float(v.min()),
+                          "max": float(v.max()), "count": int(len(v))}
+    return stats
+
+
+def versions() -> dict:
+    import cv2
+    import pyarrow
+    import torch
+    import webdataset
+    return {"stereocal": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "opencv": cv2.__version__, "torch": torch.__version__, "webdataset": webdataset.__version__,
+            "pyarrow": pyarrow.__version__}
+
+
+# --- the whole ingest -----------------------------------------------------------
+
+def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = True) -> dict:
+    """Run an ingest; returns the manifest."""
+    try:
+        found = cvgl.discover(root)
+    except (FileNotFoundError, NotADirectoryError, ValueError) as err:
+        raise IngestError(str(err)) from err
+    out.mkdir(parents=True, exist_ok=True)
+    (out / PARTS).mkdir(exist_ok=True)
+    for stale in list(out.glob(f"*{TMP_SUFFIX}")) + list((out / PARTS).glob(f"*{TMP_SUFFIX}")):
+        stale.unlink()   # left by a killed run; never complete
+
+    rejects = [list(r) for r in found.rejects]
+    seen, items = set(), []
+    for item in found.items:
+        if item.key in seen:
+            rejects.append([item.key, item.file("left") or "", "duplicate_key", f"{item.key}: key already used"])
+            continue
+        seen.add(item.key)
+        items.append(item)
+    split_of = assign_splits({i.group: i.town for i in items}, config)
+    tasks, parts = [], {}
+    for split in SPLITS:
+        chosen = sorted((i for i in items if split_of[i.group] == split), key=lambda i: i.key)
+        for j in range(0, len(chosen), config["shard_size"]):
+            chunk = chosen[j:j + config["shard_size"]]
+            name = f"{dataset}-{split}-{j // config['shard_size']:06d}.tar"
+            plan = plan_hash(root, chunk, config, found.layout, split)
+            part = reusable_part(out, name, plan)
+            if part is not None:
+                parts[name] = part
+            else:
+                tasks.append({"root": str(root), "out": str(out), "name": name, "split": split, "items": chunk,
+                              "config": config, "plan": plan, "layout": found.layout})
+            parts.setdefault(name, None)
+    resumed = sum(1 for p in parts.values() if p is not None)
+    with tqdm(total=len(items), unit="pair", desc=f"ingest {dataset}", disable=not progress) as bar:
+        bar.update(sum(len(p["rows"]) + len(p["rejects"]) for p in parts.values() if p is not None))
+        if config["workers"] > 1 and len(tasks) > 1:
+            with mp.get_context("spawn").Pool(min(config["workers"], len(tasks)), initializer=_init_worker) as pool:
+                for part in pool.imap_unordered(build_shard, tasks):
+                    parts[part["shard"]] = part
+                    bar.update(len(part["rows"]) + len(part["rejects"]))
+        else:
+            for task in tasks:
+                part = build_shard(task)
+                parts[part["shard"]] = part
+                bar.update(len(part["rows"]) + len(part["rejects"]))
+    # shards of an earlier, larger plan are not part of this dataset any more
+    for old in out.glob(f"{dataset}-*-*.tar"):
+        if old.name not in parts:
+            old.unlink()
+            (out / PARTS / f"{old.name}.json").unlink(missing_ok=True)
+    seen = len(found.items) + len(found.rejects)
+    return finish(dataset, root, out, config, found.layout, seen, parts, rejects, resumed)
+
+
+def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) -> dict:
+    ordered = [parts[n] for n in sorted(parts)]
+    splits, rows_by_split = {}, {}
+    for split in SPLITS:
+        mine = [p for p in ordered if p["split"] == split]
+        if not mine:
+            continue
+        rows = [r for p in mine for r in p["rows"]]
+        rows_by_split[split] = rows
+        index = f"{dataset}-{split}.parquet"
+        write_parquet_atomic(out / index, pa.Table.from_pylist(rows))
+        splits[split] = {"samples": len(rows), "index": index, "index_sha256": sha256_file(out / index),
+                         "episodes": len({(r["town"], r["episode"]) for r in rows}),
+                         "shards": [{"path": p["shard"], "samples": p["samples"], "bytes": p["bytes"],
+                                     "sha256": p["sha256"]} for p in mine]}
+    rejects = sorted(rejects + [r for p in ordered for r in p["rejects"]], key=lambda r: (r[1], r[0]))
+    write_parquet_atomic(out / "rejects.parquet", pa.table(
+        {c: pa.array([r[i] for r in rejects], pa.string()) for i, c in enumerate(("key", "source", "kind", "reason"))}))
+    written = sum(len(r) for r in rows_by_split.values())
+    train = rows_by_split.get("train") or [r for rows in rows_by_split.values() for r in rows]
+    manifest = {
+        "format": "stereocal-shards/1",
+        "dataset": dataset,
+        "layout": layout,
+        "extrinsic_semantics": EXTRINSICS[dataset],
+        "labelled_camera": "right",
+        "units": UNITS,
+        "columns": {"params": list(PARAMS), "derived": list(DERIVED)},
+        "d_source": dict(sorted(Counter(r["d_source"] for rows in rows_by_split.values() for r in rows).items())),
+        "splits": splits,
+        "label_stats": label_stats(train),
+        "label_stats_split": "train" if "train" in rows_by_split else "all",
+        "label_stats_by_split": {s: label_stats(r) for s, r in rows_by_split.items()},
+        "config": {**config, "root": str(root)},
+        "versions": versions(),
+        "counts": {"inputs_seen": seen,
+                   "written": written, "rejected": len(rejects),
+                   "rejected_by_kind": dict(sorted(Counter(r[2] for r in rejects).items()))},
+        "rejects": "rejects.parquet",
+    }
+    write_json_atomic(out / "manifest.json", manifest)
+    manifest["_resumed_shards"] = resumed
+    return manifest
+
+
+# --- command line ---------------------------------------------------------------
+
+def _split_arg(text: str) -> dict:
+    try:
+        pairs = [p.split("=") for p in text.split(",") if p]
+        return {k.strip(): float(v) for k, v in pairs}
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"--split wants name=fraction,...: {text!r}") from err
+
+
+def _refs_arg(text: str) -> list:
+    try:
+        return [[float(c) for c in p.split(",")] for p in text.split(";") if p]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"--ref-pixels wants 'u,v;u,v' fractions: {text!r}") from err
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pipeline ingest", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="dataset", required=True)
+    p = sub.add_parser("cvgl", help="CVGL (CARLA): episode layout or the .npy array release",
+                       description="Ingest CVGL: <root>/<town>/episode_<n>/ folders or the .npy array release.")
+    p.add_argument("--root", type=Path, required=True, help="raw dataset root")
+    p.add_argument("--out", type=Path, required=True, help="output folder for shards, indexes and manifest")
+    p.add_argument("--config", type=Path, help="TOML file of settings (keys as below, with underscores)")
+    p.add_argument("--size", type=int, help=f"stored square size, px (default {INGEST_DEFAULTS['size']})")
+    p.add_argument("--shard-size", type=int, help=f"samples per shard (default {INGEST_DEFAULTS['shard_size']})")
+    p.add_argument("--workers", type=int, help="worker processes (default 1)")
+    p.add_argument("--split", type=_split_arg, help="episode fractions, e.g. train=0.7,test=0.3 (default) or "
+                                                   "train=0.6,val=0.1,test=0.3")
+    p.add_argument("--test-towns", type=lambda s: [t for t in s.split(",") if t],
+                   help="split by town: these towns are test, the rest train")
+    p.add_argument("--val-towns", type=lambda s: [t for t in s.split(",") if t], help="with --test-towns: val towns")
+    p.add_argument("--ref-pixels", type=_refs_arg, help="reference pixel targets as u,v fractions of the image, "
+                                                       "';'-separated (default '0.3,0.85;0.7,0.85')")
+    p.add_argument("--units", choices=sorted(cvgl.UNIT_SCALE), help="params.txt position units (default m)")
+    p.add_argument("--npy-convention", choices=("carla", "world"), help="array release extrinsics (default carla)")
+    p.add_argument("--d-source", choices=("auto", "depth", "sgbm", "released"), help="where d comes from "
+                                                                                      "(default auto)")
+    p.add_argument("--seed", type=int, help="split shuffle seed (default 0)")
+    p.add_argument("--png-compression", type=int, help="PNG level for re-encoded images (default 3)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def config_from_args(args) -> dict:
+    overrides = {}
+    if args.config is not None:
+        try:
+            overrides.update(tomllib.loads(args.config.read_text()))
+        except (OSError, tomllib.TOMLDecodeError) as err:
+            raise IngestError(f"{args.config}: {err}") from err
+    for key in (*INGEST_DEFAULTS, *CVGL_DEFAULTS):
+        value = getattr(args, key, None)
+        if value is not None:
+            overrides[key] = value
+    return make_config(overrides)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        manifest = ingest(args.dataset, args.root, args.out, config_from_args(args), progress=not args.quiet)
+    except IngestError as err:
+        print(f"pipeline ingest: error: {err}", file=sys.stderr)
+        return 2
+    counts = manifest["counts"]
+    print(f"{args.out}: {counts['written']} samples written, {counts['rejected']} rejected "
+          f"({manifest['_resumed_shards']} shards reused); "
+          + ", ".join(f"{s} {v['samples']} in {len(v['shards'])} shards" for s, v in manifest["splits"].items()))
+    if counts["rejected"]:
+        print(f"  rejects by kind: {counts['rejected_by_kind']} (details: {args.out / 'rejects.parquet'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,214 @@
+"""Readers of the two CVGL raw layouts (DESIGN.md, "Raw layouts the ingest reads").
+
+Episode layout: <root>/<town>/episode_<n>/params.txt, LeftRGB_<frame>.png, RightRGB_<frame>.png
+(and, from our renderer, LeftDepth_/RightDepth_<frame>.npy).
+Array release: <root>/left_img.npy, right_img.npy (N,150,150,3) and one array per label, read with mmap.
+
+discover() lists the inputs (cheap: no image is decoded) and the inputs it
+rejects outright; load() reads one input in full, in a worker.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.decode import RejectError, decode_image
+
+PARAM_FIELDS = ("fov", "x", "y", "z", "pitch", "yaw", "roll")
+NPY_IMAGES = ("left_img", "right_img")
+NPY_LABELS = ("fx", "fy", "U0", "V0", "baseline", "disparity", "x", "y", "z", "pitch", "xworld", "yworld", "zworld")
+UNIT_SCALE = {"m": 1.0, "cm": 0.01}  # params.txt positions: metres (CARLA 0.9) or centimetres (CARLA 0.8)
+_FRAME = re.compile(r"^LeftRGB_(.+)\.png$")
+_NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+@dataclass(frozen=True)
+class Item:
+    """One stereo pair to ingest; paths relative to the root."""
+    key: str
+    group: str                     # the episode: splits never cut a group
+    town: str
+    episode: str
+    frame: str
+    files: tuple = ()              # ((role, relative path), ...)
+    params: tuple = ()             # ((field, value), ...) raw params.txt values
+    index: int = -1                # row of the array release
+
+    def file(self, role: str) -> str | None:
+        return dict(self.files).get(role)
+
+
+@dataclass
+class Discovery:
+    layout: str
+    items: list
+    rejects: list = field(default_factory=list)   # (key, source, kind, reason)
+
+
+def sanitize(text: str) -> str:
+    """A key part made of [A-Za-z0-9_-] only (webdataset cuts keys at the first dot)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "_", text)
+
+
+def detect_layout(root: Path) -> str:
+    if not root.exists():
+        raise FileNotFoundError(f"{root}: the raw root does not exist")
+    if not root.is_dir():
+        raise NotADirectoryError(f"{root}: the raw root is not a folder")
+    if (root / "left_img.npy").exists():
+        return "npy"
+    if any(root.glob("*/episode_*")):
+        return "episodes"
+    raise ValueError(f"{root}: unknown layout: neither <town>/episode_<n>/ folders nor left_img.npy "
+                     "(see DESIGN.md, 'Raw layouts the ingest reads')")
+
+
+def parse_params(path: Path) -> dict:
+    """params.txt -> {field: float}; raises RejectError naming the file and the field."""
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise RejectError("missing_file", f"{path}: cannot read params.txt ({err.strerror})") from err
+    values = {}
+    for name in PARAM_FIELDS:
+        m = re.search(rf"(?<![A-Za-z_]){name}\s*[:=]\s*(\S*)", text)
+        if m is None:
+            raise RejectError("params_missing_field", f"{path}: field '{name}' is missing")
+        raw = m.group(1).rstrip(",;")
+        if not re.fullmatch(_NUMBER, raw) or not math.isfinite(float(raw)):
+            raise RejectError("params_non_numeric", f"{path}: field '{name}' is not a finite number: {raw!r}")
+        values[name] = float(raw)
+    return values
+
+
+def _frame_key(frame: str) -> tuple:
+    return (0, int(frame), "") if frame.isdigit() else (1, 0, frame)
+
+
+def discover_episodes(root: Path) -> Discovery:
+    found = Discovery("episodes", [])
+    for ep_dir in sorted(p for p in root.glob("*/episode_*") if p.is_dir()):
+        town, episode = ep_dir.parent.name, ep_dir.name
+        rel = ep_dir.relative_to(root)
+        group = f"{town}/{episode}"
+        lefts = {m.group(1): p.name for p in ep_dir.iterdir() if (m := _FRAME.match(p.name))}
+        rights = {p.name[len("RightRGB_"):-4]: p.name for p in ep_dir.glob("RightRGB_*.png")}
+        frames = sorted(set(lefts) | set(rights), key=_frame_key)
+        ep_num = episode[len("episode_"):]
+        ep_part = f"ep{int(ep_num):04d}" if ep_num.isdigit() else sanitize(episode)
+        keys = {f: f"{sanitize(town)}-{ep_part}-f{int(f):05d}" if f.isdigit() else
+                f"{sanitize(town)}-{ep_part}-f{sanitize(f)}" for f in frames}
+        if not frames:
+            found.rejects.append(("", str(rel), "empty_episode", f"{rel}: episode has no LeftRGB_/RightRGB_ frames"))
+            continue
+        try:
+            params = parse_params(ep_dir / "params.txt")
+        except RejectError as err:
+            found.rejects += [(keys[f], str(rel / lefts.get(f, rights.get(f, ""))), err.kind, err.reason)
+                              for f in frames]
+            continue
+        for f in frames:
+            if f not in lefts or f not in rights:
+                missing = "LeftRGB" if f not in lefts else "RightRGB"
+                have = rights.get(f) or lefts.get(f)
+                found.rejects.append((keys[f], str(rel / have), "missing_file",
+                                      f"{rel / have}: no matching {missing}_{f}.png"))
+                continue
+            files = [("left", str(rel / lefts[f])), ("right", str(rel / rights[f])), ("params", str(rel / "params.txt"))]
+            for side in ("Left", "Right"):
+                depth = ep_dir / f"{side}Depth_{f}.npy"
+                if depth.exists():
+                    files.append((f"depth_{side.lower()}", str(rel / depth.name)))
+            found.items.append(Item(keys[f], group, town, episode, f, tuple(files), tuple(params.items())))
+    return found
+
+
+def discover_npy(root: Path) -> Discovery:
+    found = Discovery("npy", [])
+    lengths = {}
+    for name in NPY_IMAGES + NPY_LABELS:
+        path = root / f"{name}.npy"
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: array '{name}' of the CVGL array release is missing")
+        lengths[name] = np.load(path, mmap_mode="r").shape[0]
+    n_min, n_max = min(lengths.values()), max(lengths.values())
+    labels = {name: np.load(root / f"{name}.npy", mmap_mode="r") for name in NPY_LABELS}
+    groups: dict[tuple, int] = {}
+    for i in range(n_max):
+        key = f"npy-{i:07d}"
+        if i >= n_min:
+            short = sorted(name for name, n in lengths.items() if n <= i)
+            found.rejects.append((key, f"{root.name}/[{i}]", "array_length",
+                                  f"{root}: row {i} is missing from {', '.join(s + '.npy' for s in short)} "
+                                  f"(arrays of different lengths: {min(lengths.values())}..{n_max} rows)"))
+            continue
+        # the release has no episode ids; a rig (same calibration) is an episode
+        rig = tuple(round(float(labels[n][i]), 5) for n in ("fx", "fy", "baseline", "x", "y", "z", "pitch"))
+        group = groups.setdefault(rig, len(groups))
+        found.items.append(Item(key, f"rig{group:05d}", "", f"rig{group:05d}", str(i), index=i))
+    return found
+
+
+def discover(root: Path) -> Discovery:
+    layout = detect_layout(root)
+    return discover_episodes(root) if layout == "episodes" else discover_npy(root)
+
+
+def _read(root: Path, rel: str) -> bytes:
+    try:
+        return (root / rel).read_bytes()
+    except OSError as err:
+        raise RejectError("missing_file", f"{rel}: cannot read ({err.strerror})") from err
+
+
+def _load_depth(root: Path, rel: str | None, shape: tuple) -> np.ndarray | None:
+    if rel is None:
+        return None
+    try:
+        depth = np.load(root / rel)
+    except (OSError, ValueError) as err:
+        raise RejectError("corrupt_depth", f"{rel}: unreadable depth array ({err})") from err
+    if depth.shape != shape:
+        raise RejectError("size_mismatch", f"{rel}: depth is {depth.shape}, image is {shape}")
+    return depth.astype(np.float64)
+
+
+_NPY_CACHE: dict = {}
+
+
+def _npy(root: Path, name: str) -> np.ndarray:
+    key = (str(root), name)
+    if key not in _NPY_CACHE:
+        _NPY_CACHE[key] = np.load(root / f"{name}.npy", mmap_mode="r")
+    return _NPY_CACHE[key]
+
+
+def load(root: Path, item: Item) -> dict:
+    """Read one input: left/right BGR uint8, their source bytes, right-camera depth (or None), raw values."""
+    if item.index >= 0:
+        left = np.ascontiguousarray(_npy(root, "left_img")[item.index][..., ::-1])
+        right = np.ascontiguousarray(_npy(root, "right_img")[item.index][..., ::-1])
+        if left.dtype != np.uint8 or left.ndim != 3:
+            raise RejectError("corrupt_image", f"left_img.npy[{item.index}]: expected uint8 (H,W,3), got "
+                                               f"{left.dtype} {left.shape}")
+        raw = {name: float(_npy(root, name)[item.index]) for name in NPY_LABELS}
+        out = {"left": left, "right": right, "left_bytes": None, "right_bytes": None, "depth_right": None,
+               "raw": raw, "sources": {"left": f"left_img.npy[{item.index}]", "right": f"right_img.npy[{item.index}]"}}
+    else:
+        left_bytes, right_bytes = _read(root, item.file("left")), _read(root, item.file("right"))
+        left = decode_image(left_bytes, item.file("left"))
+        right = decode_image(right_bytes, item.file("right"))
+        out = {"left": left, "right": right, "left_bytes": left_bytes, "right_bytes": right_bytes,
+               "depth_right": _load_depth(root, item.file("depth_right"), right.shape[:2]),
+               "raw": dict(item.params), "sources": {"left": item.file("left"), "right": item.file("right"),
+                                                     "params": item.file("params")}}
+    if left.shape != right.shape:
+        raise RejectError("size_mismatch", f"{out['sources']['right']}: right image is {right.shape[1]}x"
+                                           f"{right.shape[0]}, left {out['sources']['left']} is "
+                                           f"{left.shape[1]}x{left.shape[0]}")
+    return out

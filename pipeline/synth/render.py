@@ -48,6 +48,36 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
     return np.array(out) if len(out) >= 3 else np.zeros((0, 3))
 
 
+def _inside(poly: np.ndarray, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
+    """Whether the points (us, vs) lie inside the convex polygon (n,2), by its edge functions."""
+    nxt = np.concatenate((poly[1:], poly[:1]))
+    a, b = poly[:, 1] - nxt[:, 1], nxt[:, 0] - poly[:, 0]
+    c = -(a * poly[:, 0] + b * poly[:, 1])
+    orientation = 1.0 if np.sum(poly[:, 0] * nxt[:, 1] - nxt[:, 0] * poly[:, 1]) >= 0 else -1.0
+    edge = a[:, None] * us[None, :] + b[:, None] * vs[None, :] + c[:, None]
+    return (orientation * edge >= 0).all(0)
+
+
+def _coverage(poly: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Pixels whose centres lie inside the convex polygon (n,2): exactly, so depth is never extrapolated.
+
+    Small boxes are tested pixel by pixel; in large ones OpenCV's fill does the
+    interior and the band along the outline, which the fill also takes where
+    the outline merely touches a pixel, is decided again by the edge functions.
+    """
+    if height * width <= 256:
+        vs, us = np.divmod(np.arange(height * width), width)
+        return _inside(poly, us, vs).reshape(height, width)
+    mask = np.zeros((height, width), np.uint8)
+    pts = np.round(poly * 16).astype(np.int32)
+    cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=4)
+    band = np.zeros_like(mask)
+    cv2.polylines(band, [pts], True, 1, thickness=3, lineType=cv2.LINE_8, shift=4)
+    vs, us = np.nonzero(band)
+    mask[vs, us] = _inside(poly, us, vs)
+    return mask.view(bool)
+
+
 def rasterize(scene: sc.Scene, K: np.ndarray, world_from_flu: np.ndarray, centre: np.ndarray, height: int,
               width: int, scales: tuple[int, ...] = (1,)) -> list[tuple[np.ndarray, np.ndarray]]:
     """Face index (-1: sky) and inverse depth (0: sky) of a view, once per scale.
@@ -109,12 +139,10 @@ def rasterize(scene: sc.Scene, K: np.ndarray, world_from_flu: np.ndarray, centre
             if box is None:
                 continue
             x0, y0, x1, y1 = box
-            mask = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.uint8)
-            pts = np.round(((poly + 0.5) * s - 0.5 - (x0, y0)) * 16).astype(np.int32)
-            cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=4)
+            mask = _coverage((poly + 0.5) * s - 0.5 - (x0, y0), y1 - y0 + 1, x1 - x0 + 1)
             inv_z = a[f] * us[x0:x1 + 1][None, :] + b[f] * vs[y0:y1 + 1][:, None] + e[f]
             sub_z = zbuf[y0:y1 + 1, x0:x1 + 1]
-            update = mask.view(bool) & (inv_z > sub_z)
+            update = mask & (inv_z > sub_z)
             sub_z[update] = inv_z[update]
             ids[y0:y1 + 1, x0:x1 + 1][update] = f
     return buffers

@@ -1,0 +1,44 @@
+"""Shared fixtures: small rendered CVGL trees and their ingests, made once per session."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from pipeline import ingest
+from pipeline.synth import cvgl
+
+RECTIFIED = {"right_x": 0.0, "right_z": 0.0, "right_pitch_deg": 0.0}
+
+
+def render_tree(root: Path, episodes: int, frames: int, size: int = 150, seed: int = 7, overrides=None,
+                towns=("Town01", "Town02", "Town03")) -> Path:
+    for e in range(episodes):
+        cvgl.write_episode(root, towns[e % len(towns)], e, frames, size, seed, overrides=overrides)
+    return root
+
+
+@pytest.fixture(scope="session")
+def raw_cvgl(tmp_path_factory) -> Path:
+    """6 episodes x 3 frames, two per town, general CVGL offsets."""
+    return render_tree(tmp_path_factory.mktemp("raw_cvgl"), 6, 3)
+
+
+@pytest.fixture(scope="session")
+def raw_rectified(tmp_path_factory) -> Path:
+    """3 episodes x 2 frames with zero relative pitch and a pure lateral offset."""
+    return render_tree(tmp_path_factory.mktemp("raw_rect"), 3, 2, seed=11, overrides=RECTIFIED)
+
+
+@pytest.fixture(scope="session")
+def shards_cvgl(raw_cvgl, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("shards_cvgl")
+    ingest.ingest("cvgl", raw_cvgl, out, ingest.make_config({"shard_size": 4}), progress=False)
+    return out
+
+
+def copy_tree(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst

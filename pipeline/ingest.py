@@ -88,6 +88,11 @@ def make_config(overrides: dict) -> dict:
 
 # --- one sample -----------------------------------------------------------------
 
+# Column order of the parquet indexes (rows reloaded from sidecars come back with sorted keys).
+INDEX_COLUMNS = ("key", "shard", "split", "town", "episode", "frame", *PARAMS, "u", "v", *DERIVED,
+                 *(f"ref_{c}" for c in ("u", "v", "d", "X", "Y", "Z")), "width", "height", "orig_width",
+                 "orig_height", "scale_x", "scale_y", "d_source", "source_left", "source_right", "left_sha256")
+
 def make_sample(root: Path, item: cvgl.Item, config: dict, layout: str) -> tuple[dict, dict]:
     """Read, label and encode one input: (webdataset sample, index row). Raises RejectError."""
     loaded = cvgl.load(root, item)
@@ -191,7 +196,7 @@ def assign_splits(groups: dict[str, str], config: dict) -> dict[str, str]:
     """Episode -> split. groups: episode -> town."""
     if config["test_towns"] or config["val_towns"]:
         towns = set(groups.values())
-        missing = sorted(set(config["test_towns"]) | set(config["val_towns"]) - towns)
+        missing = sorted((set(config["test_towns"]) | set(config["val_towns"])) - towns)
         if missing:
             raise IngestError(f"town(s) {missing} not in the raw data (towns: {sorted(towns)})")
         return {g: "test" if t in config["test_towns"] else "val" if t in config["val_towns"] else "train"
@@ -324,7 +329,7 @@ def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) ->
         rows = [r for p in mine for r in p["rows"]]
         rows_by_split[split] = rows
         index = f"{dataset}-{split}.parquet"
-        write_parquet_atomic(out / index, pa.Table.from_pylist(rows))
+        write_parquet_atomic(out / index, pa.Table.from_pylist([{c: r[c] for c in INDEX_COLUMNS} for r in rows]))
         splits[split] = {"samples": len(rows), "index": index, "index_sha256": sha256_file(out / index),
                          "episodes": len({(r["town"], r["episode"]) for r in rows}),
                          "shards": [{"path": p["shard"], "samples": p["samples"], "bytes": p["bytes"],
@@ -347,7 +352,7 @@ def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) ->
         "label_stats": label_stats(train),
         "label_stats_split": "train" if "train" in rows_by_split else "all",
         "label_stats_by_split": {s: label_stats(r) for s, r in rows_by_split.items()},
-        "config": {**config, "root": str(root)},
+        "config": {**{k: v for k, v in config.items() if k != "workers"}, "root": str(root)},
         "versions": versions(),
         "counts": {"inputs_seen": seen,
                    "written": written, "rejected": len(rejects),

@@ -203,12 +203,16 @@ def load(root: Path, item: Item) -> dict:
         left_bytes, right_bytes = _read(root, item.file("left")), _read(root, item.file("right"))
         left = decode_image(left_bytes, item.file("left"))
         right = decode_image(right_bytes, item.file("right"))
+        _check_same_size(left, right, item.file("left"), item.file("right"))
         out = {"left": left, "right": right, "left_bytes": left_bytes, "right_bytes": right_bytes,
                "depth_right": _load_depth(root, item.file("depth_right"), right.shape[:2]),
                "raw": dict(item.params), "sources": {"left": item.file("left"), "right": item.file("right"),
                                                      "params": item.file("params")}}
-    if left.shape != right.shape:
-        raise RejectError("size_mismatch", f"{out['sources']['right']}: right image is {right.shape[1]}x"
-                                           f"{right.shape[0]}, left {out['sources']['left']} is "
-                                           f"{left.shape[1]}x{left.shape[0]}")
+    _check_same_size(out["left"], out["right"], out["sources"]["left"], out["sources"]["right"])
     return out
+
+
+def _check_same_size(left: np.ndarray, right: np.ndarray, left_name: str, right_name: str) -> None:
+    if left.shape != right.shape:
+        raise RejectError("size_mismatch", f"{right_name}: right image is {right.shape[1]}x{right.shape[0]}, "
+                                           f"left {left_name} is {left.shape[1]}x{left.shape[0]}")

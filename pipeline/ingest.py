@@ -172,7 +172,7 @@ def build_shard(task: dict) -> dict:
     count, nbytes, sha = write_tar_atomic(out / name, samples())
     part = {"plan": task["plan"], "shard": name, "split": task["split"], "samples": count, "bytes": nbytes,
             "sha256": sha, "rows": rows, "rejects": rejects}
-    write_json_atomic(out / PARTS / f"{name}.json", part)
+    write_json_atomic(out / PARTS / f"{name}.json", part, indent=None)
     return part
 
 

@@ -44,12 +44,24 @@ def smooth_depth_mask(depth: np.ndarray, max_ratio: float = 1.05) -> np.ndarray:
 
 
 def nearest_valid_pixel(valid: np.ndarray, target: tuple[float, float]) -> tuple[int, int] | None:
-    """(u, v) of the valid pixel nearest to target (u, v); ties to the first in row-major order."""
-    vs, us = np.nonzero(valid)
-    if len(us) == 0:
-        return None
-    i = int(np.argmin((us - target[0]) ** 2 + (vs - target[1]) ** 2))
-    return int(us[i]), int(vs[i])
+    """(u, v) of the valid pixel nearest to target (u, v); ties to the first in row-major order.
+
+    Searches growing windows around the target: a pixel inside a window of
+    radius r at distance <= r is the nearest overall; otherwise widen.
+    """
+    height, width = valid.shape
+    tu, tv = target
+    for radius in (4, 16, max(height, width)):
+        u0, v0 = max(int(np.floor(tu - radius)), 0), max(int(np.floor(tv - radius)), 0)
+        u1, v1 = min(int(np.ceil(tu + radius)) + 1, width), min(int(np.ceil(tv + radius)) + 1, height)
+        vs, us = np.nonzero(valid[v0:v1, u0:u1])
+        if len(us) == 0:
+            continue
+        dist2 = (us + u0 - tu) ** 2 + (vs + v0 - tv) ** 2
+        i = int(np.argmin(dist2))
+        if dist2[i] <= radius ** 2 or radius >= max(height, width):
+            return int(us[i] + u0), int(vs[i] + v0)
+    return None
 
 
 def right_view_disparity(left_bgr: np.ndarray, right_bgr: np.ndarray) -> np.ndarray:

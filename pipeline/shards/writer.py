@@ -66,8 +66,8 @@ def write_tar_atomic(path: Path, samples: Iterable[dict]) -> tuple[int, int, str
     return count, path.stat().st_size, sha256_file(path)
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    write_atomic(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+def write_json_atomic(path: Path, obj, indent: int | None = 1) -> None:
+    write_atomic(path, (json.dumps(obj, indent=indent, sort_keys=True) + "\n").encode())
 
 
 def write_parquet_atomic(path: Path, table: pa.Table) -> None:

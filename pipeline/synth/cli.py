@@ -41,27 +41,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _one(episode: int, args) -> str:
-    town = args.towns[episode % len(args.towns)]
-    return str(cvgl.write_episode(args.out, town, episode, args.frames, args.size, args.seed, args.supersample))
+def _one(episode: int, out: Path, towns: list, frames: int, size: int, seed: int, supersample: int) -> str:
+    return str(cvgl.write_episode(out, towns[episode % len(towns)], episode, frames, size, seed, supersample))
 
 
-def synth_cvgl(args) -> list[str]:
-    args.out.mkdir(parents=True, exist_ok=True)
-    job = partial(_one, args=args)
-    episodes = range(args.episodes)
-    with tqdm(total=args.episodes * args.frames, unit="pair", desc="synth cvgl") as bar:
-        if args.workers > 1:
-            with mp.get_context("spawn").Pool(args.workers) as pool:
-                folders = []
-                for folder in pool.imap(job, episodes):
+def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int = 0, towns: list | None = None,
+               supersample: int = 2, workers: int = 1, progress: bool = True) -> list[str]:
+    """Render `episodes` episodes (towns assigned in turn) into the CVGL episode layout under `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    job = partial(_one, out=out, towns=list(towns or TOWN_STYLES), frames=frames, size=size, seed=seed,
+                  supersample=supersample)
+    folders = []
+    with tqdm(total=episodes * frames, unit="pair", desc="synth cvgl", disable=not progress) as bar:
+        if workers > 1 and episodes > 1:
+            with mp.get_context("spawn").Pool(min(workers, episodes)) as pool:
+                for folder in pool.imap(job, range(episodes)):
                     folders.append(folder)
-                    bar.update(args.frames)
+                    bar.update(frames)
         else:
-            folders = []
-            for e in episodes:
+            for e in range(episodes):
                 folders.append(job(e))
-                bar.update(args.frames)
+                bar.update(frames)
     return folders
 
 
@@ -70,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1 or args.frames < 1 or args.size < 8:
         print("pipeline synth: --episodes and --frames must be >= 1 and --size >= 8", file=sys.stderr)
         return 2
-    folders = synth_cvgl(args)
+    folders = synth_cvgl(args.out, args.episodes, args.frames, args.size, args.seed, args.towns, args.supersample,
+                         args.workers)
     print(f"wrote {len(folders)} episodes x {args.frames} frames to {args.out}")
     return 0
 

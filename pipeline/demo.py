@@ -1,0 +1,87 @@
+"""`pipeline demo`: the whole path on a small synthetic set (stage one: synth -> ingest).
+
+Its recipe is manifests/demo.toml (embedded below as the default); every
+stage's output goes under --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+from pipeline import ingest
+from pipeline.synth.cli import synth_cvgl
+
+# The default recipe, equal to manifests/demo.toml; one comment per key there.
+DEMO_DEFAULTS = {
+    "synth": {"episodes": 24, "frames": 10, "size": 150, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
+              "supersample": 2},
+    "ingest": {"shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.7, "test": 0.3}},
+}
+
+
+def load_recipe(path: Path | None) -> dict:
+    recipe = copy.deepcopy(DEMO_DEFAULTS)
+    if path is None:
+        return recipe
+    given = tomllib.loads(Path(path).read_text())
+    for section, values in given.items():
+        if section not in recipe:
+            raise ValueError(f"{path}: unknown section [{section}]; known: {sorted(recipe)}")
+        if section == "synth":
+            unknown = sorted(set(values) - set(recipe["synth"]))
+            if unknown:
+                raise ValueError(f"{path}: unknown key(s) {unknown} in [synth]; known: {sorted(recipe['synth'])}")
+        recipe[section].update(values)
+    ingest.make_config(recipe["ingest"])  # unknown ingest keys are errors too
+    return recipe
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pipeline demo", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=Path("demo-out"), help="output folder (default demo-out)")
+    parser.add_argument("--config", type=Path, help="recipe TOML (default: the embedded manifests/demo.toml)")
+    parser.add_argument("--episodes", type=int, help="override [synth] episodes (e.g. 3 for a smoke run)")
+    parser.add_argument("--frames", type=int, help="override [synth] frames")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        recipe = load_recipe(args.config)
+    except (OSError, ValueError, tomllib.TOMLDecodeError, ingest.IngestError) as err:
+        print(f"pipeline demo: error: {err}", file=sys.stderr)
+        return 2
+    for key in ("episodes", "frames"):
+        if getattr(args, key) is not None:
+            recipe["synth"][key] = getattr(args, key)
+    raw, shards = args.out / "raw" / "cvgl", args.out / "shards" / "cvgl"
+    start = time.time()
+    s = recipe["synth"]
+    synth_cvgl(raw, s["episodes"], s["frames"], s["size"], s["seed"], s["towns"], s["supersample"],
+               recipe["ingest"].get("workers", 1), progress=not args.quiet)
+    t_synth = time.time() - start
+    manifest = ingest.ingest("cvgl", raw, shards, ingest.make_config(recipe["ingest"]), progress=not args.quiet)
+    t_ingest = time.time() - start - t_synth
+    counts = manifest["counts"]
+    print(f"\nstereocal demo ({time.time() - start:.0f} s)")
+    print(f"  raw CVGL episodes   {raw}  ({s['episodes']} episodes x {s['frames']} frames, {t_synth:.1f} s)")
+    print(f"  shards              {shards}  ({counts['written']} samples, {counts['rejected']} rejected, "
+          f"{t_ingest:.1f} s)")
+    for split, info in manifest["splits"].items():
+        print(f"    {split:<5} {info['samples']:>5} samples, {info['episodes']} episodes, {len(info['shards'])} "
+              f"shards, index {shards / info['index']}")
+    print(f"  manifest            {shards / 'manifest.json'}")
+    print(f"  rejects             {shards / 'rejects.parquet'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

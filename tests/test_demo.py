@@ -1,0 +1,38 @@
+"""pipeline demo: the checked-in recipe is the embedded default, and a small run goes end to end."""
+
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from pipeline import demo
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_manifest_recipe_equals_embedded_default():
+    assert tomllib.loads((ROOT / "manifests" / "demo.toml").read_text()) == demo.DEMO_DEFAULTS
+    assert demo.load_recipe(ROOT / "manifests" / "demo.toml") == demo.DEMO_DEFAULTS
+
+
+def test_unknown_recipe_keys_are_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[synth]\nepisodez = 3\n")
+    with pytest.raises(ValueError, match="episodez"):
+        demo.load_recipe(bad)
+    bad.write_text("[ingest]\nshardsize = 3\n")
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--config", str(bad), "--out",
+                        str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and "shardsize" in r.stderr
+
+
+def test_small_demo_runs_end_to_end(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--out", str(tmp_path), "--episodes", "3",
+                        "--frames", "2", "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    manifest = json.loads((tmp_path / "shards" / "cvgl" / "manifest.json").read_text())
+    assert manifest["counts"]["written"] == 6
+    assert str(tmp_path / "shards" / "cvgl" / "manifest.json") in r.stdout

@@ -10,6 +10,7 @@ Camera matrices come from model/camera.py.
 from __future__ import annotations
 
 import functools
+import math
 
 import cv2
 import numpy as np
@@ -48,33 +49,39 @@ def _clip_near(poly: np.ndarray) -> np.ndarray:
     return np.array(out) if len(out) >= 3 else np.zeros((0, 3))
 
 
-def _inside(poly: np.ndarray, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
-    """Whether the points (us, vs) lie inside the convex polygon (n,2), by its edge functions."""
-    nxt = np.concatenate((poly[1:], poly[:1]))
-    a, b = poly[:, 1] - nxt[:, 1], nxt[:, 0] - poly[:, 0]
-    c = -(a * poly[:, 0] + b * poly[:, 1])
-    orientation = 1.0 if np.sum(poly[:, 0] * nxt[:, 1] - nxt[:, 0] * poly[:, 1]) >= 0 else -1.0
-    edge = a[:, None] * us[None, :] + b[:, None] * vs[None, :] + c[:, None]
-    return (orientation * edge >= 0).all(0)
+def _edges(poly: np.ndarray) -> np.ndarray:
+    """Edge functions of convex polygons (..., n, 2) as (..., n, 3) rows (a, b, c), a u + b v + c >= 0 inside."""
+    nxt = np.roll(poly, -1, axis=-2)
+    a, b = poly[..., 1] - nxt[..., 1], nxt[..., 0] - poly[..., 0]
+    c = -(a * poly[..., 0] + b * poly[..., 1])
+    area = np.sum(poly[..., 0] * nxt[..., 1] - nxt[..., 0] * poly[..., 1], axis=-1, keepdims=True)
+    sign = np.where(area >= 0, 1.0, -1.0)
+    return np.stack([a * sign, b * sign, c * sign], -1)
 
 
-def _coverage(poly: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Pixels whose centres lie inside the convex polygon (n,2): exactly, so depth is never extrapolated.
+def _coverage(edges: np.ndarray, poly: np.ndarray, scale: int, origin: tuple[int, int], us: np.ndarray,
+              vs: np.ndarray) -> np.ndarray:
+    """Samples of the grid us (w,) x vs (h,) whose centres lie inside the polygon: exactly, so depth is
+    never extrapolated beyond a face.
 
-    Small boxes are tested pixel by pixel; in large ones OpenCV's fill does the
-    interior and the band along the outline, which the fill also takes where
-    the outline merely touches a pixel, is decided again by the edge functions.
+    Small boxes are tested sample by sample with the edge functions (n,3); in
+    large ones OpenCV's fill does the interior, and the band along the outline,
+    which the fill also takes where the outline merely touches a sample, is
+    decided again by the edge functions. edges and poly are in 1x pixel
+    coordinates, the grid's samples at `scale` times that, starting at `origin`.
     """
-    if height * width <= 256:
-        vs, us = np.divmod(np.arange(height * width), width)
-        return _inside(poly, us, vs).reshape(height, width)
+    height, width = len(vs), len(us)
+    if height * width <= 400:
+        inside = edges[:, 0, None, None] * us[None, None, :] + edges[:, 1, None, None] * vs[None, :, None] \
+            + edges[:, 2, None, None]
+        return (inside >= 0).all(0)
     mask = np.zeros((height, width), np.uint8)
-    pts = np.round(poly * 16).astype(np.int32)
+    pts = np.round(((poly + 0.5) * scale - 0.5 - origin) * 16).astype(np.int32)
     cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=4)
     band = np.zeros_like(mask)
     cv2.polylines(band, [pts], True, 1, thickness=3, lineType=cv2.LINE_8, shift=4)
-    vs, us = np.nonzero(band)
-    mask[vs, us] = _inside(poly, us, vs)
+    bv, bu = np.nonzero(band)
+    mask[bv, bu] = ((edges[:, 0, None] * us[bu] + edges[:, 1, None] * vs[bv] + edges[:, 2, None]) >= 0).all(0)
     return mask.view(bool)
 
 
@@ -113,34 +120,45 @@ def rasterize(scene: sc.Scene, K: np.ndarray, world_from_flu: np.ndarray, centre
     grids = [((np.arange(width * s) + 0.5) / s - 0.5, (np.arange(height * s) + 0.5) / s - 0.5) for s in scales]
     order = np.flatnonzero(keep)
     order = order[np.argsort(z.min(1)[order], kind="stable")]              # near to far: occluded faces exit early
-    for f in order:
-        if all_front[f]:
-            poly = np.stack([u[f], v[f]], -1)
+    # per-face scalars as Python floats: the loop below is dominated by per-call overhead
+    a_, b_, e_, max_inv_z_ = (x.tolist() for x in (a, b, e, max_inv_z))
+    u_lo, u_hi, v_lo, v_hi = (x.tolist() for x in (u.min(1), u.max(1), v.min(1), v.max(1)))
+    all_front_ = all_front.tolist()
+    quads = np.stack([u, v], -1)                                            # (F,4,2), 1x pixel coordinates
+    with np.errstate(invalid="ignore"):                                     # (unused) rows of clipped faces
+        quad_edges = _edges(quads)
+    for f in order.tolist():
+        if all_front_[f]:
+            poly, edges = quads[f], quad_edges[f]
+            lo0, lo1, hi0, hi1 = u_lo[f], v_lo[f], u_hi[f], v_hi[f]
         else:
             clipped = _clip_near(V[f])
             if len(clipped) == 0:
                 continue
             poly = np.stack([fx * clipped[:, 0] / clipped[:, 2] + px, fy * clipped[:, 1] / clipped[:, 2] + py], -1)
-        lo, hi = poly.min(0), poly.max(0)
+            (lo0, lo1), (hi0, hi1) = poly.min(0).tolist(), poly.max(0).tolist()
+            edges = _edges(poly)
         boxes = []
         hidden = True
         for s, (ids, zbuf) in zip(scales, buffers):
-            x0, y0 = max(int(np.floor((lo[0] + 0.5) * s - 0.5)), 0), max(int(np.floor((lo[1] + 0.5) * s - 0.5)), 0)
-            x1 = min(int(np.ceil((hi[0] + 0.5) * s - 0.5)), width * s - 1)
-            y1 = min(int(np.ceil((hi[1] + 0.5) * s - 0.5)), height * s - 1)
+            x0, y0 = max(math.floor((lo0 + 0.5) * s - 0.5), 0), max(math.floor((lo1 + 0.5) * s - 0.5), 0)
+            x1 = min(math.ceil((hi0 + 0.5) * s - 0.5), width * s - 1)
+            y1 = min(math.ceil((hi1 + 0.5) * s - 0.5), height * s - 1)
             if x0 > x1 or y0 > y1:
                 boxes.append(None)
                 continue
             boxes.append((x0, y0, x1, y1))
-            hidden &= zbuf[y0:y1 + 1, x0:x1 + 1].min() > max_inv_z[f]
+            if hidden and zbuf[y0:y1 + 1, x0:x1 + 1].min() <= max_inv_z_[f]:
+                hidden = False
         if hidden:
             continue
         for s, (ids, zbuf), (us, vs), box in zip(scales, buffers, grids, boxes):
             if box is None:
                 continue
             x0, y0, x1, y1 = box
-            mask = _coverage((poly + 0.5) * s - 0.5 - (x0, y0), y1 - y0 + 1, x1 - x0 + 1)
-            inv_z = a[f] * us[x0:x1 + 1][None, :] + b[f] * vs[y0:y1 + 1][:, None] + e[f]
+            gu, gv = us[x0:x1 + 1], vs[y0:y1 + 1]
+            mask = _coverage(edges, poly, s, (x0, y0), gu, gv)
+            inv_z = a_[f] * gu[None, :] + b_[f] * gv[:, None] + e_[f]
             sub_z = zbuf[y0:y1 + 1, x0:x1 + 1]
             update = mask & (inv_z > sub_z)
             sub_z[update] = inv_z[update]

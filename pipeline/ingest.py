@@ -30,7 +30,7 @@ from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
 from pipeline.sources import cvgl
-from pipeline.transforms import (DERIVED, PARAMS, UNITS, VECTOR_LABELS, cvgl_camera, derived_labels,
+from pipeline.transforms import (DERIVED, PARAMS, UNITS, VECTOR_LABELS, cvgl_cameras, derived_labels,
                                  reference_pixels, resize_image)
 
 # Ingest settings shared by the datasets; one comment per key. Unknown keys are errors.
@@ -93,37 +93,67 @@ INDEX_COLUMNS = ("key", "shard", "split", "town", "episode", "frame", *PARAMS, "
                  *(f"ref_{c}" for c in ("u", "v", "d", "X", "Y", "Z")), "width", "height", "orig_width",
                  "orig_height", "scale_x", "scale_y", "d_source", "source_left", "source_right", "left_sha256")
 
-def make_sample(root: Path, item: cvgl.Item, config: dict, layout: str) -> tuple[dict, dict]:
-    """Read, label and encode one input: (webdataset sample, index row). Raises RejectError."""
+LABEL_BATCH = 64  # samples labelled together: the camera model runs batched, not once per sample
+
+
+def prepare_sample(root: Path, item: cvgl.Item, config: dict) -> dict:
+    """Read one input, resize it and choose its reference pixels. Raises RejectError."""
     loaded = cvgl.load(root, item)
     height0, width0 = loaded["left"].shape[:2]
     size = config["size"]
     sx, sy = size / width0, size / height0
-    params = cvgl_camera(loaded["raw"], layout, config["units"], config["npy_convention"], width0, height0, sx, sy)
     left = resize_image(loaded["left"], size, size)
     right = resize_image(loaded["right"], size, size)
-    uv, ds, d_source = reference_pixels(config["ref_pixels"], loaded, params, (size, size), sx, sy,
-                                        config["d_source"], left, right)
-    if not np.all(np.isfinite(ds) & (ds > 0)):
-        raise RejectError("bad_disparity", f"{loaded['sources']['right']}: reference disparity {ds.tolist()} "
-                                           "is not finite and positive")
-    params["d"] = float(ds[0])
-    params = {k: params[k] for k in PARAMS}
-    derived = derived_labels(params, uv, ds)
-    resized = (width0, height0) != (size, size)
+    uv, depth, disparity, d_source = reference_pixels(config["ref_pixels"], loaded, (size, size), sx, sy,
+                                                      config["d_source"], left, right)
+    return {"item": item, "loaded": loaded, "left": left, "right": right, "size0": (width0, height0),
+            "scale": (sx, sy), "uv": uv, "depth": depth, "disparity": disparity, "d_source": d_source}
+
+
+def label_batch(prepared: list[dict], config: dict, layout: str) -> tuple[list[dict], list[list]]:
+    """The labels of a batch of prepared inputs, computed together: (labelled, rejects)."""
+    cams = cvgl_cameras([p["loaded"]["raw"] for p in prepared], layout, config["units"], config["npy_convention"],
+                        np.array([p["size0"] for p in prepared], np.float64),
+                        np.array([p["scale"] for p in prepared], np.float64))
+    depth = np.stack([p["depth"] for p in prepared])
+    given = np.stack([p["disparity"] for p in prepared])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disparity = np.where(np.isnan(given), (cams["fx"] * cams["b"])[:, None] / depth, given)
+    good = np.all(np.isfinite(disparity) & (disparity > 0), axis=1)
+    rejects = [[p["item"].key, p["loaded"]["sources"]["left"], "bad_disparity",
+                f"{p['loaded']['sources']['right']}: reference disparity {disparity[i].tolist()} is not finite "
+                "and positive"] for i, p in enumerate(prepared) if not good[i]]
+    keep = np.flatnonzero(good)
+    if len(keep) == 0:
+        return [], rejects
+    params = {k: v[keep] for k, v in cams.items()}
+    params["d"] = disparity[keep, 0]
+    uv, disparity = np.stack([prepared[i]["uv"] for i in keep]), disparity[keep]
+    derived = derived_labels(params, uv, disparity)
+    labelled = []
+    for j, i in enumerate(keep.tolist()):
+        labelled.append({**prepared[i], "params": {k: float(params[k][j]) for k in PARAMS},
+                         "refs": [{"u": float(u), "v": float(v), "d": float(d), "X": float(p[0]), "Y": float(p[1]),
+                                   "Z": float(p[2])}
+                                  for (u, v), d, p in zip(uv[j], disparity[j], derived["points"][j])],
+                         "derived": {n: derived[n][j].tolist() for n in VECTOR_LABELS}})
+    return labelled, rejects
+
+
+def encode_sample(s: dict, config: dict, layout: str) -> tuple[dict, dict]:
+    """A labelled input to (webdataset sample, index row)."""
+    item, loaded, size = s["item"], s["loaded"], config["size"]
+    (width0, height0), (sx, sy), params, refs = s["size0"], s["scale"], s["params"], s["refs"]
     images = {}
-    for name, small in (("left", left), ("right", right)):
+    for name in ("left", "right"):
         source = loaded[f"{name}_bytes"]
-        keep = source is not None and not resized and is_plain_rgb_png(source)
-        images[name] = source if keep else encode_png(small, config["png_compression"])
-    refs = [{"u": float(u), "v": float(v), "d": float(d), "X": p[0], "Y": p[1], "Z": p[2]}
-            for (u, v), d, p in zip(uv.tolist(), ds.tolist(), derived["points"])]
+        keep = source is not None and (width0, height0) == (size, size) and is_plain_rgb_png(source)
+        images[name] = source if keep else encode_png(s[name], config["png_compression"])
     calib = {
         "key": item.key, "dataset": "cvgl", "params": params, "units": {k: UNITS[k] for k in PARAMS},
         "image_size": [size, size], "original_size": [width0, height0], "scale": [sx, sy],
-        "ref_pixels": refs, "d_source": d_source, "labelled_camera": "right",
-        "derived": {"X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"],
-                    **{n: derived[n] for n in VECTOR_LABELS}},
+        "ref_pixels": refs, "d_source": s["d_source"], "labelled_camera": "right",
+        "derived": {"X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"], **s["derived"]},
         "town": item.town, "episode": item.episode, "frame": item.frame,
         "source": loaded["sources"], "raw": loaded["raw"],
         "raw_convention": {"episodes": f"CARLA (y right, pitch deg nose-up, positions in {config['units']})",
@@ -131,14 +161,35 @@ def make_sample(root: Path, item: cvgl.Item, config: dict, layout: str) -> tuple
     }
     row = {"key": item.key, "town": item.town, "episode": item.episode, "frame": item.frame, **params,
            "u": refs[0]["u"], "v": refs[0]["v"], "X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"],
-           **{f"{n}_{k}": derived[n][k] for n in VECTOR_LABELS for k in range(3)},
+           **{f"{n}_{k}": s["derived"][n][k] for n in VECTOR_LABELS for k in range(3)},
            **{f"ref_{c}": [r[c] for r in refs] for c in ("u", "v", "d", "X", "Y", "Z")},
            "width": size, "height": size, "orig_width": width0, "orig_height": height0, "scale_x": sx, "scale_y": sy,
-           "d_source": d_source, "source_left": loaded["sources"]["left"], "source_right": loaded["sources"]["right"],
-           "left_sha256": sha256_bytes(images["left"])}
+           "d_source": s["d_source"], "source_left": loaded["sources"]["left"],
+           "source_right": loaded["sources"]["right"], "left_sha256": sha256_bytes(images["left"])}
     sample = {"__key__": item.key, "left.png": images["left"], "right.png": images["right"],
               "calib.json": json.dumps(calib, sort_keys=True).encode()}
     return sample, row
+
+
+def make_samples(root: Path, items: list, config: dict, layout: str, rejects: list):
+    """Yield (sample, row) for each good input, in order; append [key, source, kind, reason] for the others."""
+    for start in range(0, len(items), LABEL_BATCH):
+        prepared = []
+        for item in items[start:start + LABEL_BATCH]:
+            source = item.file("left") or f"[{item.index}]"
+            try:
+                prepared.append(prepare_sample(root, item, config))
+            except RejectError as err:
+                rejects.append([item.key, source, err.kind, err.reason])
+            except Exception as err:  # an input we did not foresee must not stop the ingest, nor vanish
+                rejects.append([item.key, source, "unexpected_error",
+                                f"{item.file('left') or item.key}: {type(err).__name__}: {err}"])
+        if not prepared:
+            continue
+        labelled, bad = label_batch(prepared, config, layout)
+        rejects.extend(bad)
+        for s in labelled:
+            yield encode_sample(s, config, layout)
 
 
 # --- one shard ------------------------------------------------------------------
@@ -156,16 +207,7 @@ def build_shard(task: dict) -> dict:
     rows, rejects = [], []
 
     def samples():
-        for item in task["items"]:
-            try:
-                sample, row = make_sample(root, item, task["config"], task["layout"])
-            except RejectError as err:
-                rejects.append([item.key, item.file("left") or f"[{item.index}]", err.kind, err.reason])
-                continue
-            except Exception as err:  # an input we did not foresee must not stop the ingest or vanish
-                rejects.append([item.key, item.file("left") or f"[{item.index}]", "unexpected_error",
-                                f"{item.file('left') or item.key}: {type(err).__name__}: {err}"])
-                continue
+        for sample, row in make_samples(root, task["items"], task["config"], task["layout"], rejects):
             rows.append({**row, "shard": name, "split": task["split"]})
             yield sample
 

@@ -5,7 +5,6 @@ All geometry is model/camera.py; this module only prepares its inputs.
 
 from __future__ import annotations
 
-import math
 
 import cv2
 import numpy as np
@@ -13,6 +12,7 @@ import torch
 
 from model import camera
 from pipeline.decode import RejectError
+from pipeline.sources.cvgl import UNIT_SCALE
 
 PARAMS = ("fx", "fy", "px", "py", "b", "d", "tx", "ty", "tz", "pitch")   # the paper's column order
 UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
@@ -82,63 +82,75 @@ def right_view_disparity(left_bgr: np.ndarray, right_bgr: np.ndarray) -> np.ndar
 
 
 def _t(values) -> torch.Tensor:
-    return torch.tensor(values, dtype=torch.float64)
+    return torch.as_tensor(np.asarray(values, np.float64))
 
 
-def cvgl_camera(raw: dict, layout: str, units: str, npy_convention: str, width0: int, height0: int, sx: float,
-                sy: float) -> dict:
-    """The nine camera parameters (all but d) of the right camera, at the stored resolution.
+def cvgl_cameras(raws: list[dict], layout: str, units: str, npy_convention: str, sizes0: np.ndarray,
+                 scales: np.ndarray) -> dict[str, np.ndarray]:
+    """The nine camera parameters (all but d) of the right cameras of a batch, at the stored resolution.
 
     CVGL: W is the left camera's FLU frame, (tx, ty, tz, pitch) the right camera relative to it, b = |t|.
-    """
-    if layout == "episodes":
-        position = _t([[raw["x"], raw["y"], raw["z"]]]) * {"m": 1.0, "cm": 0.01}[units]
-        t, pitch = camera.carla_to_world(position, _t([raw["pitch"]]))
-        f0 = camera.horizontal_fov_to_focal(_t([math.radians(raw["fov"])]), _t([float(width0)]))
-        K0 = camera.intrinsics_matrix(f0, f0, _t([(width0 - 1) / 2.0]), _t([(height0 - 1) / 2.0]))
-    else:
-        if npy_convention == "carla":
-            t, pitch = camera.carla_to_world(_t([[raw["x"], raw["y"], raw["z"]]]), _t([raw["pitch"]]))
-        else:
-            t, pitch = _t([[raw["x"], raw["y"], raw["z"]]]), _t([raw["pitch"]])
-        K0 = camera.intrinsics_matrix(_t([raw["fx"]]), _t([raw["fy"]]), _t([raw["U0"]]), _t([raw["V0"]]))
-    K = camera.rescale_intrinsics(K0, _t([sx]), _t([sy]))
-    fx, fy, px, py = (c.item() for c in camera.matrix_to_intrinsics(K))
-    tx, ty, tz = t[0].tolist()
-    b = float(torch.linalg.norm(t[0])) if layout == "episodes" else raw["baseline"]
-    return {"fx": fx, "fy": fy, "px": px, "py": py, "b": b, "tx": tx, "ty": ty, "tz": tz, "pitch": pitch.item()}
-
-
-def derived_labels(params: dict, uv: np.ndarray, disparity: np.ndarray) -> dict:
-    """Back-projected reference points, vanishing points and world-origin image of the labelled camera.
 
     Args:
-        params: the ten parameters; uv: (R,2) reference pixels; disparity: (R,) their d.
+        raws: B dicts of raw values (params.txt fields, or the array release's columns);
+        sizes0: (B,2) original (width, height); scales: (B,2) resize factors (sx, sy).
     Returns:
-        {"points": (R,3) list, "vx","vy","vz","wc": 3-lists}
+        {name: (B,) float64} for fx, fy, px, py, b, tx, ty, tz, pitch.
     """
-    K = camera.intrinsics_matrix(_t([params["fx"]]), _t([params["fy"]]), _t([params["px"]]), _t([params["py"]]))
-    t = _t([[params["tx"], params["ty"], params["tz"]]])
-    pitch = _t([params["pitch"]])
-    points = camera.disparity_to_points(_t(uv)[None], _t(disparity)[None], K, _t([params["b"]]), pitch, t)[0]
+    col = lambda name: _t([r[name] for r in raws])
+    position = torch.stack([col("x"), col("y"), col("z")], -1)
+    if layout == "episodes":
+        t, pitch = camera.carla_to_world(position * UNIT_SCALE[units], col("pitch"))
+        width0, height0 = _t(sizes0[:, 0]), _t(sizes0[:, 1])
+        f0 = camera.horizontal_fov_to_focal(torch.deg2rad(col("fov")), width0)
+        K0 = camera.intrinsics_matrix(f0, f0, (width0 - 1) / 2.0, (height0 - 1) / 2.0)
+        b = torch.linalg.norm(t, dim=-1)
+    else:
+        t, pitch = camera.carla_to_world(position, col("pitch")) if npy_convention == "carla" else (position,
+                                                                                                     col("pitch"))
+        K0 = camera.intrinsics_matrix(col("fx"), col("fy"), col("U0"), col("V0"))
+        b = col("baseline")
+    K = camera.rescale_intrinsics(K0, _t(scales[:, 0]), _t(scales[:, 1]))
+    fx, fy, px, py = camera.matrix_to_intrinsics(K)
+    out = {"fx": fx, "fy": fy, "px": px, "py": py, "b": b, "tx": t[:, 0], "ty": t[:, 1], "tz": t[:, 2],
+           "pitch": pitch}
+    return {k: v.numpy() for k, v in out.items()}
+
+
+def derived_labels(params: dict, uv: np.ndarray, disparity: np.ndarray) -> dict[str, np.ndarray]:
+    """Back-projected reference points, vanishing points and world-origin image of the labelled cameras.
+
+    Args:
+        params: the ten parameters, each (B,); uv: (B,R,2) reference pixels; disparity: (B,R) their d.
+    Returns:
+        {"points": (B,R,3), "vx", "vy", "vz", "wc": (B,3)}
+    """
+    K = camera.intrinsics_matrix(*(_t(params[n]) for n in ("fx", "fy", "px", "py")))
+    t = torch.stack([_t(params["tx"]), _t(params["ty"]), _t(params["tz"])], -1)
+    pitch = _t(params["pitch"])
+    points = camera.disparity_to_points(_t(uv), _t(disparity), K, _t(params["b"]), pitch, t)
     P = camera.camera_projection_matrix(K, pitch, t)
-    V = camera.vanishing_points(P)[0]
-    return {"points": points.tolist(), "vx": V[:, 0].tolist(), "vy": V[:, 1].tolist(), "vz": V[:, 2].tolist(),
-            "wc": camera.world_origin_image(P)[0].tolist()}
+    V = camera.vanishing_points(P)
+    return {"points": points.numpy(), "vx": V[:, :, 0].numpy(), "vy": V[:, :, 1].numpy(),
+            "vz": V[:, :, 2].numpy(), "wc": camera.world_origin_image(P).numpy()}
 
 
-def reference_pixels(targets: list, loaded: dict, params: dict, size: tuple[int, int], sx: float, sy: float,
-                     d_mode: str, left_small: np.ndarray, right_small: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
-    """Reference pixels (R,2) in stored coordinates of the labelled (right) image, their d (R,), and d's source.
+def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: float, sy: float, d_mode: str,
+                     left_small: np.ndarray, right_small: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """Reference pixels of the labelled (right) image, in stored coordinates, and what gives their d.
 
-    depth: d = fx b / depth of the chosen pixel (exact by construction); the pixel
-    is the nearest to each target on a smooth surface of finite depth (never sky).
+    depth: the pixel nearest to each target on a smooth surface of finite depth
+    (never sky); d = fx b / depth is exact by construction (computed by the caller).
     sgbm: d from OpenCV StereoSGBM (median of a 5x5 window of matches).
     released: the array release's disparity (one value per sample) at the target pixels.
+
+    Returns:
+        uv (R,2); depth (R,) along the optical axis (NaN unless depth mode);
+        disparity (R,) (NaN in depth mode); the mode used.
     """
     width, height = size
     depth = loaded["depth_right"]
-    uv, ds = [], []
+    uv, depths, ds = [], [], []
     if d_mode == "auto":
         d_mode = "depth" if depth is not None else ("released" if "disparity" in loaded["raw"] else "sgbm")
     if d_mode == "depth":
@@ -152,7 +164,8 @@ def reference_pixels(targets: list, loaded: dict, params: dict, size: tuple[int,
                 raise RejectError("no_reference_pixel", f"{loaded['sources']['right']}: no pixel of finite depth "
                                                         "on a smooth surface for the reference pixel")
             uv.append((stored_coordinate(hit[0], sx), stored_coordinate(hit[1], sy)))
-            ds.append(params["fx"] * params["b"] / float(depth[hit[1], hit[0]]))
+            depths.append(float(depth[hit[1], hit[0]]))
+            ds.append(np.nan)
     elif d_mode == "sgbm":
         disp = right_view_disparity(left_small, right_small)
         valid = np.isfinite(disp)
@@ -161,14 +174,14 @@ def reference_pixels(targets: list, loaded: dict, params: dict, size: tuple[int,
             if hit is None:
                 raise RejectError("no_reference_pixel", f"{loaded['sources']['right']}: StereoSGBM matched no pixel")
             u, v = hit
-            window = disp[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3]
             uv.append((float(u), float(v)))
-            ds.append(float(np.nanmedian(window)))
+            depths.append(np.nan)
+            ds.append(float(np.nanmedian(disp[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3])))
     elif d_mode == "released":
-        d = loaded["raw"]["disparity"] * sx
         for fu, fv in targets:
             uv.append((float(round(fu * (width - 1))), float(round(fv * (height - 1)))))
-            ds.append(d)
+            depths.append(np.nan)
+            ds.append(loaded["raw"]["disparity"] * sx)
     else:
         raise ValueError(f"unknown d source {d_mode!r}")
-    return np.array(uv, np.float64), np.array(ds, np.float64), d_mode
+    return np.array(uv, np.float64), np.array(depths, np.float64), np.array(ds, np.float64), d_mode

@@ -43,18 +43,27 @@ def smooth_depth_mask(depth: np.ndarray, max_ratio: float = 1.05) -> np.ndarray:
         return finite & np.isfinite(hi) & (lo > 0) & (hi / lo < max_ratio)
 
 
-def nearest_valid_pixel(valid: np.ndarray, target: tuple[float, float]) -> tuple[int, int] | None:
+def smooth_depth_region(depth: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
+    """smooth_depth_mask of depth[rows, cols], computed on that region (plus a 1-pixel margin) only."""
+    r0, r1 = max(rows.start - 1, 0), min(rows.stop + 1, depth.shape[0])
+    c0, c1 = max(cols.start - 1, 0), min(cols.stop + 1, depth.shape[1])
+    mask = smooth_depth_mask(depth[r0:r1, c0:c1])
+    return mask[rows.start - r0:rows.stop - r0, cols.start - c0:cols.stop - c0]
+
+
+def nearest_valid_pixel(valid_in, shape: tuple[int, int], target: tuple[float, float]) -> tuple[int, int] | None:
     """(u, v) of the valid pixel nearest to target (u, v); ties to the first in row-major order.
 
-    Searches growing windows around the target: a pixel inside a window of
-    radius r at distance <= r is the nearest overall; otherwise widen.
+    valid_in(rows, cols) gives the validity mask of a region. Searches growing
+    windows around the target: a valid pixel at distance <= r inside the window
+    of radius r is the nearest overall; otherwise widen.
     """
-    height, width = valid.shape
+    height, width = shape
     tu, tv = target
     for radius in (4, 16, max(height, width)):
         u0, v0 = max(int(np.floor(tu - radius)), 0), max(int(np.floor(tv - radius)), 0)
         u1, v1 = min(int(np.ceil(tu + radius)) + 1, width), min(int(np.ceil(tv + radius)) + 1, height)
-        vs, us = np.nonzero(valid[v0:v1, u0:u1])
+        vs, us = np.nonzero(valid_in(slice(v0, v1), slice(u0, u1)))
         if len(us) == 0:
             continue
         dist2 = (us + u0 - tu) ** 2 + (vs + v0 - tv) ** 2
@@ -156,10 +165,10 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
     if d_mode == "depth":
         if depth is None:
             raise RejectError("missing_file", f"{loaded['sources']['right']}: no RightDepth_ array for d")
-        valid = smooth_depth_mask(depth)
         h0, w0 = depth.shape
         for fu, fv in targets:
-            hit = nearest_valid_pixel(valid, (fu * (w0 - 1), fv * (h0 - 1)))
+            hit = nearest_valid_pixel(lambda rows, cols: smooth_depth_region(depth, rows, cols), depth.shape,
+                                      (fu * (w0 - 1), fv * (h0 - 1)))
             if hit is None:
                 raise RejectError("no_reference_pixel", f"{loaded['sources']['right']}: no pixel of finite depth "
                                                         "on a smooth surface for the reference pixel")
@@ -170,7 +179,8 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
         disp = right_view_disparity(left_small, right_small)
         valid = np.isfinite(disp)
         for fu, fv in targets:
-            hit = nearest_valid_pixel(valid, (fu * (width - 1), fv * (height - 1)))
+            hit = nearest_valid_pixel(lambda rows, cols: valid[rows, cols], valid.shape,
+                                      (fu * (width - 1), fv * (height - 1)))
             if hit is None:
                 raise RejectError("no_reference_pixel", f"{loaded['sources']['right']}: StereoSGBM matched no pixel")
             u, v = hit

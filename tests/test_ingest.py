@@ -270,3 +270,20 @@ def test_parallel_workers_give_identical_output(raw_cvgl, shards_cvgl, tmp_path)
     assert r.returncode == 0, r.stderr
     assert "18 samples written" in r.stdout
     assert tree_bytes(out) == tree_bytes(shards_cvgl)
+
+
+def test_reference_pixel_search_is_the_global_nearest():
+    from pipeline.transforms import nearest_valid_pixel, smooth_depth_mask, smooth_depth_region
+    rng = np.random.default_rng(3)
+    # surfaces of 4x4 pixels at two depths, a third of them sky: valid pixels sit inside same-depth patches
+    depth = np.kron(rng.choice([5.0, 10.0, np.inf], (15, 20)), np.ones((4, 4)))
+    valid = smooth_depth_mask(depth)
+    assert 50 < valid.sum() < 0.8 * valid.size
+    region = lambda rows, cols: smooth_depth_region(depth, rows, cols)
+    for target in [(0.0, 0.0), (31.2, 21.7), (79.0, 59.0), (10.5, 50.0)]:
+        vs, us = np.nonzero(valid)
+        d2 = (us - target[0]) ** 2 + (vs - target[1]) ** 2
+        expected = (int(us[np.argmin(d2)]), int(vs[np.argmin(d2)]))
+        assert nearest_valid_pixel(region, depth.shape, target) == expected
+    assert nearest_valid_pixel(lambda r, c: np.zeros((r.stop - r.start, c.stop - c.start), bool), (5, 5),
+                               (2, 2)) is None

@@ -263,21 +263,26 @@ def world_origin_image(P: Tensor, eps: float = 1e-12) -> Tensor:
     return _unit(_sign_aligned(P)[:, :, 3], dim=-1, eps=eps)
 
 
-def rescale_intrinsics(K: Tensor, scale_x: Tensor, scale_y: Tensor) -> Tensor:
-    """Intrinsics of an image resized by (scale_x, scale_y) = (W'/W, H'/H).
+def rescale_intrinsics(K: Tensor, scale_x: Tensor, scale_y: Tensor, offset_x: Tensor | None = None,
+                       offset_y: Tensor | None = None) -> Tensor:
+    """Intrinsics of an image resized by (scale_x, scale_y) = (W'/W, H'/H), then padded or cropped.
 
     With pixel centres at integers, a resize maps u' = (u + 0.5) s - 0.5 (the
-    convention of cv2.resize), so px' = (px + 0.5) sx - 0.5 and fx' = fx sx.
+    convention of cv2.resize), so px' = (px + 0.5) sx - 0.5 and fx' = fx sx;
+    padding by o pixels on the left/top adds o (cropping: o < 0).
 
     Args:
-        K: (B,3,3); scale_x, scale_y: (B,).
+        K: (B,3,3); scale_x, scale_y: (B,); offset_x, offset_y: (B,) pixels, default 0.
     Returns:
         K': (B,3,3).
     """
     _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and scale_x.shape == scale_y.shape == K.shape[:1],
              "K must be (B,3,3) and the scales (B,)", K)
     fx, fy, px, py = matrix_to_intrinsics(K)
-    return intrinsics_matrix(fx * scale_x, fy * scale_y, (px + 0.5) * scale_x - 0.5, (py + 0.5) * scale_y - 0.5)
+    ox = torch.zeros_like(px) if offset_x is None else offset_x
+    oy = torch.zeros_like(py) if offset_y is None else offset_y
+    return intrinsics_matrix(fx * scale_x, fy * scale_y, (px + 0.5) * scale_x - 0.5 + ox,
+                             (py + 0.5) * scale_y - 0.5 + oy)
 
 
 def horizontal_fov_to_focal(fov: Tensor, width: Tensor) -> Tensor:

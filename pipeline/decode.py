@@ -65,6 +65,11 @@ def decode_sample(sample: dict) -> dict:
             raise ValueError(f"{sample['__key__']}: {name}.png does not decode")
         out[name] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     if "disp.png" in sample:
-        raw = cv2.imdecode(np.frombuffer(sample["disp.png"], np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32)
-        out["disp"] = np.where(raw > 0, (raw - 1.0) / 256.0, np.nan).astype(np.float32)
+        out["disp"] = disparity_from_png(cv2.imdecode(np.frombuffer(sample["disp.png"], np.uint8), cv2.IMREAD_UNCHANGED))
     return out
+
+
+def disparity_from_png(values: np.ndarray) -> np.ndarray:
+    """Cityscapes disparity encoding to pixels: d = (p - 1) / 256, p = 0 invalid (NaN)."""
+    values = values.astype(np.float32)
+    return np.where(values > 0, (values - 1.0) / 256.0, np.nan).astype(np.float32)

@@ -29,9 +29,8 @@ from pipeline import __version__
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
-from pipeline.sources import cvgl
-from pipeline.transforms import (DERIVED, PARAMS, UNITS, VECTOR_LABELS, cvgl_cameras, derived_labels,
-                                 reference_pixels, resize_image)
+from pipeline.sources import cvgl, daimler
+from pipeline.transforms import DERIVED, PARAMS, UNITS, VECTOR_LABELS, derived_labels
 
 # Ingest settings shared by the datasets; one comment per key. Unknown keys are errors.
 INGEST_DEFAULTS = {
@@ -46,36 +45,26 @@ INGEST_DEFAULTS = {
     "seed": 0,                              # seed of the episode shuffle before splitting
     "png_compression": 3,                   # zlib level of re-encoded PNGs (0-9)
 }
-# Settings of the CVGL reader; one comment per key.
-CVGL_DEFAULTS = {
-    "units": "m",                           # params.txt positions: m (CARLA 0.9, updated CVGL) or cm (CARLA 0.8)
-    "npy_convention": "carla",              # array release extrinsics: carla (y right, pitch deg nose-up) or world
-    "d_source": "auto",                     # auto: depth when present, released in the .npy release, else sgbm
-}
 SPLITS = ("train", "val", "test")
 PARTS = "_parts"
-EXTRINSICS = {
-    "cvgl": "W is the left camera's FLU frame (x forward, y left, z up); (tx, ty, tz, pitch) is the right camera's "
-            "pose relative to the left; b = |t|; labels, reference pixels and proxies describe the right camera",
-}
+DATASETS = {"cvgl": cvgl, "daimler": daimler}   # reader modules, see pipeline/sources/__init__.py
 
 
 class IngestError(Exception):
     """A problem with the whole ingest (not one input): reported and exit code 2."""
 
 
-def make_config(overrides: dict) -> dict:
-    config = json.loads(json.dumps({**INGEST_DEFAULTS, **CVGL_DEFAULTS}))
+def make_config(overrides: dict, dataset: str = "cvgl") -> dict:
+    """The ingest settings of `dataset`: shared defaults, the reader's defaults, then overrides."""
+    reader = DATASETS[dataset]
+    config = json.loads(json.dumps({**INGEST_DEFAULTS, **reader.DEFAULTS}))
     unknown = sorted(set(overrides) - set(config))
     if unknown:
-        raise IngestError(f"unknown config key(s) {unknown}; known: {sorted(config)}")
+        raise IngestError(f"unknown config key(s) {unknown} for {dataset}; known: {sorted(config)}")
     config.update(overrides)
-    if config["units"] not in cvgl.UNIT_SCALE:
-        raise IngestError(f"units must be one of {sorted(cvgl.UNIT_SCALE)}, got {config['units']!r}")
-    if config["npy_convention"] not in ("carla", "world"):
-        raise IngestError(f"npy_convention must be carla or world, got {config['npy_convention']!r}")
-    if config["d_source"] not in ("auto", "depth", "sgbm", "released"):
-        raise IngestError(f"d_source must be auto, depth, sgbm or released, got {config['d_source']!r}")
+    for key, choices in reader.CHOICES.items():
+        if config[key] not in choices:
+            raise IngestError(f"{key} must be one of {list(choices)}, got {config[key]!r}")
     bad = sorted(set(config["split"]) - set(SPLITS))
     if bad or not config["split"] or any(v < 0 for v in config["split"].values()):
         raise IngestError(f"split must map {SPLITS} to fractions >= 0, got {config['split']}")
@@ -88,41 +77,27 @@ def make_config(overrides: dict) -> dict:
 
 # --- one sample -----------------------------------------------------------------
 
-# Column order of the parquet indexes (rows reloaded from sidecars come back with sorted keys).
+# Column order of the parquet indexes (rows reloaded from sidecars come back with sorted keys);
+# a reader's own columns (prepared["row"]) follow, in their order.
 INDEX_COLUMNS = ("key", "shard", "split", "town", "episode", "frame", *PARAMS, "u", "v", *DERIVED,
                  *(f"ref_{c}" for c in ("u", "v", "d", "X", "Y", "Z")), "width", "height", "orig_width",
-                 "orig_height", "scale_x", "scale_y", "d_source", "source_left", "source_right", "left_sha256")
+                 "orig_height", "scale_x", "scale_y", "offset_x", "offset_y", "d_source", "source_left",
+                 "source_right", "left_sha256")
 
 LABEL_BATCH = 64  # samples labelled together: the camera model runs batched, not once per sample
 
 
-def prepare_sample(root: Path, item: cvgl.Item, config: dict) -> dict:
-    """Read one input, resize it and choose its reference pixels. Raises RejectError."""
-    loaded = cvgl.load(root, item)
-    height0, width0 = loaded["left"].shape[:2]
-    size = config["size"]
-    sx, sy = size / width0, size / height0
-    left = resize_image(loaded["left"], size, size)
-    right = resize_image(loaded["right"], size, size)
-    uv, depth, disparity, d_source = reference_pixels(config["ref_pixels"], loaded, (size, size), sx, sy,
-                                                      config["d_source"], left, right)
-    return {"item": item, "loaded": loaded, "left": left, "right": right, "size0": (width0, height0),
-            "scale": (sx, sy), "uv": uv, "depth": depth, "disparity": disparity, "d_source": d_source}
-
-
-def label_batch(prepared: list[dict], config: dict, layout: str) -> tuple[list[dict], list[list]]:
+def label_batch(prepared: list[dict], reader, config: dict, layout: str) -> tuple[list[dict], list[list]]:
     """The labels of a batch of prepared inputs, computed together: (labelled, rejects)."""
-    cams = cvgl_cameras([p["loaded"]["raw"] for p in prepared], layout, config["units"], config["npy_convention"],
-                        np.array([p["size0"] for p in prepared], np.float64),
-                        np.array([p["scale"] for p in prepared], np.float64))
+    cams = reader.cameras(prepared, config, layout)
     depth = np.stack([p["depth"] for p in prepared])
     given = np.stack([p["disparity"] for p in prepared])
     with np.errstate(divide="ignore", invalid="ignore"):
         disparity = np.where(np.isnan(given), (cams["fx"] * cams["b"])[:, None] / depth, given)
     good = np.all(np.isfinite(disparity) & (disparity > 0), axis=1)
-    rejects = [[p["item"].key, p["loaded"]["sources"]["left"], "bad_disparity",
-                f"{p['loaded']['sources']['right']}: reference disparity {disparity[i].tolist()} is not finite "
-                "and positive"] for i, p in enumerate(prepared) if not good[i]]
+    rejects = [[p["item"].key, p["item"].source, "bad_disparity",
+                f"{p['item'].source}: reference disparity {disparity[i].tolist()} is not finite and positive"]
+               for i, p in enumerate(prepared) if not good[i]]
     keep = np.flatnonzero(good)
     if len(keep) == 0:
         return [], rejects
@@ -140,56 +115,54 @@ def label_batch(prepared: list[dict], config: dict, layout: str) -> tuple[list[d
     return labelled, rejects
 
 
-def encode_sample(s: dict, config: dict, layout: str) -> tuple[dict, dict]:
+def encode_sample(s: dict, dataset: str, reader, config: dict, layout: str) -> tuple[dict, dict]:
     """A labelled input to (webdataset sample, index row)."""
-    item, loaded, size = s["item"], s["loaded"], config["size"]
-    (width0, height0), (sx, sy), params, refs = s["size0"], s["scale"], s["params"], s["refs"]
+    item, size = s["item"], config["size"]
+    (width0, height0), (sx, sy), (ox, oy), params, refs = s["size0"], s["scale"], s["offset"], s["params"], s["refs"]
     images = {}
     for name in ("left", "right"):
-        source = loaded[f"{name}_bytes"]
-        keep = source is not None and (width0, height0) == (size, size) and is_plain_rgb_png(source)
-        images[name] = source if keep else encode_png(s[name], config["png_compression"])
+        source = s[f"{name}_bytes"]
+        images[name] = source if source is not None and is_plain_rgb_png(source) else \
+            encode_png(s[name], config["png_compression"])
     calib = {
-        "key": item.key, "dataset": "cvgl", "params": params, "units": {k: UNITS[k] for k in PARAMS},
-        "image_size": [size, size], "original_size": [width0, height0], "scale": [sx, sy],
-        "ref_pixels": refs, "d_source": s["d_source"], "labelled_camera": "right",
+        "key": item.key, "dataset": dataset, "params": params, "units": {k: UNITS[k] for k in PARAMS},
+        "image_size": [size, size], "original_size": [width0, height0], "scale": [sx, sy], "offset": [ox, oy],
+        "ref_pixels": refs, "d_source": s["d_source"], "labelled_camera": reader.LABELLED_CAMERA,
         "derived": {"X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"], **s["derived"]},
         "town": item.town, "episode": item.episode, "frame": item.frame,
-        "source": loaded["sources"], "raw": loaded["raw"],
-        "raw_convention": {"episodes": f"CARLA (y right, pitch deg nose-up, positions in {config['units']})",
-                           "npy": f"array release ({config['npy_convention']})"}[layout],
+        "source": s["sources"], "raw": s["raw"], "raw_convention": reader.raw_convention(config, layout), **s["calib"],
     }
     row = {"key": item.key, "town": item.town, "episode": item.episode, "frame": item.frame, **params,
            "u": refs[0]["u"], "v": refs[0]["v"], "X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"],
            **{f"{n}_{k}": s["derived"][n][k] for n in VECTOR_LABELS for k in range(3)},
            **{f"ref_{c}": [r[c] for r in refs] for c in ("u", "v", "d", "X", "Y", "Z")},
            "width": size, "height": size, "orig_width": width0, "orig_height": height0, "scale_x": sx, "scale_y": sy,
-           "d_source": s["d_source"], "source_left": loaded["sources"]["left"],
-           "source_right": loaded["sources"]["right"], "left_sha256": sha256_bytes(images["left"])}
-    sample = {"__key__": item.key, "left.png": images["left"], "right.png": images["right"],
+           "offset_x": ox, "offset_y": oy, "d_source": s["d_source"], "source_left": s["sources"]["left"],
+           "source_right": s["sources"].get("right", ""), "left_sha256": sha256_bytes(images["left"]), **s["row"]}
+    sample = {"__key__": item.key, "left.png": images["left"], "right.png": images["right"], **s["members"],
               "calib.json": json.dumps(calib, sort_keys=True).encode()}
     return sample, row
 
 
-def make_samples(root: Path, items: list, config: dict, layout: str, rejects: list):
+def make_samples(dataset: str, root: Path, items: list, config: dict, layout: str, rejects: list):
     """Yield (sample, row) for each good input, in order; append [key, source, kind, reason] for the others."""
+    reader = DATASETS[dataset]
     for start in range(0, len(items), LABEL_BATCH):
         prepared = []
         for item in items[start:start + LABEL_BATCH]:
-            source = item.file("left") or f"[{item.index}]"
             try:
-                prepared.append(prepare_sample(root, item, config))
+                prepared.append(reader.prepare(root, item, config))
             except RejectError as err:
-                rejects.append([item.key, source, err.kind, err.reason])
+                rejects.append([item.key, item.source, err.kind, err.reason])
             except Exception as err:  # an input we did not foresee must not stop the ingest, nor vanish
-                rejects.append([item.key, source, "unexpected_error",
-                                f"{item.file('left') or item.key}: {type(err).__name__}: {err}"])
+                rejects.append([item.key, item.source, "unexpected_error",
+                                f"{item.source}: {type(err).__name__}: {err}"])
         if not prepared:
             continue
-        labelled, bad = label_batch(prepared, config, layout)
+        labelled, bad = label_batch(prepared, reader, config, layout)
         rejects.extend(bad)
         for s in labelled:
-            yield encode_sample(s, config, layout)
+            yield encode_sample(s, dataset, reader, config, layout)
 
 
 # --- one shard ------------------------------------------------------------------
@@ -207,7 +180,8 @@ def build_shard(task: dict) -> dict:
     rows, rejects = [], []
 
     def samples():
-        for sample, row in make_samples(root, task["items"], task["config"], task["layout"], rejects):
+        for sample, row in make_samples(task["dataset"], root, task["items"], task["config"], task["layout"],
+                                        rejects):
             rows.append({**row, "shard": name, "split": task["split"]})
             yield sample
 
@@ -274,7 +248,7 @@ def _file_stamp(root: Path, rel: str) -> list:
 
 def plan_hash(root: Path, items: list, config: dict, layout: str, split: str) -> str:
     content_config = {k: v for k, v in config.items() if k != "workers"}
-    if layout == "npy":
+    if layout == "npy":  # the CVGL array release: every sample lives in the same arrays
         stamps = [_file_stamp(root, f"{n}.npy") for n in cvgl.NPY_IMAGES + cvgl.NPY_LABELS]
     else:
         stamps = [_file_stamp(root, rel) for item in items for _, rel in item.files]
@@ -308,7 +282,7 @@ def versions() -> dict:
 def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = True) -> dict:
     """Run an ingest; returns the manifest."""
     try:
-        found = cvgl.discover(root)
+        found = DATASETS[dataset].discover(root, config)
     except (FileNotFoundError, NotADirectoryError, ValueError) as err:
         raise IngestError(str(err)) from err
     out.mkdir(parents=True, exist_ok=True)
@@ -320,11 +294,14 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
     seen, items = set(), []
     for item in found.items:
         if item.key in seen:
-            rejects.append([item.key, item.file("left") or "", "duplicate_key", f"{item.key}: key already used"])
+            rejects.append([item.key, item.source, "duplicate_key", f"{item.source}: key {item.key} already used"])
             continue
         seen.add(item.key)
         items.append(item)
-    split_of = assign_splits({i.group: i.town for i in items}, config)
+    if all(i.split in SPLITS for i in items):   # the dataset's own splits (Cityscapes layout)
+        split_of = {i.group: i.split for i in items}
+    else:
+        split_of = assign_splits({i.group: i.town for i in items}, config)
     tasks, parts = [], {}
     for split in SPLITS:
         chosen = sorted((i for i in items if split_of[i.group] == split), key=lambda i: i.key)
@@ -336,7 +313,8 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
             if part is not None:
                 parts[name] = part
             else:
-                tasks.append({"root": str(root), "out": str(out), "name": name, "split": split, "items": chunk,
+                tasks.append({"dataset": dataset, "root": str(root), "out": str(out), "name": name, "split": split,
+                              "items": chunk,
                               "config": config, "plan": plan, "layout": found.layout})
             parts.setdefault(name, None)
     resumed = sum(1 for p in parts.values() if p is not None)
@@ -371,7 +349,8 @@ def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) ->
         rows = [r for p in mine for r in p["rows"]]
         rows_by_split[split] = rows
         index = f"{dataset}-{split}.parquet"
-        write_parquet_atomic(out / index, pa.Table.from_pylist([{c: r[c] for c in INDEX_COLUMNS} for r in rows]))
+        columns = INDEX_COLUMNS + tuple(sorted(set(rows[0]) - set(INDEX_COLUMNS))) if rows else INDEX_COLUMNS
+        write_parquet_atomic(out / index, pa.Table.from_pylist([{c: r[c] for c in columns} for r in rows]))
         splits[split] = {"samples": len(rows), "index": index, "index_sha256": sha256_file(out / index),
                          "episodes": len({(r["town"], r["episode"]) for r in rows}),
                          "shards": [{"path": p["shard"], "samples": p["samples"], "bytes": p["bytes"],
@@ -385,8 +364,8 @@ def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) ->
         "format": "stereocal-shards/1",
         "dataset": dataset,
         "layout": layout,
-        "extrinsic_semantics": EXTRINSICS[dataset],
-        "labelled_camera": "right",
+        "extrinsic_semantics": DATASETS[dataset].EXTRINSICS,
+        "labelled_camera": DATASETS[dataset].LABELLED_CAMERA,
         "units": UNITS,
         "columns": {"params": list(PARAMS), "derived": list(DERIVED)},
         "d_source": dict(sorted(Counter(r["d_source"] for rows in rows_by_split.values() for r in rows).items())),
@@ -423,32 +402,48 @@ def _refs_arg(text: str) -> list:
         raise argparse.ArgumentTypeError(f"--ref-pixels wants 'u,v;u,v' fractions: {text!r}") from err
 
 
+def _list_arg(text: str) -> list:
+    return [t for t in text.split(",") if t]
+
+
+def _common_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--root", type=Path, required=True, help="raw dataset root")
+    p.add_argument("--out", type=Path, required=True, help="output folder for shards, indexes and manifest")
+    p.add_argument("--config", type=Path, help="TOML file of settings (the keys of the options, with underscores)")
+    p.add_argument("--size", type=int, help=f"stored square size, px (default {INGEST_DEFAULTS['size']})")
+    p.add_argument("--shard-size", type=int, help=f"samples per shard (default {INGEST_DEFAULTS['shard_size']})")
+    p.add_argument("--workers", type=int, help="worker processes (default 1)")
+    p.add_argument("--ref-pixels", type=_refs_arg, help="reference pixel targets as u,v fractions of the image, "
+                                                       "';'-separated (default '0.3,0.85;0.7,0.85')")
+    p.add_argument("--png-compression", type=int, help="PNG level for re-encoded images (default 3)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pipeline ingest", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="dataset", required=True)
     p = sub.add_parser("cvgl", help="CVGL (CARLA): episode layout or the .npy array release",
                        description="Ingest CVGL: <root>/<town>/episode_<n>/ folders or the .npy array release.")
-    p.add_argument("--root", type=Path, required=True, help="raw dataset root")
-    p.add_argument("--out", type=Path, required=True, help="output folder for shards, indexes and manifest")
-    p.add_argument("--config", type=Path, help="TOML file of settings (keys as below, with underscores)")
-    p.add_argument("--size", type=int, help=f"stored square size, px (default {INGEST_DEFAULTS['size']})")
-    p.add_argument("--shard-size", type=int, help=f"samples per shard (default {INGEST_DEFAULTS['shard_size']})")
-    p.add_argument("--workers", type=int, help="worker processes (default 1)")
+    _common_arguments(p)
     p.add_argument("--split", type=_split_arg, help="episode fractions, e.g. train=0.7,test=0.3 (default) or "
                                                    "train=0.6,val=0.1,test=0.3")
-    p.add_argument("--test-towns", type=lambda s: [t for t in s.split(",") if t],
-                   help="split by town: these towns are test, the rest train")
-    p.add_argument("--val-towns", type=lambda s: [t for t in s.split(",") if t], help="with --test-towns: val towns")
-    p.add_argument("--ref-pixels", type=_refs_arg, help="reference pixel targets as u,v fractions of the image, "
-                                                       "';'-separated (default '0.3,0.85;0.7,0.85')")
-    p.add_argument("--units", choices=sorted(cvgl.UNIT_SCALE), help="params.txt position units (default m)")
-    p.add_argument("--npy-convention", choices=("carla", "world"), help="array release extrinsics (default carla)")
-    p.add_argument("--d-source", choices=("auto", "depth", "sgbm", "released"), help="where d comes from "
-                                                                                      "(default auto)")
+    p.add_argument("--test-towns", type=_list_arg, help="split by town: these towns are test, the rest train")
+    p.add_argument("--val-towns", type=_list_arg, help="with --test-towns: val towns")
+    p.add_argument("--units", choices=cvgl.CHOICES["units"], help="params.txt position units (default m)")
+    p.add_argument("--npy-convention", choices=cvgl.CHOICES["npy_convention"],
+                   help="array release extrinsics (default carla)")
+    p.add_argument("--d-source", choices=cvgl.CHOICES["d_source"], help="where d comes from (default auto)")
     p.add_argument("--seed", type=int, help="split shuffle seed (default 0)")
-    p.add_argument("--png-compression", type=int, help="PNG level for re-encoded images (default 3)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p = sub.add_parser("daimler", help="Tsinghua-Daimler / Cityscapes layout with camera JSON and 16-bit disparity",
+                       description="Ingest leftImg8bit/, rightImg8bit/ (optional: else the right view is warped from "
+                                   "the left and the disparity), disparity/ and camera/; splits are the dataset's.")
+    _common_arguments(p)
+    p.add_argument("--split", dest="splits", type=_list_arg, help="raw split folder(s) to read, e.g. test or "
+                                                                  "train,val (default: all present)")
+    p.add_argument("--keep-aspect", action="store_true", default=None,
+                   help="resize keeping the aspect ratio and pad to the square (default: stretch, as the paper)")
+    p.add_argument("--disparity-window", type=int, help="window (px) of the median d at a reference pixel (default 5)")
     return parser
 
 
@@ -459,11 +454,11 @@ def config_from_args(args) -> dict:
             overrides.update(tomllib.loads(args.config.read_text()))
         except (OSError, tomllib.TOMLDecodeError) as err:
             raise IngestError(f"{args.config}: {err}") from err
-    for key in (*INGEST_DEFAULTS, *CVGL_DEFAULTS):
+    for key in (*INGEST_DEFAULTS, *DATASETS[args.dataset].DEFAULTS):
         value = getattr(args, key, None)
         if value is not None:
             overrides[key] = value
-    return make_config(overrides)
+    return make_config(overrides, args.dataset)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,13 +6,14 @@ All geometry is model/camera.py; this module only prepares its inputs.
 from __future__ import annotations
 
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 import torch
 
 from model import camera
 from pipeline.decode import RejectError
-from pipeline.sources.cvgl import UNIT_SCALE
 
 PARAMS = ("fx", "fy", "px", "py", "b", "d", "tx", "ty", "tz", "pitch")   # the paper's column order
 UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
@@ -28,9 +29,113 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
-def stored_coordinate(raw: float, scale: float) -> float:
-    """Pixel coordinate after a resize by `scale` (pixel centres at integers, cv2.resize convention)."""
-    return (raw + 0.5) * scale - 0.5
+def stored_coordinate(raw: float, scale: float, offset: float = 0.0) -> float:
+    """Pixel coordinate after a resize by `scale` and a pad by `offset` (pixel centres at integers, as cv2.resize)."""
+    return (raw + 0.5) * scale - 0.5 + offset
+
+
+@dataclass(frozen=True)
+class Fit:
+    """How a raw image maps onto the stored one: resize to `resized`, then pad to `size`;
+    u' = (u + 0.5) sx - 0.5 + ox, v' = (v + 0.5) sy - 0.5 + oy."""
+    size: tuple[int, int]      # stored (W, H)
+    resized: tuple[int, int]   # (w, h) after the resize, before padding
+    sx: float
+    sy: float
+    ox: int = 0
+    oy: int = 0
+
+
+def fit_geometry(width0: int, height0: int, size: int, keep_aspect: bool = False) -> Fit:
+    """Square stretch (the paper's choice: separate x and y factors) or aspect-keeping resize + padding."""
+    if not keep_aspect:
+        return Fit((size, size), (size, size), size / width0, size / height0)
+    s = size / max(width0, height0)
+    w, h = max(1, round(width0 * s)), max(1, round(height0 * s))
+    return Fit((size, size), (w, h), w / width0, h / height0, (size - w) // 2, (size - h) // 2)
+
+
+def fit_image(image: np.ndarray, fit: Fit, fill=0) -> np.ndarray:
+    out = resize_image(image, *fit.resized)
+    if fit.resized == fit.size:
+        return out
+    (W, H), (w, h) = fit.size, fit.resized
+    return cv2.copyMakeBorder(out, fit.oy, H - h - fit.oy, fit.ox, W - w - fit.ox, cv2.BORDER_CONSTANT, value=fill)
+
+
+def fit_disparity(disparity: np.ndarray, fit: Fit, min_valid: float = 0.5) -> np.ndarray:
+    """Resize a disparity map (NaN invalid) valid-aware and scale its values by sx.
+
+    Each stored pixel is the mean of the valid raw pixels under it (invalid ones
+    never enter the mean) and is valid when at least `min_valid` of them are.
+    """
+    valid = np.isfinite(disparity)
+    total = fit_image(np.where(valid, disparity, 0).astype(np.float32), Fit(fit.resized, fit.resized, fit.sx, fit.sy))
+    weight = fit_image(valid.astype(np.float32), Fit(fit.resized, fit.resized, fit.sx, fit.sy))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(weight >= min_valid, total / weight * fit.sx, np.nan).astype(np.float32)
+    return fit_image(mean, fit, fill=np.nan)
+
+
+def disparity_reference_pixels(targets: list, disparity: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reference pixels nearest to the targets (fractions of the image) with valid disparity, and a robust d:
+    the median of the valid pixels in a window x window neighbourhood. Returns uv (R,2), d (R,)."""
+    height, width = disparity.shape
+    valid = np.isfinite(disparity)
+    uv, ds = [], []
+    half = window // 2
+    for fu, fv in targets:
+        hit = nearest_valid_pixel(lambda rows, cols: valid[rows, cols], valid.shape,
+                                  (fu * (width - 1), fv * (height - 1)))
+        if hit is None:
+            raise RejectError("no_reference_pixel", "no valid disparity for a reference pixel")
+        u, v = hit
+        uv.append((float(u), float(v)))
+        ds.append(float(np.nanmedian(disparity[max(v - half, 0):v + half + 1, max(u - half, 0):u + half + 1])))
+    return np.array(uv, np.float64), np.array(ds, np.float64)
+
+
+def warp_left_to_right(left: np.ndarray, disparity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Synthesise the right view of a rectified pair from the left image and its disparity (NaN invalid).
+
+    The disparity is forward-warped to the right view (left pixel u lands at
+    u - d; each lands on both neighbouring columns so stretched surfaces leave no
+    cracks) with a z-buffer: where several land, the largest disparity, the
+    nearest surface, wins, so occluded background never shows through. The
+    colours are then sampled back from the left image at u_r + d_r (bilinear).
+    Right pixels nothing lands on (disoccluded, or no disparity) are holes.
+
+    Returns:
+        right (H,W,3) uint8 (holes black), valid (H,W) bool (False: hole).
+    """
+    height, width = disparity.shape
+    vs, us = np.nonzero(np.isfinite(disparity) & (disparity > 0))
+    d = disparity[vs, us].astype(np.float64)
+    target = us - d
+    cols = np.concatenate([np.floor(target), np.floor(target) + 1]).astype(np.int64)
+    rows, dd = np.concatenate([vs, vs]), np.concatenate([d, d])
+    inside = (cols >= 0) & (cols < width) & (np.abs(cols - np.concatenate([target, target])) < 1.0)
+    flat, dd = rows[inside] * width + cols[inside], dd[inside]
+    order = np.lexsort((-dd, flat))                       # by target pixel, largest disparity first
+    flat, dd = flat[order], dd[order]
+    first = np.ones(len(flat), bool)
+    first[1:] = flat[1:] != flat[:-1]
+    right_disp = np.full(height * width, np.nan)
+    right_disp[flat[first]] = dd[first]
+    right_disp = right_disp.reshape(height, width)
+    valid = np.isfinite(right_disp)
+    map_x = (np.arange(width)[None, :] + np.where(valid, right_disp, 0)).astype(np.float32)
+    map_y = np.repeat(np.arange(height, dtype=np.float32)[:, None], width, 1)
+    right = cv2.remap(left, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    right[~valid] = 0
+    return right, valid
+
+
+def encode_disparity(disparity: np.ndarray) -> np.ndarray:
+    """Cityscapes encoding: p = 256 d + 1 (uint16, rounded), 0 = invalid (NaN or <= 0)."""
+    valid = np.isfinite(disparity) & (disparity > 0)
+    p = np.clip(np.round(np.where(valid, disparity, 0) * 256.0 + 1.0), 1, 65535)
+    return np.where(valid, p, 0).astype(np.uint16)
 
 
 def smooth_depth_mask(depth: np.ndarray, max_ratio: float = 1.05) -> np.ndarray:
@@ -94,7 +199,7 @@ def _t(values) -> torch.Tensor:
     return torch.as_tensor(np.asarray(values, np.float64))
 
 
-def cvgl_cameras(raws: list[dict], layout: str, units: str, npy_convention: str, sizes0: np.ndarray,
+def cvgl_cameras(raws: list[dict], layout: str, unit_scale: float, npy_convention: str, sizes0: np.ndarray,
                  scales: np.ndarray) -> dict[str, np.ndarray]:
     """The nine camera parameters (all but d) of the right cameras of a batch, at the stored resolution.
 
@@ -102,6 +207,7 @@ def cvgl_cameras(raws: list[dict], layout: str, units: str, npy_convention: str,
 
     Args:
         raws: B dicts of raw values (params.txt fields, or the array release's columns);
+        unit_scale: metres per params.txt position unit;
         sizes0: (B,2) original (width, height); scales: (B,2) resize factors (sx, sy).
     Returns:
         {name: (B,) float64} for fx, fy, px, py, b, tx, ty, tz, pitch.
@@ -109,7 +215,7 @@ def cvgl_cameras(raws: list[dict], layout: str, units: str, npy_convention: str,
     col = lambda name: _t([r[name] for r in raws])
     position = torch.stack([col("x"), col("y"), col("z")], -1)
     if layout == "episodes":
-        t, pitch = camera.carla_to_world(position * UNIT_SCALE[units], col("pitch"))
+        t, pitch = camera.carla_to_world(position * unit_scale, col("pitch"))
         width0, height0 = _t(sizes0[:, 0]), _t(sizes0[:, 1])
         f0 = camera.horizontal_fov_to_focal(torch.deg2rad(col("fov")), width0)
         K0 = camera.intrinsics_matrix(f0, f0, (width0 - 1) / 2.0, (height0 - 1) / 2.0)
@@ -123,6 +229,21 @@ def cvgl_cameras(raws: list[dict], layout: str, units: str, npy_convention: str,
     fx, fy, px, py = camera.matrix_to_intrinsics(K)
     out = {"fx": fx, "fy": fy, "px": px, "py": py, "b": b, "tx": t[:, 0], "ty": t[:, 1], "tz": t[:, 2],
            "pitch": pitch}
+    return {k: v.numpy() for k, v in out.items()}
+
+
+def pinhole_cameras(raws: list[dict], fits: list[Fit]) -> dict[str, np.ndarray]:
+    """The nine camera parameters (all but d) from Cityscapes-style calibration, at the stored resolution.
+
+    Daimler: W is the vehicle frame, (x, y, z, pitch) the left camera's pose, b the rig's baseline.
+    """
+    col = lambda name: _t([r[name] for r in raws])
+    K0 = camera.intrinsics_matrix(col("fx"), col("fy"), col("u0"), col("v0"))
+    K = camera.rescale_intrinsics(K0, _t([f.sx for f in fits]), _t([f.sy for f in fits]), _t([f.ox for f in fits]),
+                                  _t([f.oy for f in fits]))
+    fx, fy, px, py = camera.matrix_to_intrinsics(K)
+    out = {"fx": fx, "fy": fy, "px": px, "py": py, "b": col("baseline"), "tx": col("x"), "ty": col("y"),
+           "tz": col("z"), "pitch": col("pitch")}
     return {k: v.numpy() for k, v in out.items()}
 
 

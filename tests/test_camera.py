@@ -257,3 +257,15 @@ def test_gradient_of_vanishing_points_at_zero_pitch_is_finite():
     V = cam.vanishing_points(cam.camera_projection_matrix(K, pitch, torch.zeros(1, 3, dtype=torch.float64)))
     V.sum().backward()
     assert torch.isfinite(pitch.grad).all() and pitch.grad.abs().item() > 0
+
+
+def test_rescale_with_padding_offset_matches_a_padded_image():
+    """Pad after resize: a point projects where the padded image shows it."""
+    K = cam.intrinsics_matrix(*(torch.tensor([v], dtype=torch.float64) for v in (500.0, 500.0, 319.5, 239.5)))
+    s = torch.tensor([0.25], dtype=torch.float64)
+    K2 = cam.rescale_intrinsics(K, s, s, torch.tensor([0.0], dtype=torch.float64),
+                                torch.tensor([20.0], dtype=torch.float64))
+    _, _, px, py = cam.matrix_to_intrinsics(K2)
+    assert px.item() == pytest.approx(79.5) and py.item() == pytest.approx(59.5 + 20.0)
+    assert torch.equal(cam.rescale_intrinsics(K, s, s), cam.rescale_intrinsics(K, s, s, torch.zeros(1, dtype=torch.float64),
+                                                                                torch.zeros(1, dtype=torch.float64)))

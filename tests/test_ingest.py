@@ -89,14 +89,14 @@ def test_labels_follow_the_camera_model(shards_cvgl):
 def test_non_square_resize_rescales_each_axis():
     raw = {"fov": 90.0, "x": 0.1, "y": 0.5, "z": 0.2, "pitch": 10.0}
     raw_cm = {**raw, "x": 10.0, "y": 50.0, "z": 20.0}
-    one = lambda r, units, size0, scale: {k: v[0] for k, v in cvgl_cameras(
-        [r], "episodes", units, "carla", np.array([size0], float), np.array([scale], float)).items()}
-    cam = one(raw, "m", (800, 600), (150 / 800, 150 / 600))
+    one = lambda r, unit_scale, size0, scale: {k: v[0] for k, v in cvgl_cameras(
+        [r], "episodes", unit_scale, "carla", np.array([size0], float), np.array([scale], float)).items()}
+    cam = one(raw, 1.0, (800, 600), (150 / 800, 150 / 600))
     f0 = 800 / 2  # tan(45 deg) = 1
     assert cam["fx"] == pytest.approx(f0 * 150 / 800) and cam["fy"] == pytest.approx(f0 * 150 / 600)
     assert cam["px"] == pytest.approx(74.5) and cam["py"] == pytest.approx(74.5)
     assert cam["ty"] == pytest.approx(-0.5) and cam["pitch"] == pytest.approx(-math.radians(10.0))
-    assert one(raw_cm, "cm", (800, 600), (1, 1))["b"] == pytest.approx(cam["b"])
+    assert one(raw_cm, 0.01, (800, 600), (1, 1))["b"] == pytest.approx(cam["b"])
 
 
 def test_resize_on_ingest(raw_rectified, tmp_path):

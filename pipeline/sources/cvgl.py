@@ -12,47 +12,30 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.decode import RejectError, decode_image
+from pipeline.sources import Discovery, Item, sanitize
+from pipeline.transforms import cvgl_cameras, reference_pixels, resize_image
 
+# Settings of the CVGL reader; one comment per key.
+DEFAULTS = {
+    "units": "m",                  # params.txt positions: m (CARLA 0.9, updated CVGL) or cm (CARLA 0.8)
+    "npy_convention": "carla",     # array release extrinsics: carla (y right, pitch deg nose-up) or world
+    "d_source": "auto",            # auto: depth when present, released in the .npy release, else sgbm
+}
+CHOICES = {"units": ("m", "cm"), "npy_convention": ("carla", "world"), "d_source": ("auto", "depth", "sgbm", "released")}
+EXTRINSICS = ("W is the left camera's FLU frame (x forward, y left, z up); (tx, ty, tz, pitch) is the right camera's "
+              "pose relative to the left; b = |t|; labels, reference pixels and proxies describe the right camera")
+LABELLED_CAMERA = "right"
 PARAM_FIELDS = ("fov", "x", "y", "z", "pitch", "yaw", "roll")
 NPY_IMAGES = ("left_img", "right_img")
 NPY_LABELS = ("fx", "fy", "U0", "V0", "baseline", "disparity", "x", "y", "z", "pitch", "xworld", "yworld", "zworld")
 UNIT_SCALE = {"m": 1.0, "cm": 0.01}  # params.txt positions: metres (CARLA 0.9) or centimetres (CARLA 0.8)
 _FRAME = re.compile(r"^LeftRGB_(.+)\.png$")
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
-
-
-@dataclass(frozen=True)
-class Item:
-    """One stereo pair to ingest; paths relative to the root."""
-    key: str
-    group: str                     # the episode: splits never cut a group
-    town: str
-    episode: str
-    frame: str
-    files: tuple = ()              # ((role, relative path), ...)
-    params: tuple = ()             # ((field, value), ...) raw params.txt values
-    index: int = -1                # row of the array release
-
-    def file(self, role: str) -> str | None:
-        return dict(self.files).get(role)
-
-
-@dataclass
-class Discovery:
-    layout: str
-    items: list
-    rejects: list = field(default_factory=list)   # (key, source, kind, reason)
-
-
-def sanitize(text: str) -> str:
-    """A key part made of [A-Za-z0-9_-] only (webdataset cuts keys at the first dot)."""
-    return re.sub(r"[^A-Za-z0-9_-]", "_", text)
 
 
 def detect_layout(root: Path) -> str:
@@ -154,7 +137,7 @@ def discover_npy(root: Path) -> Discovery:
     return found
 
 
-def discover(root: Path) -> Discovery:
+def discover(root: Path, config: dict | None = None) -> Discovery:
     layout = detect_layout(root)
     return discover_episodes(root) if layout == "episodes" else discover_npy(root)
 
@@ -216,3 +199,32 @@ def _check_same_size(left: np.ndarray, right: np.ndarray, left_name: str, right_
     if left.shape != right.shape:
         raise RejectError("size_mismatch", f"{right_name}: right image is {right.shape[1]}x{right.shape[0]}, "
                                            f"left {left_name} is {left.shape[1]}x{left.shape[0]}")
+
+
+def raw_convention(config: dict, layout: str) -> str:
+    return (f"CARLA (y right, pitch deg nose-up, positions in {config['units']})" if layout == "episodes"
+            else f"array release ({config['npy_convention']})")
+
+
+def prepare(root: Path, item: Item, config: dict) -> dict:
+    """Read one input, resize it to the stored size and choose its reference pixels. Raises RejectError."""
+    loaded = load(root, item)
+    height0, width0 = loaded["left"].shape[:2]
+    size = config["size"]
+    sx, sy = size / width0, size / height0
+    left = resize_image(loaded["left"], size, size)
+    right = resize_image(loaded["right"], size, size)
+    uv, depth, disparity, d_source = reference_pixels(config["ref_pixels"], loaded, (size, size), sx, sy,
+                                                      config["d_source"], left, right)
+    passthrough = (width0, height0) == (size, size)
+    return {"item": item, "sources": loaded["sources"], "raw": loaded["raw"], "left": left, "right": right,
+            "left_bytes": loaded["left_bytes"] if passthrough else None,
+            "right_bytes": loaded["right_bytes"] if passthrough else None,
+            "size0": (width0, height0), "scale": (sx, sy), "offset": (0, 0), "uv": uv, "depth": depth,
+            "disparity": disparity, "d_source": d_source, "members": {}, "calib": {}, "row": {}}
+
+
+def cameras(prepared: list[dict], config: dict, layout: str) -> dict:
+    return cvgl_cameras([p["raw"] for p in prepared], layout, UNIT_SCALE[config["units"]], config["npy_convention"],
+                        np.array([p["size0"] for p in prepared], np.float64),
+                        np.array([p["scale"] for p in prepared], np.float64))

@@ -7,8 +7,9 @@ import sys
 
 # command -> (module with main(argv), one-line help)
 COMMANDS = {
-    "synth": ("pipeline.synth.cli", "render a synthetic dataset in a raw layout (cvgl)"),
-    "ingest": ("pipeline.ingest", "convert a raw dataset into webdataset shards + parquet index + manifest"),
+    "synth": ("pipeline.synth.cli", "render a synthetic dataset in a raw layout (cvgl, daimler)"),
+    "convert": ("pipeline.convert", "write real stereo data with published calibration in a raw layout (middlebury)"),
+    "ingest": ("pipeline.ingest", "convert a raw dataset (cvgl, daimler) into webdataset shards + parquet index + manifest"),
     "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
 }
 

@@ -1,4 +1,4 @@
-"""`pipeline synth {cvgl}`: render a deterministic synthetic dataset in a raw dataset layout."""
+"""`pipeline synth {cvgl,daimler}`: render a deterministic synthetic dataset in a raw dataset layout."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from pipeline.synth import cvgl
+from pipeline.synth import cvgl, daimler
 from pipeline.synth.scene import TOWN_STYLES
 
 
@@ -38,6 +38,20 @@ def build_parser() -> argparse.ArgumentParser:
                         + "; ".join(f"{k}={v['style']}" for k, v in TOWN_STYLES.items()) + ")")
     p.add_argument("--supersample", type=int, default=2, help="anti-aliasing factor per axis (default 2)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p = sub.add_parser("daimler", help="Tsinghua-Daimler / Cityscapes layout from rectified Daimler-like rigs",
+                       description="Render frames in the Cityscapes layout (leftImg8bit/, rightImg8bit/, 16-bit "
+                                   "disparity/, camera/ JSON) from rectified rigs with Daimler-like calibration "
+                                   "(fx about 2260 px at 2048 px, baseline about 0.21 m, 1.2 m high, pitch about "
+                                   "0.04 rad), one rig per city (town style).")
+    p.add_argument("--out", type=Path, required=True, help="output root (created)")
+    p.add_argument("--frames", type=int, default=6, help="frames in all, cities in turn (default 6)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--no-right", action="store_true", help="omit rightImg8bit (the ingest then warps the left)")
+    p.add_argument("--width", type=int, default=2048, help="image width (default 2048)")
+    p.add_argument("--height", type=int, default=1024, help="image height (default 1024)")
+    p.add_argument("--split", default="test", help="split folder name (default test)")
+    p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES), help="comma-separated towns, one city each")
+    p.add_argument("--supersample", type=int, default=1, help="anti-aliasing factor per axis (default 1)")
     return parser
 
 
@@ -68,6 +82,16 @@ def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.dataset == "daimler":
+        if args.frames < 1 or args.width < 8 or args.height < 8:
+            print("pipeline synth: --frames must be >= 1 and the size >= 8", file=sys.stderr)
+            return 2
+        stems = []
+        for i in tqdm(range(args.frames), unit="frame", desc="synth daimler"):
+            stems += daimler.write_daimler_frame(args.out, i, args.frames, args.seed, args.width, args.height,
+                                                 args.split, args.no_right, args.towns, args.supersample)
+        print(f"wrote {len(stems)} frames ({'left only' if args.no_right else 'left and right'}) to {args.out}")
+        return 0
     if args.episodes < 1 or args.frames < 1 or args.size < 8:
         print("pipeline synth: --episodes and --frames must be >= 1 and --size >= 8", file=sys.stderr)
         return 2

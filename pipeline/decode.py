@@ -71,5 +71,8 @@ def decode_sample(sample: dict) -> dict:
 
 def disparity_from_png(values: np.ndarray) -> np.ndarray:
     """Cityscapes disparity encoding to pixels: d = (p - 1) / 256, p = 0 invalid (NaN)."""
-    values = values.astype(np.float32)
-    return np.where(values > 0, (values - 1.0) / 256.0, np.nan).astype(np.float32)
+    d = values.astype(np.float32)
+    d -= 1.0
+    d *= 1.0 / 256.0
+    d[values == 0] = np.nan
+    return d

@@ -70,8 +70,8 @@ def fit_disparity(disparity: np.ndarray, fit: Fit, min_valid: float = 0.5) -> np
     never enter the mean) and is valid when at least `min_valid` of them are.
     """
     valid = np.isfinite(disparity)
-    total = fit_image(np.where(valid, disparity, 0).astype(np.float32), Fit(fit.resized, fit.resized, fit.sx, fit.sy))
-    weight = fit_image(valid.astype(np.float32), Fit(fit.resized, fit.resized, fit.sx, fit.sy))
+    total = resize_image(np.nan_to_num(disparity.astype(np.float32, copy=False), nan=0.0), *fit.resized)
+    weight = resize_image(valid.astype(np.float32), *fit.resized)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(weight >= min_valid, total / weight * fit.sx, np.nan).astype(np.float32)
     return fit_image(mean, fit, fill=np.nan)

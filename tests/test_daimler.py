@@ -301,3 +301,20 @@ def test_cli_errors_name_the_path(tmp_path):
     assert r.returncode == 2 and "leftImg8bit" in r.stderr
     r = run("--root", str(tmp_path / "flat"), "--out", str(tmp_path / "o"), "--split", "nope")
     assert r.returncode == 2
+
+
+def test_grey_and_16bit_images_are_stored_as_8bit_rgb(rendered, tmp_path):
+    root = tmp_path / "raw"
+    shutil.copytree(rendered, root)
+    stem = "town01_000000_000000"
+    path = root / "leftImg8bit" / "test" / "town01" / f"{stem}_leftImg8bit.png"
+    grey = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2GRAY)
+    cv2.imwrite(str(path), grey.astype(np.uint16) * 257)                     # 16-bit grey
+    rpath = root / "rightImg8bit" / "test" / "town01" / f"{stem}_rightImg8bit.png"
+    cv2.imwrite(str(rpath), cv2.cvtColor(cv2.imread(str(rpath)), cv2.COLOR_BGR2GRAY))   # 8-bit grey
+    ingest_daimler(root, tmp_path / "out")
+    s = samples(tmp_path / "out")[stem]
+    assert s["left"].dtype == np.uint8 and s["left"].shape == (150, 150, 3)
+    assert (s["left"][..., 0] == s["left"][..., 1]).all() and (s["right"][..., 1] == s["right"][..., 2]).all()
+    expected = cv2.resize(grey, (150, 150), interpolation=cv2.INTER_AREA)
+    assert np.abs(s["left"][..., 0].astype(int) - expected.astype(int)).max() <= 1

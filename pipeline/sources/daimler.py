@@ -172,7 +172,8 @@ def prepare(root: Path, item: Item, config: dict) -> dict:
         valid_small = fit_image(valid.astype(np.uint8) * 255, fit, fill=0)
         members["right_valid.png"] = encode_png(np.where(valid_small >= 128, 255, 0).astype(np.uint8),
                                                 config["png_compression"])
-    disparity = fit_disparity(loaded["disparity"] + np.float32(loaded["raw"]["dx"]), fit)
+    dx = loaded["raw"]["dx"]
+    disparity = fit_disparity(loaded["disparity"] + np.float32(dx) if dx else loaded["disparity"], fit)
     if not np.isfinite(disparity).any():
         raise RejectError("disparity_empty", f"{item.file('disparity')}: no valid disparity after the resize")
     try:

@@ -1,0 +1,160 @@
+"""The UGCL stereo network and its peers (DeepFocal, DeepHomo), with the paper's per-parameter heads.
+
+Every model maps a batch {"left": (B,3,H,W), "right": (B,3,H,W)} (images in
+[0,1]) to {"params": (B,10) in the normalised space of the manifest's label
+statistics, "rotation": (B,3,3) a free (not orthonormalised) world-to-optical
+rotation}; `ParamScaler` converts to physical units.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from model.backbones import BACKBONES, build_backbone, conv_bn
+
+PARAMS = ("fx", "fy", "px", "py", "b", "d", "tx", "ty", "tz", "pitch")   # the paper's column order
+
+# Defaults of build_model; one comment per key. Unknown keys are errors.
+MODEL_DEFAULTS = {
+    "model": "ugcl",         # ugcl (two towers), deepfocal (single image), deephomo (stacked grey pair)
+    "backbone": "small",     # ugcl towers: small (plain CNN, CPU), resnet18, inception_v3 (torchvision)
+    "shared_towers": True,   # one tower for both images (False: separate weights)
+    "weights": "",           # local file of pretrained backbone weights ("" = train from scratch)
+    "head_hidden": [120, 84],  # the paper's regressor head, one per parameter
+}
+MODELS = ("ugcl", "deepfocal", "deephomo")
+
+
+class ParamScaler(nn.Module):
+    """Physical <-> normalised parameters with the manifest's label statistics (train split)."""
+
+    def __init__(self, stats: dict):
+        super().__init__()
+        missing = [p for p in PARAMS if p not in stats]
+        if missing:
+            raise ValueError(f"label statistics lack {missing}")
+        self.register_buffer("mean", torch.tensor([stats[p]["mean"] for p in PARAMS], dtype=torch.float32))
+        std = torch.tensor([stats[p]["std"] for p in PARAMS], dtype=torch.float32)
+        # a parameter constant over the training set (e.g. a fixed baseline) must not divide by zero
+        self.register_buffer("std", torch.where(std > 1e-9, std, torch.ones_like(std)))
+
+    def normalise(self, physical):
+        return (physical - self.mean) / self.std
+
+    def physical(self, normalised):
+        return normalised * self.std + self.mean
+
+
+class ParamHeads(nn.Module):
+    """One small MLP per parameter (120-84-1 in the paper) and a free 3x3 rotation head."""
+
+    def __init__(self, features: int, hidden=(120, 84)):
+        super().__init__()
+
+        def mlp(out):
+            layers, cin = [], features
+            for h in hidden:
+                layers += [nn.Linear(cin, h), nn.ReLU(inplace=True)]
+                cin = h
+            return nn.Sequential(*layers, nn.Linear(cin, out))
+
+        self.heads = nn.ModuleList(mlp(1) for _ in PARAMS)
+        self.rotation = mlp(9)
+
+    def forward(self, f):
+        params = torch.cat([h(f) for h in self.heads], -1)
+        # start at A, the world-to-optical rotation of a level camera, plus a learned correction
+        base = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], device=f.device, dtype=f.dtype)
+        return {"params": params, "rotation": base + self.rotation(f).view(-1, 3, 3)}
+
+
+class StereoNet(nn.Module):
+    """The paper's network: a tower per image (shared or separate weights), features concatenated, heads."""
+
+    def __init__(self, backbone: str, shared: bool, weights: str, hidden):
+        super().__init__()
+        self.left = build_backbone(backbone, weights or None)
+        self.right = self.left if shared else build_backbone(backbone, weights or None)
+        self.heads = ParamHeads(2 * self.left.features, hidden)
+
+    def forward(self, batch):
+        return self.heads(torch.cat([self.left(batch["left"]), self.right(batch["right"])], -1))
+
+
+class DeepFocal(nn.Module):
+    """DeepFocal (single-image regression, AlexNet-like) on the left image, heads widened to ten parameters."""
+
+    def __init__(self, hidden):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(3, 64, 11, 4, 2), nn.ReLU(inplace=True), nn.MaxPool2d(3, 2),
+            nn.Conv2d(64, 192, 5, 1, 2), nn.ReLU(inplace=True), nn.MaxPool2d(3, 2),
+            nn.Conv2d(192, 384, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(384, 256, 3, 1, 1), nn.ReLU(inplace=True),
+            nn.Conv2d(256, 256, 3, 1, 1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(3), nn.Flatten(),
+            nn.Linear(256 * 9, 1024), nn.ReLU(inplace=True))
+        self.heads = ParamHeads(1024, hidden)
+
+    def forward(self, batch):
+        return self.heads(self.body(batch["left"]))
+
+
+class DeepHomo(nn.Module):
+    """DeepHomo (stacked grayscale pair, 10-layer VGG-like: 8 conv + 2 FC), heads widened to ten parameters."""
+
+    def __init__(self, hidden):
+        super().__init__()
+        chans = [2, 64, 64, 64, 64, 128, 128, 128, 128]
+        layers = []
+        for i in range(8):
+            layers.append(conv_bn(chans[i], chans[i + 1], 3, 1))
+            if i % 2 == 1:
+                layers.append(nn.MaxPool2d(2))
+        self.body = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(3), nn.Flatten(), nn.Linear(128 * 9, 1024),
+                                  nn.ReLU(inplace=True), nn.Linear(1024, 1024), nn.ReLU(inplace=True))
+        self.heads = ParamHeads(1024, hidden)
+
+    def forward(self, batch):
+        grey = lambda x: (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2]).unsqueeze(1)
+        return self.heads(self.body(torch.cat([grey(batch["left"]), grey(batch["right"])], 1) * 2 - 1))
+
+
+class CalibrationModel(nn.Module):
+    """A network plus the label scaler it predicts in; `architecture` identifies it for checkpoints."""
+
+    def __init__(self, net: nn.Module, scaler: ParamScaler, architecture: dict):
+        super().__init__()
+        self.net = net
+        self.scaler = scaler
+        self.architecture = architecture
+
+    def forward(self, batch):
+        return self.net(batch)
+
+
+def model_config(overrides: dict) -> dict:
+    unknown = sorted(set(overrides) - set(MODEL_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown model config key(s) {unknown}; known: {sorted(MODEL_DEFAULTS)}")
+    config = {**MODEL_DEFAULTS, **overrides}
+    if config["model"] not in MODELS:
+        raise ValueError(f"unknown model {config['model']!r}; choose from {MODELS}")
+    if config["backbone"] not in BACKBONES:
+        raise ValueError(f"unknown backbone {config['backbone']!r}; choose from {BACKBONES}")
+    return config
+
+
+def build_model(config: dict, stats: dict) -> CalibrationModel:
+    """A model from its config (MODEL_DEFAULTS keys) and the manifest's label statistics."""
+    config = model_config(config)
+    hidden = tuple(config["head_hidden"])
+    if config["model"] == "ugcl":
+        net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden)
+    elif config["model"] == "deepfocal":
+        net = DeepFocal(hidden)
+    else:
+        net = DeepHomo(hidden)
+    architecture = {k: config[k] for k in ("model", "backbone", "shared_towers", "head_hidden")}
+    if config["model"] != "ugcl":
+        architecture["backbone"] = config["model"]
+    return CalibrationModel(net, ParamScaler(stats), {**architecture, "params": list(PARAMS)})

@@ -1,0 +1,178 @@
+"""Losses: finite at pitch 0 and V_y at infinity, disentangled gradients, rotation terms that constrain."""
+
+import math
+
+import pytest
+import torch
+
+from model import camera
+from model.losses import (DENSE_PARAMS, LOSSES, VP_PARAMS, WC_PARAMS, WEIGHTINGS, build_loss, published_rotation_terms,
+                          rotation_terms)
+from model.network import PARAMS, ParamScaler, build_model
+
+STATS = {"fx": (100.0, 20.0), "fy": (100.0, 20.0), "px": (74.5, 1.0), "py": (74.5, 1.0), "b": (0.5, 0.15),
+         "d": (8.0, 4.0), "tx": (0.4, 0.2), "ty": (-0.45, 0.15), "tz": (0.25, 0.15), "pitch": (0.0, 0.3),
+         "X": (10.0, 8.0), "Y": (1.0, 3.0), "Z": (-1.4, 0.3)}
+STATS = {k: {"mean": m, "std": s} for k, (m, s) in STATS.items()}
+
+
+def batch(B=4, pitch=0.0, dtype=torch.float64, dense=False):
+    g = torch.Generator().manual_seed(0)
+    phys = torch.tensor([[100.0, 100.0, 74.5, 74.5, 0.5, 8.0, 0.4, -0.45, 0.25, pitch]], dtype=dtype).repeat(B, 1)
+    phys = phys * (1 + 0.1 * torch.rand(B, 10, generator=g, dtype=dtype))
+    phys[:, 9] = pitch
+    out = {"params": phys, "uv": torch.tensor([[40.0, 120.0]], dtype=dtype).repeat(B, 1)}
+    if dense:
+        out["dense"] = torch.cat([torch.rand(B, 16, 2, generator=g, dtype=dtype) * 150,
+                                  2 + 10 * torch.rand(B, 16, 1, generator=g, dtype=dtype)], -1)
+        out["dense_mask"] = torch.rand(B, 16, generator=g) > 0.2
+    return out
+
+
+def make(loss, weighting="uncertainty", dense=0):
+    scaler = ParamScaler(STATS).double()
+    return build_loss({"loss": loss, "weighting": weighting, "dense_points": dense}, scaler, STATS).double()
+
+
+def prediction(b, noise=0.3, requires_grad=True):
+    scaler = ParamScaler(STATS).double()
+    g = torch.Generator().manual_seed(1)
+    norm = scaler.normalise(b["params"]) + noise * torch.randn(b["params"].shape, generator=g, dtype=torch.float64)
+    R = camera.world_to_optical_rotation(camera.pitch_to_rotation(b["params"][:, 9]))
+    rot = R + 0.1 * torch.randn(R.shape, generator=g, dtype=torch.float64)   # not orthonormal
+    return {"params": norm.requires_grad_(requires_grad), "rotation": rot.requires_grad_(requires_grad)}
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+@pytest.mark.parametrize("weighting", WEIGHTINGS)
+def test_losses_are_finite_at_pitch_zero_and_per_sample(loss, weighting):
+    b = batch(pitch=0.0)   # V_z has w = -sin(pitch) = 0 here and V_y always has w = 0
+    losses, metrics = make(loss, weighting)(prediction(b), b)
+    assert losses["total"].shape == (4,)
+    for name, value in {**losses, **metrics}.items():
+        assert value.shape == (4,), name
+        assert torch.isfinite(value).all(), name
+    losses["total"].sum().backward()
+
+
+def grad_of(value, pred):
+    g = torch.autograd.grad(value.sum(), [pred["params"], pred["rotation"]], allow_unused=True, retain_graph=True)
+    return [torch.zeros_like(t) if x is None else x for x, t in zip(g, [pred["params"], pred["rotation"]])]
+
+
+def test_each_disentangled_term_reaches_only_its_parameter():
+    b = batch(pitch=0.1)
+    loss = make("ugcl-vp-wc-r")
+    for group, names in (("3d", PARAMS), ("vp", VP_PARAMS), ("wc", WC_PARAMS)):
+        for k, name in enumerate(names):
+            pred = prediction(b)
+            loss_k = _term(loss, pred, b, group, name)
+            g_params, _ = grad_of(loss_k, pred)
+            col = PARAMS.index(name)
+            assert g_params[:, col].abs().sum() > 0, (group, name)
+            others = torch.cat([g_params[:, :col], g_params[:, col + 1:]], 1)
+            assert others.abs().max() == 0, (group, name)
+
+
+def _term(loss, pred, b, group, name):
+    """One disentangled term with its graph, from the same functions the loss uses."""
+    from model import losses as L
+    gt = b["params"]
+    phys = loss.scaler.physical(pred["params"])
+    mixed = L.disentangled(phys, gt, [name])
+    if group == "3d":
+        return ((L.reference_points(mixed, b["uv"]) - L.reference_points(gt, b["uv"])) / loss.proxy_scale).abs().mean(-1)
+    V_k, W_k = L.projection_proxies(mixed)
+    V, W = L.projection_proxies(gt)
+    return (V_k - V).abs().mean((-1, -2)) if group == "vp" else (W_k - W).abs().mean(-1)
+
+
+def test_projection_terms_exclude_what_they_do_not_depend_on():
+    b = batch(pitch=0.05)
+    pred = prediction(b)
+    losses, _ = make("ugcl-vp")(pred, b)
+    g_params, g_rot = grad_of(losses["vp"], pred)
+    for name in ("fx", "b", "d", "tx", "ty", "tz"):   # fx: V_y is at infinity along u whatever fx is
+        assert g_params[:, PARAMS.index(name)].abs().max() == 0, name
+    assert g_rot.abs().max() == 0
+    for name in VP_PARAMS:
+        assert g_params[:, PARAMS.index(name)].abs().sum() > 0, name
+
+
+def test_rotation_terms_constrain_the_rotation_head_and_the_published_ones_do_not():
+    b = batch(pitch=0.2)
+    pred = prediction(b)
+    losses, _ = make("ugcl-vp-wc-r")(pred, b)
+    for term in ("r_orth", "r_gt", "r_cons"):
+        _, g_rot = grad_of(losses[term], pred)
+        assert g_rot.abs().sum() > 0, term       # non-orthonormal prediction: a real gradient
+    g_params, _ = grad_of(losses["r_cons"], pred)
+    assert g_params[:, PARAMS.index("pitch")].abs().sum() > 0   # ties the pitch head to the rotation head
+    # the published code: orthonormality of R(predicted pitch) holds identically, gradient zero
+    pitch = torch.linspace(-0.5, 0.5, 7, dtype=torch.float64, requires_grad=True)
+    value = published_rotation_terms(pitch)
+    (grad,) = torch.autograd.grad(value.sum(), pitch)
+    assert value.abs().max() < 1e-12 and grad.abs().max() < 1e-12
+    # and ours is zero exactly when the head is right
+    R = camera.world_to_optical_rotation(camera.pitch_to_rotation(pitch.detach()))
+    terms = rotation_terms(R, pitch.detach(), pitch.detach())
+    assert all(t.abs().max() < 1e-12 for t in terms.values())
+
+
+def test_sigmoid_weights_collapse_and_uncertainty_does_not():
+    b = batch()
+    history = {}
+    for weighting in ("sigmoid", "uncertainty"):
+        loss = make("ugcl-vp-wc", weighting)
+        opt = torch.optim.SGD(loss.parameters(), lr=1.0)
+        pred = prediction(b, requires_grad=False)
+        history[weighting] = []
+        for _ in range(300):
+            opt.zero_grad()
+            total, metrics = loss(pred, b)
+            total["total"].mean().backward()
+            opt.step()
+            history[weighting].append({k: v.mean().item() for k, v in metrics.items() if k.startswith("w_")})
+    sig = history["sigmoid"]
+    for name in sig[0]:
+        series = [h[name] for h in sig]
+        assert all(b < a for a, b in zip(series, series[1:])), name   # d total / d omega = L > 0: always down
+        assert series[-1] < 0.5
+    assert sig[-1]["w_cam"] < 0.1                                      # the paper's omega heads for zero
+    unc = history["uncertainty"][-1]
+    assert min(unc.values()) > 0.5   # exp(-s) settles at 1 / L: the gradient of + s stops it
+
+
+def test_dense_term_uses_the_map_and_skips_d():
+    b = batch(dense=True)
+    pred = prediction(b)
+    losses, _ = make("cpl", dense=16)(pred, b)
+    assert torch.isfinite(losses["3d_dense"]).all()
+    g_params, _ = grad_of(losses["3d_dense"], pred)
+    assert g_params[:, PARAMS.index("d")].abs().max() == 0
+    for name in DENSE_PARAMS:
+        assert g_params[:, PARAMS.index(name)].abs().sum() > 0, name
+
+
+def test_perfect_prediction_gives_zero_proxy_terms():
+    b = batch(pitch=0.0)
+    scaler = ParamScaler(STATS).double()
+    R = camera.world_to_optical_rotation(camera.pitch_to_rotation(b["params"][:, 9]))
+    losses, _ = make("ugcl-vp-wc-r", "fixed")({"params": scaler.normalise(b["params"]), "rotation": R}, b)
+    for name in ("cam", "3d", "vp", "wc", "rot", "total"):
+        assert losses[name].abs().max() < 1e-9, name
+
+
+def test_models_forward_and_unknown_keys():
+    stats = {k: v for k, v in STATS.items()}
+    x = {"left": torch.rand(2, 3, 64, 64), "right": torch.rand(2, 3, 64, 64)}
+    for name in ("ugcl", "deepfocal", "deephomo"):
+        model = build_model({"model": name}, stats)
+        out = model(x)
+        assert out["params"].shape == (2, 10) and out["rotation"].shape == (2, 3, 3)
+    separate = build_model({"shared_towers": False}, stats)
+    assert separate.net.left is not separate.net.right
+    with pytest.raises(ValueError, match="unknown model config key"):
+        build_model({"backbon": "small"}, stats)
+    with pytest.raises(ValueError, match="unknown loss"):
+        build_loss({"loss": "ugcl-xyz"}, ParamScaler(STATS), STATS)

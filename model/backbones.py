@@ -33,13 +33,13 @@ def conv_bn(cin: int, cout: int, kernel: int, stride: int) -> nn.Sequential:
 
 
 class SmallCNN(nn.Module):
-    """Plain CNN, the CPU default: six strided conv blocks and a 3x3 spatial pool.
+    """Plain CNN, the CPU default: six conv blocks (five strided) and a 2x2 spatial pool.
 
     The pool keeps a coarse layout (where the horizon and the road are), which
     calibration needs and a global average would throw away.
     """
 
-    def __init__(self, width: int = 32, pool: int = 3):
+    def __init__(self, width: int = 32, pool: int = 2):
         super().__init__()
         w = width
         self.body = nn.Sequential(Normalise(), conv_bn(3, w, 5, 2), conv_bn(w, 2 * w, 3, 2), conv_bn(2 * w, 4 * w, 3, 2),

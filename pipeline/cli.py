@@ -10,6 +10,7 @@ COMMANDS = {
     "synth": ("pipeline.synth.cli", "render a synthetic dataset in a raw layout (cvgl, daimler)"),
     "convert": ("pipeline.convert", "write real stereo data with published calibration in a raw layout (middlebury)"),
     "ingest": ("pipeline.ingest", "convert a raw dataset (cvgl, daimler) into webdataset shards + parquet index + manifest"),
+    "train": ("pipeline.train", "train a calibration network by streaming shards (torchrun for DDP)"),
     "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
 }
 

@@ -1,0 +1,196 @@
+"""Streaming loader: shards to batches of tensors, never the whole dataset in memory.
+
+Shards are read with webdataset, split by rank, then by DataLoader worker;
+each epoch has its own deterministic shard order and sample shuffle (from the
+seed and the epoch), so a resumed run sees exactly what an uninterrupted one
+would. Training streams repeat their shards and every rank stops after the
+same number of batches, computed from the manifest: uneven shards never make
+DDP hang. A sample that fails to decode is skipped and counted per batch.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import itertools
+import json
+import random
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import webdataset as wds
+from braceexpand import braceexpand
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from pipeline.decode import decode_sample
+from pipeline.transforms import PARAMS
+
+
+class ShardError(Exception):
+    """Shards that cannot be used: reported with the path at fault."""
+
+
+@dataclass
+class ShardSet:
+    manifest: dict
+    manifest_path: Path
+    splits: dict            # split -> [(url, samples)]
+
+    @property
+    def dataset(self) -> str:
+        return self.manifest["dataset"]
+
+    @property
+    def manifest_sha256(self) -> str:
+        return hashlib.sha256(self.manifest_path.read_bytes()).hexdigest()
+
+    def urls(self, split: str) -> tuple[list[str], int]:
+        shards = self.splits.get(split, [])
+        return [u for u, _ in shards], sum(n for _, n in shards)
+
+
+def resolve_shards(spec: str) -> ShardSet:
+    """SHARDS folder, its manifest.json, or a brace/glob pattern of shard files beside their manifest."""
+    path = Path(spec)
+    if path.is_dir():
+        manifest_path, chosen = path / "manifest.json", None
+    elif path.suffix == ".json":
+        manifest_path, chosen = path, None
+    else:
+        files = sorted({f for pattern in braceexpand(spec) for f in glob.glob(pattern)})
+        if not files:
+            raise ShardError(f"{spec}: the shard pattern matches no file")
+        manifest_path, chosen = Path(files[0]).parent / "manifest.json", {Path(f).resolve() for f in files}
+    if not manifest_path.exists():
+        raise ShardError(f"{manifest_path}: no manifest.json (run pipeline ingest first)")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except json.JSONDecodeError as err:
+        raise ShardError(f"{manifest_path}: not a readable manifest ({err})") from err
+    splits = {}
+    for split, info in manifest.get("splits", {}).items():
+        shards = [(str(manifest_path.parent / s["path"]), s["samples"]) for s in info["shards"]]
+        if chosen is not None:
+            shards = [(u, n) for u, n in shards if Path(u).resolve() in chosen]
+        if shards:
+            splits[split] = shards
+    if not splits:
+        raise ShardError(f"{spec}: no shard of {manifest_path} selected")
+    return ShardSet(manifest, manifest_path, splits)
+
+
+def _log_and_continue(exn) -> bool:
+    print(f"stereocal loader: skipping unreadable data: {exn!r}", file=sys.stderr)
+    return True
+
+
+def decode_training_sample(sample: dict, dense_points: int = 0) -> dict:
+    """A shard sample to tensors: images uint8 (3,H,W), params (10,) physical, reference pixel uv (2,),
+    optionally `dense_points` valid pixels (u, v, d) of disp.png. A sample that does not decode becomes
+    {"__corrupt__": key, "error": ...} (skipped and counted by collate)."""
+    key = sample.get("__key__", "?")
+    try:
+        s = decode_sample(sample)
+        calib = s["calib"]
+        out = {"key": key,
+               "left": torch.from_numpy(np.ascontiguousarray(s["left"].transpose(2, 0, 1))),
+               "right": torch.from_numpy(np.ascontiguousarray(s["right"].transpose(2, 0, 1))),
+               "params": torch.tensor([calib["params"][p] for p in PARAMS], dtype=torch.float64),
+               "uv": torch.tensor([calib["ref_pixels"][0]["u"], calib["ref_pixels"][0]["v"]], dtype=torch.float64)}
+        if dense_points:
+            dense = torch.zeros(dense_points, 3, dtype=torch.float64)
+            mask = torch.zeros(dense_points, dtype=torch.bool)
+            if "disp" in s:
+                vs, us = np.nonzero(np.isfinite(s["disp"]))
+                if len(us):
+                    rng = np.random.default_rng(int(hashlib.sha256(key.encode()).hexdigest()[:8], 16))
+                    pick = rng.choice(len(us), size=min(dense_points, len(us)), replace=False)
+                    n = len(pick)
+                    dense[:n] = torch.from_numpy(np.stack([us[pick], vs[pick], s["disp"][vs[pick], us[pick]]], -1))
+                    mask[:n] = True
+            out["dense"], out["dense_mask"] = dense, mask
+        return out
+    except Exception as err:  # a corrupt sample is skipped and counted, never fatal
+        return {"__corrupt__": key, "error": f"{type(err).__name__}: {err}"}
+
+
+def collate(samples: list[dict]) -> dict:
+    good = [s for s in samples if "__corrupt__" not in s]
+    bad = [s for s in samples if "__corrupt__" in s]
+    for s in bad:
+        print(f"stereocal loader: skipping corrupt sample {s['__corrupt__']}: {s['error']}", file=sys.stderr)
+    batch = {"keys": [s["key"] for s in good], "skipped": len(bad)}
+    if good:
+        for name in good[0]:
+            if name != "key":
+                batch[name] = torch.stack([s[name] for s in good])
+    return batch
+
+
+class ShardStream(IterableDataset):
+    """Samples of the shards of this rank and DataLoader worker, in a deterministic per-epoch order."""
+
+    def __init__(self, urls: list[str], epoch: int, seed: int, rank: int = 0, world: int = 1,
+                 shuffle_buffer: int = 0, repeat: bool = False, dense_points: int = 0):
+        super().__init__()
+        self.urls, self.epoch, self.seed = list(urls), epoch, seed
+        self.rank, self.world, self.shuffle_buffer, self.repeat = rank, world, shuffle_buffer, repeat
+        self.dense_points = dense_points
+
+    def shards_of(self, worker: int, workers: int) -> list[str]:
+        urls = list(self.urls)
+        if self.shuffle_buffer:
+            random.Random(self.seed * 1_000_003 + self.epoch).shuffle(urls)
+        return urls[self.rank::self.world][worker::workers]
+
+    def __iter__(self):
+        info = get_worker_info()
+        worker, workers = (info.id, info.num_workers) if info else (0, 1)
+        mine = self.shards_of(worker, workers)
+        if not mine:
+            return
+        for cycle in itertools.count():
+            ds = wds.WebDataset(mine, shardshuffle=False, nodesplitter=None, workersplitter=None,
+                                handler=_log_and_continue, empty_check=False)
+            if self.shuffle_buffer:
+                ds = ds.shuffle(self.shuffle_buffer, initial=self.shuffle_buffer,
+                                rng=random.Random(hash((self.seed, self.epoch, self.rank, worker, cycle))))
+            yielded = 0
+            for sample in ds:
+                yielded += 1
+                yield decode_training_sample(sample, self.dense_points)
+            if not self.repeat or yielded == 0:
+                return
+
+
+def _init_worker(_: int) -> None:
+    # one thread each: the training process's own threads need the cores
+    import cv2
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+def make_loader(urls: list[str], total: int, batch_size: int, workers: int, epoch: int, seed: int, rank: int = 0,
+                world: int = 1, shuffle_buffer: int = 0, train: bool = True, dense_points: int = 0,
+                max_batches: int = 0):
+    """(iterator over batches, number of batches). Training: every rank gets the same number of batches."""
+    if not urls:
+        raise ShardError("no shards to read")
+    per_rank = len(urls[rank::world])
+    if per_rank == 0:
+        raise ShardError(f"{len(urls)} shards for {world} ranks: rank {rank} has none (use smaller shards)")
+    workers = max(0, min(workers, per_rank))   # a worker without shards would stall the round-robin
+    stream = ShardStream(urls, epoch, seed, rank, world, shuffle_buffer if train else 0, repeat=train,
+                         dense_points=dense_points)
+    loader = DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate,
+                        persistent_workers=False, prefetch_factor=4 if workers else None,
+                        worker_init_fn=_init_worker if workers else None)
+    if not train:
+        return iter(loader), None
+    n_batches = max(1, total // (world * batch_size))
+    if max_batches:
+        n_batches = min(n_batches, max_batches)
+    return itertools.islice(iter(loader), n_batches), n_batches

@@ -1,0 +1,411 @@
+"""`pipeline train --shards ...`: stream the shards and train a calibration network.
+
+One CPU, one GPU, or many under torchrun (DDP: gloo on the CPU, nccl on GPUs;
+only rank 0 writes). Per epoch: metrics.jsonl and metrics.csv (every loss term,
+every weight, per-parameter MAE in physical units), last.pt, and best.pt when
+the validation total improves, all written atomically. --resume continues
+from last.pt with the optimiser, scheduler and RNG states.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import random
+import sys
+import time
+import tomllib
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from model.losses import LOSS_DEFAULTS, build_loss
+from model.network import MODEL_DEFAULTS, PARAMS, build_model
+from pipeline.loader import ShardError, make_loader, resolve_shards
+from pipeline.shards.writer import write_atomic, write_json_atomic
+
+# Training settings; one comment per key (model and loss keys: MODEL_DEFAULTS, LOSS_DEFAULTS). Unknown keys
+# are errors.
+TRAIN_DEFAULTS = {
+    "shards": "",             # SHARDS folder, its manifest.json, or a brace pattern of shard files
+    "out": "",                # run folder
+    "epochs": 10,
+    "batch_size": 32,
+    "lr": 1e-3,               # Adam
+    "weight_decay": 0.0,
+    "scheduler": "cosine",    # cosine (over the epochs) or constant
+    "seed": 0,
+    "workers": 2,             # DataLoader worker processes per rank (decoding happens there)
+    "shuffle_buffer": 256,    # samples in the shuffle buffer of each worker
+    "early_stopping": 0,      # patience in epochs without a better validation total (the paper: 5); 0 = off
+    "max_batches": 0,         # cap on training batches per epoch (benchmarks, smoke runs); 0 = the whole split
+    "val_split": "auto",      # auto: val if the shards have it, else test; "" = no validation
+    "dataset": "",            # the dataset the model expects (e.g. cvgl); "" = whatever the manifest says
+    "amp": True,              # on a GPU: bfloat16 autocast and channels_last
+    "threads": 0,             # torch CPU threads per rank (0: torch's default)
+    "record_keys": False,     # write the sample keys each rank trained on (keys.json; for checks)
+    "resume": False,          # continue from out/last.pt
+}
+
+
+class TrainError(Exception):
+    """A problem with a training run's input: reported and exit code 2."""
+
+
+def make_config(overrides: dict) -> dict:
+    known = {**TRAIN_DEFAULTS, **MODEL_DEFAULTS, **LOSS_DEFAULTS}
+    unknown = sorted(set(overrides) - set(known))
+    if unknown:
+        raise TrainError(f"unknown training config key(s) {unknown}; known: {sorted(known)}")
+    config = json.loads(json.dumps({**known, **overrides}))
+    if not config["shards"] or not config["out"]:
+        raise TrainError("shards and out are required")
+    if config["scheduler"] not in ("cosine", "constant"):
+        raise TrainError(f"scheduler must be cosine or constant, got {config['scheduler']!r}")
+    return config
+
+
+def _subset(config: dict, defaults: dict) -> dict:
+    return {k: config[k] for k in defaults}
+
+
+# --- distributed ------------------------------------------------------------------
+
+def setup_distributed() -> tuple[int, int, torch.device]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if torch.cuda.is_available():
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        torch.cuda.set_device(device)
+    else:
+        device = torch.device("cpu")
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return rank, world, device
+
+
+def all_sum(values: dict, device, world: int) -> dict:
+    """Sum a dict of floats over the ranks."""
+    if world == 1:
+        return dict(values)
+    names = sorted(values)
+    t = torch.tensor([values[n] for n in names], dtype=torch.float64,
+                     device=device if device.type == "cuda" else "cpu")
+    dist.all_reduce(t)
+    return dict(zip(names, t.tolist()))
+
+
+# --- one module for DDP: network + loss (the loss has learnable weights) ------------
+
+class TrainModule(torch.nn.Module):
+    def __init__(self, model, loss):
+        super().__init__()
+        self.model, self.loss = model, loss
+
+    def forward(self, batch, amp: bool = False):
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
+            pred = self.model(batch)
+        pred = {k: v.float() for k, v in pred.items()}
+        return self.loss(pred, batch)
+
+
+def to_device(batch: dict, device, channels_last: bool) -> dict:
+    out = {}
+    for k, v in batch.items():
+        if not torch.is_tensor(v):
+            out[k] = v
+        elif k in ("left", "right"):
+            x = v.to(device, non_blocking=True).float().div_(255.0)
+            out[k] = x.contiguous(memory_format=torch.channels_last) if channels_last else x
+        elif v.is_floating_point():
+            out[k] = v.to(device, dtype=torch.float32, non_blocking=True)
+        else:
+            out[k] = v.to(device, non_blocking=True)
+    return out
+
+
+def accumulate(sums: dict, losses: dict, metrics: dict) -> int:
+    n = 0
+    for k, v in {**losses, **metrics}.items():
+        sums[k] += float(v.detach().double().sum())
+        n = v.shape[0]
+    return n
+
+
+# --- checkpoints --------------------------------------------------------------------
+
+def rng_state() -> dict:
+    np_state = np.random.get_state()
+    return {"torch": torch.get_rng_state(), "python": random.getstate(),
+            "numpy": {"keys": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                      "has_gauss": int(np_state[3]), "gauss": float(np_state[4])}}
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    write_atomic(path, buf.getvalue())
+
+
+def share_file(src: Path, dst: Path) -> None:
+    """dst becomes the same bytes as src, atomically: a hard link (no second write), else a copy."""
+    tmp = dst.with_name(dst.name + ".tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        write_atomic(tmp, src.read_bytes())
+    os.replace(tmp, dst)
+
+
+def load_checkpoint(path: Path) -> dict:
+    if not path.exists():
+        raise TrainError(f"{path}: no checkpoint to resume from")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def check_compatible(ckpt: dict, architecture: dict, dataset: str, path: Path) -> None:
+    if ckpt.get("architecture") != architecture:
+        raise TrainError(f"{path}: checkpoint of another architecture {ckpt.get('architecture')}; this run builds "
+                         f"{architecture}")
+    if ckpt.get("dataset") != dataset:
+        raise TrainError(f"{path}: checkpoint trained on {ckpt.get('dataset')!r} shards, these are {dataset!r} "
+                         "(the extrinsics mean different things)")
+
+
+# --- metrics files --------------------------------------------------------------------
+
+def write_metrics(out: Path, rows: list[dict]) -> None:
+    write_atomic(out / "metrics.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows).encode())
+    columns = ["epoch"] + sorted({k for r in rows for k in r} - {"epoch"})
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns)
+    writer.writeheader()
+    for r in rows:
+        writer.writerow(r)
+    write_atomic(out / "metrics.csv", buf.getvalue().encode())
+
+
+def read_metrics(out: Path) -> list[dict]:
+    path = out / "metrics.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines() if line] if path.exists() else []
+
+
+# --- evaluation of one pass ----------------------------------------------------------------
+
+@torch.no_grad()
+def evaluate(module: TrainModule, urls: list[str], config: dict, device, amp: bool, channels_last: bool) -> dict:
+    module.eval()
+    loader, _ = make_loader(urls, 0, config["batch_size"], config["workers"], 0, config["seed"], train=False,
+                            dense_points=config["dense_points"])
+    sums, count, skipped = defaultdict(float), 0, 0
+    for batch in loader:
+        skipped += batch["skipped"]
+        if not batch["keys"]:
+            continue
+        losses, metrics = module(to_device(batch, device, channels_last), amp)
+        count += accumulate(sums, losses, metrics)
+    module.train()
+    return {"sums": sums, "count": count, "skipped": skipped}
+
+
+# --- the run ----------------------------------------------------------------------------------
+
+def train(config: dict, progress: bool = True) -> dict:
+    """Train with a config of make_config; returns a summary (best validation total, epochs, paths)."""
+    rank, world, device = setup_distributed()
+    if config["threads"]:
+        torch.set_num_threads(config["threads"])
+    out = Path(config["out"])
+    try:
+        shards = resolve_shards(config["shards"])
+    except ShardError as err:
+        raise TrainError(str(err)) from err
+    if config["dataset"] and shards.dataset != config["dataset"]:
+        raise TrainError(f"{shards.manifest_path}: shards of dataset {shards.dataset!r}, the model expects "
+                         f"{config['dataset']!r}")
+    train_urls, train_total = shards.urls("train")
+    if not train_urls:
+        raise TrainError(f"{shards.manifest_path}: no train split among {sorted(shards.splits)}")
+    val_split = config["val_split"]
+    if val_split == "auto":
+        val_split = "val" if "val" in shards.splits else "test" if "test" in shards.splits else ""
+    val_urls = shards.urls(val_split)[0] if val_split else []
+
+    torch.manual_seed(config["seed"])
+    random.seed(config["seed"])
+    np.random.seed(config["seed"])
+    stats = shards.manifest["label_stats"]
+    model = build_model(_subset(config, MODEL_DEFAULTS), stats)
+    loss = build_loss(_subset(config, LOSS_DEFAULTS), model.scaler, stats)
+    module = TrainModule(model, loss).to(device)
+    amp = bool(config["amp"]) and device.type == "cuda"
+    channels_last = amp
+    if channels_last:
+        module = module.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(module.parameters(), lr=config["lr"], weight_decay=config["weight_decay"])
+    scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, config["epochs"]))
+                 if config["scheduler"] == "cosine" else torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: 1.0))
+    start, best, bad_epochs, rows = 0, math.inf, 0, []
+    if config["resume"]:
+        ckpt = load_checkpoint(out / "last.pt")
+        check_compatible(ckpt, model.architecture, shards.dataset, out / "last.pt")
+        model.load_state_dict(ckpt["model"])
+        loss.load_state_dict(ckpt["loss"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        set_rng_state(ckpt["rng"])
+        start, best, bad_epochs = ckpt["epoch"], ckpt["best"], ckpt["bad_epochs"]
+        rows = [r for r in read_metrics(out) if r["epoch"] <= start]
+    ddp = torch.nn.parallel.DistributedDataParallel(module, find_unused_parameters=True) if world > 1 else module
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out / "config.json", {**config, "world_size": world, "dataset_trained": shards.dataset,
+                                                "manifest": str(shards.manifest_path),
+                                                "manifest_sha256": shards.manifest_sha256,
+                                                "architecture": model.architecture})
+    seen_keys = []
+    for epoch in range(start, config["epochs"]):
+        t0 = time.perf_counter()
+        loader, n_batches = make_loader(train_urls, train_total, config["batch_size"], config["workers"], epoch,
+                                        config["seed"], rank, world, config["shuffle_buffer"], train=True,
+                                        dense_points=config["dense_points"], max_batches=config["max_batches"])
+        sums, count, skipped, wait = defaultdict(float), 0, 0, 0.0
+        bar = tqdm(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
+                   disable=not progress or rank != 0)
+        t_data = time.perf_counter()
+        for batch in loader:
+            wait += time.perf_counter() - t_data
+            skipped += batch["skipped"]
+            if batch["keys"]:
+                if config["record_keys"]:
+                    seen_keys.extend(batch["keys"])
+                losses, metrics = ddp(to_device(batch, device, channels_last), amp)
+                optimizer.zero_grad(set_to_none=True)
+                losses["total"].mean().backward()
+                optimizer.step()
+                count += accumulate(sums, losses, metrics)
+            bar.update(1)
+            bar.set_postfix(samples_per_s=f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f}")
+            t_data = time.perf_counter()
+        bar.close()
+        scheduler.step()
+        elapsed = time.perf_counter() - t0
+        totals = all_sum({**sums, "__count": count, "__skipped": skipped, "__wait": wait}, device, world)
+        row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], "time_s": round(elapsed, 3),
+               "train_samples": int(totals["__count"]), "skipped": int(totals["__skipped"]),
+               "samples_per_s": totals["__count"] / max(elapsed, 1e-9),
+               "data_wait_fraction": totals["__wait"] / world / max(elapsed, 1e-9)}
+        row.update({f"train/{k}": v / max(totals["__count"], 1) for k, v in totals.items() if not k.startswith("__")})
+        stop = False
+        if rank == 0:
+            if val_urls:
+                val = evaluate(module, val_urls, config, device, amp, channels_last)
+                row.update({f"val/{k}": v / max(val["count"], 1) for k, v in val["sums"].items()})
+                row["val_samples"], row["val_skipped"] = val["count"], val["skipped"]
+            score = row.get("val/total", row["train/total"])
+            improved = score < best
+            best, bad_epochs = (score, 0) if improved else (best, bad_epochs + 1)
+            rows.append(row)
+            payload = {"model": model.state_dict(), "loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
+                       "scheduler": scheduler.state_dict(), "rng": rng_state(), "epoch": epoch + 1, "best": best,
+                       "bad_epochs": bad_epochs, "config": config, "architecture": model.architecture,
+                       "dataset": shards.dataset, "manifest_sha256": shards.manifest_sha256}
+            save_checkpoint(out / "last.pt", payload)
+            if improved:
+                share_file(out / "last.pt", out / "best.pt")
+            write_metrics(out, rows)
+            stop = bool(config["early_stopping"]) and bad_epochs >= config["early_stopping"]
+        if world > 1:
+            flag = torch.tensor([int(stop)], device=device if device.type == "cuda" else "cpu")
+            dist.broadcast(flag, 0)
+            stop = bool(flag.item())
+        if stop:
+            break
+    if config["record_keys"]:
+        gathered = [None] * world
+        if world > 1:
+            dist.all_gather_object(gathered, seen_keys)
+        else:
+            gathered = [seen_keys]
+        if rank == 0:
+            write_json_atomic(out / "keys.json", {str(r): k for r, k in enumerate(gathered)}, indent=None)
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return {"out": str(out), "epochs": len(rows), "best": best, "rank": rank, "world": world}
+
+
+# --- command line ---------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pipeline train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", type=Path, help="TOML recipe (its [train] table, or the top level)")
+    parser.add_argument("--shards", help="SHARDS folder, its manifest.json, or a brace pattern of shards")
+    parser.add_argument("--out", help="run folder")
+    parser.add_argument("--model", choices=("ugcl", "deepfocal", "deephomo"), help="default ugcl")
+    parser.add_argument("--backbone", choices=("small", "resnet18", "inception_v3"), help="default small")
+    parser.add_argument("--separate-towers", dest="shared_towers", action="store_false", default=None,
+                        help="separate tower weights for the two images (default: shared)")
+    parser.add_argument("--weights", help="local file of pretrained backbone weights")
+    parser.add_argument("--loss", choices=("baseline", "cpl", "ugcl-vp", "ugcl-vp-wc", "ugcl-vp-wc-r"),
+                        help="default ugcl-vp-wc-r")
+    parser.add_argument("--weighting", choices=("sigmoid", "uncertainty", "fixed"), help="default uncertainty")
+    parser.add_argument("--dense-points", type=int, help="dense CPL over this many disparity pixels (default 0)")
+    parser.add_argument("--epochs", type=int, help="default 10")
+    parser.add_argument("--batch-size", type=int, help="default 32")
+    parser.add_argument("--lr", type=float, help="default 1e-3")
+    parser.add_argument("--seed", type=int, help="default 0")
+    parser.add_argument("--workers", type=int, help="DataLoader workers per rank (default 2)")
+    parser.add_argument("--early-stopping", type=int, help="patience in epochs (default 0: off)")
+    parser.add_argument("--max-batches", type=int, help="cap on batches per epoch (default 0: all)")
+    parser.add_argument("--dataset", help="dataset the model expects (default: any)")
+    parser.add_argument("--record-keys", action="store_true", default=None, help="write keys.json")
+    parser.add_argument("--resume", action="store_true", default=None, help="continue from OUT/last.pt")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def read_recipe(path: Path) -> dict:
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise TrainError(f"{path}: {err}") from err
+    return data.get("train", data)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        overrides = read_recipe(args.config) if args.config else {}
+        for key, value in vars(args).items():
+            if key not in ("config", "quiet") and value is not None:
+                overrides[key] = value
+        summary = train(make_config(overrides), progress=not args.quiet)
+    except (TrainError, ValueError, RuntimeError, FileNotFoundError) as err:
+        print(f"pipeline train: error: {err}", file=sys.stderr)
+        return 2
+    if summary["rank"] == 0:
+        print(f"{summary['out']}: {summary['epochs']} epochs, best total {summary['best']:.4f} "
+              f"(metrics.csv, best.pt, last.pt)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

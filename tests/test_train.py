@@ -1,0 +1,150 @@
+"""pipeline train: learning (not plumbing), DDP on uneven shards, kill-and-resume, bad input."""
+
+import io
+import json
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from model.losses import LOSSES
+from pipeline import ingest, train
+from pipeline.synth.cli import synth_cvgl
+
+SIZE = 48
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    """150 short episodes (many rigs: calibration is learnt across rigs, not frames), 48 px."""
+    root = tmp_path_factory.mktemp("train_data")
+    synth_cvgl(root / "raw", 150, 2, SIZE, seed=5, progress=False)
+    ingest.ingest("cvgl", root / "raw", root / "shards",
+                  ingest.make_config({"size": SIZE, "shard_size": 25, "workers": 2}), progress=False)
+    return root / "shards"
+
+
+def run(shards, out, **overrides):
+    config = train.make_config({"shards": str(shards), "out": str(out), "workers": 1, "batch_size": 32,
+                                **overrides})
+    summary = train.train(config, progress=False)
+    return summary, [json.loads(line) for line in (Path(out) / "metrics.jsonl").read_text().splitlines()]
+
+
+def constant_predictor_mae(shards: Path) -> dict:
+    manifest = json.loads((shards / "manifest.json").read_text())
+    test = pd.read_parquet(shards / "cvgl-test.parquet")
+    return {p: float(np.abs(test[p] - manifest["label_stats"][p]["mean"]).mean()) for p in ("fx", "b", "pitch")}
+
+
+def test_overfits_a_few_hundred_samples(shards, tmp_path):
+    _, rows = run(shards, tmp_path / "overfit", loss="baseline", epochs=20, val_split="")
+    first, last = rows[0]["train/cam"], rows[-1]["train/cam"]
+    steps = sum(r["train_samples"] for r in rows) / 32
+    assert rows[0]["train_samples"] == 210 // 32 * 32 and steps <= 120
+    assert last < 0.25 * first and last < 0.2, (first, last)   # normalised MAE: from ~0.8 (a constant)
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+def test_every_loss_variant_beats_the_constant_predictor(shards, tmp_path, loss, record_property):
+    _, rows = run(shards, tmp_path / loss, loss=loss, epochs=10)
+    const = constant_predictor_mae(shards)
+    final = {p: rows[-1][f"val/abs_err/{p}"] for p in const}
+    record_property("val_mae", final)
+    record_property("constant_mae", const)
+    print(f"\n{loss}: held-out MAE {final} vs constant predictor {const}")
+    assert final["fx"] < const["fx"] and final["pitch"] < const["pitch"], (final, const)
+
+
+def test_torchrun_two_ranks_uneven_shards(shards, tmp_path):
+    """Shards of 25, 25 and 10 samples on two ranks: rank 1 runs short and repeats, nobody hangs."""
+    pattern = str(shards / "cvgl-train-{000000,000001,000008}.tar")
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "pipeline.cli",
+           "train", "--shards", pattern, "--out", str(out), "--epochs", "1", "--batch-size", "10", "--workers", "1",
+           "--record-keys", "--loss", "cpl", "--quiet"]
+    r = subprocess.run(cmd + ["--config", str(_no_shuffle(tmp_path))], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    keys = json.loads((out / "keys.json").read_text())
+    k0, k1 = keys["0"], keys["1"]
+    assert len(k0) == len(k1) == 30                     # 60 samples // (2 ranks x 10) = 3 batches each
+    assert not set(k0) & set(k1)                        # disjoint shards per rank
+    assert len(set(k1)) == 25 < len(k1)                 # rank 1 had 25 samples and repeated its own
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows[0]["train_samples"] == 60 and (out / "last.pt").exists() and not (out / "keys-rank1.json").exists()
+
+
+def _no_shuffle(tmp_path: Path) -> Path:
+    recipe = tmp_path / "noshuffle.toml"
+    recipe.write_text("[train]\nshuffle_buffer = 0\nval_split = \"\"\n")
+    return recipe
+
+
+def test_killed_after_epoch_one_resumes_to_the_same_weights(shards, tmp_path):
+    common = dict(epochs=3, max_batches=3, loss="ugcl-vp-wc-r", weighting="sigmoid")
+    run(shards, tmp_path / "straight", **common)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "pipeline.cli", "train", "--shards", str(shards), "--out", str(out), "--epochs", "3",
+           "--max-batches", "3", "--loss", "ugcl-vp-wc-r", "--weighting", "sigmoid", "--workers", "1",
+           "--batch-size", "32", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and not (out / "metrics.jsonl").exists():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = torch.load(out / "last.pt", weights_only=True)["epoch"]
+    assert 1 <= done < 3
+    run(shards, out, resume=True, **common)
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=True)
+    b = torch.load(out / "last.pt", weights_only=True)
+    assert a["epoch"] == b["epoch"] == 3
+    for name, tensor in a["model"].items():
+        assert torch.equal(tensor, b["model"][name]), name
+    for name, tensor in a["loss"].items():
+        assert torch.equal(tensor, b["loss"][name]), name
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [1, 2, 3]
+
+
+def test_corrupt_sample_is_skipped_and_counted(shards, tmp_path):
+    work = tmp_path / "shards"
+    import shutil
+    shutil.copytree(shards, work)
+    victim = work / "cvgl-train-000000.tar"
+    members = []
+    with tarfile.open(victim) as tar:
+        for m in tar.getmembers():
+            members.append((m, tar.extractfile(m).read()))
+    bad_key = members[0][0].name.split(".")[0]
+    with tarfile.open(victim, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for m, data in members:
+            if m.name == f"{bad_key}.left.png":
+                data = b"\x89PNG\r\n\x1a\nbroken"
+                m.size = len(data)
+            tar.addfile(m, io.BytesIO(data))
+    _, rows = run(work, tmp_path / "run", loss="baseline", epochs=1, val_split="")
+    assert rows[0]["skipped"] >= 1
+    assert rows[0]["train_samples"] + rows[0]["skipped"] == 210 // 32 * 32
+
+
+def test_clear_errors(shards, tmp_path):
+    with pytest.raises(train.TrainError, match="matches no file"):
+        run(str(shards / "cvgl-train-{000100..000101}.tar"), tmp_path / "x", epochs=1)
+    with pytest.raises(train.TrainError, match="expects 'daimler'"):
+        run(shards, tmp_path / "x", epochs=1, dataset="daimler")
+    run(shards, tmp_path / "arch", epochs=1, max_batches=1, loss="baseline", val_split="")
+    with pytest.raises(train.TrainError, match="another architecture"):
+        run(shards, tmp_path / "arch", epochs=2, max_batches=1, loss="baseline", model="deephomo", resume=True)
+    with pytest.raises(train.TrainError, match="unknown training config key"):
+        train.make_config({"shards": "s", "out": "o", "epochz": 3})
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "train", "--shards", str(tmp_path / "none"), "--out",
+                        str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and str(tmp_path / "none") in r.stderr

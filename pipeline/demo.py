@@ -1,4 +1,4 @@
-"""`pipeline demo`: the whole path on a small synthetic set (stage one: synth -> ingest).
+"""`pipeline demo`: the whole path on a small synthetic set: synth -> ingest -> train.
 
 Its recipe is manifests/demo.toml (embedded below as the default); every
 stage's output goes under --out.
@@ -13,14 +13,16 @@ import time
 import tomllib
 from pathlib import Path
 
-from pipeline import ingest
+from pipeline import ingest, train
 from pipeline.synth.cli import synth_cvgl
 
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
 DEMO_DEFAULTS = {
-    "synth": {"episodes": 24, "frames": 10, "size": 150, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
+    "synth": {"episodes": 120, "frames": 2, "size": 150, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
               "supersample": 2},
     "ingest": {"shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.7, "test": 0.3}},
+    "train": {"model": "ugcl", "backbone": "small", "loss": "ugcl-vp-wc-r", "weighting": "uncertainty", "epochs": 8,
+              "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0},
 }
 
 
@@ -37,7 +39,8 @@ def load_recipe(path: Path | None) -> dict:
             if unknown:
                 raise ValueError(f"{path}: unknown key(s) {unknown} in [synth]; known: {sorted(recipe['synth'])}")
         recipe[section].update(values)
-    ingest.make_config(recipe["ingest"])  # unknown ingest keys are errors too
+    ingest.make_config(recipe["ingest"])  # unknown ingest and train keys are errors too
+    train.make_config({**recipe["train"], "shards": "-", "out": "-"})
     return recipe
 
 
@@ -48,6 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", type=Path, help="recipe TOML (default: the embedded manifests/demo.toml)")
     parser.add_argument("--episodes", type=int, help="override [synth] episodes (e.g. 3 for a smoke run)")
     parser.add_argument("--frames", type=int, help="override [synth] frames")
+    parser.add_argument("--epochs", type=int, help="override [train] epochs")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
 
@@ -56,13 +60,15 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         recipe = load_recipe(args.config)
-    except (OSError, ValueError, tomllib.TOMLDecodeError, ingest.IngestError) as err:
+    except (OSError, ValueError, tomllib.TOMLDecodeError, ingest.IngestError, train.TrainError) as err:
         print(f"pipeline demo: error: {err}", file=sys.stderr)
         return 2
     for key in ("episodes", "frames"):
         if getattr(args, key) is not None:
             recipe["synth"][key] = getattr(args, key)
-    raw, shards = args.out / "raw" / "cvgl", args.out / "shards" / "cvgl"
+    if args.epochs is not None:
+        recipe["train"]["epochs"] = args.epochs
+    raw, shards, run = args.out / "raw" / "cvgl", args.out / "shards" / "cvgl", args.out / "runs" / "ugcl"
     start = time.time()
     s = recipe["synth"]
     synth_cvgl(raw, s["episodes"], s["frames"], s["size"], s["seed"], s["towns"], s["supersample"],
@@ -70,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     t_synth = time.time() - start
     manifest = ingest.ingest("cvgl", raw, shards, ingest.make_config(recipe["ingest"]), progress=not args.quiet)
     t_ingest = time.time() - start - t_synth
+    train.train(train.make_config({**recipe["train"], "shards": str(shards), "out": str(run)}),
+                progress=not args.quiet)
+    t_train = time.time() - start - t_synth - t_ingest
     counts = manifest["counts"]
     print(f"\nstereocal demo ({time.time() - start:.0f} s)")
     print(f"  raw CVGL episodes   {raw}  ({s['episodes']} episodes x {s['frames']} frames, {t_synth:.1f} s)")
@@ -80,6 +89,16 @@ def main(argv: list[str] | None = None) -> int:
               f"shards, index {shards / info['index']}")
     print(f"  manifest            {shards / 'manifest.json'}")
     print(f"  rejects             {shards / 'rejects.parquet'}")
+    rows = train.read_metrics(run)
+    last = rows[-1]
+    print(f"  training run        {run}  ({len(rows)} epochs of {recipe['train']['loss']}, {t_train:.0f} s; "
+          f"metrics.csv, best.pt, last.pt)")
+    prefix = "val" if any(k.startswith("val/") for k in last) else "train"
+    split = ("val" if "val" in manifest["splits"] else "test") if prefix == "val" else "train"
+    units = {"fx": "px", "b": "m", "pitch": "deg"}
+    errors = ", ".join(f"{p} {last[f'{prefix}/abs_err/{p}'] * (57.29577951308232 if p == 'pitch' else 1):.3g} "
+                       f"{units[p]}" for p in units)
+    print(f"    last epoch, MAE on the {split} split: {errors}")
     return 0
 
 

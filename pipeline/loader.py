@@ -14,6 +14,7 @@ import glob
 import hashlib
 import itertools
 import json
+import multiprocessing
 import random
 import sys
 from dataclasses import dataclass
@@ -166,6 +167,14 @@ class ShardStream(IterableDataset):
                 return
 
 
+def worker_context():
+    """Workers start from a fork server: forking the training process itself, which has threads (torch,
+    pyarrow, a finished multiprocessing pool), can deadlock the child on a lock held at fork time."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["pipeline.loader"])
+    return ctx
+
+
 def _init_worker(_: int) -> None:
     # one thread each: the training process's own threads need the cores
     import cv2
@@ -187,7 +196,8 @@ def make_loader(urls: list[str], total: int, batch_size: int, workers: int, epoc
                          dense_points=dense_points)
     loader = DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate,
                         persistent_workers=False, prefetch_factor=4 if workers else None,
-                        worker_init_fn=_init_worker if workers else None)
+                        worker_init_fn=_init_worker if workers else None,
+                        multiprocessing_context=worker_context() if workers else None)
     if not train:
         return iter(loader), None
     n_batches = max(1, total // (world * batch_size))

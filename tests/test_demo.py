@@ -30,9 +30,10 @@ def test_unknown_recipe_keys_are_errors(tmp_path):
 
 
 def test_small_demo_runs_end_to_end(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--out", str(tmp_path), "--episodes", "3",
-                        "--frames", "2", "--quiet"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--out", str(tmp_path), "--episodes", "4",
+                        "--frames", "2", "--epochs", "1", "--quiet"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     manifest = json.loads((tmp_path / "shards" / "cvgl" / "manifest.json").read_text())
-    assert manifest["counts"]["written"] == 6
+    assert manifest["counts"]["written"] == 8
     assert str(tmp_path / "shards" / "cvgl" / "manifest.json") in r.stdout
+    assert (tmp_path / "runs" / "ugcl" / "last.pt").exists() and "MAE on the test split" in r.stdout

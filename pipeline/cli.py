@@ -11,6 +11,7 @@ COMMANDS = {
     "convert": ("pipeline.convert", "write real stereo data with published calibration in a raw layout (middlebury)"),
     "ingest": ("pipeline.ingest", "convert a raw dataset (cvgl, daimler) into webdataset shards + parquet index + manifest"),
     "train": ("pipeline.train", "train a calibration network by streaming shards (torchrun for DDP)"),
+    "eval": ("pipeline.evaluate", "predict a split to predictions.parquet, then score it (per-parameter tables)"),
     "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
 }
 

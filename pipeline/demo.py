@@ -1,4 +1,4 @@
-"""`pipeline demo`: the whole path on a small synthetic set: synth -> ingest -> train.
+"""`pipeline demo`: the whole path on a small synthetic set: synth -> ingest -> train -> eval.
 
 Its recipe is manifests/demo.toml (embedded below as the default); every
 stage's output goes under --out.
@@ -13,7 +13,7 @@ import time
 import tomllib
 from pathlib import Path
 
-from pipeline import ingest, train
+from pipeline import evaluate, ingest, train
 from pipeline.synth.cli import synth_cvgl
 
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
@@ -99,6 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     errors = ", ".join(f"{p} {last[f'{prefix}/abs_err/{p}'] * (57.29577951308232 if p == 'pitch' else 1):.3g} "
                        f"{units[p]}" for p in units)
     print(f"    last epoch, MAE on the {split} split: {errors}")
+    predictions = evaluate.predict(run, str(shards), args.out / "eval", "best", split)
+    result = evaluate.score(predictions)
+    print(f"  evaluation          {args.out / 'eval'}  (predictions.parquet, scores.md, scores.csv)\n")
+    print(result["markdown"])
     return 0
 
 

@@ -37,3 +37,4 @@ def test_small_demo_runs_end_to_end(tmp_path):
     assert manifest["counts"]["written"] == 8
     assert str(tmp_path / "shards" / "cvgl" / "manifest.json") in r.stdout
     assert (tmp_path / "runs" / "ugcl" / "last.pt").exists() and "MAE on the test split" in r.stdout
+    assert (tmp_path / "eval" / "scores.md").exists() and "constant (train mean)" in r.stdout

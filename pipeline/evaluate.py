@@ -1,0 +1,235 @@
+"""`pipeline eval`: predict to a file, then score from that file (the paper's per-parameter tables, honestly).
+
+predict: EVAL/predictions.parquet, one row per sample of the split: key, split, every ground-truth and
+predicted parameter in physical units (gt_<p>, pred_<p>), and the proxies (X, Y, Z of the reference pixel,
+vanishing points, world-origin image) from both. The file's metadata names the checkpoint (path, sha256,
+epoch), the run and the shard manifest (sha256).
+
+score (also alone: `pipeline eval --score EVAL/predictions.parquet`): per-parameter MAE, median absolute
+error and normalised MAE (MAE / mean |GT|, labelled so), divided by the true count N of scored samples, in
+physical units (θp in degrees), in the paper's column order, with a constant-predictor row (the training
+split's mean, from the manifest) in every table. Refuses predictions made with another checkpoint than the
+one now in the run. The published notebooks divided the test error sum by the training-set size and the
+Daimler fx error by 10; these tables do neither.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from model.losses import projection_proxies, reference_points
+from model.network import PARAMS, build_model
+from pipeline.loader import ShardError, make_loader, resolve_shards
+from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
+from pipeline.train import TrainError, to_device
+
+UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
+         "pitch": "deg"}
+HEADERS = {"pitch": "θp"}
+PROXIES = ("X", "Y", "Z", *(f"{n}_{k}" for n in ("vx", "vy", "vz", "wc") for k in range(3)))
+META_KEY = b"stereocal"
+
+
+class EvalError(Exception):
+    """Predictions or scores that cannot be trusted: reported and exit code 2."""
+
+
+def _proxies(params: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    X = reference_points(params, uv)
+    V, W = projection_proxies(params)
+    return torch.cat([X, V[:, :, 0], V[:, :, 1], V[:, :, 2], W], -1)   # (B, 15) in PROXIES order
+
+
+def checkpoint_path(run: Path, ckpt: str) -> Path:
+    return Path(ckpt) if ckpt not in ("best", "last") else run / f"{ckpt}.pt"
+
+
+@torch.no_grad()
+def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: str = "test", batch_size: int = 64,
+            workers: int = 0) -> Path:
+    """Write out/predictions.parquet for one split; returns its path."""
+    path = checkpoint_path(run, ckpt)
+    if not path.exists():
+        raise EvalError(f"{path}: no checkpoint")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        shards = resolve_shards(shards_spec)
+    except ShardError as err:
+        raise EvalError(str(err)) from err
+    urls, total = shards.urls(split)
+    if not urls:
+        raise EvalError(f"{shards.manifest_path}: no {split!r} split (splits: {sorted(shards.splits)})")
+    config = state["config"]
+    model = build_model({k: config[k] for k in ("model", "backbone", "shared_towers", "weights", "head_hidden")},
+                        {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
+    if model.architecture != state["architecture"]:
+        raise EvalError(f"{path}: architecture {state['architecture']} does not rebuild ({model.architecture})")
+    model.load_state_dict(state["model"])
+    model.eval()
+    caveat = ""
+    if state["dataset"] != shards.dataset:
+        caveat = (f"the model was trained on {state['dataset']!r} shards and is scored on {shards.dataset!r}: the "
+                  f"extrinsics (b, tx, ty, tz, θp) mean different things there ({shards.manifest['extrinsic_semantics']}"
+                  "); intrinsics and d are comparable, extrinsic errors are not")
+        print(f"pipeline eval: caveat: {caveat}", file=sys.stderr)
+    loader, _ = make_loader(urls, total, batch_size, workers, 0, 0, train=False)
+    rows, skipped = [], 0
+    for batch in loader:
+        skipped += batch["skipped"]
+        if not batch["keys"]:
+            continue
+        b = to_device(batch, torch.device("cpu"), False)
+        pred = model.scaler.physical(model(b)["params"]).double()
+        gt = batch["params"].double()
+        proxy_pred, proxy_gt = _proxies(pred, batch["uv"].double()), _proxies(gt, batch["uv"].double())
+        for i, key in enumerate(batch["keys"]):
+            row = {"key": key, "split": split}
+            row.update({f"gt_{p}": float(gt[i, j]) for j, p in enumerate(PARAMS)})
+            row.update({f"pred_{p}": float(pred[i, j]) for j, p in enumerate(PARAMS)})
+            row.update({f"gt_{c}": float(proxy_gt[i, j]) for j, c in enumerate(PROXIES)})
+            row.update({f"pred_{c}": float(proxy_pred[i, j]) for j, c in enumerate(PROXIES)})
+            rows.append(row)
+    if not rows:
+        raise EvalError(f"{shards.manifest_path}: the {split!r} split gave no decodable sample")
+    meta = {"checkpoint": str(path.resolve()), "checkpoint_sha256": sha256_file(path), "epoch": state["epoch"],
+            "run": str(run.resolve()), "run_config": config, "architecture": state["architecture"],
+            "trained_on": state["dataset"], "dataset": shards.dataset, "manifest": str(shards.manifest_path.resolve()),
+            "manifest_sha256": shards.manifest_sha256, "label_stats_train": shards.manifest["label_stats"],
+            "split": split, "skipped": skipped, "caveat": caveat}
+    return write_predictions(out / "predictions.parquet", rows, meta)
+
+
+def write_predictions(path: Path, rows: list[dict], meta: dict) -> Path:
+    """Rows and their provenance (parquet schema metadata) in one file, atomically."""
+    table = pa.Table.from_pylist(rows).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    pq.write_table(table, buf)
+    write_atomic(path, buf.getvalue())
+    return path
+
+
+def read_predictions(path: Path) -> tuple[pd.DataFrame, dict]:
+    if not path.exists():
+        raise EvalError(f"{path}: no predictions file")
+    table = pq.read_table(path)
+    meta = (table.schema.metadata or {}).get(META_KEY)
+    if meta is None:
+        raise EvalError(f"{path}: not a stereocal predictions file (no metadata)")
+    return table.to_pandas(), json.loads(meta)
+
+
+def score_frame(frame: pd.DataFrame, train_means: dict) -> dict:
+    """Per-parameter MAE, median AE and MAE / mean |GT| of the model and of the constant predictor.
+
+    Returns {"N": n, "model": {metric: {param: value}}, "constant": {...}} in physical units, θp in degrees.
+    """
+    n = len(frame)
+    if n == 0:
+        raise EvalError("no predictions to score")
+    out = {"N": n, "model": {"MAE": {}, "MedAE": {}, "nMAE": {}}, "constant": {"MAE": {}, "MedAE": {}, "nMAE": {}}}
+    for p in PARAMS:
+        scale = 180.0 / math.pi if p == "pitch" else 1.0
+        gt = frame[f"gt_{p}"].to_numpy(np.float64) * scale
+        for who, pred in (("model", frame[f"pred_{p}"].to_numpy(np.float64) * scale),
+                          ("constant", np.full(n, train_means[p] * scale))):
+            err = np.abs(pred - gt)
+            mae = float(err.sum() / n)          # divided by the number of samples scored, nothing else
+            out[who]["MAE"][p] = mae
+            out[who]["MedAE"][p] = float(np.median(err))
+            denom = float(np.abs(gt).mean())
+            out[who]["nMAE"][p] = mae / denom if denom > 0 else float("nan")
+    return out
+
+
+def format_tables(scores: dict, meta: dict) -> tuple[str, str]:
+    """(markdown, csv) in the paper's column order."""
+    cols = [f"{HEADERS.get(p, p)} ({UNITS[p]})" for p in PARAMS]
+    lines = [f"Scores on the {meta['split']} split of {meta['dataset']}: N = {scores['N']} samples "
+             f"(errors divided by N); checkpoint epoch {meta['epoch']} ({meta['checkpoint_sha256'][:12]}).",
+             "MAE, MedAE: mean and median absolute error in the units shown (θp in degrees); "
+             "nMAE: normalised MAE = MAE / mean |GT| (unitless).", ""]
+    if meta.get("caveat"):
+        lines += [f"**Caveat:** {meta['caveat']}.", ""]
+    lines.append("| predictor | metric | " + " | ".join(cols) + " |")
+    lines.append("|---|---|" + "---|" * len(cols))
+    csv_lines = ["predictor,metric,N," + ",".join(cols)]
+    for who, label in (("model", meta["architecture"]["model"] + " / " + meta["run_config"]["loss"]),
+                       ("constant", "constant (train mean)")):
+        for metric in ("MAE", "MedAE", "nMAE"):
+            values = [scores[who][metric][p] for p in PARAMS]
+            lines.append(f"| {label} | {metric} | " + " | ".join(f"{v:.4g}" for v in values) + " |")
+            csv_lines.append(f"{label},{metric},{scores['N']}," + ",".join(repr(v) for v in values))
+    return "\n".join(lines) + "\n", "\n".join(csv_lines) + "\n"
+
+
+def score(predictions: Path, out: Path | None = None, check_checkpoint: bool = True) -> dict:
+    """Score a predictions file; writes scores.md, scores.csv, scores.json and run_config.json beside it."""
+    frame, meta = read_predictions(predictions)
+    out = out or predictions.parent
+    ckpt = Path(meta["checkpoint"])
+    if check_checkpoint and ckpt.exists() and sha256_file(ckpt) != meta["checkpoint_sha256"]:
+        raise EvalError(f"{predictions}: stale predictions: made with checkpoint {meta['checkpoint_sha256'][:12]}, "
+                        f"but {ckpt} is now {sha256_file(ckpt)[:12]}; predict again")
+    train_means = {p: meta["label_stats_train"][p]["mean"] for p in PARAMS}
+    scores = score_frame(frame, train_means)
+    markdown, csv_text = format_tables(scores, meta)
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "scores.md", markdown.encode())
+    write_atomic(out / "scores.csv", csv_text.encode())
+    write_json_atomic(out / "scores.json", {**scores, "units": UNITS, "split": meta["split"], "dataset": meta["dataset"],
+                                            "trained_on": meta["trained_on"], "caveat": meta["caveat"],
+                                            "checkpoint": meta["checkpoint"], "checkpoint_sha256":
+                                                meta["checkpoint_sha256"], "manifest_sha256": meta["manifest_sha256"],
+                                            "predictions_sha256": sha256_file(predictions)})
+    write_json_atomic(out / "run_config.json", meta["run_config"])
+    return {"scores": scores, "markdown": markdown}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pipeline eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", type=Path, help="training run folder (with best.pt / last.pt)")
+    parser.add_argument("--ckpt", default="best", help="best, last, or a checkpoint path (default best)")
+    parser.add_argument("--shards", help="SHARDS folder, manifest.json or brace pattern")
+    parser.add_argument("--split", default="test", help="split to evaluate (default test)")
+    parser.add_argument("--out", type=Path, help="output folder (predictions.parquet, scores.*)")
+    parser.add_argument("--score", type=Path, metavar="PREDICTIONS", help="only score this predictions file")
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.score is None:
+            if not (args.run and args.shards and args.out):
+                raise EvalError("--run, --shards and --out are needed to predict (or --score PREDICTIONS)")
+            predictions = predict(args.run, args.shards, args.out, args.ckpt, args.split, args.batch_size,
+                                  args.workers)
+        else:
+            predictions = args.score
+        result = score(predictions, args.out)
+    except (EvalError, TrainError) as err:
+        print(f"pipeline eval: error: {err}", file=sys.stderr)
+        return 2
+    print(result["markdown"])
+    print(f"written: {predictions}, {(args.out or predictions.parent) / 'scores.md'}, scores.csv, scores.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,121 @@
+"""pipeline eval: scoring math by hand, the constant-predictor row, stale predictions, end to end."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from model.network import PARAMS
+from pipeline import evaluate, ingest, train
+from pipeline.synth.cli import synth_cvgl
+
+TRAIN_MEANS = {"fx": 100.0, "fy": 100.0, "px": 74.5, "py": 74.5, "b": 0.5, "d": 8.0, "tx": 0.4, "ty": -0.45,
+               "tz": 0.25, "pitch": 0.1}
+
+
+def meta(**extra):
+    return {"checkpoint": "/nonexistent/best.pt", "checkpoint_sha256": "0" * 64, "epoch": 3, "run": "/nonexistent",
+            "run_config": {"loss": "cpl"}, "architecture": {"model": "ugcl"}, "trained_on": "cvgl", "dataset": "cvgl",
+            "manifest": "m", "manifest_sha256": "1" * 64,
+            "label_stats_train": {p: {"mean": v, "std": 1.0} for p, v in TRAIN_MEANS.items()}, "split": "test",
+            "skipped": 0, "caveat": "", **extra}
+
+
+def rows_with(pred_of, gts):
+    rows = []
+    for i, gt in enumerate(gts):
+        row = {"key": f"k{i}", "split": "test"}
+        pred = pred_of(gt)
+        row.update({f"gt_{p}": gt[p] for p in PARAMS})
+        row.update({f"pred_{p}": pred[p] for p in PARAMS})
+        rows.append(row)
+    return rows
+
+
+def test_scoring_math_by_hand(tmp_path):
+    gts = [dict(TRAIN_MEANS, fx=f, pitch=pt) for f, pt in ((90.0, 0.0), (110.0, 0.2), (100.0, -0.1))]
+    offsets = [4.0, -2.0, 0.0]   # fx errors: |4|, |-2|, |0|
+    preds = iter([dict(g, fx=g["fx"] + o, pitch=g["pitch"] + math.radians(3.0)) for g, o in zip(gts, offsets)])
+    path = evaluate.write_predictions(tmp_path / "predictions.parquet", rows_with(lambda g: next(preds), gts), meta())
+    result = evaluate.score(path)
+    s = result["scores"]
+    assert s["N"] == 3
+    assert s["model"]["MAE"]["fx"] == pytest.approx((4 + 2 + 0) / 3)           # divided by the test count
+    assert s["model"]["MedAE"]["fx"] == pytest.approx(2.0)
+    assert s["model"]["nMAE"]["fx"] == pytest.approx(2.0 / 100.0)
+    assert s["model"]["MAE"]["pitch"] == pytest.approx(3.0)                     # degrees
+    # constant predictor: the training mean (fx 100, pitch 0.1 rad) against the same ground truth
+    assert s["constant"]["MAE"]["fx"] == pytest.approx((10 + 10 + 0) / 3)
+    assert s["constant"]["MAE"]["pitch"] == pytest.approx(math.degrees((0.1 + 0.1 + 0.2) / 3))
+    table = (tmp_path / "scores.md").read_text()
+    assert "N = 3 samples" in table and "θp (deg)" in table and "constant (train mean)" in table
+    csv = pd.read_csv(tmp_path / "scores.csv")
+    assert list(csv.columns[3:]) == [f"{'θp' if p == 'pitch' else p} ({'deg' if p == 'pitch' else u})"
+                                     for p, u in zip(PARAMS, ["px"] * 4 + ["m", "px", "m", "m", "m", "deg"])]
+    assert (csv["N"] == 3).all()
+
+
+def test_mean_predictor_scores_exactly_the_constant_row(tmp_path):
+    rng = np.random.default_rng(0)
+    gts = [{p: v + rng.normal() for p, v in TRAIN_MEANS.items()} for _ in range(7)]
+    path = evaluate.write_predictions(tmp_path / "p.parquet", rows_with(lambda g: dict(TRAIN_MEANS), gts), meta())
+    s = evaluate.score(path)["scores"]
+    for metric in ("MAE", "MedAE", "nMAE"):
+        assert s["model"][metric] == s["constant"][metric]
+
+
+def test_stale_predictions_are_refused(tmp_path):
+    ckpt = tmp_path / "best.pt"
+    ckpt.write_bytes(b"one")
+    from pipeline.shards.writer import sha256_file
+    path = evaluate.write_predictions(tmp_path / "p.parquet", rows_with(lambda g: g, [TRAIN_MEANS]),
+                                      meta(checkpoint=str(ckpt), checkpoint_sha256=sha256_file(ckpt)))
+    evaluate.score(path)
+    ckpt.write_bytes(b"two")   # the run trained on: another checkpoint now
+    with pytest.raises(evaluate.EvalError, match="stale predictions"):
+        evaluate.score(path)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    synth_cvgl(root / "raw", 12, 2, 48, seed=2, progress=False)
+    ingest.ingest("cvgl", root / "raw", root / "shards", ingest.make_config({"size": 48, "shard_size": 8}),
+                  progress=False)
+    train.train(train.make_config({"shards": str(root / "shards"), "out": str(root / "run"), "epochs": 1,
+                                   "workers": 0, "loss": "cpl"}), progress=False)
+    return root
+
+
+def test_eval_end_to_end(trained, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--run", str(trained / "run"), "--shards",
+                        str(trained / "shards"), "--out", str(tmp_path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    frame, m = evaluate.read_predictions(tmp_path / "predictions.parquet")
+    test = pd.read_parquet(trained / "shards" / "cvgl-test.parquet")
+    assert sorted(frame.key) == sorted(test.key) and m["dataset"] == "cvgl" and m["epoch"] == 1
+    merged = frame.merge(test, on="key")
+    for p in PARAMS:
+        np.testing.assert_allclose(merged[f"gt_{p}"], merged[p], rtol=1e-12)
+    np.testing.assert_allclose(merged["gt_X"], merged["X"], rtol=1e-9, atol=1e-9)   # proxies from the camera model
+    scores = json.loads((tmp_path / "scores.json").read_text())
+    assert scores["N"] == len(test) and (tmp_path / "run_config.json").exists()
+    assert "constant (train mean)" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--score", str(tmp_path / "predictions.parquet")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "N = " in r.stdout
+
+
+def test_eval_on_other_dataset_prints_the_caveat(trained, tmp_path):
+    from pipeline.convert import write_motorcycle
+    write_motorcycle(tmp_path / "mb")
+    ingest.ingest("daimler", tmp_path / "mb", tmp_path / "mbs", ingest.make_config({"size": 48}, "daimler"),
+                  progress=False)
+    evaluate.predict(trained / "run", str(tmp_path / "mbs"), tmp_path / "ev")
+    result = evaluate.score(tmp_path / "ev" / "predictions.parquet")
+    assert "Caveat" in result["markdown"] and "'cvgl'" in result["markdown"] and "'daimler'" in result["markdown"]

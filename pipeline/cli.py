@@ -12,6 +12,7 @@ COMMANDS = {
     "ingest": ("pipeline.ingest", "convert a raw dataset (cvgl, daimler) into webdataset shards + parquet index + manifest"),
     "train": ("pipeline.train", "train a calibration network by streaming shards (torchrun for DDP)"),
     "eval": ("pipeline.evaluate", "predict a split to predictions.parquet, then score it (per-parameter tables)"),
+    "experiment": ("pipeline.experiment", "train and evaluate the paper's methods and ablation over seeds"),
     "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
 }
 

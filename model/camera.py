@@ -41,6 +41,9 @@ __all__ = [
     "rescale_intrinsics",
     "horizontal_fov_to_focal",
     "carla_to_world",
+    "rectified_partner_centre",
+    "optical_to_world_rotation",
+    "rotation_to_quaternion",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -303,3 +306,36 @@ def carla_to_world(position: Tensor, pitch_deg: Tensor) -> tuple[Tensor, Tensor]
              "position must be (B,3) and pitch_deg (B,)", position)
     flip = torch.tensor([1.0, -1.0, 1.0], dtype=position.dtype, device=position.device)
     return position * flip, -pitch_deg * (math.pi / 180.0)
+
+
+def rectified_partner_centre(pitch: Tensor, t: Tensor, baseline: Tensor) -> Tensor:
+    """Centre (B,3) in W of the right camera of a rectified rig whose left camera has (pitch (B,), t (B,3)):
+    b metres along the left camera's -y (FLU: to its right). baseline: (B,)."""
+    _require(t.dim() == 2 and t.shape[-1] == 3 and pitch.shape == baseline.shape == t.shape[:1],
+             "t must be (B,3), pitch and baseline (B,)", t)
+    right = torch.stack([torch.zeros_like(baseline), -baseline, torch.zeros_like(baseline)], -1)
+    return t + (pitch_to_rotation(pitch) @ right.unsqueeze(-1)).squeeze(-1)
+
+
+def optical_to_world_rotation(world_from_flu: Tensor) -> Tensor:
+    """world_from_optical = R_wc A^T (B,3,3): the camera's optical axes (x right, y down, z forward) in W."""
+    return world_to_optical_rotation(world_from_flu).transpose(-1, -2)
+
+
+def rotation_to_quaternion(R: Tensor) -> Tensor:
+    """Unit quaternions (B,4) as (x, y, z, w), w >= 0, of rotation matrices R (B,3,3) (Shepperd's method)."""
+    _require(R.dim() == 3 and R.shape[-2:] == (3, 3), "R must be (B,3,3)", R)
+    m = R
+    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    candidates = torch.stack([
+        torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1], 1 + trace], -1),
+        torch.stack([1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0],
+                     m[:, 2, 1] - m[:, 1, 2]], -1),
+        torch.stack([m[:, 0, 1] + m[:, 1, 0], 1 + m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2], m[:, 1, 2] + m[:, 2, 1],
+                     m[:, 0, 2] - m[:, 2, 0]], -1),
+        torch.stack([m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1], 1 + m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1],
+                     m[:, 1, 0] - m[:, 0, 1]], -1)], 1)                      # (B,4,4), each proportional to q
+    diag = torch.stack([trace, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], -1)
+    q = candidates[torch.arange(R.shape[0]), diag.argmax(-1)]               # the best conditioned one
+    q = q / q.norm(dim=-1, keepdim=True)
+    return torch.where(q[:, 3:] < 0, -q, q)

@@ -13,6 +13,7 @@ COMMANDS = {
     "train": ("pipeline.train", "train a calibration network by streaming shards (torchrun for DDP)"),
     "eval": ("pipeline.evaluate", "predict a split to predictions.parquet, then score it (per-parameter tables)"),
     "experiment": ("pipeline.experiment", "train and evaluate the paper's methods and ablation over seeds"),
+    "review": ("pipeline.review", "log predictions and reprojected point clouds to rerun (.rrd) and MCAP"),
     "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
 }
 

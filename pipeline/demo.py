@@ -1,4 +1,4 @@
-"""`pipeline demo`: the whole path on a small synthetic set: synth -> ingest -> train -> eval.
+"""`pipeline demo`: the whole path on a small synthetic set: synth -> ingest -> train -> eval -> review.
 
 Its recipe is manifests/demo.toml (embedded below as the default); every
 stage's output goes under --out.
@@ -13,7 +13,8 @@ import time
 import tomllib
 from pathlib import Path
 
-from pipeline import evaluate, ingest, train
+from pipeline import evaluate, ingest, review, train
+from pipeline.recipe import merge_recipe
 from pipeline.synth.cli import synth_cvgl
 
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
@@ -27,18 +28,7 @@ DEMO_DEFAULTS = {
 
 
 def load_recipe(path: Path | None) -> dict:
-    recipe = copy.deepcopy(DEMO_DEFAULTS)
-    if path is None:
-        return recipe
-    given = tomllib.loads(Path(path).read_text())
-    for section, values in given.items():
-        if section not in recipe:
-            raise ValueError(f"{path}: unknown section [{section}]; known: {sorted(recipe)}")
-        if section == "synth":
-            unknown = sorted(set(values) - set(recipe["synth"]))
-            if unknown:
-                raise ValueError(f"{path}: unknown key(s) {unknown} in [synth]; known: {sorted(recipe['synth'])}")
-        recipe[section].update(values)
+    recipe = copy.deepcopy(DEMO_DEFAULTS) if path is None else merge_recipe(DEMO_DEFAULTS, path, ("ingest", "train"))
     ingest.make_config(recipe["ingest"])  # unknown ingest and train keys are errors too
     train.make_config({**recipe["train"], "shards": "-", "out": "-"})
     return recipe
@@ -103,6 +93,10 @@ def main(argv: list[str] | None = None) -> int:
     result = evaluate.score(predictions)
     print(f"  evaluation          {args.out / 'eval'}  (predictions.parquet, scores.md, scores.csv)\n")
     print(result["markdown"])
+    summary = review.review(predictions, str(shards), args.out / "review", limit=20)
+    print(f"  review              {args.out / 'review'}  ({summary['samples']} test samples)")
+    print(f"    rerun viewer:     rerun {args.out / 'review' / 'review.rrd'}")
+    print(f"    Foxglove:         open {args.out / 'review' / 'review.mcap'} (app.foxglove.dev, Open local file)")
     return 0
 
 

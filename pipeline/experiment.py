@@ -16,7 +16,6 @@ every seed on the same shards and budget, evaluates each on the test split, and 
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import subprocess
 import sys
@@ -29,6 +28,7 @@ import numpy as np
 from model.network import PARAMS
 from pipeline import evaluate, ingest, train
 from pipeline.convert import write_motorcycle
+from pipeline.recipe import RecipeError, merge_recipe
 from pipeline.synth.cli import synth_cvgl
 from pipeline.synth.daimler import write_daimler
 
@@ -64,16 +64,10 @@ class ExperimentError(Exception):
 
 
 def load_recipe(path: Path) -> dict:
-    recipe = copy.deepcopy(EXPERIMENT_DEFAULTS)
-    given = tomllib.loads(Path(path).read_text())
-    for section, values in given.items():
-        if section not in recipe:
-            raise ExperimentError(f"{path}: unknown section [{section}]; known: {sorted(recipe)}")
-        if section != "train":
-            unknown = sorted(set(values) - set(recipe[section]))
-            if unknown:
-                raise ExperimentError(f"{path}: unknown key(s) {unknown} in [{section}]")
-        recipe[section].update(values)
+    try:
+        recipe = merge_recipe(EXPERIMENT_DEFAULTS, path, ("train",))
+    except RecipeError as err:
+        raise ExperimentError(str(err)) from err
     unknown = sorted(set(recipe["experiment"]["methods"]) - set(METHODS))
     if unknown:
         raise ExperimentError(f"{path}: unknown method(s) {unknown}; known: {list(METHODS)}")

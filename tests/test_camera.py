@@ -269,3 +269,27 @@ def test_rescale_with_padding_offset_matches_a_padded_image():
     assert px.item() == pytest.approx(79.5) and py.item() == pytest.approx(59.5 + 20.0)
     assert torch.equal(cam.rescale_intrinsics(K, s, s), cam.rescale_intrinsics(K, s, s, torch.zeros(1, dtype=torch.float64),
                                                                                 torch.zeros(1, dtype=torch.float64)))
+
+
+def test_rotation_to_quaternion_matches_cv2_rodrigues():
+    g = torch.Generator().manual_seed(3)
+    R = cam.euler_to_rotation(*(torch.rand(6, generator=g, dtype=torch.float64) * 6 - 3 for _ in range(3)))
+    R = torch.cat([R, torch.diag(torch.tensor([1.0, -1, -1], dtype=torch.float64))[None]])   # 180 deg about x
+    q = cam.rotation_to_quaternion(R)
+    assert torch.allclose(q.norm(dim=-1), torch.ones(7, dtype=torch.float64))
+    for i in range(7):
+        rvec, _ = cv2.Rodrigues(R[i].numpy())
+        angle = np.linalg.norm(rvec)
+        axis = rvec.ravel() / angle
+        expected = np.r_[axis * np.sin(angle / 2), np.cos(angle / 2)]
+        np.testing.assert_allclose(np.abs(q[i].numpy() @ expected), 1.0, atol=1e-9)   # same rotation (q ~ -q)
+
+
+def test_rectified_partner_and_optical_axes():
+    pitch = torch.tensor([0.0, 0.3], dtype=torch.float64)
+    t = torch.tensor([[1.0, 0.2, 1.2], [0.0, 0.0, 0.0]], dtype=torch.float64)
+    c = cam.rectified_partner_centre(pitch, t, torch.tensor([0.2, 0.5], dtype=torch.float64))
+    assert torch.allclose(c[0], torch.tensor([1.0, 0.0, 1.2], dtype=torch.float64))   # 0.2 m to the right
+    assert torch.allclose(c[1], torch.tensor([0.0, -0.5, 0.0], dtype=torch.float64))  # pitch keeps y
+    W = cam.optical_to_world_rotation(cam.pitch_to_rotation(torch.zeros(1)))[0]
+    assert torch.equal(W @ torch.tensor([0.0, 0, 1]), torch.tensor([1.0, 0, 0]))       # optical z is forward

@@ -19,8 +19,10 @@ def test_top_level_help_lists_commands():
         assert name in r.stdout
 
 
-@pytest.mark.parametrize("args", [["synth", "--help"], ["synth", "cvgl", "--help"], ["ingest", "--help"],
-                                  ["ingest", "cvgl", "--help"], ["demo", "--help"]])
+@pytest.mark.parametrize("args", [["synth", "--help"], ["synth", "cvgl", "--help"], ["synth", "daimler", "--help"],
+                                  ["convert", "middlebury", "--help"], ["ingest", "--help"],
+                                  ["ingest", "cvgl", "--help"], ["ingest", "daimler", "--help"], ["train", "--help"],
+                                  ["eval", "--help"], ["experiment", "--help"], ["demo", "--help"]])
 def test_every_command_has_help(args):
     r = run(*args)
     assert r.returncode == 0, r.stderr

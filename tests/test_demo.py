@@ -38,3 +38,5 @@ def test_small_demo_runs_end_to_end(tmp_path):
     assert str(tmp_path / "shards" / "cvgl" / "manifest.json") in r.stdout
     assert (tmp_path / "runs" / "ugcl" / "last.pt").exists() and "MAE on the test split" in r.stdout
     assert (tmp_path / "eval" / "scores.md").exists() and "constant (train mean)" in r.stdout
+    assert (tmp_path / "review" / "review.rrd").exists() and (tmp_path / "review" / "review.mcap").exists()
+    assert "rerun " in r.stdout

@@ -1,0 +1,28 @@
+"""Recipes: TOML files of sections merged over defaults declared next to the code that uses them."""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from pathlib import Path
+
+
+class RecipeError(ValueError):
+    """A recipe with a section or key the code does not know."""
+
+
+def merge_recipe(defaults: dict, path: Path, checked_elsewhere: tuple = ()) -> dict:
+    """defaults updated section by section from the TOML at path. Unknown sections are errors, and so are
+    unknown keys, except in the sections named in checked_elsewhere (their own make_config checks them)."""
+    recipe = copy.deepcopy(defaults)
+    given = tomllib.loads(Path(path).read_text())
+    for section, values in given.items():
+        if section not in recipe:
+            raise RecipeError(f"{path}: unknown section [{section}]; known: {sorted(recipe)}")
+        if section not in checked_elsewhere:
+            unknown = sorted(set(values) - set(recipe[section]))
+            if unknown:
+                raise RecipeError(f"{path}: unknown key(s) {unknown} in [{section}]; known: "
+                                  f"{sorted(recipe[section])}")
+        recipe[section].update(values)
+    return recipe

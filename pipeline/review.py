@@ -1,0 +1,213 @@
+"""`pipeline review`: per-sample predictions and reprojected point clouds for visual review.
+
+Writes REVIEW/review.rrd (rerun viewer: `rerun REVIEW/review.rrd`) and REVIEW/review.mcap (Foxglove),
+from a predictions file (pipeline eval) and the shards it was made from. Per sample: both images, a
+ground-truth and a predicted camera for each eye, the point cloud back-projected from the sample's disparity
+map with the ground-truth and with the predicted calibration (subsampled to a budget), the reference 3D
+point, per-parameter errors and the sample's row. Samples without a disparity map (CVGL) keep everything
+but the cloud.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+import webdataset as wds
+
+from model import camera
+from model.network import PARAMS
+from pipeline.decode import decode_sample
+from pipeline.evaluate import EvalError, read_predictions
+from pipeline.loader import ShardError, resolve_shards
+from pipeline.shards.writer import write_json_atomic
+
+DEFAULT_BUDGET = 20_000   # points per cloud per sample
+CAMERAS = ("left_gt", "left_pred", "right_gt", "right_pred")
+
+
+class ReviewError(Exception):
+    """Inputs that do not belong together: reported and exit code 2."""
+
+
+def _t(values) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(values, np.float64))
+
+
+def rig_cameras(params: dict, labelled: str) -> dict:
+    """{"left": (K, world_from_optical, centre), "right": ...} of a stereo rig from the ten parameters.
+
+    CVGL (labelled "right"): W is the left camera; the labels are the right camera's pose relative to it.
+    Daimler (labelled "left"): the labels are the left camera's pose in the vehicle frame; the rectified right
+    camera sits b metres to its right.
+    """
+    K = camera.intrinsics_matrix(*(_t([params[n]]) for n in ("fx", "fy", "px", "py")))[0].numpy()
+    pitch, t, b = _t([params["pitch"]]), _t([[params["tx"], params["ty"], params["tz"]]]), _t([params["b"]])
+    posed = camera.optical_to_world_rotation(camera.pitch_to_rotation(pitch))[0].numpy()
+    if labelled == "right":
+        level = camera.optical_to_world_rotation(camera.pitch_to_rotation(torch.zeros(1, dtype=torch.float64)))[0]
+        return {"left": (K, level.numpy(), np.zeros(3)), "right": (K, posed, t[0].numpy())}
+    return {"left": (K, posed, t[0].numpy()),
+            "right": (K, posed, camera.rectified_partner_centre(pitch, t, b)[0].numpy())}
+
+
+def cloud(disparity: np.ndarray, params: dict, pixels: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Points (N,3) in W of the chosen pixels (vs, us) of a disparity map, by the paper's back-projection."""
+    vs, us = pixels
+    K = camera.intrinsics_matrix(*(_t([params[n]]) for n in ("fx", "fy", "px", "py")))
+    uv = _t(np.stack([us, vs], -1)[None].astype(np.float64))
+    d = _t(disparity[vs, us][None].astype(np.float64))
+    points = camera.disparity_to_points(uv, d, K, _t([params["b"]]), _t([params["pitch"]]),
+                                        _t([[params["tx"], params["ty"], params["tz"]]]))
+    return points[0].numpy()
+
+
+def choose_pixels(disparity: np.ndarray, budget: int, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """Valid pixels (vs, us) of the map, all of them or a deterministic subsample of `budget`."""
+    vs, us = np.nonzero(np.isfinite(disparity) & (disparity > 0))
+    if len(vs) > budget:
+        rng = np.random.default_rng(int(hashlib.sha256(key.encode()).hexdigest()[:8], 16))
+        pick = np.sort(rng.choice(len(vs), size=budget, replace=False))
+        vs, us = vs[pick], us[pick]
+    return vs, us
+
+
+def select_rows(frame: pd.DataFrame, keys=None, worst: int = 0, by: str = "", limit: int = 0) -> pd.DataFrame:
+    if keys:
+        missing = sorted(set(keys) - set(frame.key))
+        if missing:
+            raise ReviewError(f"key(s) {missing[:5]} are not in the predictions file")
+        frame = frame[frame.key.isin(keys)]
+    if worst:
+        if by not in PARAMS:
+            raise ReviewError(f"--by must be one of {PARAMS}, got {by!r}")
+        frame = frame.assign(_err=(frame[f"pred_{by}"] - frame[f"gt_{by}"]).abs()).nlargest(worst, "_err")
+    if limit:
+        frame = frame.head(limit)
+    return frame.reset_index(drop=True)
+
+
+def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 0, by: str = "", limit: int = 0,
+                   budget: int = DEFAULT_BUDGET):
+    """(meta, selected rows, generator of per-sample review dicts in the order of the rows)."""
+    frame, meta = read_predictions(predictions)
+    try:
+        shards = resolve_shards(shards_spec)
+    except ShardError as err:
+        raise ReviewError(str(err)) from err
+    if shards.manifest_sha256 != meta["manifest_sha256"]:
+        raise ReviewError(f"{predictions} was made from other shards: manifest {meta['manifest_sha256'][:12]}, "
+                          f"{shards.manifest_path} is {shards.manifest_sha256[:12]}")
+    rows = select_rows(frame, keys, worst, by, limit)
+    index = pd.concat([pd.read_parquet(shards.manifest_path.parent / info["index"])[["key", "shard"]]
+                       for info in shards.manifest["splits"].values()], ignore_index=True)
+    where = dict(zip(index.key, index.shard))
+    missing = sorted(set(rows.key) - set(where))
+    if missing:
+        raise ReviewError(f"{predictions}: key(s) {missing[:5]} are not in the shards {shards.manifest_path}")
+    labelled = shards.manifest.get("labelled_camera", "right")
+
+    def generate():
+        wanted = set(rows.key)
+        urls = sorted({str(shards.manifest_path.parent / where[k]) for k in wanted})
+        found = {}
+        for s in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
+            if s["__key__"] in wanted:
+                found[s["__key__"]] = s
+        for i, row in enumerate(rows.to_dict("records")):
+            s = found[row["key"]]
+            decoded = decode_sample(s)
+            gt = {p: row[f"gt_{p}"] for p in PARAMS}
+            pred = {p: row[f"pred_{p}"] for p in PARAMS}
+            out = {"index": i, "key": row["key"], "row": row, "left_png": s["left.png"], "right_png": s["right.png"],
+                   "size": decoded["left"].shape[1::-1], "labelled": labelled, "gt": gt, "pred": pred,
+                   "cameras": {f"{eye}_{who}": cams[eye] for who, cams in (("gt", rig_cameras(gt, labelled)),
+                                                                         ("pred", rig_cameras(pred, labelled)))
+                               for eye in ("left", "right")},
+                   "ref_gt": np.array([row["gt_X"], row["gt_Y"], row["gt_Z"]]),
+                   "ref_pred": np.array([row["pred_X"], row["pred_Y"], row["pred_Z"]]),
+                   "errors": {p: (pred[p] - gt[p]) * (180 / np.pi if p == "pitch" else 1.0) for p in PARAMS},
+                   "points_gt": None, "points_pred": None, "valid_pixels": 0}
+            if "disp" in decoded:
+                pixels = choose_pixels(decoded["disp"], budget, row["key"])
+                out["valid_pixels"] = int(np.isfinite(decoded["disp"]).sum())
+                if len(pixels[0]):
+                    out["points_gt"] = cloud(decoded["disp"], gt, pixels)
+                    out["points_pred"] = cloud(decoded["disp"], pred, pixels)
+            yield out
+
+    return meta, rows, generate()
+
+
+def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mcap: bool = True, **select) -> dict:
+    """Write the chosen formats; returns a summary (samples, clouds, files, bytes, seconds)."""
+    from viz.mcap_writer import McapReview
+    from viz.rerun_writer import RerunReview
+    meta, rows, samples = review_samples(predictions, shards_spec, **select)
+    if rows.empty:
+        raise ReviewError(f"{predictions}: no sample selected")
+    out.mkdir(parents=True, exist_ok=True)
+    writers = []
+    if rrd:
+        writers.append(RerunReview(out / "review.rrd", meta))
+    if mcap:
+        writers.append(McapReview(out / "review.mcap", meta))
+    start = time.perf_counter()
+    n, without_cloud = 0, 0
+    for sample in samples:
+        for w in writers:
+            w.write(sample)
+        n += 1
+        without_cloud += sample["points_gt"] is None
+    for w in writers:
+        w.close()
+    summary = {"samples": n, "samples_without_cloud": without_cloud, "seconds": round(time.perf_counter() - start, 3),
+               "files": {w.path.name: w.path.stat().st_size for w in writers},
+               "predictions": str(predictions), "checkpoint_sha256": meta["checkpoint_sha256"]}
+    write_json_atomic(out / "review.json", summary)
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pipeline review", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--predictions", type=Path, required=True, help="EVAL/predictions.parquet")
+    parser.add_argument("--shards", required=True, help="the shards the predictions were made from")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--rrd", action="store_true", help="write review.rrd (default: both formats)")
+    parser.add_argument("--mcap", action="store_true", help="write review.mcap (default: both formats)")
+    parser.add_argument("--limit", type=int, default=0, help="at most this many samples (default all)")
+    parser.add_argument("--worst", type=int, default=0, help="the N samples with the largest error of --by")
+    parser.add_argument("--by", default="", help="parameter for --worst (fx fy px py b d tx ty tz pitch)")
+    parser.add_argument("--keys", nargs="+", help="only these sample keys")
+    parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help=f"points per cloud (default {DEFAULT_BUDGET})")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    both = not (args.rrd or args.mcap)
+    try:
+        summary = review(args.predictions, args.shards, args.out, rrd=args.rrd or both, mcap=args.mcap or both,
+                         keys=args.keys, worst=args.worst, by=args.by, limit=args.limit, budget=args.budget)
+    except (ReviewError, EvalError) as err:
+        print(f"pipeline review: error: {err}", file=sys.stderr)
+        return 2
+    print(f"{summary['samples']} samples ({summary['samples_without_cloud']} without a point cloud) in "
+          f"{summary['seconds']} s: " + ", ".join(f"{args.out / k} ({v} bytes)" for k, v in summary["files"].items()))
+    if "review.rrd" in summary["files"]:
+        print(f"  open: rerun {args.out / 'review.rrd'}")
+    if "review.mcap" in summary["files"]:
+        print(f"  open {args.out / 'review.mcap'} in Foxglove (app.foxglove.dev: Open local file)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

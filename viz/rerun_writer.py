@@ -1,0 +1,76 @@
+"""The review in rerun (.rrd, saved without a viewer): `rerun REVIEW/review.rrd`.
+
+world (vehicle / left-camera FLU frame, ViewCoordinates.FLU)
+  world/cameras/<eye>_<gt|pred>   Transform3D (camera centre, world_from_optical) + Pinhole (K, RDF);
+                                  the images under the ground-truth cameras
+  world/points/gt, world/points/pred   clouds back-projected from the disparity map (siblings of the pinholes)
+  world/ref/gt, world/ref/pred          the reference 3D point
+errors/<param>   Scalars on the `sample` timeline (θp in degrees)
+table            TextDocument: the sample's row of the predictions table
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from model.network import PARAMS
+
+COLORS = {"gt": (40, 200, 80), "pred": (230, 60, 60)}
+
+
+def blueprint() -> rrb.Blueprint:
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Spatial3DView(origin="world", name="3D"),
+        rrb.Vertical(rrb.Spatial2DView(origin="world/cameras/left_gt", name="left"),
+                     rrb.Spatial2DView(origin="world/cameras/right_gt", name="right")),
+        rrb.Vertical(rrb.TimeSeriesView(origin="errors", name="errors (pred - gt)"),
+                     rrb.TextDocumentView(origin="table", name="sample")),
+        column_shares=[3, 2, 2]))
+
+
+class RerunReview:
+    def __init__(self, path: Path, meta: dict):
+        self.path = Path(path)
+        self.rec = rr.RecordingStream("stereocal_review", recording_id=meta["checkpoint_sha256"][:16])
+        self.rec.save(str(self.path), default_blueprint=blueprint())
+        self.rec.log("world", rr.ViewCoordinates.FLU, static=True)
+        self.rec.log("run", rr.TextDocument(json.dumps({k: meta[k] for k in ("checkpoint", "epoch", "dataset",
+                                                                              "trained_on", "caveat")}, indent=1),
+                                            media_type="text/markdown"), static=True)
+
+    def write(self, s: dict) -> None:
+        rec = self.rec
+        rec.set_time("sample", sequence=s["index"])
+        width, height = s["size"]
+        for name, (K, world_from_optical, centre) in s["cameras"].items():
+            who = name.rsplit("_", 1)[1]
+            path = f"world/cameras/{name}"
+            rec.log(path, rr.Transform3D(translation=centre, mat3x3=world_from_optical))
+            rec.log(path, rr.Pinhole(image_from_camera=K, resolution=[width, height],
+                                     camera_xyz=rr.ViewCoordinates.RDF, color=COLORS[who]))
+        rec.log("world/cameras/left_gt", rr.EncodedImage(contents=s["left_png"], media_type="image/png"))
+        rec.log("world/cameras/right_gt", rr.EncodedImage(contents=s["right_png"], media_type="image/png"))
+        for who in ("gt", "pred"):
+            points = s[f"points_{who}"]
+            if points is not None:
+                rec.log(f"world/points/{who}", rr.Points3D(points, colors=COLORS[who], radii=0.02))
+            else:
+                rec.log(f"world/points/{who}", rr.Clear(recursive=False))
+            rec.log(f"world/ref/{who}", rr.Points3D(s[f"ref_{who}"][None], colors=COLORS[who], radii=0.08))
+        for p in PARAMS:
+            rec.log(f"errors/{p}", rr.Scalars(s["errors"][p]))
+        row = s["row"]
+        lines = [f"### {s['key']}", "", "| parameter | ground truth | predicted | error |", "|---|---|---|---|"]
+        lines += [f"| {p} | {row[f'gt_{p}']:.5g} | {row[f'pred_{p}']:.5g} | {s['errors'][p]:.4g}"
+                  f"{' deg' if p == 'pitch' else ''} |" for p in PARAMS]
+        lines += ["", f"valid disparity pixels: {s['valid_pixels']}"]
+        rec.log("table", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()

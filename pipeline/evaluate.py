@@ -16,7 +16,6 @@ Daimler fx error by 10; these tables do neither.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import io
 import json
 import math

@@ -28,7 +28,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from model.losses import LOSS_DEFAULTS, build_loss
-from model.network import MODEL_DEFAULTS, PARAMS, build_model
+from model.network import MODEL_DEFAULTS, build_model
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.shards.writer import write_atomic, write_json_atomic
 

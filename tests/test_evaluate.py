@@ -8,7 +8,6 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 
 from model.network import PARAMS
 from pipeline import evaluate, ingest, train

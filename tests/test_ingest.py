@@ -3,7 +3,6 @@
 import json
 import math
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -14,10 +13,8 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 import webdataset as wds
 
-from model import camera
 from pipeline import ingest
 from pipeline.shards.writer import sha256_file
 from pipeline.transforms import PARAMS, cvgl_cameras

@@ -1,6 +1,5 @@
 """Losses: finite at pitch 0 and V_y at infinity, disentangled gradients, rotation terms that constrain."""
 
-import math
 
 import pytest
 import torch

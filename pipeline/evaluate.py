@@ -83,6 +83,11 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
                   f"extrinsics (b, tx, ty, tz, θp) mean different things there ({shards.manifest['extrinsic_semantics']}"
                   "); intrinsics and d are comparable, extrinsic errors are not")
         print(f"pipeline eval: caveat: {caveat}", file=sys.stderr)
+    if shards.manifest.get("label_stats_split") == "train":
+        constant_source, train_stats = "train mean", shards.manifest["label_stats"]
+    else:   # shards without a train split (e.g. a Daimler test set): the labels the model was trained on
+        constant_source = f"mean of the model's {state['dataset']} training labels"
+        train_stats = {p: {"mean": float(model.scaler.mean[i])} for i, p in enumerate(PARAMS)}
     loader, _ = make_loader(urls, total, batch_size, workers, 0, 0, train=False)
     rows, skipped = [], 0
     for batch in loader:
@@ -105,7 +110,8 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
     meta = {"checkpoint": str(path.resolve()), "checkpoint_sha256": sha256_file(path), "epoch": state["epoch"],
             "run": str(run.resolve()), "run_config": config, "architecture": state["architecture"],
             "trained_on": state["dataset"], "dataset": shards.dataset, "manifest": str(shards.manifest_path.resolve()),
-            "manifest_sha256": shards.manifest_sha256, "label_stats_train": shards.manifest["label_stats"],
+            "manifest_sha256": shards.manifest_sha256, "label_stats_train": train_stats,
+            "constant_source": constant_source,
             "split": split, "skipped": skipped, "caveat": caveat}
     return write_predictions(out / "predictions.parquet", rows, meta)
 
@@ -166,7 +172,7 @@ def format_tables(scores: dict, meta: dict) -> tuple[str, str]:
     lines.append("|---|---|" + "---|" * len(cols))
     csv_lines = ["predictor,metric,N," + ",".join(cols)]
     for who, label in (("model", meta["architecture"]["model"] + " / " + meta["run_config"]["loss"]),
-                       ("constant", "constant (train mean)")):
+                       ("constant", f"constant ({meta.get('constant_source', 'train mean')})")):
         for metric in ("MAE", "MedAE", "nMAE"):
             values = [scores[who][metric][p] for p in PARAMS]
             lines.append(f"| {label} | {metric} | " + " | ".join(f"{v:.4g}" for v in values) + " |")

@@ -163,7 +163,8 @@ def scores_table(rows: list[tuple[str, dict, str]], title: str) -> str:
     lines += ["", "| evaluation | predictor | " + " | ".join(_header()) + " |", "|---|---|" + "---|" * len(PARAMS)]
     for label, scores, _ in rows:
         for who in ("model", "constant"):
-            lines.append(f"| {label} | {who} | " + " | ".join(f"{scores[who]['MAE'][p]:.4g}" for p in PARAMS) + " |")
+            name = who if who == "model" else f"constant ({scores.get('constant_source', 'train mean')})"
+            lines.append(f"| {label} | {name} | " + " | ".join(f"{scores[who]['MAE'][p]:.4g}" for p in PARAMS) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -222,7 +223,8 @@ def experiment(recipe: dict, out: Path, progress: bool = True) -> dict:
         predictions = evaluate.predict(model_run, str(dshards), out / "eval-daimler" / root.name, "best", "test")
         scored = evaluate.score(predictions)
         _, meta = evaluate.read_predictions(predictions)
-        drows.append((f"{model_name} on {label}", scored["scores"], meta["caveat"]))
+        drows.append((f"{model_name} on {label}", {**scored["scores"], "constant_source": meta["constant_source"]},
+                      meta["caveat"]))
     (out / "daimler.md").write_text(scores_table(drows, "# Forward pass on Daimler-layout shards"))
     summary = {"wall_s": round(time.time() - start, 1), "commit": commit(), "recipe": recipe,
                "test_samples": n, "train_samples": manifest["splits"]["train"]["samples"], "comparison": line,

@@ -118,3 +118,9 @@ def test_eval_on_other_dataset_prints_the_caveat(trained, tmp_path):
     evaluate.predict(trained / "run", str(tmp_path / "mbs"), tmp_path / "ev")
     result = evaluate.score(tmp_path / "ev" / "predictions.parquet")
     assert "Caveat" in result["markdown"] and "'cvgl'" in result["markdown"] and "'daimler'" in result["markdown"]
+    # no train split in these shards: the constant row is the mean of the labels the model was trained on
+    assert "constant (mean of the model's cvgl training labels)" in result["markdown"]
+    train_fx = json.loads((trained / "shards" / "manifest.json").read_text())["label_stats"]["fx"]["mean"]
+    frame, _ = evaluate.read_predictions(tmp_path / "ev" / "predictions.parquet")
+    assert result["scores"]["constant"]["MAE"]["fx"] == pytest.approx(float((frame.gt_fx - train_fx).abs().mean()),
+                                                                      rel=1e-6)

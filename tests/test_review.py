@@ -3,7 +3,10 @@ back-projection (OpenCV's reprojectImageTo3D), and bad input."""
 
 import io
 import json
+import subprocess
+import sys
 import tarfile
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -108,6 +111,10 @@ def test_rrd_and_mcap_read_back_and_match_an_independent_back_projection(daimler
     samples = shard_samples(daimler / "shards")
     keys = list(preds.index)   # review order = predictions order
     rrd = str(tmp_path / "review.rrd")
+    rerun_bin = Path(sys.executable).with_name("rerun")
+    if rerun_bin.exists():   # the viewer's own verifier, shipped in the wheel
+        r = subprocess.run([str(rerun_bin), "rrd", "verify", rrd], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and "verified without error" in r.stdout + r.stderr, r.stderr
     entities = {c.entity_path for c in RrdReader(rrd).stream().to_chunks()}
     for e in ("/world", "/world/cameras/left_gt", "/world/cameras/right_pred", "/world/points/gt",
               "/world/points/pred", "/world/ref/gt", "/errors/fx", "/table"):

@@ -71,8 +71,9 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
     if not urls:
         raise EvalError(f"{shards.manifest_path}: no {split!r} split (splits: {sorted(shards.splits)})")
     config = state["config"]
-    model = build_model({k: config[k] for k in ("model", "backbone", "shared_towers", "weights", "head_hidden")},
-                        {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
+    # the checkpoint holds every weight: the pretrained file it may have started from is not needed
+    model = build_model({**{k: config[k] for k in ("model", "backbone", "shared_towers", "head_hidden")},
+                         "weights": ""}, {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
     if model.architecture != state["architecture"]:
         raise EvalError(f"{path}: architecture {state['architecture']} does not rebuild ({model.architecture})")
     model.load_state_dict(state["model"])

@@ -1,7 +1,8 @@
-"""`pipeline ingest cvgl`: a raw dataset to webdataset shards, one parquet index per split,
+"""`pipeline ingest {cvgl,daimler}`: a raw dataset to webdataset shards, one parquet index per split,
 manifest.json and rejects.parquet (DESIGN.md, "Stored data").
 
-Inputs are split by episode, sorted by key and cut into fixed chunks; chunk j
+Inputs are split by episode (CVGL; Daimler keeps the dataset's own splits), sorted by key and cut into
+fixed chunks; chunk j
 of a split becomes shard j, built by one worker, written under a temporary
 name and renamed when complete, with a sidecar (_parts/<shard>.json) holding
 its rows, its rejects and the hash of its plan. A rerun reuses every shard

@@ -135,6 +135,12 @@ def test_rrd_and_mcap_read_back_and_match_an_independent_back_projection(daimler
             np.testing.assert_allclose(np.array(logged[0]).reshape(3, 3).T, K, rtol=1e-6)   # column-major
         opt, valid = independent_points(samples[key])
         assert len(clouds[i]) == valid.sum()
+        # the rerun cloud is in W: the same points moved by the left camera's pose (written out by hand)
+        c, s_ = np.cos(row["gt_pitch"]), np.sin(row["gt_pitch"])
+        world_from_flu = np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])
+        flu_from_optical = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+        expected = opt[valid] @ (world_from_flu @ flu_from_optical).T + [row["gt_tx"], row["gt_ty"], row["gt_tz"]]
+        np.testing.assert_allclose(np.array(clouds[i]), expected, rtol=1e-4, atol=1e-3)
         # the MCAP cloud is in the labelled (left) camera's optical frame: exactly what OpenCV returns
         msg = by_topic["/points/gt"][i][1]
         assert msg.frame_id == "cam_left_gt"

@@ -182,7 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--rrd", action="store_true", help="write review.rrd (default: both formats)")
     parser.add_argument("--mcap", action="store_true", help="write review.mcap (default: both formats)")
-    parser.add_argument("--limit", type=int, default=0, help="at most this many samples (default all)")
+    parser.add_argument("--limit", type=int, default=200,
+                        help="at most this many samples (default 200; 0 = all: the selected samples' encoded images "
+                             "are held in memory while the files are written)")
     parser.add_argument("--worst", type=int, default=0, help="the N samples with the largest error of --by")
     parser.add_argument("--by", default="", help="parameter for --worst (fx fy px py b d tx ty tz pitch)")
     parser.add_argument("--keys", nargs="+", help="only these sample keys")

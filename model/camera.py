@@ -38,6 +38,7 @@ __all__ = [
     "disparity_map_to_points",
     "vanishing_points",
     "world_origin_image",
+    "rescale_pixels",
     "rescale_intrinsics",
     "horizontal_fov_to_focal",
     "carla_to_world",
@@ -266,13 +267,30 @@ def world_origin_image(P: Tensor, eps: float = 1e-12) -> Tensor:
     return _unit(_sign_aligned(P)[:, :, 3], dim=-1, eps=eps)
 
 
+def rescale_pixels(uv: Tensor, scale_x: Tensor, scale_y: Tensor, offset_x: Tensor | None = None,
+                   offset_y: Tensor | None = None) -> Tensor:
+    """Pixel coordinates after a resize by (scale_x, scale_y) = (W'/W, H'/H), then a pad (offset > 0) or crop.
+
+    With pixel centres at integers, a resize maps u' = (u + 0.5) s - 0.5 (the convention of cv2.resize).
+
+    Args:
+        uv: (B,N,2) pixels; scale_x, scale_y: (B,); offset_x, offset_y: (B,) pixels, default 0.
+    Returns:
+        (B,N,2).
+    """
+    _require(uv.dim() == 3 and uv.shape[-1] == 2 and scale_x.shape == scale_y.shape == uv.shape[:1],
+             "uv must be (B,N,2) and the scales (B,)", uv)
+    scale = torch.stack([scale_x, scale_y], -1).unsqueeze(1)
+    offset = torch.stack([torch.zeros_like(scale_x) if offset_x is None else offset_x,
+                          torch.zeros_like(scale_y) if offset_y is None else offset_y], -1).unsqueeze(1)
+    return (uv + 0.5) * scale - 0.5 + offset
+
+
 def rescale_intrinsics(K: Tensor, scale_x: Tensor, scale_y: Tensor, offset_x: Tensor | None = None,
                        offset_y: Tensor | None = None) -> Tensor:
     """Intrinsics of an image resized by (scale_x, scale_y) = (W'/W, H'/H), then padded or cropped.
 
-    With pixel centres at integers, a resize maps u' = (u + 0.5) s - 0.5 (the
-    convention of cv2.resize), so px' = (px + 0.5) sx - 0.5 and fx' = fx sx;
-    padding by o pixels on the left/top adds o (cropping: o < 0).
+    The principal point moves like any pixel (rescale_pixels): px' = (px + 0.5) sx - 0.5 + ox; fx' = fx sx.
 
     Args:
         K: (B,3,3); scale_x, scale_y: (B,); offset_x, offset_y: (B,) pixels, default 0.
@@ -282,10 +300,8 @@ def rescale_intrinsics(K: Tensor, scale_x: Tensor, scale_y: Tensor, offset_x: Te
     _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and scale_x.shape == scale_y.shape == K.shape[:1],
              "K must be (B,3,3) and the scales (B,)", K)
     fx, fy, px, py = matrix_to_intrinsics(K)
-    ox = torch.zeros_like(px) if offset_x is None else offset_x
-    oy = torch.zeros_like(py) if offset_y is None else offset_y
-    return intrinsics_matrix(fx * scale_x, fy * scale_y, (px + 0.5) * scale_x - 0.5 + ox,
-                             (py + 0.5) * scale_y - 0.5 + oy)
+    principal = rescale_pixels(torch.stack([px, py], -1).unsqueeze(1), scale_x, scale_y, offset_x, offset_y)[:, 0]
+    return intrinsics_matrix(fx * scale_x, fy * scale_y, principal[:, 0], principal[:, 1])
 
 
 def horizontal_fov_to_focal(fov: Tensor, width: Tensor) -> Tensor:

@@ -53,18 +53,19 @@ def encode_png(bgr: np.ndarray, compression: int) -> bytes:
     return buf.tobytes()
 
 
-def decode_sample(sample: dict) -> dict:
+def decode_sample(sample: dict, images: bool = True, disparity: bool = True) -> dict:
     """A shard sample (webdataset dict of bytes) to arrays: left/right RGB uint8 (H,W,3), calib dict, disp (H,W) float32.
 
-    Disparity follows the Cityscapes encoding d = (p - 1) / 256, p = 0 invalid (NaN here).
+    Disparity follows the Cityscapes encoding d = (p - 1) / 256, p = 0 invalid (NaN here). images / disparity:
+    False skips decoding those members.
     """
     out = {"__key__": sample["__key__"], "calib": json.loads(sample["calib.json"])}
-    for name in ("left", "right"):
+    for name in ("left", "right") if images else ():
         bgr = cv2.imdecode(np.frombuffer(sample[f"{name}.png"], np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
             raise ValueError(f"{sample['__key__']}: {name}.png does not decode")
         out[name] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    if "disp.png" in sample:
+    if disparity and "disp.png" in sample:
         out["disp"] = disparity_from_png(cv2.imdecode(np.frombuffer(sample["disp.png"], np.uint8), cv2.IMREAD_UNCHANGED))
     return out
 

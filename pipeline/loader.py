@@ -94,7 +94,7 @@ def decode_training_sample(sample: dict, dense_points: int = 0) -> dict:
     {"__corrupt__": key, "error": ...} (skipped and counted by collate)."""
     key = sample.get("__key__", "?")
     try:
-        s = decode_sample(sample)
+        s = decode_sample(sample, disparity=bool(dense_points))
         calib = s["calib"]
         out = {"key": key,
                "left": torch.from_numpy(np.ascontiguousarray(s["left"].transpose(2, 0, 1))),

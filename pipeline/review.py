@@ -122,11 +122,11 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
                 found[s["__key__"]] = s
         for i, row in enumerate(rows.to_dict("records")):
             s = found[row["key"]]
-            decoded = decode_sample(s)
+            decoded = decode_sample(s, images=False)   # the images are logged as stored
             gt = {p: row[f"gt_{p}"] for p in PARAMS}
             pred = {p: row[f"pred_{p}"] for p in PARAMS}
             out = {"index": i, "key": row["key"], "row": row, "left_png": s["left.png"], "right_png": s["right.png"],
-                   "size": decoded["left"].shape[1::-1], "labelled": labelled, "gt": gt, "pred": pred,
+                   "size": tuple(decoded["calib"]["image_size"]), "labelled": labelled, "gt": gt, "pred": pred,
                    "cameras": {f"{eye}_{who}": cams[eye] for who, cams in (("gt", rig_cameras(gt, labelled)),
                                                                          ("pred", rig_cameras(pred, labelled)))
                                for eye in ("left", "right")},

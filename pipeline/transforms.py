@@ -29,11 +29,6 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
-def stored_coordinate(raw: float, scale: float, offset: float = 0.0) -> float:
-    """Pixel coordinate after a resize by `scale` and a pad by `offset` (pixel centres at integers, as cv2.resize)."""
-    return (raw + 0.5) * scale - 0.5 + offset
-
-
 @dataclass(frozen=True)
 class Fit:
     """How a raw image maps onto the stored one: resize to `resized`, then pad to `size`;
@@ -287,15 +282,17 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
         if depth is None:
             raise RejectError("missing_file", f"{loaded['sources']['right']}: no RightDepth_ array for d")
         h0, w0 = depth.shape
+        raw = []
         for fu, fv in targets:
             hit = nearest_valid_pixel(lambda rows, cols: smooth_depth_region(depth, rows, cols), depth.shape,
                                       (fu * (w0 - 1), fv * (h0 - 1)))
             if hit is None:
                 raise RejectError("no_reference_pixel", f"{loaded['sources']['right']}: no pixel of finite depth "
                                                         "on a smooth surface for the reference pixel")
-            uv.append((stored_coordinate(hit[0], sx), stored_coordinate(hit[1], sy)))
+            raw.append(hit)
             depths.append(float(depth[hit[1], hit[0]]))
             ds.append(np.nan)
+        uv = camera.rescale_pixels(_t([raw]), _t([sx]), _t([sy]))[0].tolist()
     elif d_mode == "sgbm":
         disp = right_view_disparity(left_small, right_small)
         valid = np.isfinite(disp)

@@ -293,3 +293,14 @@ def test_rectified_partner_and_optical_axes():
     assert torch.allclose(c[1], torch.tensor([0.0, -0.5, 0.0], dtype=torch.float64))  # pitch keeps y
     W = cam.optical_to_world_rotation(cam.pitch_to_rotation(torch.zeros(1)))[0]
     assert torch.equal(W @ torch.tensor([0.0, 0, 1]), torch.tensor([1.0, 0, 0]))       # optical z is forward
+
+
+def test_rescale_pixels_moves_points_like_the_principal_point():
+    uv = torch.tensor([[[0.0, 0.0], [1023.5, 511.5]]], dtype=torch.float64)
+    s = torch.tensor([150 / 2048], dtype=torch.float64), torch.tensor([150 / 1024], dtype=torch.float64)
+    out = cam.rescale_pixels(uv, *s, None, torch.tensor([3.0], dtype=torch.float64))
+    assert torch.allclose(out[0, 1], torch.tensor([74.5, 77.5], dtype=torch.float64))   # centre stays centre, + pad
+    assert torch.allclose(out[0, 0], torch.tensor([0.5 * 150 / 2048 - 0.5, 0.5 * 150 / 1024 - 0.5 + 3.0],
+                                                  dtype=torch.float64))
+    with pytest.raises(ValueError, match="got shape"):
+        cam.rescale_pixels(torch.zeros(2, 2), *s)

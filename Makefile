@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN = $(VENV)/bin
 STAMP = $(VENV)/.installed
 
-.PHONY: demo test install clean
+.PHONY: demo test test-slow install clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,6 +21,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# The checks too long for CI (tens of minutes on 2 cores), run by hand; see the README.
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -m slow -s
 
 clean:
 	rm -rf $(VENV) demo-out

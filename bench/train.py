@@ -79,6 +79,7 @@ def main(argv=None) -> int:
     parser.add_argument("--pairs", type=int, default=960, help="pairs to render when --shards is not given")
     parser.add_argument("--paper", action="store_true", help="use manifests/train-paper-gpu.toml (Inception-v3)")
     parser.add_argument("--batches", type=int, default=20, help="training batches per epoch (default 20)")
+    parser.add_argument("--fusion", choices=("late", "parallax"), help="override the recipe's fusion (default late)")
     args = parser.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="stereocal-bench-train-"))
     shards = args.shards
@@ -91,6 +92,8 @@ def main(argv=None) -> int:
     config = tomllib.loads((ROOT / "manifests" / recipe).read_text())["train"]
     config.update({"shards": str(shards), "out": str(work / "run"), "epochs": 2, "max_batches": args.batches,
                    "val_split": ""})
+    if args.fusion:
+        config["fusion"] = args.fusion
     start = time.perf_counter()
     train.train(train.make_config(config), progress=False)
     wall = time.perf_counter() - start
@@ -107,7 +110,7 @@ def main(argv=None) -> int:
     bound = decode_bound(urls)
     rate0, rate2 = loader_rate(urls, total, 0), loader_rate(urls, total, 2)
     report = {
-        "recipe": recipe, "backbone": config.get("backbone"), "image_size": manifest["config"]["size"],
+        "recipe": recipe, "backbone": config.get("backbone"), "fusion": config.get("fusion", "late"), "image_size": manifest["config"]["size"],
         "batch_size": config.get("batch_size"), "device": "cuda" if __import__("torch").cuda.is_available() else "cpu",
         "train_samples_per_s": round(rows[-1]["samples_per_s"], 1),
         "data_wait_fraction": round(rows[-1]["data_wait_fraction"], 4),

@@ -45,6 +45,9 @@ __all__ = [
     "rectified_partner_centre",
     "optical_to_world_rotation",
     "rotation_to_quaternion",
+    "relative_optical_rotation",
+    "rotation_homography",
+    "warp_by_homography",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -355,3 +358,57 @@ def rotation_to_quaternion(R: Tensor) -> Tensor:
     q = candidates[torch.arange(R.shape[0]), diag.argmax(-1)]               # the best conditioned one
     q = q / q.norm(dim=-1, keepdim=True)
     return torch.where(q[:, 3:] < 0, -q, q)
+
+
+def relative_optical_rotation(pitch: Tensor) -> Tensor:
+    """Rotation from the reference camera's optical frame to that of a camera pitched by `pitch` relative to it.
+
+    Convention: the reference camera's FLU frame is W (CVGL: the left camera); the other camera's
+    world_from_flu is R_y(pitch), positive looks down. R_rel = A R_y(pitch)^T A^T, so that
+    p_opt_other = R_rel p_opt_ref for a pure rotation.
+
+    Args:
+        pitch: (B,) radians.
+    Returns:
+        R_rel: (B,3,3).
+    """
+    _require(pitch.dim() == 1, "pitch must be (B,)", pitch)
+    return world_to_optical_rotation(pitch_to_rotation(pitch)) @ _flu_to_optical(pitch).T
+
+
+def rotation_homography(K: Tensor, R: Tensor) -> Tensor:
+    """H = K R K^-1: where a pixel of one camera lands in a camera of the same K rotated by R (no translation).
+
+    Args:
+        K: (B,3,3) intrinsics of both cameras; R: (B,3,3) optical-to-optical rotation (relative_optical_rotation).
+    Returns:
+        H: (B,3,3) acting on homogeneous pixels (pixel centres at integers).
+    """
+    _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and R.shape == K.shape, "K and R must both be (B,3,3)", R)
+    return K @ R @ torch.linalg.inv(K)
+
+
+def warp_by_homography(image: Tensor, H: Tensor) -> tuple[Tensor, Tensor]:
+    """Resample `image` at H x for every pixel x of the output (bilinear), e.g. to undo a rotation between views.
+
+    Args:
+        image: (B,C,H,W); H: (B,3,3) from output pixels to input pixels (pixel centres at integers).
+    Returns:
+        warped: (B,C,H,W), zero where H x falls outside the image or behind the camera;
+        valid: (B,1,H,W) 1 where it falls inside.
+    """
+    _require(image.dim() == 4 and H.shape == (image.shape[0], 3, 3), "image must be (B,C,H,W) and H (B,3,3)", H)
+    b, _, h, w = image.shape
+    v, u = torch.meshgrid(torch.arange(h, dtype=H.dtype, device=H.device),
+                          torch.arange(w, dtype=H.dtype, device=H.device), indexing="ij")
+    pixels = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, -1, 3)
+    mapped = pixels @ H.transpose(-1, -2)
+    z = mapped[..., 2:]
+    front = z > 1e-9
+    uv = mapped[..., :2] / torch.where(front, z, torch.ones_like(z))
+    # grid_sample's normalised coordinates with align_corners=False: pixel centre i at (2i + 1) / n - 1
+    grid = torch.stack([(2 * uv[..., 0] + 1) / w - 1, (2 * uv[..., 1] + 1) / h - 1], -1)
+    grid = torch.where(front, grid, torch.full_like(grid, -2.0)).reshape(b, h, w, 2).to(image.dtype)
+    warped = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    valid = (grid.abs() <= 1).all(-1, keepdim=True).permute(0, 3, 1, 2).to(image.dtype)
+    return warped, valid

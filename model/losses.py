@@ -117,8 +117,9 @@ class Weighting(nn.Module):
 class CalibrationLoss(nn.Module):
     """One of the paper's losses (LOSSES) with a weighting (WEIGHTINGS)."""
 
-    def __init__(self, config: dict, scaler: nn.Module, proxy_scale: torch.Tensor):
+    def __init__(self, config: dict, scaler: nn.Module, proxy_scale: torch.Tensor, d_floor: float = 1e-3):
         super().__init__()
+        self.d_floor = d_floor
         config = loss_config(config)
         self.name, self.dense_points = config["loss"], config["dense_points"]
         self.scaler = scaler
@@ -139,7 +140,11 @@ class CalibrationLoss(nn.Module):
             scale = self.proxy_scale.to(gt_phys.dtype)
             uv = batch["uv"].to(gt_phys.dtype)
             X_gt = reference_points(gt_phys, uv)
-            X_k = reference_points(disentangled(pred_phys, gt_phys, PARAMS), uv.repeat(len(PARAMS), 1))
+            # a predicted d <= 0 is behind the camera; there the proxy's gradient would push d to -inf (the error
+            # saturates at |X| as d -> -inf), so the proxy sees d floored at the smallest training d
+            floored = torch.where(torch.arange(len(PARAMS), device=pred_phys.device) == INDEX["d"],
+                                  pred_phys.clamp_min(self.d_floor), pred_phys)
+            X_k = reference_points(disentangled(floored, gt_phys, PARAMS), uv.repeat(len(PARAMS), 1))
             per_k = ((X_k.view(len(PARAMS), B, 3) - X_gt) / scale).abs().mean(-1)
             for i, p in enumerate(PARAMS):
                 metrics[f"3d/{p}"] = per_k[i].detach()
@@ -209,4 +214,5 @@ def loss_config(overrides: dict) -> dict:
 def build_loss(config: dict, scaler: nn.Module, stats: dict) -> CalibrationLoss:
     """A loss from its config (LOSS_DEFAULTS keys); the 3D proxy is scaled by the label std of X, Y, Z."""
     scale = torch.tensor([stats[c]["std"] if c in stats else 1.0 for c in ("X", "Y", "Z")])
-    return CalibrationLoss(config, scaler, scale)
+    d_floor = max(float(stats.get("d", {}).get("min", 0.0)), 1e-3)
+    return CalibrationLoss(config, scaler, scale, d_floor)

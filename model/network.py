@@ -11,7 +11,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from model import camera
 from model.backbones import BACKBONES, build_backbone, conv_bn
+from model.parallax import ParallaxBranch, grey
 
 PARAMS = ("fx", "fy", "px", "py", "b", "d", "tx", "ty", "tz", "pitch")   # the paper's column order
 
@@ -22,7 +24,14 @@ MODEL_DEFAULTS = {
     "shared_towers": True,   # one tower for both images (False: separate weights)
     "weights": "",           # local file of pretrained backbone weights ("" = train from scratch)
     "head_hidden": [120, 84],  # the paper's regressor head, one per parameter
+    "fusion": "late",        # late: the paper (pooled tower features concatenated); parallax: adds model/parallax.py
+    "derotate": "auto",      # parallax: undo the predicted pitch first; auto = the dataset's pitch is relative (cvgl)
 }
+ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate")
+FUSIONS = ("late", "parallax")
+# with fusion "parallax": what the towers predict (and the derotation uses), and what sees the parallax too
+FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
+FROM_PARALLAX = ("b", "tx", "ty", "tz")
 MODELS = ("ugcl", "deepfocal", "deephomo")
 
 
@@ -49,7 +58,7 @@ class ParamScaler(nn.Module):
 class ParamHeads(nn.Module):
     """One small MLP per parameter (120-84-1 in the paper) and a free 3x3 rotation head."""
 
-    def __init__(self, features: int, hidden=(120, 84)):
+    def __init__(self, features: int, hidden=(120, 84), names=PARAMS):
         super().__init__()
 
         def mlp(out):
@@ -59,7 +68,7 @@ class ParamHeads(nn.Module):
                 cin = h
             return nn.Sequential(*layers, nn.Linear(cin, out))
 
-        self.heads = nn.ModuleList(mlp(1) for _ in PARAMS)
+        self.heads = nn.ModuleList(mlp(1) for _ in names)
         self.rotation = mlp(9)
 
     def forward(self, f):
@@ -70,16 +79,40 @@ class ParamHeads(nn.Module):
 
 
 class StereoNet(nn.Module):
-    """The paper's network: a tower per image (shared or separate weights), features concatenated, heads."""
+    """The paper's network: a tower per image (shared or separate weights), features concatenated, heads.
 
-    def __init__(self, backbone: str, shared: bool, weights: str, hidden):
+    fusion "parallax" (beyond the paper): the towers' heads predict K and the pitch, which derotate the
+    right image for model/parallax.py; the heads of b and t see the towers' and the parallax features.
+    """
+
+    def __init__(self, backbone: str, shared: bool, weights: str, hidden, fusion: str = "late",
+                 scaler: ParamScaler | None = None, derotate: bool = True):
         super().__init__()
         self.left = build_backbone(backbone, weights or None)
         self.right = self.left if shared else build_backbone(backbone, weights or None)
-        self.heads = ParamHeads(2 * self.left.features, hidden)
+        towers = 2 * self.left.features
+        if fusion == "late":
+            self.heads, self.parallax = ParamHeads(towers, hidden), None
+        else:
+            self.heads = ParamHeads(towers, hidden, FROM_TOWERS)
+            self.scaler, self.parallax = scaler, ParallaxBranch(derotate)
+            self.parallax_heads = ParamHeads(towers + self.parallax.features, hidden, FROM_PARALLAX)
+            self.register_buffer("order", torch.tensor([(FROM_TOWERS + FROM_PARALLAX).index(p) for p in PARAMS]),
+                                 persistent=False)
 
     def forward(self, batch):
-        return self.heads(torch.cat([self.left(batch["left"]), self.right(batch["right"])], -1))
+        f = torch.cat([self.left(batch["left"]), self.right(batch["right"])], -1)
+        out = self.heads(f)
+        if self.parallax is None:
+            return out
+        # the derotation uses the towers' K and pitch, detached (the zero slots, b and t, are not read)
+        first = torch.cat([out["params"], out["params"].new_zeros(len(f), len(FROM_PARALLAX))], -1)[:, self.order]
+        p = {name: v for name, v in zip(PARAMS, self.scaler.physical(first.detach().float()).unbind(-1))}
+        K = camera.intrinsics_matrix(p["fx"].clamp_min(1.0), p["fy"].clamp_min(1.0), p["px"], p["py"])
+        g = self.parallax(batch["left"], batch["right"], K, p["pitch"])
+        # the towers' features are context here, not trained by it: the towers learn K, d and pitch, the branch b and t
+        second = self.parallax_heads(torch.cat([f.detach(), g], -1))["params"]
+        return {"params": torch.cat([out["params"], second], -1)[:, self.order], "rotation": out["rotation"]}
 
 
 class DeepFocal(nn.Module):
@@ -115,7 +148,6 @@ class DeepHomo(nn.Module):
         self.heads = ParamHeads(1024, hidden)
 
     def forward(self, batch):
-        grey = lambda x: (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2]).unsqueeze(1)
         return self.heads(self.body(torch.cat([grey(batch["left"]), grey(batch["right"])], 1) * 2 - 1))
 
 
@@ -139,6 +171,10 @@ def model_config(overrides: dict) -> dict:
     config = {**MODEL_DEFAULTS, **overrides}
     if config["model"] not in MODELS:
         raise ValueError(f"unknown model {config['model']!r}; choose from {MODELS}")
+    if config["fusion"] not in FUSIONS:
+        raise ValueError(f"unknown fusion {config['fusion']!r}; choose from {FUSIONS}")
+    if config["derotate"] not in ("auto", True, False):
+        raise ValueError(f"derotate must be auto, true or false, got {config['derotate']!r}")
     if config["backbone"] not in BACKBONES:
         raise ValueError(f"unknown backbone {config['backbone']!r}; choose from {BACKBONES}")
     return config
@@ -148,13 +184,15 @@ def build_model(config: dict, stats: dict) -> CalibrationModel:
     """A model from its config (MODEL_DEFAULTS keys) and the manifest's label statistics."""
     config = model_config(config)
     hidden = tuple(config["head_hidden"])
+    scaler = ParamScaler(stats)
     if config["model"] == "ugcl":
-        net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden)
+        net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden, config["fusion"],
+                        scaler, config["derotate"] is not False)
     elif config["model"] == "deepfocal":
         net = DeepFocal(hidden)
     else:
         net = DeepHomo(hidden)
-    architecture = {k: config[k] for k in ("model", "backbone", "shared_towers", "head_hidden")}
+    architecture = {k: config[k] for k in ARCHITECTURE_KEYS}
     if config["model"] != "ugcl":
         architecture["backbone"] = config["model"]
-    return CalibrationModel(net, ParamScaler(stats), {**architecture, "params": list(PARAMS)})
+    return CalibrationModel(net, scaler, {**architecture, "params": list(PARAMS)})

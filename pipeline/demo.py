@@ -19,11 +19,11 @@ from pipeline.synth.cli import synth_cvgl
 
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
 DEMO_DEFAULTS = {
-    "synth": {"episodes": 120, "frames": 2, "size": 150, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
+    "synth": {"episodes": 1500, "frames": 1, "size": 48, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
               "supersample": 2},
-    "ingest": {"shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.7, "test": 0.3}},
-    "train": {"model": "ugcl", "backbone": "small", "loss": "ugcl-vp-wc-r", "weighting": "uncertainty", "epochs": 8,
-              "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0},
+    "ingest": {"size": 48, "shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.7, "test": 0.3}},
+    "train": {"model": "ugcl", "backbone": "small", "fusion": "parallax", "loss": "ugcl-vp-wc-r",
+              "weighting": "uncertainty", "epochs": 10, "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0},
 }
 
 

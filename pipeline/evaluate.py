@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 import torch
 
 from model.losses import projection_proxies, reference_points
-from model.network import PARAMS, build_model
+from model.network import ARCHITECTURE_KEYS, PARAMS, build_model
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
 from pipeline.train import TrainError, to_device
@@ -72,7 +72,7 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
         raise EvalError(f"{shards.manifest_path}: no {split!r} split (splits: {sorted(shards.splits)})")
     config = state["config"]
     # the checkpoint holds every weight: the pretrained file it may have started from is not needed
-    model = build_model({**{k: config[k] for k in ("model", "backbone", "shared_towers", "head_hidden")},
+    model = build_model({**{k: config[k] for k in ARCHITECTURE_KEYS if k in config},
                          "weights": ""}, {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
     if model.architecture != state["architecture"]:
         raise EvalError(f"{path}: architecture {state['architecture']} does not rebuild ({model.architecture})")

@@ -251,6 +251,8 @@ def train(config: dict, progress: bool = True) -> dict:
     random.seed(config["seed"])
     np.random.seed(config["seed"])
     stats = shards.manifest["label_stats"]
+    if config["derotate"] == "auto":   # CVGL's pitch rotates the right view against the left; Daimler pairs are rectified
+        config = {**config, "derotate": shards.dataset == "cvgl"}
     model = build_model(_subset(config, MODEL_DEFAULTS), stats)
     loss = build_loss(_subset(config, LOSS_DEFAULTS), model.scaler, stats)
     module = TrainModule(model, loss).to(device)
@@ -364,6 +366,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--separate-towers", dest="shared_towers", action="store_false", default=None,
                         help="separate tower weights for the two images (default: shared)")
     parser.add_argument("--weights", help="local file of pretrained backbone weights")
+    parser.add_argument("--fusion", choices=("late", "parallax"),
+                        help="late: the paper's; parallax: adds a derotated block-matching branch (default late)")
     parser.add_argument("--loss", choices=("baseline", "cpl", "ugcl-vp", "ugcl-vp-wc", "ugcl-vp-wc-r"),
                         help="default ugcl-vp-wc-r")
     parser.add_argument("--weighting", choices=("sigmoid", "uncertainty", "fixed"), help="default uncertainty")

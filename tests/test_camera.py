@@ -304,3 +304,69 @@ def test_rescale_pixels_moves_points_like_the_principal_point():
                                                   dtype=torch.float64))
     with pytest.raises(ValueError, match="got shape"):
         cam.rescale_pixels(torch.zeros(2, 2), *s)
+
+
+# --- derotation (the parallax branch) ---------------------------------------------
+
+
+def test_rotation_homography_maps_a_pixel_to_the_rotated_camera():
+    """Same centre, camera 2 pitched: H x_1 lands where project_points puts the point in camera 2."""
+    K, pitch, _ = random_cameras(4)
+    centre = torch.zeros(4, 3, dtype=K.dtype)
+    points, uv, _ = points_in_front(K, torch.zeros(4, dtype=K.dtype), centre, 20)
+    uv2, depth2 = cam.project_points(cam.camera_projection_matrix(K, pitch, centre), points)
+    H = cam.rotation_homography(K, cam.relative_optical_rotation(pitch))
+    mapped = torch.cat([uv, torch.ones_like(uv[..., :1])], -1) @ H.transpose(-1, -2)
+    assert (depth2 > 0).all()
+    torch.testing.assert_close(mapped[..., :2] / mapped[..., 2:], uv2, atol=1e-8, rtol=0)
+    # inverse round trip, and a pitch of 0 is the identity
+    back = mapped @ torch.linalg.inv(H).transpose(-1, -2)
+    torch.testing.assert_close(back[..., :2] / back[..., 2:], uv, atol=1e-8, rtol=0)
+    torch.testing.assert_close(cam.rotation_homography(K, cam.relative_optical_rotation(torch.zeros(4, dtype=K.dtype))),
+                               torch.eye(3, dtype=K.dtype).expand(4, 3, 3))
+
+
+def test_relative_rotation_matches_cv2_rodrigues():
+    """A camera pitched down by p sees reference-frame vectors rotated by +p about the optical x axis (the scene
+    moves up in its image): Rodrigues of (p, 0, 0)."""
+    pitch = torch.tensor([0.3, -0.2], dtype=torch.float64)
+    R = cam.relative_optical_rotation(pitch)
+    for i, p in enumerate(pitch.tolist()):
+        expected, _ = cv2.Rodrigues(np.array([p, 0.0, 0.0]))
+        np.testing.assert_allclose(R[i].numpy(), expected, atol=1e-12)
+
+
+def test_warp_by_homography_matches_cv2_warp_perspective():
+    rng = np.random.default_rng(3)
+    image = cv2.GaussianBlur(rng.uniform(0, 1, (40, 50)).astype(np.float32), (5, 5), 1.5)
+    K = cam.intrinsics_matrix(*(torch.tensor([v], dtype=torch.float64) for v in (45.0, 45.0, 24.5, 19.5)))
+    H = cam.rotation_homography(K, cam.relative_optical_rotation(torch.tensor([0.08], dtype=torch.float64)))
+    warped, valid = cam.warp_by_homography(torch.from_numpy(image)[None, None], H)
+    ours = warped[0, 0].numpy()
+    expected = cv2.warpPerspective(image, H[0].numpy(), (50, 40), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    inside = valid[0, 0].numpy() > 0
+    # away from the border (where bilinear taps straddle it) the two resamplers agree
+    core = cv2.erode(inside.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert 0.5 < core.mean() < 1.0                          # part of the view rotates out of the image
+    np.testing.assert_allclose(ours[core], expected[core], atol=2e-3)
+    far_outside = ~cv2.dilate(inside.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert far_outside.any() and (ours[far_outside] == 0).all()
+
+
+def test_gradcheck_rotation_homography():
+    K, pitch, _ = random_cameras(2)
+    K.requires_grad_(True)
+    pitch.requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda k, p: cam.rotation_homography(k, cam.relative_optical_rotation(p)),
+                                    (K, pitch))
+
+
+@pytest.mark.parametrize("call", [
+    lambda: cam.relative_optical_rotation(torch.zeros(2, 1)),
+    lambda: cam.rotation_homography(torch.eye(3)[None], torch.eye(3)),
+    lambda: cam.warp_by_homography(torch.zeros(1, 8, 8), torch.eye(3)[None]),
+])
+def test_derotation_shape_checks(call):
+    with pytest.raises(ValueError, match=r"got shape \("):
+        call()

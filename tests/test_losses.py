@@ -175,3 +175,22 @@ def test_models_forward_and_unknown_keys():
         build_model({"backbon": "small"}, stats)
     with pytest.raises(ValueError, match="unknown loss"):
         build_loss({"loss": "ugcl-xyz"}, ParamScaler(STATS), STATS)
+
+
+def test_3d_proxy_does_not_push_a_negative_disparity_further_negative():
+    """Without a floor, a predicted d < 0 puts the point behind the camera, the proxy error saturates as d -> -inf
+    and its gradient pushes d there (it did in training: d errors grew from 5 to 25 px). With the floor (the
+    smallest training d) the proxy has no gradient below it, and the MAE pulls d back towards the truth."""
+    b = batch()
+    loss = make("cpl")
+    scaler = ParamScaler(STATS).double()
+    i = PARAMS.index("d")
+    for d_phys, proxy_grad_expected in ((-2.0, False), (4.0, True)):
+        pred = prediction(b, noise=0.0)
+        with torch.no_grad():
+            pred["params"][:, i] = scaler.normalise(torch.full((4, 10), d_phys, dtype=torch.float64))[:, i]
+        losses, _ = loss(pred, b)
+        g_proxy = torch.autograd.grad(losses["3d"].sum(), pred["params"], retain_graph=True)[0][:, i]
+        g_total = torch.autograd.grad(losses["total"].sum(), pred["params"])[0][:, i]
+        assert (g_proxy.abs() > 0).all() == proxy_grad_expected, (d_phys, g_proxy)
+        assert (g_total < 0).all()    # gradient descent raises d towards the truth (about 8 px) in both cases

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from model.losses import LOSSES
-from pipeline import ingest, train
+from pipeline import demo, ingest, train
 from pipeline.synth.cli import synth_cvgl
 
 SIZE = 48
@@ -54,6 +54,8 @@ def test_overfits_a_few_hundred_samples(shards, tmp_path):
 
 @pytest.mark.parametrize("loss", LOSSES)
 def test_every_loss_variant_beats_the_constant_predictor(shards, tmp_path, loss, record_property):
+    """The paper's late fusion on 210 rigs learns fx and θp; b needs the parallax branch and about a thousand rigs
+    (the slow test below, at the demo's budget)."""
     _, rows = run(shards, tmp_path / loss, loss=loss, epochs=10)
     const = constant_predictor_mae(shards)
     final = {p: rows[-1][f"val/abs_err/{p}"] for p in const}
@@ -61,6 +63,32 @@ def test_every_loss_variant_beats_the_constant_predictor(shards, tmp_path, loss,
     record_property("constant_mae", const)
     print(f"\n{loss}: held-out MAE {final} vs constant predictor {const}")
     assert final["fx"] < const["fx"] and final["pitch"] < const["pitch"], (final, const)
+
+
+@pytest.fixture(scope="module")
+def demo_shards(tmp_path_factory):
+    """The demo's data budget (manifests/demo.toml): synthesised and ingested exactly as `pipeline demo` does."""
+    root = tmp_path_factory.mktemp("demo_budget")
+    s = demo.DEMO_DEFAULTS["synth"]
+    synth_cvgl(root / "raw", s["episodes"], s["frames"], s["size"], s["seed"], s["towns"], s["supersample"],
+               demo.DEMO_DEFAULTS["ingest"]["workers"], progress=False)
+    ingest.ingest("cvgl", root / "raw", root / "shards", ingest.make_config(demo.DEMO_DEFAULTS["ingest"]),
+                  progress=False)
+    return root / "shards"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("loss", LOSSES)
+def test_at_the_demo_budget_every_loss_variant_beats_the_constant_on_fx_b_pitch(demo_shards, tmp_path, loss):
+    """The demo's recipe with each loss: held-out MAE below the training mean's on fx, b and θp (minutes each)."""
+    config = train.make_config({**demo.DEMO_DEFAULTS["train"], "loss": loss, "shards": str(demo_shards),
+                                "out": str(tmp_path / loss)})
+    train.train(config, progress=False)
+    last = train.read_metrics(tmp_path / loss)[-1]
+    const = constant_predictor_mae(demo_shards)
+    final = {p: last[f"val/abs_err/{p}"] for p in const}
+    print(f"\n{loss} at the demo budget: held-out MAE {final} vs constant predictor {const}")
+    assert all(final[p] < const[p] for p in const), (final, const)
 
 
 def test_torchrun_two_ranks_uneven_shards(shards, tmp_path):

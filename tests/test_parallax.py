@@ -1,0 +1,102 @@
+"""The parallax branch: block matching recovers known shifts, and derotating a rendered pair with its true
+K and pitch leaves only the parallax of its translation (none for a pure rotation)."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from model.network import PARAMS, build_model
+from model.parallax import ParallaxBranch, block_match, grey
+from pipeline.synth import cvgl
+
+SIZE = 64
+
+
+def texture(h=48, w=56, seed=0):
+    rng = np.random.default_rng(seed)
+    return torch.from_numpy(cv2.GaussianBlur(rng.uniform(0, 1, (h, w)).astype(np.float32), (3, 3), 0.8))[None, None]
+
+
+@pytest.mark.parametrize("du,dv", [(0, 0), (3, -2), (-4, 1)])
+def test_block_match_recovers_a_known_shift(du, dv):
+    left = texture()
+    right = torch.roll(left, (dv, du), (2, 3))            # left(u, v) == right(u + du, v + dv)
+    flow = block_match(left, right, radius=5, temperature=0.02)    # sharper than the default: near-exact
+    core = flow[0, :, 8:-8, 8:-8]
+    assert flow.shape == (1, 3, 48, 56)
+    for got, want in ((core[0], du), (core[1], dv)):
+        err = (got - want).abs()
+        assert err.median() < 0.01 and err.quantile(0.95) < 0.1, (err.median(), err.quantile(0.95))
+    assert core[2].median() > 0.9                       # a confident peak on texture
+
+
+def test_block_match_is_not_confident_on_a_flat_image():
+    flat = torch.full((1, 1, 20, 20), 0.5)
+    assert block_match(flat, flat, radius=3)[0, 2].max() < 0.1
+
+
+def test_block_match_and_grey_check_shapes():
+    with pytest.raises(ValueError, match=r"\(1, 3, 8, 8\)"):
+        block_match(torch.zeros(1, 3, 8, 8), torch.zeros(1, 3, 8, 8), 2)
+    with pytest.raises(ValueError, match=r"\(1, 1, 8, 8\)"):
+        grey(torch.zeros(1, 1, 8, 8))
+
+
+def rendered_pair(tmp_path, overrides):
+    folder = cvgl.write_episode(tmp_path, "Town01", 0, 1, SIZE, seed=4, overrides=overrides)
+    truth = json.loads((folder / "truth.json").read_text())
+    load = lambda name: torch.from_numpy(cv2.imread(str(folder / name))[..., ::-1].copy()).permute(2, 0, 1)[None] / 255.0
+    K = torch.tensor(truth["K"], dtype=torch.float32)[None]
+    pitch = torch.tensor([-np.radians(truth["params"]["pitch"])], dtype=torch.float32)   # CARLA's nose-up: ours down
+    return load("LeftRGB_000000.png"), load("RightRGB_000000.png"), K, pitch
+
+
+def displacement(left, right, K, pitch, derotate):
+    field = ParallaxBranch(derotate).displacement(left, right, K, pitch)
+    radius = round(0.1 * SIZE)
+    keep = (field[0, 2] > 0.5) & (field[0, 3] > 0.99)   # confident, and inside the derotated right image
+    return field[0, 0][keep] * radius, field[0, 1][keep] * radius
+
+
+def test_derotation_with_the_true_pitch_leaves_no_displacement_for_a_pure_rotation(tmp_path):
+    left, right, K, pitch = rendered_pair(tmp_path, {"right_x": 0.0, "right_y": 0.0, "right_z": 0.0,
+                                                     "right_pitch_deg": 12.0})
+    du, dv = displacement(left, right, K, pitch, derotate=True)
+    assert du.numel() > 0.1 * SIZE * SIZE
+    assert du.abs().median() < 0.3 and dv.abs().median() < 0.3, (du.abs().median(), dv.abs().median())
+    # without the derotation the 12-degree pitch is a large vertical displacement (beyond the search window)
+    _, dv_raw = displacement(left, right, K, pitch, derotate=False)
+    assert dv_raw.abs().median() > 3
+
+
+def test_a_lateral_offset_leaves_parallax_that_grows_toward_the_road(tmp_path):
+    """Right camera 0.6 m to the right, pitched 10 degrees: after derotation the scene moves left in the right
+    image (du < 0), most on the near road at the bottom of the image."""
+    left, right, K, pitch = rendered_pair(tmp_path, {"right_x": 0.0, "right_y": 0.6, "right_z": 0.0,
+                                                     "right_pitch_deg": -10.0, "left_pitch_deg": 6.0})
+    field = ParallaxBranch(True).displacement(left, right, K, pitch)[0]
+    du = field[0] * round(0.1 * SIZE)
+    keep = (field[2] > 0.5) & (field[3] > 0.99)
+    rows = torch.arange(SIZE).view(-1, 1).expand(SIZE, SIZE)
+    bottom, top = du[keep & (rows >= 48)], du[keep & (rows < 24)]
+    assert bottom.numel() > 50 and top.numel() > 50
+    assert bottom.median() < -1.0 and bottom.median() < top.median() - 0.5, (bottom.median(), top.median())
+
+
+def test_parallax_model_routes_translation_through_the_branch():
+    stats = {p: {"mean": 1.0, "std": 2.0} for p in PARAMS}
+    model = build_model({"fusion": "parallax"}, stats)
+    batch = {"left": torch.rand(2, 3, 48, 48), "right": torch.rand(2, 3, 48, 48)}
+    out = model(batch)
+    assert out["params"].shape == (2, 10) and out["rotation"].shape == (2, 3, 3)
+    # b depends on the parallax features; fx does not (it feeds the derotation, detached)
+    for name, expect in (("b", True), ("fx", False)):
+        model.zero_grad()
+        model(batch)["params"][:, PARAMS.index(name)].sum().backward()
+        grad = sum(p.grad.abs().sum() for p in model.net.parallax.body.parameters() if p.grad is not None)
+        assert (grad > 0) == expect, name
+    with pytest.raises(ValueError, match="fusion"):
+        build_model({"fusion": "early"}, stats)

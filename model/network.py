@@ -173,6 +173,8 @@ def model_config(overrides: dict) -> dict:
         raise ValueError(f"unknown model {config['model']!r}; choose from {MODELS}")
     if config["fusion"] not in FUSIONS:
         raise ValueError(f"unknown fusion {config['fusion']!r}; choose from {FUSIONS}")
+    if config["fusion"] != "late" and config["model"] != "ugcl":
+        raise ValueError(f"fusion {config['fusion']!r} is for the two-tower ugcl model, not {config['model']!r}")
     if config["derotate"] not in ("auto", True, False):
         raise ValueError(f"derotate must be auto, true or false, got {config['derotate']!r}")
     if config["backbone"] not in BACKBONES:

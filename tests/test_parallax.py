@@ -100,3 +100,5 @@ def test_parallax_model_routes_translation_through_the_branch():
         assert (grad > 0) == expect, name
     with pytest.raises(ValueError, match="fusion"):
         build_model({"fusion": "early"}, stats)
+    with pytest.raises(ValueError, match="two-tower"):
+        build_model({"model": "deephomo", "fusion": "parallax"}, stats)

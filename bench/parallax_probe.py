@@ -6,7 +6,7 @@ Renders (or reuses under --root) 1500 one-frame episodes at 48 px, ingests them 
 ridge regression from pooled features of each train pair to b, tx, ty, tz; prints the held-out MAE divided by the
 constant predictor's (1.0 = no information), for two feature sets:
 - true_parallax: the translation part of the true image motion of every left pixel (from the renderer's depth
-  and poses), 6x6 pooled, with the visible fraction per cell: an upper bound for a linear read-out;
+  and the labels), 6x6 pooled, with the visible fraction per cell: an upper bound for a linear read-out;
 - block_matching: model/parallax.py's block matching after derotating with the true K and pitch, pooled alike.
 """
 
@@ -45,30 +45,25 @@ def _pool(values: np.ndarray, visible: np.ndarray) -> np.ndarray:
     return np.concatenate([means.ravel(), m.mean((1, 3)).ravel()])
 
 
-def true_parallax(raw: Path, row) -> np.ndarray:
-    episode = (raw / row.source_left).parent
-    truth = json.loads((episode / "truth.json").read_text())
-    frame = truth["frames"][int(row.frame)]
-    K = np.array(truth["K"])
-    depth = np.load(episode / f"LeftDepth_{int(row.frame):06d}.npy")
-    h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w), np.arange(h))
-    rays = np.linalg.inv(K) @ np.stack([u.ravel(), v.ravel(), np.ones(h * w)])
-    finite = np.isfinite(depth.ravel())
-    A = np.array(camera.FLU_TO_OPTICAL)
-    L_rot, L_c, R_rot, R_c = (np.array(frame[k]) for k in ("left_rot", "left_centre", "right_rot", "right_centre"))
-    world = L_rot @ A.T @ (rays * np.where(finite, depth.ravel(), 1e3)) + L_c[:, None]
-
-    def project(centre):
-        p = A @ R_rot.T @ (world - centre[:, None])
-        return (K @ p)[:2] / (K @ p)[2], p[2]
-
-    moved, z = project(R_c)
-    rotated, _ = project(L_c)        # the right camera's rotation without its translation
-    visible = (finite & (z > 0.1) & (moved[0] > -0.5) & (moved[0] < w - 0.5) & (moved[1] > -0.5)
-               & (moved[1] < h - 0.5))
-    parallax = np.where(visible, moved - rotated, 0.0).reshape(2, h, w)
-    return _pool(parallax, visible.reshape(h, w))
+def true_parallax(raw: Path, frame: pd.DataFrame) -> np.ndarray:
+    """The left pixels' true motion into the right image minus the motion of the rotation alone, per sample."""
+    depth = torch.stack([torch.from_numpy(np.load((raw / row.source_left).parent
+                                                  / f"LeftDepth_{int(row.frame):06d}.npy")).double()
+                         for row in frame.itertuples()])
+    col = lambda c: torch.tensor(frame[c].values, dtype=torch.float64)
+    K = camera.intrinsics_matrix(col("fx"), col("fy"), col("px"), col("py"))
+    B, h, w = depth.shape
+    zeros, ones = torch.zeros(B, 3, dtype=torch.float64), torch.ones(B, dtype=torch.float64)
+    # CVGL's W is the left camera's FLU frame: back-project the left pixels (d = fx b / depth with b = 1)
+    points, finite = camera.disparity_map_to_points(col("fx")[:, None, None] / depth, K, ones, 0 * ones, zeros)
+    points = torch.nan_to_num(points).reshape(B, h * w, 3)
+    t = torch.stack([col("tx"), col("ty"), col("tz")], -1)
+    moved, z = camera.project_points(camera.camera_projection_matrix(K, col("pitch"), t), points)
+    rotated, _ = camera.project_points(camera.camera_projection_matrix(K, col("pitch"), zeros), points)
+    inside = (moved > -0.5).all(-1) & (moved[..., 0] < w - 0.5) & (moved[..., 1] < h - 0.5)
+    visible = (finite.reshape(B, -1) & (z > 0.1) & inside).reshape(B, h, w)
+    parallax = torch.where(visible[:, None], (moved - rotated).permute(0, 2, 1).reshape(B, 2, h, w), 0.0)
+    return np.stack([_pool(parallax[i].numpy(), visible[i].numpy()) for i in range(B)])
 
 
 def matched_parallax(raw: Path, frame: pd.DataFrame) -> np.ndarray:
@@ -110,8 +105,7 @@ def main(argv=None) -> int:
     train, test = (pd.read_parquet(shards / f"cvgl-{s}.parquet") for s in ("train", "test"))
     report = {"train_samples": len(train), "test_samples": len(test),
               "heldout_mae_over_constant": {
-                  "true_parallax": ridge_ratios(np.stack([true_parallax(raw, r) for r in train.itertuples()]), train,
-                                                np.stack([true_parallax(raw, r) for r in test.itertuples()]), test),
+                  "true_parallax": ridge_ratios(true_parallax(raw, train), train, true_parallax(raw, test), test),
                   "block_matching": ridge_ratios(matched_parallax(raw, train), train, matched_parallax(raw, test),
                                                  test)}}
     print(json.dumps(report, indent=1))

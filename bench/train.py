@@ -110,7 +110,8 @@ def main(argv=None) -> int:
     bound = decode_bound(urls)
     rate0, rate2 = loader_rate(urls, total, 0), loader_rate(urls, total, 2)
     report = {
-        "recipe": recipe, "backbone": config.get("backbone"), "fusion": config.get("fusion", "late"), "image_size": manifest["config"]["size"],
+        "recipe": recipe, "backbone": config.get("backbone"), "fusion": config.get("fusion", "late"),
+        "image_size": manifest["config"]["size"],
         "batch_size": config.get("batch_size"), "device": "cuda" if __import__("torch").cuda.is_available() else "cpu",
         "train_samples_per_s": round(rows[-1]["samples_per_s"], 1),
         "data_wait_fraction": round(rows[-1]["data_wait_fraction"], 4),

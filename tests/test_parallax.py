@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from model import camera
 from model.network import PARAMS, build_model
 from model.parallax import ParallaxBranch, block_match, grey
 from pipeline.synth import cvgl
@@ -50,7 +51,8 @@ def rendered_pair(tmp_path, overrides):
     truth = json.loads((folder / "truth.json").read_text())
     load = lambda name: torch.from_numpy(cv2.imread(str(folder / name))[..., ::-1].copy()).permute(2, 0, 1)[None] / 255.0
     K = torch.tensor(truth["K"], dtype=torch.float32)[None]
-    pitch = torch.tensor([-np.radians(truth["params"]["pitch"])], dtype=torch.float32)   # CARLA's nose-up: ours down
+    carla = truth["params"]
+    _, pitch = camera.carla_to_world(torch.tensor([[carla["x"], carla["y"], carla["z"]]]), torch.tensor([carla["pitch"]]))
     return load("LeftRGB_000000.png"), load("RightRGB_000000.png"), K, pitch
 
 

@@ -48,6 +48,7 @@ __all__ = [
     "relative_optical_rotation",
     "rotation_homography",
     "warp_by_homography",
+    "stereo_extrinsics",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -374,6 +375,23 @@ def relative_optical_rotation(pitch: Tensor) -> Tensor:
     """
     _require(pitch.dim() == 1, "pitch must be (B,)", pitch)
     return world_to_optical_rotation(pitch_to_rotation(pitch)) @ _flu_to_optical(pitch).T
+
+
+def stereo_extrinsics(pitch: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    """OpenCV's stereo extrinsics (stereoCalibrate / stereoRectify's R, T) of a rig whose left camera is W.
+
+    Convention: W is the left camera's FLU frame (CVGL); the right camera has world_from_flu = R_y(pitch)
+    and centre t in W. Then x_right_opt = R x_left_opt + T with R = A R_y(pitch)^T A^T and T = -R A t.
+
+    Args:
+        pitch: (B,) radians; t: (B,3) metres.
+    Returns:
+        R: (B,3,3); T: (B,3) metres.
+    """
+    _require(t.dim() == 2 and t.shape[-1] == 3 and pitch.shape == t.shape[:1], "t must be (B,3) and pitch (B,)", t)
+    R = relative_optical_rotation(pitch)
+    T = -(R @ (_flu_to_optical(t) @ t.unsqueeze(-1))).squeeze(-1)
+    return R, T
 
 
 def rotation_homography(K: Tensor, R: Tensor) -> Tensor:

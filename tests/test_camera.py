@@ -336,6 +336,24 @@ def test_relative_rotation_matches_cv2_rodrigues():
         np.testing.assert_allclose(R[i].numpy(), expected, atol=1e-12)
 
 
+def test_stereo_extrinsics_map_left_optical_to_right_optical():
+    """R, T of OpenCV's stereo convention: projecting X_left_opt with (rvec(R), T) by cv2.projectPoints lands
+    where our right camera's P projects the world point."""
+    rng = np.random.default_rng(5)
+    pitch = torch.tensor([0.25, -0.4], dtype=torch.float64)
+    t = torch.tensor([[0.3, -0.8, 0.2], [-0.5, 1.1, -0.3]], dtype=torch.float64)
+    K = cam.intrinsics_matrix(*(torch.tensor([v, v], dtype=torch.float64) for v in (80.0, 82.0, 40.0, 35.0)))
+    R, T = cam.stereo_extrinsics(pitch, t)
+    A = np.array(cam.FLU_TO_OPTICAL)
+    for i in range(2):
+        world = np.c_[rng.uniform(8, 20, 30), rng.uniform(-4, 4, 30), rng.uniform(-2, 2, 30)]
+        ours, _ = cam.project_points(cam.camera_projection_matrix(K[i:i + 1], pitch[i:i + 1], t[i:i + 1]),
+                                     torch.from_numpy(world)[None])
+        rvec, _ = cv2.Rodrigues(R[i].numpy())
+        theirs, _ = cv2.projectPoints(world @ A.T, rvec, T[i].numpy(), K[i].numpy(), None)
+        np.testing.assert_allclose(ours[0].numpy(), theirs[:, 0], atol=1e-9)
+
+
 def test_warp_by_homography_matches_cv2_warp_perspective():
     rng = np.random.default_rng(3)
     image = cv2.GaussianBlur(rng.uniform(0, 1, (40, 50)).astype(np.float32), (5, 5), 1.5)

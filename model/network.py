@@ -24,7 +24,8 @@ MODEL_DEFAULTS = {
     "shared_towers": True,   # one tower for both images (False: separate weights)
     "weights": "",           # local file of pretrained backbone weights ("" = train from scratch)
     "head_hidden": [120, 84],  # the paper's regressor head, one per parameter
-    "fusion": "late",        # late: the paper (pooled tower features concatenated); parallax: adds model/parallax.py
+    "fusion": "auto",        # late: the paper (pooled tower features concatenated); parallax: adds model/parallax.py,
+                             # which learns b and t where late fusion cannot; auto: parallax for ugcl, late for the peers
     "derotate": "auto",      # parallax: undo the predicted pitch first; auto = the dataset's pitch is relative (cvgl)
 }
 ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate")
@@ -171,6 +172,8 @@ def model_config(overrides: dict) -> dict:
     config = {**MODEL_DEFAULTS, **overrides}
     if config["model"] not in MODELS:
         raise ValueError(f"unknown model {config['model']!r}; choose from {MODELS}")
+    if config["fusion"] == "auto":
+        config["fusion"] = "parallax" if config["model"] == "ugcl" else "late"
     if config["fusion"] not in FUSIONS:
         raise ValueError(f"unknown fusion {config['fusion']!r}; choose from {FUSIONS}")
     if config["fusion"] != "late" and config["model"] != "ugcl":

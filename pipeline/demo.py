@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import math
 import sys
 import time
 import tomllib
@@ -19,9 +20,9 @@ from pipeline.synth.cli import synth_cvgl
 
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
 DEMO_DEFAULTS = {
-    "synth": {"episodes": 1500, "frames": 1, "size": 48, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
+    "synth": {"episodes": 1750, "frames": 1, "size": 48, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
               "supersample": 2},
-    "ingest": {"size": 48, "shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.7, "test": 0.3}},
+    "ingest": {"size": 48, "shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.6, "val": 0.1, "test": 0.3}},
     "train": {"model": "ugcl", "backbone": "small", "fusion": "parallax", "loss": "ugcl-vp-wc-r",
               "weighting": "uncertainty", "epochs": 10, "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0},
 }
@@ -84,12 +85,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  training run        {run}  ({len(rows)} epochs of {recipe['train']['loss']}, {t_train:.0f} s; "
           f"metrics.csv, best.pt, last.pt)")
     prefix = "val" if any(k.startswith("val/") for k in last) else "train"
-    split = ("val" if "val" in manifest["splits"] else "test") if prefix == "val" else "train"
     units = {"fx": "px", "b": "m", "pitch": "deg"}
-    errors = ", ".join(f"{p} {last[f'{prefix}/abs_err/{p}'] * (57.29577951308232 if p == 'pitch' else 1):.3g} "
+    errors = ", ".join(f"{p} {last[f'{prefix}/abs_err/{p}'] * (math.degrees(1) if p == 'pitch' else 1):.3g} "
                        f"{units[p]}" for p in units)
-    print(f"    last epoch, MAE on the {split} split: {errors}")
-    predictions = evaluate.predict(run, str(shards), args.out / "eval", "best", split)
+    print(f"    last epoch, MAE on the {prefix} split ({'selection' if prefix == 'val' else 'training data'}): "
+          f"{errors}")
+    # the test split is never seen by training or by the choice of best.pt: it is scored here only
+    predictions = evaluate.predict(run, str(shards), args.out / "eval", "best", "test")
     result = evaluate.score(predictions)
     print(f"  evaluation          {args.out / 'eval'}  (predictions.parquet, scores.md, scores.csv)\n")
     print(result["markdown"])

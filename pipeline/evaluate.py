@@ -33,6 +33,7 @@ from model.network import ARCHITECTURE_KEYS, PARAMS, build_model
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
 from pipeline.train import TrainError, to_device
+from pipeline.transforms import UNITS as SI_UNITS
 
 UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
          "pitch": "deg"}
@@ -49,6 +50,30 @@ def _proxies(params: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     X = reference_points(params, uv)
     V, W = projection_proxies(params)
     return torch.cat([X, V[:, :, 0], V[:, :, 1], V[:, :, 2], W], -1)   # (B, 15) in PROXIES order
+
+
+def check_scorable(state: dict, shards, split: str, path: Path) -> None:
+    """Refuse what would give wrong or optimistic numbers: shards of another image size than the model was
+    trained on (K would be read at the wrong scale), and the split that chose the checkpoint."""
+    if "trained_on" not in state or "selection" not in state:
+        raise EvalError(f"{path}: checkpoint without 'trained_on' / 'selection' records (made by an older stereocal); "
+                        "train it again")
+    check_image_size(state["trained_on"]["image_size"], shards, path)
+    chosen = state["selection"]["split"]
+    if chosen and chosen == split and state["manifest_sha256"] == shards.manifest_sha256:
+        raise EvalError(f"{path}: this checkpoint was chosen on the {split!r} split of {shards.manifest_path} "
+                        f"(best.pt and early stopping): scores there are optimistic; score another split (test)")
+
+
+def check_image_size(trained: list, shards, source: Path) -> None:
+    try:
+        stored = shards.image_size
+    except ShardError as err:
+        raise EvalError(str(err)) from err
+    if list(trained) != stored:
+        raise EvalError(f"{source}: the model was trained on {trained[0]}x{trained[1]} images, "
+                        f"{shards.manifest_path} holds {stored[0]}x{stored[1]} (field 'config.size'): its predictions "
+                        f"would be at the wrong scale; ingest again with --size {trained[0]}")
 
 
 def checkpoint_path(run: Path, ckpt: str) -> Path:
@@ -70,6 +95,7 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
     urls, total = shards.urls(split)
     if not urls:
         raise EvalError(f"{shards.manifest_path}: no {split!r} split (splits: {sorted(shards.splits)})")
+    check_scorable(state, shards, split, path)
     config = state["config"]
     # the checkpoint holds every weight: the pretrained file it may have started from is not needed
     model = build_model({**{k: config[k] for k in ARCHITECTURE_KEYS if k in config},
@@ -109,6 +135,7 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
     if not rows:
         raise EvalError(f"{shards.manifest_path}: the {split!r} split gave no decodable sample")
     meta = {"checkpoint": str(path.resolve()), "checkpoint_sha256": sha256_file(path), "epoch": state["epoch"],
+            "selection": state["selection"], "trained_image_size": state["trained_on"]["image_size"],
             "run": str(run.resolve()), "run_config": config, "architecture": state["architecture"],
             "trained_on": state["dataset"], "dataset": shards.dataset, "manifest": str(shards.manifest_path.resolve()),
             "manifest_sha256": shards.manifest_sha256, "label_stats_train": train_stats,
@@ -119,7 +146,11 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
 
 def write_predictions(path: Path, rows: list[dict], meta: dict) -> Path:
     """Rows and their provenance (parquet schema metadata) in one file, atomically."""
-    table = pa.Table.from_pylist(rows).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
+    table = pa.Table.from_pylist(rows)
+    # units in each field's metadata: the data stay in SI units (θp in radians), whatever the tables print
+    fields = [f.with_metadata({"unit": SI_UNITS.get(f.name.split("_", 1)[-1], "1")})
+              if f.name.startswith(("gt_", "pred_")) else f for f in table.schema]
+    table = table.cast(pa.schema(fields)).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
     pq.write_table(table, buf)
@@ -160,11 +191,19 @@ def score_frame(frame: pd.DataFrame, train_means: dict) -> dict:
     return out
 
 
+def selection_text(selection: dict) -> str:
+    if not selection["split"]:
+        return "the last epoch (no selection split)"
+    where = "the val split" if selection["split"] == "val" else "rigs held out of the train split"
+    return f"chosen on {where} ({selection['samples']} samples, {selection['rigs']} rigs)"
+
+
 def format_tables(scores: dict, meta: dict) -> tuple[str, str]:
     """(markdown, csv) in the paper's column order."""
     cols = [f"{HEADERS.get(p, p)} ({UNITS[p]})" for p in PARAMS]
     lines = [f"Scores on the {meta['split']} split of {meta['dataset']}: N = {scores['N']} samples "
-             f"(errors divided by N); checkpoint epoch {meta['epoch']} ({meta['checkpoint_sha256'][:12]}).",
+             f"(errors divided by N); checkpoint epoch {meta['epoch']} ({meta['checkpoint_sha256'][:12]}), "
+             f"{selection_text(meta['selection'])}.",
              "MAE, MedAE: mean and median absolute error in the units shown (θp in degrees); "
              "nMAE: normalised MAE = MAE / mean |GT| (unitless).", ""]
     if meta.get("caveat"):

@@ -40,7 +40,8 @@ INGEST_DEFAULTS = {
     "workers": 1,                           # parallel worker processes, one shard each at a time
     "ref_pixels": [[0.3, 0.85], [0.7, 0.85]],  # reference pixel targets (u/(W-1), v/(H-1)) in the labelled
                                             # image: lower image, where the road is; the first gives d
-    "split": {"train": 0.7, "test": 0.3},   # fractions of episodes per split (train, val, test)
+    "split": {"train": 0.6, "val": 0.1, "test": 0.3},  # fractions of rigs (episodes) per split; val selects the
+                                            # checkpoint, test is only scored (Daimler: val carved from train)
     "test_towns": [],                       # split by town instead: these towns are test ...
     "val_towns": [],                        # ... these val, the rest train
     "seed": 0,                              # seed of the episode shuffle before splitting
@@ -242,6 +243,25 @@ def assign_splits(groups: dict[str, str], config: dict) -> dict[str, str]:
     return result
 
 
+def carve_val(items: list, config: dict) -> dict[str, str]:
+    """Group -> "val" for the rigs carved out of a raw train split that has no val split of its own.
+
+    A rig is a town (Cityscapes: a city, one rig each in our renders); carving needs at least two rigs in
+    train, so that training keeps one. The carved fraction is val / (train + val) of the split setting.
+    """
+    if any(i.split == "val" for i in items):
+        return {}
+    train = {i.group: i.town for i in items if i.split == "train"}
+    rigs = sorted(set(train.values()))
+    fraction = config["split"].get("val", 0.0) / max(config["split"].get("train", 0.0) + config["split"].get("val", 0.0),
+                                                     1e-12)
+    if len(rigs) < 2 or fraction <= 0:
+        return {}
+    order = [rigs[i] for i in np.random.default_rng(config["seed"]).permutation(len(rigs))]
+    chosen = set(order[:min(len(rigs) - 1, max(1, round(fraction * len(rigs))))])
+    return {g: "val" for g, town in train.items() if town in chosen}
+
+
 def _file_stamp(root: Path, rel: str) -> list:
     st = (root / rel).stat()
     return [rel, st.st_size, st.st_mtime_ns]
@@ -301,6 +321,7 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
         items.append(item)
     if all(i.split in SPLITS for i in items):   # the dataset's own splits (Cityscapes layout)
         split_of = {i.group: i.split for i in items}
+        split_of.update(carve_val(items, config))
     else:
         split_of = assign_splits({i.group: i.town for i in items}, config)
     tasks, parts = [], {}
@@ -427,8 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cvgl", help="CVGL (CARLA): episode layout or the .npy array release",
                        description="Ingest CVGL: <root>/<town>/episode_<n>/ folders or the .npy array release.")
     _common_arguments(p)
-    p.add_argument("--split", type=_split_arg, help="episode fractions, e.g. train=0.7,test=0.3 (default) or "
-                                                   "train=0.6,val=0.1,test=0.3")
+    p.add_argument("--split", type=_split_arg, help="fractions of episodes (rigs) per split (default "
+                                                   "train=0.6,val=0.1,test=0.3)")
     p.add_argument("--test-towns", type=_list_arg, help="split by town: these towns are test, the rest train")
     p.add_argument("--val-towns", type=_list_arg, help="with --test-towns: val towns")
     p.add_argument("--units", choices=cvgl.CHOICES["units"], help="params.txt position units (default m)")

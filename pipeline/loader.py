@@ -48,6 +48,20 @@ class ShardSet:
     def manifest_sha256(self) -> str:
         return hashlib.sha256(self.manifest_path.read_bytes()).hexdigest()
 
+    @property
+    def image_size(self) -> list[int]:
+        """[width, height] of the stored images (ingest stores size x size)."""
+        size = self.manifest.get("config", {}).get("size")
+        if not isinstance(size, int):
+            raise ShardError(f"{self.manifest_path}: field 'config.size' (the stored image size) is missing")
+        return [size, size]
+
+    def trained_on(self) -> dict:
+        """What a model trained on these shards expects of the shards it is later given."""
+        return {"dataset": self.dataset, "image_size": self.image_size,
+                "extrinsic_semantics": self.manifest.get("extrinsic_semantics", ""),
+                "labelled_camera": self.manifest.get("labelled_camera", "")}
+
     def urls(self, split: str) -> tuple[list[str], int]:
         shards = self.splits.get(split, [])
         return [u for u, _ in shards], sum(n for _, n in shards)
@@ -131,21 +145,42 @@ def collate(samples: list[dict]) -> dict:
     return batch
 
 
+@dataclass(frozen=True)
+class KeyFilter:
+    """Which sample keys a stream yields: only `keep` (when given), never `drop` (a val set carved out of train)."""
+    keep: frozenset | None = None
+    drop: frozenset = frozenset()
+
+    def accepts(self, key: str) -> bool:
+        return (self.keep is None or key in self.keep) and key not in self.drop
+
+
 class ShardStream(IterableDataset):
     """Samples of the shards of this rank and DataLoader worker, in a deterministic per-epoch order."""
 
     def __init__(self, urls: list[str], epoch: int, seed: int, rank: int = 0, world: int = 1,
-                 shuffle_buffer: int = 0, repeat: bool = False, dense_points: int = 0):
+                 shuffle_buffer: int = 0, repeat: bool = False, dense_points: int = 0,
+                 keys: KeyFilter | None = None):
         super().__init__()
         self.urls, self.epoch, self.seed = list(urls), epoch, seed
         self.rank, self.world, self.shuffle_buffer, self.repeat = rank, world, shuffle_buffer, repeat
-        self.dense_points = dense_points
+        self.dense_points, self.keys = dense_points, keys or KeyFilter()
+        # fewer shards than ranks: every rank reads every shard and keeps every world-th sample instead
+        self.by_sample = len(self.urls) < world
 
     def shards_of(self, worker: int, workers: int) -> list[str]:
         urls = list(self.urls)
         if self.shuffle_buffer:
             random.Random(self.seed * 1_000_003 + self.epoch).shuffle(urls)
-        return urls[self.rank::self.world][worker::workers]
+        return (urls if self.by_sample else urls[self.rank::self.world])[worker::workers]
+
+    def _mine(self, samples):
+        """This rank's samples that pass the key filter (before decoding: a skipped sample costs no decode)."""
+        for i, sample in enumerate(samples):
+            if self.by_sample and i % self.world != self.rank:
+                continue
+            if self.keys.accepts(sample.get("__key__", "")):
+                yield sample
 
     def __iter__(self):
         info = get_worker_info()
@@ -155,7 +190,7 @@ class ShardStream(IterableDataset):
             return
         for cycle in itertools.count():
             ds = wds.WebDataset(mine, shardshuffle=False, nodesplitter=None, workersplitter=None,
-                                handler=_log_and_continue, empty_check=False)
+                                handler=_log_and_continue, empty_check=False).compose(self._mine)
             if self.shuffle_buffer:
                 ds = ds.shuffle(self.shuffle_buffer, initial=self.shuffle_buffer,
                                 rng=random.Random(hash((self.seed, self.epoch, self.rank, worker, cycle))))
@@ -184,16 +219,18 @@ def _init_worker(_: int) -> None:
 
 def make_loader(urls: list[str], total: int, batch_size: int, workers: int, epoch: int, seed: int, rank: int = 0,
                 world: int = 1, shuffle_buffer: int = 0, train: bool = True, dense_points: int = 0,
-                max_batches: int = 0):
-    """(iterator over batches, number of batches). Training: every rank gets the same number of batches."""
+                max_batches: int = 0, keys: KeyFilter | None = None):
+    """(iterator over batches, number of batches). Training: every rank gets the same number of batches.
+
+    total: the samples the stream yields over all ranks (after `keys`); shards are split by rank, or by
+    sample when there are fewer shards than ranks.
+    """
     if not urls:
         raise ShardError("no shards to read")
-    per_rank = len(urls[rank::world])
-    if per_rank == 0:
-        raise ShardError(f"{len(urls)} shards for {world} ranks: rank {rank} has none (use smaller shards)")
-    workers = max(0, min(workers, per_rank))   # a worker without shards would stall the round-robin
     stream = ShardStream(urls, epoch, seed, rank, world, shuffle_buffer if train else 0, repeat=train,
-                         dense_points=dense_points)
+                         dense_points=dense_points, keys=keys)
+    per_rank = len(stream.shards_of(0, 1))
+    workers = max(0, min(workers, per_rank))   # a worker without shards would stall the round-robin
     loader = DataLoader(stream, batch_size=batch_size, num_workers=workers, collate_fn=collate,
                         persistent_workers=False, prefetch_factor=4 if workers else None,
                         worker_init_fn=_init_worker if workers else None,

@@ -24,7 +24,7 @@ import webdataset as wds
 from model import camera
 from model.network import PARAMS
 from pipeline.decode import decode_sample
-from pipeline.evaluate import EvalError, read_predictions
+from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.shards.writer import write_json_atomic
 
@@ -101,6 +101,11 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
         shards = resolve_shards(shards_spec)
     except ShardError as err:
         raise ReviewError(str(err)) from err
+    try:
+        check_image_size(meta["trained_image_size"], shards, predictions)
+    except KeyError:
+        raise ReviewError(f"{predictions}: no 'trained_image_size' in its metadata (made by an older stereocal); "
+                          "predict again with pipeline eval") from None
     if shards.manifest_sha256 != meta["manifest_sha256"]:
         raise ReviewError(f"{predictions} was made from other shards: manifest {meta['manifest_sha256'][:12]}, "
                           f"{shards.manifest_path} is {shards.manifest_sha256[:12]}")

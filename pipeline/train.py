@@ -20,6 +20,7 @@ import sys
 import time
 import tomllib
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ from tqdm import tqdm
 
 from model.losses import LOSS_DEFAULTS, build_loss
 from model.network import MODEL_DEFAULTS, build_model
-from pipeline.loader import ShardError, make_loader, resolve_shards
+from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.shards.writer import write_atomic, write_json_atomic
 
 # Training settings; one comment per key (model and loss keys: MODEL_DEFAULTS, LOSS_DEFAULTS). Unknown keys
@@ -47,13 +48,19 @@ TRAIN_DEFAULTS = {
     "shuffle_buffer": 256,    # samples in the shuffle buffer of each worker
     "early_stopping": 0,      # patience in epochs without a better validation total (the paper: 5); 0 = off
     "max_batches": 0,         # cap on training batches per epoch (benchmarks, smoke runs); 0 = the whole split
-    "val_split": "auto",      # auto: val if the shards have it, else test; "" = no validation
+    "val_split": "auto",      # what selects best.pt and early stopping: auto = val if the shards have it, else
+                              # carve; carve = val_fraction of the train rigs held out; "" = none (the last epoch).
+                              # Never test: the test split is for scoring only
+    "val_fraction": 0.1,      # carve: fraction of the train split's rigs (episodes) held out for selection
     "dataset": "",            # the dataset the model expects (e.g. cvgl); "" = whatever the manifest says
     "amp": True,              # on a GPU: bfloat16 autocast and channels_last
     "threads": 0,             # torch CPU threads per rank (0: torch's default)
     "record_keys": False,     # write the sample keys each rank trained on (keys.json; for checks)
     "resume": False,          # continue from out/last.pt
 }
+
+
+SELECTIONS = ("auto", "val", "carve", "")
 
 
 class TrainError(Exception):
@@ -70,6 +77,13 @@ def make_config(overrides: dict) -> dict:
         raise TrainError("shards and out are required")
     if config["scheduler"] not in ("cosine", "constant"):
         raise TrainError(f"scheduler must be cosine or constant, got {config['scheduler']!r}")
+    if config["val_split"] == "test":
+        raise TrainError("val_split 'test': the checkpoint is never selected on the split it is scored on; use val, "
+                         "carve (part of train) or '' (the last epoch)")
+    if config["val_split"] not in SELECTIONS:
+        raise TrainError(f"val_split must be one of {SELECTIONS}, got {config['val_split']!r}")
+    if not 0 < config["val_fraction"] < 1:
+        raise TrainError(f"val_fraction must be in (0, 1), got {config['val_fraction']!r}")
     return config
 
 
@@ -90,6 +104,18 @@ def setup_distributed() -> tuple[int, int, torch.device]:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     return rank, world, device
+
+
+def agree(error: str, world: int) -> None:
+    """Raise TrainError on every rank when any rank reports an error (the first, with its rank)."""
+    errors = [error]
+    if world > 1:
+        errors = [""] * world
+        dist.all_gather_object(errors, error)
+    failed = [(r, e) for r, e in enumerate(errors) if e]
+    if failed:
+        rank, message = failed[0]
+        raise TrainError(message if world == 1 else f"rank {rank}: {message}")
 
 
 def all_sum(values: dict, device, world: int) -> dict:
@@ -209,10 +235,11 @@ def read_metrics(out: Path) -> list[dict]:
 # --- evaluation of one pass ----------------------------------------------------------------
 
 @torch.no_grad()
-def evaluate(module: TrainModule, urls: list[str], config: dict, device, amp: bool, channels_last: bool) -> dict:
+def evaluate(module: TrainModule, selection: "Selection", config: dict, device, amp: bool,
+             channels_last: bool) -> dict:
     module.eval()
-    loader, _ = make_loader(urls, 0, config["batch_size"], config["workers"], 0, config["seed"], train=False,
-                            dense_points=config["dense_points"])
+    loader, _ = make_loader(selection.urls, 0, config["batch_size"], config["workers"], 0, config["seed"],
+                            train=False, dense_points=config["dense_points"], keys=selection.keys)
     sums, count, skipped = defaultdict(float), 0, 0
     for batch in loader:
         skipped += batch["skipped"]
@@ -224,6 +251,67 @@ def evaluate(module: TrainModule, urls: list[str], config: dict, device, amp: bo
     return {"sums": sums, "count": count, "skipped": skipped}
 
 
+# --- what selects the checkpoint ---------------------------------------------------------------
+
+@dataclass
+class Selection:
+    """The data that chooses best.pt and early stopping, and the training data that remains."""
+    split: str                 # "val", "train" (rigs carved out of it) or "" (none: best.pt is the last epoch)
+    urls: list                 # shards the selection samples are read from
+    samples: int
+    rigs: int
+    keys: KeyFilter            # which samples of `urls` are selection samples
+    train_keys: KeyFilter      # which samples of the train shards are trained on
+    train_total: int
+
+    def describe(self) -> str:
+        if not self.split:
+            return "no selection split: best.pt is the last epoch"
+        where = "the val split" if self.split == "val" else "rigs carved out of the train split"
+        return f"best.pt chosen on {where} ({self.samples} samples, {self.rigs} rigs), never on test"
+
+    def record(self) -> dict:
+        return {"split": self.split, "samples": self.samples, "rigs": self.rigs,
+                "rule": "lowest validation total" if self.split else "last epoch"}
+
+
+def _split_rows(shards, split: str, urls: list[str]):
+    """The index rows (key, town, episode) of the selected shards of a split."""
+    import pandas as pd
+    info = shards.manifest["splits"][split]
+    try:
+        rows = pd.read_parquet(shards.manifest_path.parent / info["index"], columns=["key", "shard", "town", "episode"])
+    except (OSError, ValueError, KeyError) as err:
+        raise TrainError(f"{shards.manifest_path.parent / info['index']}: unreadable {split} index ({err})") from err
+    names = {Path(u).name for u in urls}
+    return rows[rows.shard.isin(names)]
+
+
+def select_split(shards, config: dict) -> Selection:
+    """Resolve val_split: the val split, rigs carved out of train (by rig: a rig never sits on both sides), or none."""
+    train_urls, train_total = shards.urls("train")
+    mode = config["val_split"]
+    if mode == "auto":
+        mode = "val" if "val" in shards.splits else "carve"
+    if mode == "val":
+        urls, total = shards.urls("val")
+        if not urls:
+            raise TrainError(f"{shards.manifest_path}: val_split 'val' but no val split among {sorted(shards.splits)}")
+        rigs = _split_rows(shards, "val", urls).groupby(["town", "episode"]).ngroups
+        return Selection("val", urls, total, rigs, KeyFilter(), KeyFilter(), train_total)
+    if mode == "carve":
+        rows = _split_rows(shards, "train", train_urls)
+        rigs = sorted(set(zip(rows.town, rows.episode)))
+        n = min(len(rigs) - 1, max(1, round(config["val_fraction"] * len(rigs))))
+        if n >= 1:
+            pick = np.random.default_rng(config["seed"]).permutation(len(rigs))[:n]
+            chosen = {rigs[i] for i in pick}
+            keys = frozenset(k for k, t, e in zip(rows.key, rows.town, rows.episode) if (t, e) in chosen)
+            return Selection("train", train_urls, len(keys), n, KeyFilter(keep=keys), KeyFilter(drop=keys),
+                             train_total - len(keys))
+    return Selection("", [], 0, 0, KeyFilter(), KeyFilter(), train_total)
+
+
 # --- the run ----------------------------------------------------------------------------------
 
 def train(config: dict, progress: bool = True) -> dict:
@@ -231,62 +319,76 @@ def train(config: dict, progress: bool = True) -> dict:
     rank, world, device = setup_distributed()
     if config["threads"]:
         torch.set_num_threads(config["threads"])
-    out = Path(config["out"])
+    # every rank sets up, then all learn whether any failed: one rank's error stops all of them cleanly
+    # instead of leaving the others blocked in a collective
     try:
-        shards = resolve_shards(config["shards"])
-    except ShardError as err:
-        raise TrainError(str(err)) from err
-    if config["dataset"] and shards.dataset != config["dataset"]:
-        raise TrainError(f"{shards.manifest_path}: shards of dataset {shards.dataset!r}, the model expects "
-                         f"{config['dataset']!r}")
-    train_urls, train_total = shards.urls("train")
-    if not train_urls:
-        raise TrainError(f"{shards.manifest_path}: no train split among {sorted(shards.splits)}")
-    val_split = config["val_split"]
-    if val_split == "auto":
-        val_split = "val" if "val" in shards.splits else "test" if "test" in shards.splits else ""
-    val_urls = shards.urls(val_split)[0] if val_split else []
+        out = Path(config["out"])
+        try:
+            shards = resolve_shards(config["shards"])
+            trained_on = shards.trained_on()
+        except ShardError as err:
+            raise TrainError(str(err)) from err
+        if config["dataset"] and shards.dataset != config["dataset"]:
+            raise TrainError(f"{shards.manifest_path}: shards of dataset {shards.dataset!r}, the model expects "
+                             f"{config['dataset']!r}")
+        train_urls, _ = shards.urls("train")
+        if not train_urls:
+            raise TrainError(f"{shards.manifest_path}: no train split among {sorted(shards.splits)}")
+        selection = select_split(shards, config)
+        if rank == 0:
+            print(f"pipeline train: {selection.describe()}", file=sys.stderr)
 
-    torch.manual_seed(config["seed"])
-    random.seed(config["seed"])
-    np.random.seed(config["seed"])
-    stats = shards.manifest["label_stats"]
-    if config["derotate"] == "auto":   # CVGL's pitch rotates the right view against the left; Daimler pairs are rectified
-        config = {**config, "derotate": shards.dataset == "cvgl"}
-    model = build_model(_subset(config, MODEL_DEFAULTS), stats)
-    loss = build_loss(_subset(config, LOSS_DEFAULTS), model.scaler, stats)
-    module = TrainModule(model, loss).to(device)
-    amp = bool(config["amp"]) and device.type == "cuda"
-    channels_last = amp
-    if channels_last:
-        module = module.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(module.parameters(), lr=config["lr"], weight_decay=config["weight_decay"])
-    scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, config["epochs"]))
-                 if config["scheduler"] == "cosine" else torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: 1.0))
-    start, best, bad_epochs, rows = 0, math.inf, 0, []
-    if config["resume"]:
-        ckpt = load_checkpoint(out / "last.pt")
-        check_compatible(ckpt, model.architecture, shards.dataset, out / "last.pt")
-        model.load_state_dict(ckpt["model"])
-        loss.load_state_dict(ckpt["loss"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        set_rng_state(ckpt["rng"])
-        start, best, bad_epochs = ckpt["epoch"], ckpt["best"], ckpt["bad_epochs"]
-        rows = [r for r in read_metrics(out) if r["epoch"] <= start]
+        torch.manual_seed(config["seed"])
+        random.seed(config["seed"])
+        np.random.seed(config["seed"])
+        stats = shards.manifest["label_stats"]
+        if config["derotate"] == "auto":   # CVGL's pitch rotates the right view against the left; Daimler pairs are rectified
+            config = {**config, "derotate": shards.dataset == "cvgl"}
+        model = build_model(_subset(config, MODEL_DEFAULTS), stats)
+        loss = build_loss(_subset(config, LOSS_DEFAULTS), model.scaler, stats)
+        module = TrainModule(model, loss).to(device)
+        amp = bool(config["amp"]) and device.type == "cuda"
+        channels_last = amp
+        if channels_last:
+            module = module.to(memory_format=torch.channels_last)
+        optimizer = torch.optim.Adam(module.parameters(), lr=config["lr"], weight_decay=config["weight_decay"])
+        scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, config["epochs"]))
+                     if config["scheduler"] == "cosine" else torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: 1.0))
+        start, best, bad_epochs, rows = 0, math.inf, 0, []
+        if config["resume"]:
+            ckpt = load_checkpoint(out / "last.pt")
+            check_compatible(ckpt, model.architecture, shards.dataset, out / "last.pt")
+            if ckpt.get("selection") != selection.record():
+                raise TrainError(f"{out / 'last.pt'}: selected on {ckpt.get('selection')}, this run would select on "
+                                 f"{selection.record()} (same shards and val_split / val_fraction / seed to resume)")
+            model.load_state_dict(ckpt["model"])
+            loss.load_state_dict(ckpt["loss"])
+            optimizer.load_state_dict(ckpt["optimizer"])
+            scheduler.load_state_dict(ckpt["scheduler"])
+            set_rng_state(ckpt["rng"])
+            start, best, bad_epochs = ckpt["epoch"], ckpt["best"], ckpt["bad_epochs"]
+            rows = [r for r in read_metrics(out) if r["epoch"] <= start]
+        error = ""
+    except (TrainError, ShardError, ValueError, OSError, RuntimeError) as err:
+        error = str(err)
+    agree(error, world)
     ddp = torch.nn.parallel.DistributedDataParallel(module, find_unused_parameters=True) if world > 1 else module
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        if selection.split == "train":   # which samples were held out, for anyone who checks
+            write_json_atomic(out / "val_keys.json", sorted(selection.keys.keep), indent=None)
         write_json_atomic(out / "config.json", {**config, "world_size": world, "dataset_trained": shards.dataset,
                                                 "manifest": str(shards.manifest_path),
                                                 "manifest_sha256": shards.manifest_sha256,
-                                                "architecture": model.architecture})
+                                                "architecture": model.architecture, "trained_on": trained_on,
+                                                "selection": selection.record()})
     seen_keys = []
     for epoch in range(start, config["epochs"]):
         t0 = time.perf_counter()
-        loader, n_batches = make_loader(train_urls, train_total, config["batch_size"], config["workers"], epoch,
-                                        config["seed"], rank, world, config["shuffle_buffer"], train=True,
-                                        dense_points=config["dense_points"], max_batches=config["max_batches"])
+        loader, n_batches = make_loader(train_urls, selection.train_total, config["batch_size"], config["workers"],
+                                        epoch, config["seed"], rank, world, config["shuffle_buffer"], train=True,
+                                        dense_points=config["dense_points"], max_batches=config["max_batches"],
+                                        keys=selection.train_keys)
         sums, count, skipped, wait = defaultdict(float), 0, 0, 0.0
         bar = tqdm(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
                    disable=not progress or rank != 0)
@@ -316,23 +418,25 @@ def train(config: dict, progress: bool = True) -> dict:
         row.update({f"train/{k}": v / max(totals["__count"], 1) for k, v in totals.items() if not k.startswith("__")})
         stop = False
         if rank == 0:
-            if val_urls:
-                val = evaluate(module, val_urls, config, device, amp, channels_last)
+            if selection.split:
+                val = evaluate(module, selection, config, device, amp, channels_last)
                 row.update({f"val/{k}": v / max(val["count"], 1) for k, v in val["sums"].items()})
                 row["val_samples"], row["val_skipped"] = val["count"], val["skipped"]
-            score = row.get("val/total", row["train/total"])
-            improved = score < best
-            best, bad_epochs = (score, 0) if improved else (best, bad_epochs + 1)
+                improved = row["val/total"] < best
+                best, bad_epochs = (row["val/total"], 0) if improved else (best, bad_epochs + 1)
+            else:   # nothing to select on: best.pt is the last epoch, and there is no early stop
+                improved = True
             rows.append(row)
             payload = {"model": model.state_dict(), "loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
                        "scheduler": scheduler.state_dict(), "rng": rng_state(), "epoch": epoch + 1, "best": best,
                        "bad_epochs": bad_epochs, "config": config, "architecture": model.architecture,
-                       "dataset": shards.dataset, "manifest_sha256": shards.manifest_sha256}
+                       "dataset": shards.dataset, "manifest_sha256": shards.manifest_sha256,
+                       "trained_on": trained_on, "selection": selection.record()}
             save_checkpoint(out / "last.pt", payload)
             if improved:
                 share_file(out / "last.pt", out / "best.pt")
             write_metrics(out, rows)
-            stop = bool(config["early_stopping"]) and bad_epochs >= config["early_stopping"]
+            stop = bool(config["early_stopping"] and selection.split) and bad_epochs >= config["early_stopping"]
         if world > 1:
             flag = torch.tensor([int(stop)], device=device if device.type == "cuda" else "cpu")
             dist.broadcast(flag, 0)
@@ -366,8 +470,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--separate-towers", dest="shared_towers", action="store_false", default=None,
                         help="separate tower weights for the two images (default: shared)")
     parser.add_argument("--weights", help="local file of pretrained backbone weights")
-    parser.add_argument("--fusion", choices=("late", "parallax"),
-                        help="late: the paper's; parallax: adds a derotated block-matching branch (default late)")
+    parser.add_argument("--fusion", choices=("auto", "late", "parallax"),
+                        help="late: the paper's; parallax: adds a derotated block-matching branch that learns b and t "
+                             "(default auto: parallax for ugcl, late for the single-tower peers)")
+    parser.add_argument("--val-split", choices=SELECTIONS,
+                        help="what selects best.pt: val, carve (rigs held out of train) or '' (the last epoch); "
+                             "default auto: val if the shards have it, else carve. Never test")
     parser.add_argument("--loss", choices=("baseline", "cpl", "ugcl-vp", "ugcl-vp-wc", "ugcl-vp-wc-r"),
                         help="default ugcl-vp-wc-r")
     parser.add_argument("--weighting", choices=("sigmoid", "uncertainty", "fixed"), help="default uncertainty")
@@ -402,12 +510,20 @@ def main(argv: list[str] | None = None) -> int:
             if key not in ("config", "quiet") and value is not None:
                 overrides[key] = value
         summary = train(make_config(overrides), progress=not args.quiet)
-    except (TrainError, ValueError, RuntimeError, FileNotFoundError) as err:
+    except dist.DistBackendError as err:   # a peer died: its own message says why
+        print(f"pipeline train: error: lost contact with another rank, whose error is above ({type(err).__name__})",
+              file=sys.stderr)
+        return 2
+    except (TrainError, ShardError, ValueError, RuntimeError, OSError) as err:
         print(f"pipeline train: error: {err}", file=sys.stderr)
         return 2
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
     if summary["rank"] == 0:
-        print(f"{summary['out']}: {summary['epochs']} epochs, best total {summary['best']:.4f} "
-              f"(metrics.csv, best.pt, last.pt)")
+        chosen = (f"best validation total {summary['best']:.4f}" if math.isfinite(summary["best"])
+                  else "no selection split: best.pt is the last epoch")
+        print(f"{summary['out']}: {summary['epochs']} epochs, {chosen} (metrics.csv, best.pt, last.pt)")
     return 0
 
 

@@ -22,7 +22,8 @@ def meta(**extra):
             "run_config": {"loss": "cpl"}, "architecture": {"model": "ugcl"}, "trained_on": "cvgl", "dataset": "cvgl",
             "manifest": "m", "manifest_sha256": "1" * 64,
             "label_stats_train": {p: {"mean": v, "std": 1.0} for p, v in TRAIN_MEANS.items()}, "split": "test",
-            "skipped": 0, "caveat": "", **extra}
+            "skipped": 0, "caveat": "", "trained_image_size": [150, 150],
+            "selection": {"split": "val", "samples": 7, "rigs": 4, "rule": "lowest validation total"}, **extra}
 
 
 def rows_with(pred_of, gts):
@@ -108,6 +109,40 @@ def test_eval_end_to_end(trained, tmp_path):
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--score", str(tmp_path / "predictions.parquet")],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "N = " in r.stdout
+    assert "chosen on the val split (" in r.stdout   # the header says what chose the checkpoint
+
+
+def test_eval_refuses_the_split_that_chose_the_checkpoint(trained, tmp_path):
+    state = train.load_checkpoint(trained / "run" / "best.pt")
+    assert state["selection"]["split"] == "val"       # the default ingest has a val split, and it selects
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--run", str(trained / "run"), "--shards",
+                        str(trained / "shards"), "--out", str(tmp_path), "--split", "val"], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "chosen on the 'val' split" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "predictions.parquet").exists()
+
+
+def test_a_model_refuses_shards_of_another_size(trained, tmp_path):
+    """A 48 px model on 32 px shards would predict K at the wrong scale with exit 0: eval and review refuse."""
+    ingest.ingest("cvgl", trained / "raw", tmp_path / "s32", ingest.make_config({"size": 32, "shard_size": 8}),
+                  progress=False)
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--run", str(trained / "run"), "--shards",
+                        str(tmp_path / "s32"), "--out", str(tmp_path / "ev")], capture_output=True, text=True)
+    assert r.returncode == 2 and "trained on 48x48 images" in r.stderr and "32x32" in r.stderr, r.stderr
+    assert "--size 48" in r.stderr and not (tmp_path / "ev" / "predictions.parquet").exists()
+    evaluate.predict(trained / "run", str(trained / "shards"), tmp_path / "ev48")
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "review", "--predictions",
+                        str(tmp_path / "ev48" / "predictions.parquet"), "--shards", str(tmp_path / "s32"), "--out",
+                        str(tmp_path / "rev")], capture_output=True, text=True)
+    assert r.returncode == 2 and "trained on 48x48 images" in r.stderr, r.stderr
+
+
+def test_predictions_keep_si_units_in_the_field_metadata(trained, tmp_path):
+    import pyarrow.parquet as pq
+    path = evaluate.predict(trained / "run", str(trained / "shards"), tmp_path)
+    schema = pq.read_schema(path)
+    assert schema.field("gt_pitch").metadata == {b"unit": b"rad"} and schema.field("pred_b").metadata == {b"unit": b"m"}
+    assert schema.field("pred_fx").metadata == {b"unit": b"px"} and schema.field("gt_vx_0").metadata == {b"unit": b"1"}
 
 
 def test_eval_on_other_dataset_prints_the_caveat(trained, tmp_path):

@@ -38,25 +38,30 @@ def run(shards, out, **overrides):
     return summary, [json.loads(line) for line in (Path(out) / "metrics.jsonl").read_text().splitlines()]
 
 
-def constant_predictor_mae(shards: Path) -> dict:
+def constant_predictor_mae(shards: Path, split: str = "val") -> dict:
+    """The training mean's MAE on a split (val: what the validation rows are scored on)."""
     manifest = json.loads((shards / "manifest.json").read_text())
-    test = pd.read_parquet(shards / "cvgl-test.parquet")
-    return {p: float(np.abs(test[p] - manifest["label_stats"][p]["mean"]).mean()) for p in ("fx", "b", "pitch")}
+    rows = pd.read_parquet(shards / f"cvgl-{split}.parquet")
+    return {p: float(np.abs(rows[p] - manifest["label_stats"][p]["mean"]).mean()) for p in ("fx", "b", "pitch")}
+
+
+def train_count(shards: Path) -> int:
+    return json.loads((shards / "manifest.json").read_text())["splits"]["train"]["samples"]
 
 
 def test_overfits_a_few_hundred_samples(shards, tmp_path):
-    _, rows = run(shards, tmp_path / "overfit", loss="baseline", epochs=20, val_split="")
+    _, rows = run(shards, tmp_path / "overfit", loss="baseline", epochs=20, val_split="", fusion="late")
     first, last = rows[0]["train/cam"], rows[-1]["train/cam"]
     steps = sum(r["train_samples"] for r in rows) / 32
-    assert rows[0]["train_samples"] == 210 // 32 * 32 and steps <= 120
+    assert rows[0]["train_samples"] == train_count(shards) // 32 * 32 and steps <= 120
     assert last < 0.25 * first and last < 0.2, (first, last)   # normalised MAE: from ~0.8 (a constant)
 
 
 @pytest.mark.parametrize("loss", LOSSES)
 def test_every_loss_variant_beats_the_constant_predictor(shards, tmp_path, loss, record_property):
-    """The paper's late fusion on 210 rigs learns fx and θp; b needs the parallax branch and about a thousand rigs
+    """The paper's late fusion on 180 rigs learns fx and θp; b needs the parallax branch and about a thousand rigs
     (the slow test below, at the demo's budget)."""
-    _, rows = run(shards, tmp_path / loss, loss=loss, epochs=10)
+    _, rows = run(shards, tmp_path / loss, loss=loss, epochs=10, fusion="late")
     const = constant_predictor_mae(shards)
     final = {p: rows[-1][f"val/abs_err/{p}"] for p in const}
     record_property("val_mae", final)
@@ -91,22 +96,131 @@ def test_at_the_demo_budget_every_loss_variant_beats_the_constant_on_fx_b_pitch(
     assert all(final[p] < const[p] for p in const), (final, const)
 
 
-def test_torchrun_two_ranks_uneven_shards(shards, tmp_path):
-    """Shards of 25, 25 and 10 samples on two ranks: rank 1 runs short and repeats, nobody hangs."""
-    pattern = str(shards / "cvgl-train-{000000,000001,000008}.tar")
-    out = tmp_path / "ddp"
+def torchrun_train(shards_arg: str, out: Path, tmp_path: Path, *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "pipeline.cli",
-           "train", "--shards", pattern, "--out", str(out), "--epochs", "1", "--batch-size", "10", "--workers", "1",
-           "--record-keys", "--loss", "cpl", "--quiet"]
-    r = subprocess.run(cmd + ["--config", str(_no_shuffle(tmp_path))], capture_output=True, text=True, timeout=300)
+           "train", "--shards", shards_arg, "--out", str(out), "--epochs", "1", "--workers", "1", "--record-keys",
+           "--loss", "cpl", "--fusion", "late", "--quiet", "--config", str(_no_shuffle(tmp_path)), *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def test_torchrun_two_ranks_uneven_shards(shards, tmp_path):
+    """Shards of 25, 25 and 5 samples on two ranks: rank 1 runs short and repeats, nobody hangs."""
+    sizes = [s["samples"] for s in json.loads((shards / "manifest.json").read_text())["splits"]["train"]["shards"]]
+    last = len(sizes) - 1
+    out = tmp_path / "ddp"
+    r = torchrun_train(str(shards / f"cvgl-train-{{000000,000001,{last:06d}}}.tar"), out, tmp_path, "--batch-size", "9")
     assert r.returncode == 0, r.stderr[-3000:]
     keys = json.loads((out / "keys.json").read_text())
     k0, k1 = keys["0"], keys["1"]
-    assert len(k0) == len(k1) == 30                     # 60 samples // (2 ranks x 10) = 3 batches each
-    assert not set(k0) & set(k1)                        # disjoint shards per rank
-    assert len(set(k1)) == 25 < len(k1)                 # rank 1 had 25 samples and repeated its own
+    batches = (sizes[0] + sizes[1] + sizes[last]) // 18
+    assert len(k0) == len(k1) == 9 * batches > sizes[1]   # equal batches per rank ...
+    assert not set(k0) & set(k1)                          # ... from disjoint shards ...
+    assert len(set(k1)) == sizes[1] < len(k1)             # ... rank 1 had fewer samples and repeated its own
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert rows[0]["train_samples"] == 60 and (out / "last.pt").exists() and not (out / "keys-rank1.json").exists()
+    assert rows[0]["train_samples"] == 18 * batches and (out / "last.pt").exists()
+
+
+def test_torchrun_fewer_shards_than_ranks_splits_by_sample(shards, tmp_path):
+    out = tmp_path / "one"
+    r = torchrun_train(str(shards / "cvgl-train-000000.tar"), out, tmp_path, "--batch-size", "5")
+    assert r.returncode == 0, r.stderr[-3000:]
+    keys = json.loads((out / "keys.json").read_text())
+    index = pd.read_parquet(shards / "cvgl-train.parquet")
+    in_shard = set(index[index.shard == "cvgl-train-000000.tar"].key)
+    assert len(keys["0"]) == len(keys["1"]) == 5 * (len(in_shard) // 10)
+    assert not set(keys["0"]) & set(keys["1"]) and set(keys["0"]) | set(keys["1"]) <= in_shard
+
+
+def test_torchrun_error_is_a_clean_message_on_every_rank(tmp_path):
+    r = torchrun_train(str(tmp_path / "missing"), tmp_path / "o", tmp_path)
+    assert r.returncode != 0
+    ours = [line for line in r.stderr.splitlines() if line.startswith("pipeline train: error:")]
+    assert len(ours) == 2 and all(str(tmp_path / "missing") in line for line in ours), r.stderr[-2000:]
+    assert "/pipeline/" not in r.stderr    # no traceback through our code (torchrun's own summary may follow)
+
+
+def _agree_worker(rank: int, init: str, errors: list, results):
+    import torch.distributed as dist
+    dist.init_process_group("gloo", init_method=init, rank=rank, world_size=2)
+    try:
+        train.agree(errors[rank], 2)
+        results.put((rank, "passed"))
+    except train.TrainError as err:
+        results.put((rank, str(err)))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_an_error_on_one_rank_stops_every_rank(tmp_path):
+    """Only rank 1 fails its set-up: both ranks raise its message instead of rank 0 hanging in a collective."""
+    import torch.multiprocessing as mp
+    ctx = mp.get_context("spawn")
+    results = ctx.Queue()
+    procs = [ctx.Process(target=_agree_worker, args=(r, f"file://{tmp_path / 'init'}", ["", "no shards here"],
+                                                      results)) for r in range(2)]
+    for p in procs:
+        p.start()
+    got = dict(results.get(timeout=120) for _ in procs)
+    for p in procs:
+        p.join(30)
+    assert got == {0: "rank 1: no shards here", 1: "rank 1: no shards here"}
+
+
+# --- what selects the checkpoint ----------------------------------------------------------
+
+def opened_shards(monkeypatch) -> list:
+    """Record every shard the loader opens (in-process: workers=0)."""
+    import pipeline.loader as loader
+    opened, real = [], loader.wds.WebDataset
+
+    def spy(urls, *args, **kwargs):
+        opened.extend(urls)
+        return real(urls, *args, **kwargs)
+    monkeypatch.setattr(loader.wds, "WebDataset", spy)
+    return opened
+
+
+def test_training_with_defaults_never_reads_test(shards, tmp_path, monkeypatch):
+    opened = opened_shards(monkeypatch)
+    run(shards, tmp_path / "run", epochs=2, max_batches=2, loss="baseline", workers=0)
+    names = {Path(u).name for u in opened}
+    assert names and not {n for n in names if "-test-" in n} and {n for n in names if "-val-" in n}
+    state = train.load_checkpoint(tmp_path / "run" / "best.pt")
+    assert state["selection"]["split"] == "val" and state["selection"]["samples"] > 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["selection"] == state["selection"]
+    assert state["trained_on"]["image_size"] == [SIZE, SIZE] and state["trained_on"]["dataset"] == "cvgl"
+
+
+def test_without_a_val_split_training_holds_out_train_rigs(shards, tmp_path, monkeypatch):
+    two = tmp_path / "two"
+    ingest.ingest("cvgl", shards.parent / "raw", two, ingest.make_config({"size": SIZE, "shard_size": 25,
+                                                                            "split": {"train": 0.7, "test": 0.3}}),
+                  progress=False)
+    opened = opened_shards(monkeypatch)
+    _, rows = run(two, tmp_path / "run", epochs=1, loss="baseline", workers=0, record_keys=True)
+    assert not [u for u in opened if "-test-" in u]
+    state = train.load_checkpoint(tmp_path / "run" / "best.pt")
+    held = set(json.loads((tmp_path / "run" / "val_keys.json").read_text()))
+    index = pd.read_parquet(two / "cvgl-train.parquet")
+    rigs = index[index.key.isin(held)].groupby(["town", "episode"]).ngroups
+    n_rigs = index.groupby(["town", "episode"]).ngroups
+    assert state["selection"] == {"split": "train", "samples": len(held), "rigs": rigs,
+                                  "rule": "lowest validation total"} and rigs == round(0.1 * n_rigs)
+    # whole rigs: no held-out rig has a sample left in training
+    assert not set(index[~index.key.isin(held)].episode.astype(str) + index[~index.key.isin(held)].town) & \
+        set(index[index.key.isin(held)].episode.astype(str) + index[index.key.isin(held)].town)
+    trained = set(json.loads((tmp_path / "run" / "keys.json").read_text())["0"])
+    assert trained and not trained & held and rows[0]["val_samples"] == len(held)
+
+
+def test_no_selection_keeps_the_last_epoch(shards, tmp_path):
+    _, rows = run(shards, tmp_path / "run", epochs=2, max_batches=1, loss="baseline", val_split="",
+                  early_stopping=1)
+    best = train.load_checkpoint(tmp_path / "run" / "best.pt")
+    assert len(rows) == 2 and best["epoch"] == 2 and best["selection"]["split"] == ""
+    assert not any(k.startswith("val/") for k in rows[-1])
+    with pytest.raises(train.TrainError, match="never selected on the split it is scored on"):
+        train.make_config({"shards": "s", "out": "o", "val_split": "test"})
 
 
 def _no_shuffle(tmp_path: Path) -> Path:
@@ -160,7 +274,7 @@ def test_corrupt_sample_is_skipped_and_counted(shards, tmp_path):
             tar.addfile(m, io.BytesIO(data))
     _, rows = run(work, tmp_path / "run", loss="baseline", epochs=1, val_split="")
     assert rows[0]["skipped"] >= 1
-    assert rows[0]["train_samples"] + rows[0]["skipped"] == 210 // 32 * 32
+    assert rows[0]["train_samples"] + rows[0]["skipped"] == train_count(shards) // 32 * 32
 
 
 def test_clear_errors(shards, tmp_path):

@@ -14,6 +14,7 @@ import argparse
 import hashlib
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -146,18 +147,21 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
 
 
 def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mcap: bool = True, **select) -> dict:
-    """Write the chosen formats; returns a summary (samples, clouds, files, bytes, seconds)."""
+    """Write the chosen formats; returns a summary (samples, clouds, files, bytes, seconds, recording_id).
+
+    Each review gets a fresh rerun recording id (in the summary, review.rrd and review.mcap's metadata), so two
+    reviews of one checkpoint open as two recordings in one viewer instead of merging."""
     from viz.mcap_writer import McapReview
     from viz.rerun_writer import RerunReview
     meta, rows, samples = review_samples(predictions, shards_spec, **select)
     if rows.empty:
         raise ReviewError(f"{predictions}: no sample selected")
     out.mkdir(parents=True, exist_ok=True)
-    writers = []
+    writers, recording_id = [], str(uuid.uuid4())
     if rrd:
-        writers.append(RerunReview(out / "review.rrd", meta))
+        writers.append(RerunReview(out / "review.rrd", meta, recording_id))
     if mcap:
-        writers.append(McapReview(out / "review.mcap", meta))
+        writers.append(McapReview(out / "review.mcap", meta, recording_id))
     start = time.perf_counter()
     n, without_cloud = 0, 0
     for sample in samples:
@@ -169,7 +173,8 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
         w.close()
     summary = {"samples": n, "samples_without_cloud": without_cloud, "seconds": round(time.perf_counter() - start, 3),
                "files": {w.path.name: w.path.stat().st_size for w in writers},
-               "predictions": str(predictions), "checkpoint_sha256": meta["checkpoint_sha256"]}
+               "predictions": str(predictions), "checkpoint_sha256": meta["checkpoint_sha256"],
+               "recording_id": recording_id}
     write_json_atomic(out / "review.json", summary)
     return summary
 

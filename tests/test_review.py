@@ -1,5 +1,6 @@
 """pipeline review: both files read back with their own readers, checked against an independent
-back-projection (OpenCV's reprojectImageTo3D), and bad input."""
+back-projection (OpenCV's reprojectImageTo3D), the viewers' conventions (ROS stereo camera_info, one MCAP schema
+per type, a JSON Schema that validates /errors, a fresh recording id, degrees in human text), and bad input."""
 
 import io
 import json
@@ -7,6 +8,7 @@ import subprocess
 import sys
 import tarfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -16,6 +18,7 @@ import pytest
 pytest.importorskip("rerun")
 pytest.importorskip("mcap_protobuf")
 
+from mcap.decoder import DecoderFactory as McapDecoderFactory  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
 from rerun.chunk import RrdReader  # noqa: E402
@@ -26,8 +29,16 @@ from pipeline.decode import decode_sample  # noqa: E402
 from pipeline.shards.writer import sha256_file  # noqa: E402
 from pipeline.synth import daimler as synth_daimler  # noqa: E402
 from pipeline.synth.cli import synth_cvgl  # noqa: E402
+from viz.mcap_writer import stereo_calibration  # noqa: E402
 
 SIZE = 64
+A = np.array([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])   # optical from FLU, written out by hand
+
+
+def rotation_y(pitch):
+    """world_from_flu R_y(pitch), written out by hand."""
+    c, s_ = np.cos(pitch), np.sin(pitch)
+    return np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])
 
 
 def make_predictions(shards, path, index_name, perturb=True):
@@ -87,21 +98,79 @@ def rrd_columns(path, entity, column):
     return out
 
 
+def check_json_schema(value, schema, where="$"):
+    """`value` against the JSON Schema subset the review uses (type, properties, required, additionalProperties,
+    enum, minimum), by hand (jsonschema is not in the venv); every schema node must give its type."""
+    types = {"object": dict, "string": str, "integer": int, "number": (int, float)}
+    assert schema.get("type") in types, f"{where}: the schema gives no usable type"
+    assert isinstance(value, types[schema["type"]]) and not isinstance(value, bool), f"{where}: {value!r}"
+    if schema["type"] == "object":
+        assert set(schema["required"]) <= set(value), f"{where}: missing {set(schema['required']) - set(value)}"
+        assert set(value) <= set(schema["properties"]), f"{where}: undescribed {set(value) - set(schema['properties'])}"
+        assert schema["additionalProperties"] is False
+        for k, v in value.items():
+            check_json_schema(v, schema["properties"][k], f"{where}.{k}")
+    if "enum" in schema:
+        assert value in schema["enum"], f"{where}: {value!r} not in {schema['enum']}"
+    if "minimum" in schema:
+        assert value >= schema["minimum"], f"{where}: {value!r} < {schema['minimum']}"
+
+
+class JsonSchemaDecoderFactory(McapDecoderFactory):
+    """JSON messages with a JSON Schema, decoded by the mcap reader and checked against the file's schema."""
+
+    def decoder_for(self, message_encoding, schema):
+        if message_encoding != "json" or schema is None or schema.encoding != "jsonschema":
+            return None
+        spec = json.loads(schema.data)
+
+        def decode(data):
+            value = json.loads(data)
+            check_json_schema(value, spec)
+            return value
+        return decode
+
+
 def mcap_messages(path):
-    """{topic: [(message, decoded)]} (protobuf decoded by mcap_protobuf; JSON left as bytes) and metadata."""
-    by_topic, factory, decoders = {}, DecoderFactory(), {}
+    """{topic: [(message, decoded)]} decoded by the mcap reader (protobuf, JSON with JSON Schema) and metadata."""
+    by_topic = {}
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        for schema, channel, message in reader.iter_messages():
-            if channel.message_encoding == "protobuf":
-                decoder = decoders.setdefault(channel.id, factory.decoder_for(channel.message_encoding, schema))
-                decoded = decoder(message.data)
-            else:
-                assert schema.name == "stereocal.SampleErrors" and schema.encoding == "jsonschema"
-                decoded = None
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonSchemaDecoderFactory()])
+        for _, channel, message, decoded in reader.iter_decoded_messages():
             by_topic.setdefault(channel.topic, []).append((message, decoded))
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     return by_topic, metadata
+
+
+def rrd_static(path, entity, column):
+    """The static value of a component column of an entity in an rrd."""
+    for chunk in RrdReader(path).stream().to_chunks():
+        if chunk.entity_path == entity:
+            rb = chunk.to_record_batch()
+            if column in rb.schema.names:
+                return rb.column(column).to_pylist()[0]
+    raise KeyError(f"{entity} {column}")
+
+
+def rectified_pixels(left, right, x_left, x_right):
+    """ROS CameraInfo: (N,2) rectified pixels of world points in the left and the right image from the messages.
+
+    x_left, x_right: (N,3) the points in each camera's own (unrectified) optical frame. Each message's R takes its
+    camera's frame to the rectified one; P of both cameras projects points of the left camera's rectified frame
+    (the right P's Tx, Ty carry the baseline), so the right image is reached twice: by P_right from the left
+    rectified frame, and by P_right[:, :3] from the right camera's own rectified frame; both must agree.
+    """
+    def mat(info, field, cols):
+        return np.array(getattr(info, field)).reshape(3, cols)
+
+    def pixels(P, x):
+        h = np.c_[x, np.ones(len(x))] @ P.T
+        return h[:, :2] / h[:, 2:]
+    x_rect = x_left @ mat(left, "R", 3).T
+    uv_right = pixels(mat(right, "P", 4), x_rect)
+    own = pixels(np.c_[mat(right, "P", 4)[:, :3], np.zeros(3)], x_right @ mat(right, "R", 3).T)
+    np.testing.assert_allclose(own, uv_right, atol=1e-6)
+    return pixels(mat(left, "P", 4), x_rect), uv_right, x_rect[:, 2]
 
 
 def test_rrd_and_mcap_read_back_and_match_an_independent_back_projection(daimler, tmp_path):
@@ -148,8 +217,114 @@ def test_rrd_and_mcap_read_back_and_match_an_independent_back_projection(daimler
         np.testing.assert_allclose(pts, opt[valid], rtol=1e-4, atol=1e-3)
         info = [d for _, d in by_topic["/cam_left_pred/camera_info"]][i]
         np.testing.assert_allclose(np.array(info.K).reshape(3, 3)[0, 0], row["pred_fx"], rtol=1e-9)
-        errors = json.loads(by_topic["/errors"][i][0].data)
+        errors = by_topic["/errors"][i][1]
         assert errors["key"] == key and errors["errors"]["fx"] == pytest.approx(row["pred_fx"] - row["gt_fx"])
+        assert errors["units"]["pitch"] == "deg"
+        assert errors["errors"]["pitch"] == pytest.approx(np.degrees(row["pred_pitch"] - row["gt_pitch"]))
+
+
+def test_camera_info_of_a_rectified_rig_follows_the_ros_stereo_convention(daimler, tmp_path):
+    review.review(daimler / "predictions.parquet", str(daimler / "shards"), tmp_path, rrd=False)
+    by_topic, _ = mcap_messages(tmp_path / "review.mcap")
+    preds = pd.read_parquet(daimler / "predictions.parquet")
+    for i, row in preds.iterrows():
+        for who in ("gt", "pred"):
+            K = np.array([[row[f"{who}_fx"], 0, row[f"{who}_px"]], [0, row[f"{who}_fy"], row[f"{who}_py"]], [0, 0, 1]])
+            left, right = (by_topic[f"/cam_{eye}_{who}/camera_info"][i][1] for eye in ("left", "right"))
+            for info in (left, right):   # the stored images are rectified: R = I, P[:, :3] = K
+                np.testing.assert_allclose(np.array(info.R).reshape(3, 3), np.eye(3))
+                np.testing.assert_allclose(np.array(info.K).reshape(3, 3), K, rtol=1e-12)
+                np.testing.assert_allclose(np.array(info.P).reshape(3, 4)[:, :3], K, rtol=1e-12)
+            np.testing.assert_allclose(np.array(left.P).reshape(3, 4)[:, 3], 0.0)
+            np.testing.assert_allclose(np.array(right.P).reshape(3, 4)[:, 3],
+                                       [-row[f"{who}_fx"] * row[f"{who}_b"], 0, 0], rtol=1e-12)
+
+
+# CVGL rigs (W = left camera FLU; t, pitch: the right camera) and the axis their baseline is rectified along
+RIGS = {"beside": ((0.1, -0.5, 0.05), 0.1, 0), "ahead": ((0.8, -0.2, 0.0), -0.3, 0),
+        "above": ((0.0, -0.1, 0.5), 0.05, 1)}
+
+
+@pytest.mark.parametrize("rig", sorted(RIGS))
+def test_camera_info_rectifies_a_cvgl_rig(rig):
+    t, pitch, axis = RIGS[rig]
+    params = {"fx": 300.0, "fy": 300.0, "px": 319.5, "py": 239.5, "b": float(np.linalg.norm(t)), "pitch": pitch,
+              "tx": t[0], "ty": t[1], "tz": t[2]}
+    K = np.array([[300.0, 0, 319.5], [0, 300.0, 239.5], [0, 0, 1]])
+    cams = stereo_calibration(K, params, "right", (640, 480))
+    info = {eye: SimpleNamespace(R=cams[eye][0].ravel(), P=cams[eye][1].ravel()) for eye in cams}
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(5, 40, 50), rng.uniform(-8, 8, 50), rng.uniform(-2, 4, 50)]   # W, ahead of the rig
+    uv_left, uv_right, depth = rectified_pixels(info["left"], info["right"], X @ A.T,
+                                                (X - t) @ (A @ rotation_y(pitch).T).T)
+    # rectified: a world point lands on the same row (column, for a vertical baseline) of both images
+    np.testing.assert_allclose(uv_left[:, 1 - axis], uv_right[:, 1 - axis], atol=1e-9)
+    P_left, P_right = cams["left"][1], cams["right"][1]
+    np.testing.assert_allclose(P_left[:, 3], 0.0)
+    assert P_right[1 - axis, 3] == pytest.approx(0.0, abs=1e-9) and P_right[2, 3] == 0.0
+    assert abs(P_right[axis, 3]) == pytest.approx(P_right[axis, axis] * params["b"], rel=1e-9)
+    if axis == 0:   # ROS: Tx = -fx' b, the right camera to the right
+        assert P_right[0, 3] == pytest.approx(-P_right[0, 0] * params["b"], rel=1e-9)
+    # and the disparity along the baseline is -T / depth in the rectified frame (f' b / depth for a right camera)
+    np.testing.assert_allclose(uv_left[:, axis] - uv_right[:, axis], -P_right[axis, 3] / depth, rtol=1e-9)
+
+
+def test_mcap_has_one_schema_per_message_type(daimler, tmp_path):
+    review.review(daimler / "predictions.parquet", str(daimler / "shards"), tmp_path, rrd=False, limit=2)
+    with open(tmp_path / "review.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    names = [schema.name for schema in summary.schemas.values()]
+    assert sorted(names) == sorted({"foxglove.FrameTransform", "foxglove.CameraCalibration",
+                                    "foxglove.CompressedImage", "foxglove.PointCloud", "stereocal.SampleErrors"})
+    assert {c.schema_id for c in summary.channels.values()} == set(summary.schemas)
+    errors = next(c for c in summary.channels.values() if c.topic == "/errors")
+    spec = json.loads(summary.schemas[errors.schema_id].data)
+    assert summary.schemas[errors.schema_id].encoding == "jsonschema" and errors.message_encoding == "json"
+    assert set(spec["required"]) == set(spec["properties"]) and set(spec["properties"]["errors"]["required"]) == set(PARAMS)
+    assert "deg" in spec["properties"]["errors"]["properties"]["pitch"]["description"]
+    by_topic, _ = mcap_messages(tmp_path / "review.mcap")   # decodes /errors and checks it against the schema
+    assert [m[1]["index"] for m in by_topic["/errors"]] == [0, 1]
+
+
+def test_check_json_schema_rejects_what_the_schema_does_not_describe():
+    from viz.mcap_writer import ERRORS_SCHEMA
+    good = {"key": "k", "index": 0, "errors": dict.fromkeys(PARAMS, 0.5), "valid_pixels": 3,
+            "units": {p: evaluate.UNITS[p] for p in PARAMS}}
+    check_json_schema(good, ERRORS_SCHEMA)
+    for bad in (dict(good, extra=1), {k: v for k, v in good.items() if k != "units"}, dict(good, index="0"),
+                dict(good, units=dict(good["units"], pitch="rad")), dict(good, valid_pixels=-1)):
+        with pytest.raises(AssertionError):
+            check_json_schema(bad, ERRORS_SCHEMA)
+
+
+def test_each_review_gets_its_own_recording_id(daimler, tmp_path):
+    ids = []
+    for name in ("a", "b"):
+        summary = review.review(daimler / "predictions.parquet", str(daimler / "shards"), tmp_path / name,
+                                mcap=False, limit=1)
+        rrd = str(tmp_path / name / "review.rrd")
+        (recording,) = RrdReader(rrd).recordings()
+        run = json.loads(rrd_static(rrd, "/run", "TextDocument:text")[0])
+        assert recording.recording_id == summary["recording_id"] == run["recording_id"]
+        assert json.loads((tmp_path / name / "review.json").read_text())["recording_id"] == summary["recording_id"]
+        ids.append(recording.recording_id)
+    assert ids[0] != ids[1]
+
+
+def test_human_text_shows_the_pitch_in_degrees(daimler, tmp_path):
+    review.review(daimler / "predictions.parquet", str(daimler / "shards"), tmp_path, mcap=False)
+    rrd = str(tmp_path / "review.rrd")
+    tables = rrd_columns(rrd, "/table", "TextDocument:text")
+    preds = pd.read_parquet(daimler / "predictions.parquet")
+    for i, row in preds.iterrows():
+        text = tables[i][0] if isinstance(tables[i], list) else tables[i]
+        cells = next(line for line in text.splitlines() if line.startswith("| pitch |")).strip("|").split("|")
+        name, unit, gt, pred, error = (c.strip() for c in cells)
+        assert unit == "deg"
+        assert float(gt) == pytest.approx(np.degrees(row["gt_pitch"]), rel=1e-4)
+        assert float(pred) == pytest.approx(np.degrees(row["pred_pitch"]), rel=1e-4)
+        assert float(error) == pytest.approx(np.degrees(row["pred_pitch"] - row["gt_pitch"]), rel=1e-3)
+    assert rrd_static(rrd, "/errors/pitch", "SeriesLines:names") == ["pitch (deg)"]
 
 
 def test_budget_subsamples_the_clouds(daimler, tmp_path):
@@ -166,6 +341,15 @@ def test_cvgl_samples_get_cameras_images_and_reference_points(tmp_path):
     assert summary["samples_without_cloud"] == summary["samples"] >= 1
     by_topic, _ = mcap_messages(tmp_path / "out" / "review.mcap")
     assert len(by_topic["/ref_point/pred"]) == summary["samples"]
+    for i, row in pd.read_parquet(tmp_path / "p.parquet").iterrows():
+        # the reference point, by hand into each camera's optical frame, then by the message's R and P
+        X, t = np.array([[row["gt_X"], row["gt_Y"], row["gt_Z"]]]), np.array([row["gt_tx"], row["gt_ty"], row["gt_tz"]])
+        left, right = (by_topic[f"/cam_{eye}_gt/camera_info"][i][1] for eye in ("left", "right"))
+        uv_left, uv_right, _ = rectified_pixels(left, right, X @ A.T,
+                                                (X - t) @ (A @ rotation_y(row["gt_pitch"]).T).T)
+        assert np.array(right.P)[7] == pytest.approx(0.0, abs=1e-9)   # this rig is rectified horizontally
+        assert uv_left[0, 1] == pytest.approx(uv_right[0, 1], abs=1e-6)
+        assert np.array(right.P)[3] == pytest.approx(-np.array(right.P)[0] * row["gt_b"], rel=1e-6)
     assert all(len(m[1].data) == 0 for m in by_topic["/points/gt"])
     refs = rrd_columns(str(tmp_path / "out" / "review.rrd"), "/world/ref/gt", "Points3D:positions")
     assert len(refs) == summary["samples"]

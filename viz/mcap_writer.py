@@ -1,13 +1,23 @@
-"""The review in MCAP for Foxglove (protobuf foxglove schemas, the conventions of nuscenes2mcap).
+"""The review in MCAP for Foxglove (protobuf foxglove schemas, the conventions of nuscenes2mcap and ROS).
 
 /tf                      FrameTransform base_link -> cam_left_gt, cam_left_pred, cam_right_gt, cam_right_pred
-                         (camera frames are optical: x right, y down, z forward)
-/cam_left/image_compressed, /cam_right/image_compressed    CompressedImage in the ground-truth camera frames
-/cam_<eye>_<gt|pred>/camera_info                             CameraCalibration per camera
+                         (base_link is W: the vehicle frame for Daimler, the left camera's FLU frame for CVGL;
+                         camera frames are optical: x right, y down, z forward)
+/cam_left/image_compressed, /cam_right/image_compressed    CompressedImage (PNG, as stored) in the gt camera frames
+/cam_<eye>_<gt|pred>/camera_info                             CameraCalibration per camera, ROS stereo convention:
+                         K the stored image's intrinsics, D zero (plumb_bob), R the rectification rotation (the
+                         camera's optical frame to the rectified one), P = [[fx',0,cx',Tx],[0,fy',cy',Ty],[0,0,1,0]]
+                         of the rectified image, Tx = Ty = 0 for the left camera and Tx = -fx'·b for the right one.
+                         Daimler rigs are rectified: R = I, P = [K | (Tx, 0, 0)]. CVGL rigs are not: R and P are
+                         cv2.stereoRectify's (R1, P1) and (R2, P2) of the rig, with b = |t|; a rig whose baseline
+                         is mostly vertical is rectified vertically (OpenCV): then Tx = 0 and Ty = -fy'·b.
 /points/gt, /points/pred                                     PointCloud in the labelled camera's gt / pred frame
 /ref_point/gt, /ref_point/pred                               the reference 3D point, same frames
-/errors                  JSON, schema stereocal.SampleErrors: per-parameter errors (θp in degrees)
-metadata "run"           checkpoint, epoch, datasets, caveat
+/errors                  JSON with JSON Schema stereocal.SampleErrors (ERRORS_SCHEMA): per-parameter errors
+                         pred - gt in the units of its `units` field: px, m, and degrees for the pitch ("deg",
+                         as in the rerun plot and the tables; the ten parameters themselves are stored in rad)
+metadata "run"           checkpoint, epoch, datasets, caveat, split, the review's recording_id (as in review.rrd)
+One schema per message type (5: four foxglove protobuf types and stereocal.SampleErrors).
 log_time: one sample per 100 ms from a fixed start, so samples play in order.
 """
 
@@ -16,6 +26,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -30,44 +41,89 @@ from mcap_protobuf.schema import register_schema
 
 from model import camera
 from model.network import PARAMS
+from pipeline.evaluate import UNITS   # the units people read: SI, the pitch in degrees
 
 START_NS = 1_700_000_000 * 10**9
 STEP_NS = 100_000_000
-ERRORS_SCHEMA = {"title": "stereocal.SampleErrors", "type": "object",
-                 "properties": {"key": {"type": "string"}, "index": {"type": "integer"},
-                                "errors": {"type": "object", "properties": {p: {"type": "number"} for p in PARAMS}},
-                                "units": {"type": "object"}, "valid_pixels": {"type": "integer"}}}
-UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
-         "pitch": "deg"}
+ERRORS_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "stereocal.SampleErrors",
+    "description": "Per-sample errors of the predicted calibration (pred - gt), one message per reviewed sample.",
+    "type": "object",
+    "properties": {
+        "key": {"type": "string", "description": "sample key in the shards"},
+        "index": {"type": "integer", "minimum": 0, "description": "position of the sample in the review"},
+        "errors": {"type": "object", "description": "pred - gt per parameter, in the unit given by `units`",
+                   "properties": {p: {"type": "number", "description": f"pred - gt of {p}, {UNITS[p]}"}
+                                  for p in PARAMS},
+                   "required": list(PARAMS), "additionalProperties": False},
+        "units": {"type": "object", "description": "unit of each entry of `errors`",
+                  "properties": {p: {"type": "string", "enum": [UNITS[p]]} for p in PARAMS},
+                  "required": list(PARAMS), "additionalProperties": False},
+        "valid_pixels": {"type": "integer", "minimum": 0,
+                         "description": "finite pixels of the sample's disparity map (0 without one)"}},
+    "required": ["key", "index", "errors", "units", "valid_pixels"],
+    "additionalProperties": False}
 
 
 def _stamp(ns: int) -> Timestamp:
     return Timestamp(seconds=ns // 10**9, nanos=ns % 10**9)
 
 
+def stereo_calibration(K: np.ndarray, params: dict, labelled: str, size: tuple[int, int]) -> dict:
+    """ROS CameraInfo (R, P) of both cameras of a rig: {"left": (R (3,3), P (3,4)), "right": ...}.
+
+    K: (3,3) shared intrinsics; params: the ten parameters (SI, pitch in rad); labelled: the camera the labels
+    describe ("left": a rectified Daimler rig; "right": a CVGL rig whose left camera is W); size: (width, height).
+    """
+    if labelled == "left":   # already rectified: the stored images are the rectified ones
+        P = np.hstack([K, np.zeros((3, 1))])
+        P_right = P.copy()
+        P_right[0, 3] = -K[0, 0] * params["b"]
+        return {"left": (np.eye(3), P), "right": (np.eye(3), P_right)}
+    pitch = torch.tensor([float(params["pitch"])], dtype=torch.float64)
+    t = torch.tensor([[float(params[n]) for n in ("tx", "ty", "tz")]], dtype=torch.float64)
+    R, T = (v[0].numpy() for v in camera.stereo_extrinsics(pitch, t))
+    # zero disparity: one principal point for both rectified images; alpha -1: OpenCV's focal length, no zoom
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(K, np.zeros(5), K, np.zeros(5), tuple(int(v) for v in size), R,
+                                           T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+    return {"left": (R1, P1), "right": (R2, P2)}
+
+
 class McapReview:
-    def __init__(self, path: Path, meta: dict):
+    def __init__(self, path: Path, meta: dict, recording_id: str):
         self.path = Path(path)
         self.file = open(self.path, "wb")
         self.writer = Writer(self.file, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library="stereocal")
-        self.channels = {}
-        schema = self.writer.register_schema("stereocal.SampleErrors", SchemaEncoding.JSONSchema,
-                                             json.dumps(ERRORS_SCHEMA).encode())
-        self.channels["/errors"] = self.writer.register_channel("/errors", MessageEncoding.JSON, schema)
-        self.writer.add_metadata("run", {k: str(meta[k]) for k in ("checkpoint", "checkpoint_sha256", "epoch",
-                                                                    "dataset", "trained_on", "caveat", "split")})
+        self.channels, self.schemas = {}, {}
+        self.schemas["stereocal.SampleErrors"] = self.writer.register_schema(
+            "stereocal.SampleErrors", SchemaEncoding.JSONSchema, json.dumps(ERRORS_SCHEMA).encode())
+        self.channels["/errors"] = self.writer.register_channel("/errors", MessageEncoding.JSON,
+                                                                self.schemas["stereocal.SampleErrors"])
+        run = {k: str(meta[k]) for k in ("checkpoint", "checkpoint_sha256", "epoch", "dataset", "trained_on",
+                                         "caveat", "split")}
+        self.writer.add_metadata("run", dict(run, recording_id=recording_id))
+
+    def _schema(self, message_type) -> int:
+        # one schema record per message type, shared by every topic of that type
+        name = message_type.DESCRIPTOR.full_name
+        if name not in self.schemas:
+            self.schemas[name] = register_schema(self.writer, message_type)
+        return self.schemas[name]
 
     def _write(self, topic: str, message, ns: int) -> None:
         if topic not in self.channels:
-            schema = register_schema(self.writer, type(message))
-            self.channels[topic] = self.writer.register_channel(topic, MessageEncoding.Protobuf, schema)
+            self.channels[topic] = self.writer.register_channel(topic, MessageEncoding.Protobuf,
+                                                                self._schema(type(message)))
         self.writer.add_message(self.channels[topic], log_time=ns, data=message.SerializeToString(), publish_time=ns)
 
     def write(self, s: dict) -> None:
         ns = START_NS + s["index"] * STEP_NS
         stamp = _stamp(ns)
         width, height = s["size"]
+        rectified = {who: stereo_calibration(s["cameras"][f"left_{who}"][0], s[who], s["labelled"], s["size"])
+                     for who in ("gt", "pred")}
         frames = {}
         for name, (K, world_from_optical, centre) in s["cameras"].items():
             frame = f"cam_{name}"
@@ -77,10 +133,11 @@ class McapReview:
             tf.translation.x, tf.translation.y, tf.translation.z = (float(c) for c in centre)
             tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
             self._write("/tf", tf, ns)
-            P = np.hstack([K, np.zeros((3, 1))])
+            eye, who = name.split("_")
+            R, P = rectified[who][eye]
             info = CameraCalibration(timestamp=stamp, frame_id=frame, width=int(width), height=int(height),
-                                     distortion_model="plumb_bob", D=[0.0] * 5, K=K.ravel().tolist(),
-                                     R=np.eye(3).ravel().tolist(), P=P.ravel().tolist())
+                                     distortion_model="plumb_bob", D=[0.0] * 5, K=np.ravel(K).tolist(),
+                                     R=np.ravel(R).tolist(), P=np.ravel(P).tolist())
             self._write(f"/cam_{name}/camera_info", info, ns)
         for eye in ("left", "right"):
             self._write(f"/cam_{eye}/image_compressed",
@@ -93,8 +150,8 @@ class McapReview:
             self._write(f"/points/{who}", self._cloud(frame, stamp, to_frame(points) if points is not None
                                                       else np.zeros((0, 3))), ns)
             self._write(f"/ref_point/{who}", self._cloud(frame, stamp, to_frame(s[f"ref_{who}"][None])), ns)
-        errors = {"key": s["key"], "index": s["index"], "errors": s["errors"], "units": UNITS,
-                  "valid_pixels": s["valid_pixels"]}
+        errors = {"key": s["key"], "index": s["index"], "errors": {p: float(s["errors"][p]) for p in PARAMS},
+                  "units": {p: UNITS[p] for p in PARAMS}, "valid_pixels": int(s["valid_pixels"])}
         self.writer.add_message(self.channels["/errors"], log_time=ns, data=json.dumps(errors).encode(),
                                 publish_time=ns)
 

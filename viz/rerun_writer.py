@@ -5,21 +5,31 @@ world (vehicle / left-camera FLU frame, ViewCoordinates.FLU)
                                   the images under the ground-truth cameras
   world/points/gt, world/points/pred   clouds back-projected from the disparity map (siblings of the pinholes)
   world/ref/gt, world/ref/pred          the reference 3D point
-errors/<param>   Scalars on the `sample` timeline (θp in degrees)
-table            TextDocument: the sample's row of the predictions table
+errors/<param>   Scalars (pred - gt) on the `sample` timeline, the unit in the series name: px, m, and the pitch
+                 in degrees ("pitch (deg)")
+table            TextDocument: the sample's row of the predictions table, with a unit per row (pitch in deg)
+run              TextDocument (JSON): checkpoint, epoch, datasets, caveat and the review's recording_id
+The recording id is fresh per review (review.json has it too), so two reviews open side by side in one viewer.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import rerun as rr
 import rerun.blueprint as rrb
 
 from model.network import PARAMS
+from pipeline.evaluate import UNITS   # the units people read: SI, the pitch in degrees
 
 COLORS = {"gt": (40, 200, 80), "pred": (230, 60, 60)}
+
+
+def _shown(p: str, value: float) -> float:
+    """A parameter's value in the unit people read (UNITS): the stored radians of the pitch in degrees."""
+    return math.degrees(value) if p == "pitch" else value
 
 
 def blueprint() -> rrb.Blueprint:
@@ -33,14 +43,16 @@ def blueprint() -> rrb.Blueprint:
 
 
 class RerunReview:
-    def __init__(self, path: Path, meta: dict):
+    def __init__(self, path: Path, meta: dict, recording_id: str):
         self.path = Path(path)
-        self.rec = rr.RecordingStream("stereocal_review", recording_id=meta["checkpoint_sha256"][:16])
+        self.rec = rr.RecordingStream("stereocal_review", recording_id=recording_id)
         self.rec.save(str(self.path), default_blueprint=blueprint())
         self.rec.log("world", rr.ViewCoordinates.FLU, static=True)
-        self.rec.log("run", rr.TextDocument(json.dumps({k: meta[k] for k in ("checkpoint", "epoch", "dataset",
-                                                                              "trained_on", "caveat")}, indent=1),
-                                            media_type="text/markdown"), static=True)
+        run = {k: meta[k] for k in ("checkpoint", "checkpoint_sha256", "epoch", "dataset", "trained_on", "caveat")}
+        self.rec.log("run", rr.TextDocument(json.dumps(dict(run, recording_id=recording_id), indent=1),
+                                            media_type="text/plain"), static=True)
+        for p in PARAMS:
+            self.rec.log(f"errors/{p}", rr.SeriesLines(names=f"{p} ({UNITS[p]})"), static=True)
 
     def write(self, s: dict) -> None:
         rec = self.rec
@@ -64,9 +76,11 @@ class RerunReview:
         for p in PARAMS:
             rec.log(f"errors/{p}", rr.Scalars(s["errors"][p]))
         row = s["row"]
-        lines = [f"### {s['key']}", "", "| parameter | ground truth | predicted | error |", "|---|---|---|---|"]
-        lines += [f"| {p} | {row[f'gt_{p}']:.5g} | {row[f'pred_{p}']:.5g} | {s['errors'][p]:.4g}"
-                  f"{' deg' if p == 'pitch' else ''} |" for p in PARAMS]
+        lines = [f"### {s['key']}", "", "| parameter | unit | ground truth | predicted | error |",
+                 "|---|---|---|---|---|"]
+        # s["errors"] is already in UNITS (review_samples); the row holds the stored SI values
+        lines += [f"| {p} | {UNITS[p]} | {_shown(p, row[f'gt_{p}']):.5g} | {_shown(p, row[f'pred_{p}']):.5g} | "
+                  f"{s['errors'][p]:.4g} |" for p in PARAMS]
         lines += ["", f"valid disparity pixels: {s['valid_pixels']}"]
         rec.log("table", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
 

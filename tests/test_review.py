@@ -238,6 +238,11 @@ def test_camera_info_of_a_rectified_rig_follows_the_ros_stereo_convention(daimle
             np.testing.assert_allclose(np.array(left.P).reshape(3, 4)[:, 3], 0.0)
             np.testing.assert_allclose(np.array(right.P).reshape(3, 4)[:, 3],
                                        [-row[f"{who}_fx"] * row[f"{who}_b"], 0, 0], rtol=1e-12)
+    # with fx != fy (no keep_aspect) the right camera's Tx still takes fx
+    K = np.array([[300.0, 0, 30], [0, 280.0, 20], [0, 0, 1]])
+    (_, P_left), (_, P_right) = stereo_calibration(K, {"b": 0.3}, "left", (64, 48)).values()
+    np.testing.assert_allclose(P_right, np.c_[K, [-300.0 * 0.3, 0, 0]])
+    np.testing.assert_allclose(P_left, np.c_[K, np.zeros(3)])
 
 
 # CVGL rigs (W = left camera FLU; t, pitch: the right camera) and the axis their baseline is rectified along

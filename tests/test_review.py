@@ -29,7 +29,7 @@ from pipeline.decode import decode_sample  # noqa: E402
 from pipeline.shards.writer import sha256_file  # noqa: E402
 from pipeline.synth import daimler as synth_daimler  # noqa: E402
 from pipeline.synth.cli import synth_cvgl  # noqa: E402
-from viz.mcap_writer import stereo_calibration  # noqa: E402
+from viz.mcap_writer import ERRORS_SCHEMA, stereo_calibration  # noqa: E402
 
 SIZE = 64
 A = np.array([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]])   # optical from FLU, written out by hand
@@ -292,7 +292,6 @@ def test_mcap_has_one_schema_per_message_type(daimler, tmp_path):
 
 
 def test_check_json_schema_rejects_what_the_schema_does_not_describe():
-    from viz.mcap_writer import ERRORS_SCHEMA
     good = {"key": "k", "index": 0, "errors": dict.fromkeys(PARAMS, 0.5), "valid_pixels": 3,
             "units": {p: evaluate.UNITS[p] for p in PARAMS}}
     check_json_schema(good, ERRORS_SCHEMA)

@@ -5,12 +5,15 @@
                          camera frames are optical: x right, y down, z forward)
 /cam_left/image_compressed, /cam_right/image_compressed    CompressedImage (PNG, as stored) in the gt camera frames
 /cam_<eye>_<gt|pred>/camera_info                             CameraCalibration per camera, ROS stereo convention:
-                         K the stored image's intrinsics, D zero (plumb_bob), R the rectification rotation (the
-                         camera's optical frame to the rectified one), P = [[fx',0,cx',Tx],[0,fy',cy',Ty],[0,0,1,0]]
-                         of the rectified image, Tx = Ty = 0 for the left camera and Tx = -fx'·b for the right one.
-                         Daimler rigs are rectified: R = I, P = [K | (Tx, 0, 0)]. CVGL rigs are not: R and P are
-                         cv2.stereoRectify's (R1, P1) and (R2, P2) of the rig, with b = |t|; a rig whose baseline
-                         is mostly vertical is rectified vertically (OpenCV): then Tx = 0 and Ty = -fy'·b.
+                         K the stored (raw) image's intrinsics, D zero (plumb_bob), R the rectification rotation
+                         (the camera's optical frame to its rectified frame), P = [[fx',0,cx',Tx],[0,fy',cy',Ty],
+                         [0,0,1,0]] of the rectified image; P of both cameras projects points given in the left
+                         camera's rectified frame, so Tx = Ty = 0 for the left camera and Tx = -fx'·b for the right.
+                         Daimler rigs are rectified (the stored images are): R = I, P = [K | (Tx, 0, 0)], b the
+                         baseline parameter. CVGL rigs are not: R and P are cv2.stereoRectify's (R1, P1), (R2, P2)
+                         of K and camera.stereo_extrinsics(pitch, t) (zero disparity: one cx', cy'), so b = |t|;
+                         a rig whose baseline is mostly vertical is rectified vertically (OpenCV): then Tx = 0 and
+                         Ty = -fy'·c_y, c the right camera's centre in the left rectified frame.
 /points/gt, /points/pred                                     PointCloud in the labelled camera's gt / pred frame
 /ref_point/gt, /ref_point/pred                               the reference 3D point, same frames
 /errors                  JSON with JSON Schema stereocal.SampleErrors (ERRORS_SCHEMA): per-parameter errors

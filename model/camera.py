@@ -1,5 +1,5 @@
 """Camera geometry of stereocal: the only place where frames, K, R, P and the
-paper's back-projection are written down (DESIGN.md, "Conventions").
+paper's back-projection are written down (docs/conventions.md).
 
 Convention (every function below):
 - world / vehicle frame W: x forward, y left, z up, metres, right-handed;

@@ -1,11 +1,11 @@
-"""UGCL / CPL losses: the per-parameter MAE plus disentangled geometric proxies (DESIGN.md, "The method in brief").
+"""UGCL / CPL losses: the per-parameter MAE plus disentangled geometric proxies (docs/method.md).
 
 A loss maps (prediction, batch) to (losses, metrics): dicts of per-sample (B,)
 tensors; losses["total"] is the one optimised. All geometry is model/camera.py.
 
 Disentangled: the proxy term of parameter k evaluates the proxy with k
 predicted and every other parameter from ground truth, so its gradient reaches
-output k only. Fixes of the published code (DESIGN.md):
+output k only. Fixes of the published code (docs/method.md):
 - vanishing points and the world-origin image are homogeneous unit vectors
   (V_y at infinity is fine; no "+1" added to P);
 - the rotation terms constrain the network's free rotation head (orthonormality,
@@ -91,7 +91,7 @@ def published_rotation_terms(pitch_pred: torch.Tensor) -> torch.Tensor:
 
 
 class Weighting(nn.Module):
-    """Combines the loss groups: L = (w_cam L_cam + w_3d L_3d + w_con L_con) / n (DESIGN.md)."""
+    """Combines the loss groups: L = (w_cam L_cam + w_3d L_3d + w_con L_con) / n (docs/method.md)."""
 
     def __init__(self, kind: str, groups: tuple):
         super().__init__()

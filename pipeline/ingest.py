@@ -1,5 +1,5 @@
 """`pipeline ingest {cvgl,daimler}`: a raw dataset to webdataset shards, one parquet index per split,
-manifest.json and rejects.parquet (DESIGN.md, "Stored data").
+manifest.json and rejects.parquet (docs/shards.md).
 
 Inputs are split by episode (CVGL; Daimler keeps the dataset's own splits), sorted by key and cut into
 fixed chunks; chunk j

@@ -1,1 +1,1 @@
-"""Stored data: deterministic webdataset shards, parquet indexes, the manifest (DESIGN.md, "Stored data")."""
+"""Stored data: deterministic webdataset shards, parquet indexes, the manifest (docs/shards.md)."""

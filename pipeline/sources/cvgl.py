@@ -1,4 +1,4 @@
-"""Readers of the two CVGL raw layouts (DESIGN.md, "Raw layouts the ingest reads").
+"""Readers of the two CVGL raw layouts (docs/raw-layouts.md).
 
 Episode layout: <root>/<town>/episode_<n>/params.txt, LeftRGB_<frame>.png, RightRGB_<frame>.png
 (and, from our renderer, LeftDepth_/RightDepth_<frame>.npy).
@@ -48,7 +48,7 @@ def detect_layout(root: Path) -> str:
     if any(root.glob("*/episode_*")):
         return "episodes"
     raise ValueError(f"{root}: unknown layout: neither <town>/episode_<n>/ folders nor left_img.npy "
-                     "(see DESIGN.md, 'Raw layouts the ingest reads')")
+                     "(see docs/raw-layouts.md)")
 
 
 def parse_params(path: Path) -> dict:

@@ -1,4 +1,4 @@
-"""Reader of the Tsinghua-Daimler / Cityscapes layout (DESIGN.md, "Raw layouts the ingest reads").
+"""Reader of the Tsinghua-Daimler / Cityscapes layout (docs/raw-layouts.md).
 
 leftImg8bit/<split>/<city>/<stem>_leftImg8bit.png     8- or 16-bit, grey or colour
 rightImg8bit/<split>/<city>/<stem>_rightImg8bit.png   optional
@@ -57,8 +57,8 @@ def discover(root: Path, config: dict | None = None) -> Discovery:
     if not root.exists():
         raise FileNotFoundError(f"{root}: the raw root does not exist")
     if not (root / "leftImg8bit").is_dir():
-        raise ValueError(f"{root}: unknown layout: no leftImg8bit/ folder (see DESIGN.md, 'Raw layouts the "
-                         "ingest reads')")
+        raise ValueError(f"{root}: unknown layout: no leftImg8bit/ folder (see docs/raw-layouts.md, "
+                         "'Daimler / Cityscapes layout')")
     wanted = list((config or {}).get("splits") or [])
     present = sorted(p.name for p in (root / "leftImg8bit").iterdir() if p.is_dir())
     missing = sorted(set(wanted) - set(present))

@@ -1,4 +1,4 @@
-"""Write rendered episodes in the CVGL episode layout (DESIGN.md, "Raw layouts").
+"""Write rendered episodes in the CVGL episode layout (docs/raw-layouts.md).
 
 <out>/<town>/episode_<n>/params.txt          CARLA convention: fov (deg), x y z (m, y right), pitch yaw roll (deg)
 <out>/<town>/episode_<n>/LeftRGB_<frame>.png / RightRGB_<frame>.png

@@ -49,6 +49,7 @@ __all__ = [
     "rotation_homography",
     "warp_by_homography",
     "stereo_extrinsics",
+    "rectified_disparity_to_depth",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -392,6 +393,33 @@ def stereo_extrinsics(pitch: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
     R = relative_optical_rotation(pitch)
     T = -(R @ (_flu_to_optical(t) @ t.unsqueeze(-1))).squeeze(-1)
     return R, T
+
+
+def rectified_disparity_to_depth(uv: Tensor, disparity: Tensor, K: Tensor, R_rect: Tensor,
+                                 focal_baseline: Tensor) -> Tensor:
+    """Depth along a camera's own optical axis of its pixels, from the disparity its rectified view has there.
+
+    Convention: R_rect is cv2.stereoRectify's R1 or R2 for this camera, x_rect = R_rect x_opt (same centre);
+    the rectified pair shares a focal length f' and a baseline B', so a pixel of the rectified view with
+    disparity d sees depth Z' = f' B' / d along the rectified axis (focal_baseline = f' B' = |P2[0,3]|, or
+    |P2[1,3]| for a vertical pair). The ray r = K^-1 (u, v, 1) of pixel uv has depth 1 in the camera's frame and
+    (R_rect r)_z in the rectified one, so the point is r Z' / (R_rect r)_z and its depth Z' / (R_rect r)_z.
+
+    Args:
+        uv: (B,N,2) pixels of the original (unrectified) image.
+        disparity: (B,N) the rectified view's disparity at the rectified position of each pixel, > 0.
+        K: (B,3,3) original intrinsics; R_rect: (B,3,3); focal_baseline: (B,) pixels x metres.
+    Returns:
+        depth: (B,N) metres along the original optical axis.
+    """
+    B = K.shape[0]
+    _require(uv.dim() == 3 and uv.shape[0] == B and uv.shape[-1] == 2 and disparity.shape == uv.shape[:2]
+             and R_rect.shape == K.shape == (B, 3, 3) and focal_baseline.shape == (B,),
+             f"uv must be (B,N,2), disparity (B,N), K and R_rect (B,3,3), focal_baseline (B,) with B={B}; "
+             f"disparity {tuple(disparity.shape)}", uv)
+    rays = torch.cat([uv, torch.ones_like(uv[..., :1])], -1) @ torch.linalg.inv(K).transpose(-1, -2)
+    rect_z = rays @ R_rect[:, 2].unsqueeze(-1)
+    return focal_baseline.unsqueeze(-1) / disparity / rect_z.squeeze(-1)
 
 
 def rotation_homography(K: Tensor, R: Tensor) -> Tensor:

@@ -388,3 +388,51 @@ def test_gradcheck_rotation_homography():
 def test_derotation_shape_checks(call):
     with pytest.raises(ValueError, match=r"got shape \("):
         call()
+
+
+def _rectified_rig(pitch: float, t: list, size=(120, 90)):
+    K = np.array([[95.0, 0, 59.5], [0, 95.0, 44.5], [0, 0, 1]])
+    R, T = cam.stereo_extrinsics(torch.tensor([pitch], dtype=torch.float64), torch.tensor([t], dtype=torch.float64))
+    R, T = R[0].numpy(), T[0].numpy()
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K, np.zeros(5), K, np.zeros(5), size, R, T.reshape(3, 1))
+    return K, R, T, R1, R2, P1, P2, Q
+
+
+def _depth(uv, d, K, R_rect, fb):
+    f = lambda a: torch.as_tensor(np.asarray(a, np.float64))
+    return cam.rectified_disparity_to_depth(f(uv)[None], f(d)[None], f(K)[None], f(R_rect)[None], f([fb]))[0].numpy()
+
+
+def test_rectified_disparity_to_depth_matches_cv2_reproject_image_to_3d():
+    """Left camera of a pitched rig: OpenCV's Q turns the rectified view's disparity into rectified 3D points; moved
+    back by R1 and projected by K they give the original pixel and the depth our formula must return."""
+    K, _, _, R1, _, P1, P2, Q = _rectified_rig(0.2, [0.15, -0.5, 0.1])
+    assert P2[1, 3] == 0 and P2[0, 3] < 0                                   # horizontal, right camera on the right
+    v, u = np.mgrid[0:90, 0:120]
+    disp = (4.0 + 3.0 * np.sin(u / 17.0) + 2.0 * np.cos(v / 11.0)).astype(np.float32)
+    rect_points = cv2.reprojectImageTo3D(disp, Q).reshape(-1, 3).astype(np.float64)
+    original = rect_points @ R1                                               # R1^T x_rect, row vectors
+    uv = (original @ K.T)[:, :2] / original[:, 2:]
+    ours = _depth(uv, disp.reshape(-1), K, R1, abs(P2[0, 3]))
+    np.testing.assert_allclose(ours, original[:, 2], rtol=1e-5)
+
+
+@pytest.mark.parametrize("pitch,t", [(-0.3, [0.2, -0.6, 0.15]), (0.15, [0.05, -0.2, 0.7])])
+def test_rectified_disparity_to_depth_of_the_right_camera_matches_cv2_project_points(pitch, t):
+    """Right camera (R2), horizontal and vertical rectification: world points projected by OpenCV into the original
+    right image (cv2.projectPoints with stereo_extrinsics' R, T) and into both rectified views (P1, P2)."""
+    K, R, T, R1, R2, P1, P2, _ = _rectified_rig(pitch, t)
+    axis = 0 if P2[0, 3] != 0 else 1
+    assert axis == (0 if abs(t[1]) > abs(t[2]) else 1)
+    rng = np.random.default_rng(4)
+    left = np.c_[rng.uniform(-3, 3, 40), rng.uniform(-2, 2, 40), rng.uniform(5, 30, 40)]   # left optical frame
+    uv, _ = cv2.projectPoints(left, cv2.Rodrigues(R)[0], T, K, None)
+    rect1 = (np.c_[left @ R1.T, np.ones(40)] @ P1.T)
+    rect2 = (np.c_[left @ R1.T, np.ones(40)] @ P2.T)
+    rect1, rect2 = rect1[:, :2] / rect1[:, 2:], rect2[:, :2] / rect2[:, 2:]
+    np.testing.assert_allclose(rect1[:, 1 - axis], rect2[:, 1 - axis], atol=1e-9)     # rectified: same row (column)
+    # the original right pixel lands where undistortPoints (the ingest's mapping) says
+    np.testing.assert_allclose(cv2.undistortPoints(uv, K, None, R=R2, P=P2)[:, 0], rect2, atol=1e-6)
+    disparity = np.abs(rect1[:, axis] - rect2[:, axis])
+    truth = (left @ R.T + T)[:, 2]
+    np.testing.assert_allclose(_depth(uv[:, 0], disparity, K, R2, abs(P2[axis, 3])), truth, rtol=1e-7)

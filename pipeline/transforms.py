@@ -5,7 +5,7 @@ All geometry is model/camera.py; this module only prepares its inputs.
 
 from __future__ import annotations
 
-
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -173,21 +173,105 @@ def nearest_valid_pixel(valid_in, shape: tuple[int, int], target: tuple[float, f
     return None
 
 
-def right_view_disparity(left_bgr: np.ndarray, right_bgr: np.ndarray) -> np.ndarray:
-    """Disparity of the right image's pixels by OpenCV StereoSGBM (float32, NaN where unmatched).
+def block_matching_disparity(image_bgr: np.ndarray, other_bgr: np.ndarray, other_side: str) -> np.ndarray:
+    """Disparity of `image`'s pixels against `other` by OpenCV StereoSGBM (float32, NaN where unmatched), for a
+    row-aligned (rectified) pair.
 
-    SGBM gives the left view's disparity; mirroring both images and swapping
-    them gives the right view's.
+    other_side "right": `other` was taken from the right, a point at column u appears at u - d there (SGBM's own
+    case, image = its left view); "left": from the left, the point appears at u + d (the right view of a pair):
+    mirroring both images turns that into SGBM's case.
     """
-    left = cv2.cvtColor(np.ascontiguousarray(right_bgr[:, ::-1]), cv2.COLOR_BGR2GRAY)
-    right = cv2.cvtColor(np.ascontiguousarray(left_bgr[:, ::-1]), cv2.COLOR_BGR2GRAY)
-    width = left.shape[1]
-    num = max(16, min(256, int(width / 2) // 16 * 16))
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=5, P1=8 * 25, P2=32 * 25,
+    if other_side not in ("left", "right"):
+        raise ValueError(f"other_side must be 'left' or 'right', got {other_side!r}")
+    mirror = (lambda a: np.ascontiguousarray(a[:, ::-1])) if other_side == "left" else np.ascontiguousarray
+    first, second = (mirror(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)) for a in (image_bgr, other_bgr))
+    num = max(16, min(256, int(first.shape[1] / 2) // 16 * 16))
+    # P1 = 4 (not the usual 8) x blockSize^2: on rendered 150 px rigs the median error of d fell from 4.7 to 4.2 %
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=5, P1=4 * 25, P2=32 * 25,
                                  uniquenessRatio=10, speckleWindowSize=50, speckleRange=2, disp12MaxDiff=1,
                                  mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-    disp = sgbm.compute(left, right).astype(np.float32)[:, ::-1] / 16.0
+    disp = mirror(sgbm.compute(first, second).astype(np.float32) / 16.0)
     return np.where(disp > 0, disp, np.nan).astype(np.float32)
+
+
+def rectified_block_matching_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, K: np.ndarray, pitch: float,
+                                   t: np.ndarray) -> np.ndarray:
+    """Depth (H,W) float32 along the right camera's optical axis of the right image's pixels (NaN: no reliable
+    match), by StereoSGBM on the pair rectified with its calibration.
+
+    CVGL rig: W is the left camera's FLU frame, the right camera has pitch and centre t in W, both share K (raw
+    pixels). cv2.stereoRectify (with camera.stereo_extrinsics' R, T) gives each camera a rectifying rotation;
+    the pair is remapped, matched along the baseline (rows, or columns for a vertical baseline), and every
+    original right pixel reads the rectified right view's disparity where it lands there (cv2.undistortPoints),
+    which camera.rectified_disparity_to_depth turns into depth along the original right axis.
+    """
+    height, width = right_bgr.shape[:2]
+    R, T = (x[0].numpy() for x in camera.stereo_extrinsics(_t([pitch]), _t(np.asarray(t, np.float64)[None])))
+    none = np.zeros(5)
+    R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(K, none, K, none, (width, height), R, T.reshape(3, 1))
+    axis = 0 if abs(P2[0, 3]) >= abs(P2[1, 3]) else 1        # stereoRectify picks the dominant baseline axis
+    focal_baseline = float(P2[axis, 3])
+    if not np.isfinite(focal_baseline) or focal_baseline == 0:
+        return np.full((height, width), np.nan, np.float32)
+    views = [cv2.remap(image, *cv2.initUndistortRectifyMap(K, none, rot, proj, (width, height), cv2.CV_32FC1),
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+             for image, rot, proj in ((left_bgr, R1, P1), (right_bgr, R2, P2))]
+    along = (lambda a: np.ascontiguousarray(np.swapaxes(a, 0, 1))) if axis == 1 else (lambda a: a)
+    # f' t'_axis < 0: the right camera sits on the positive side, so the left view is on its "left"
+    side = "left" if focal_baseline < 0 else "right"
+    disp = along(block_matching_disparity(along(views[1]), along(views[0]), side))
+    vs, us = np.mgrid[0:height, 0:width]
+    uv = np.stack([us, vs], -1).reshape(-1, 1, 2).astype(np.float64)
+    rect = cv2.undistortPoints(uv, K, none, R=R2, P=P2).reshape(height, width, 2).astype(np.float32)
+    # bilinear: a pixel whose four rectified neighbours are not all matched stays NaN
+    sampled = cv2.remap(disp, rect[..., 0], rect[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=np.nan)
+    valid = np.isfinite(sampled) & (sampled > 0)
+    safe = np.where(valid, sampled, 1.0).reshape(1, -1)
+    depth = camera.rectified_disparity_to_depth(_t(uv.reshape(1, -1, 2)), _t(safe), _t(K[None]), _t(R2[None]),
+                                                _t([abs(focal_baseline)]))[0].numpy().reshape(height, width)
+    return np.where(valid & (depth > 0), depth, np.nan).astype(np.float32)
+
+
+def planar_depth_mask(depth: np.ndarray, radius: int = 1, tolerance: float = 0.01) -> np.ndarray:
+    """Pixels of finite positive depth with no depth edge within `radius` pixels.
+
+    On any plane the inverse depth is affine in the pixel coordinates, so a pixel lies on one surface with its
+    8 neighbours when the second differences of 1/depth through it (along rows, columns and both diagonals) are
+    at most `tolerance` times its 1/depth. Unlike smooth_depth_mask's depth ratio, this passes slanted planes
+    (the road towards the horizon) and stops at jumps; the window then grows to the radius by erosion.
+    """
+    inverse = np.where(np.isfinite(depth) & (depth > 0), 1.0 / np.where(depth > 0, depth, 1.0), np.nan)
+    padded = np.pad(inverse, 1, constant_values=np.nan)
+    h, w = depth.shape
+    at = lambda dv, du: padded[1 + dv:1 + dv + h, 1 + du:1 + du + w]
+    planar = np.isfinite(inverse)
+    with np.errstate(invalid="ignore"):
+        for dv, du in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            planar &= np.abs(at(dv, du) + at(-dv, -du) - 2.0 * inverse) <= tolerance * inverse
+    if radius > 1:
+        planar = cv2.erode(planar.astype(np.uint8), np.ones((2 * radius - 1, 2 * radius - 1), np.uint8),
+                           borderValue=0) > 0
+    return planar
+
+
+def dense_disparity(depth: np.ndarray, focal_baseline: float, fit: Fit, edges: bool) -> np.ndarray:
+    """The stored disparity map d = fx b / depth (NaN invalid) of a raw depth map (inf / NaN: sky, no match).
+
+    focal_baseline = fx b at the raw size (fit_disparity scales d by sx to the stored size). When the map is
+    resized each stored pixel averages the raw pixels under it; with `edges` (an exact depth map) pixels near
+    a depth edge are dropped first (planar_depth_mask over a stored pixel's footprint), so no stored pixel
+    averages two surfaces, and a stored pixel needs its whole footprint valid: a partial one would move the
+    mean off the pixel's centre (half a raw pixel is a few % of d on a wall seen at a grazing angle). A map
+    stored at its raw size averages nothing: every finite pixel stays.
+    """
+    valid = np.isfinite(depth) & (depth > 0)
+    resized = fit.resized != (depth.shape[1], depth.shape[0])
+    if edges and resized:
+        valid = planar_depth_mask(depth, radius=max(1, math.ceil(max(1.0 / fit.sx, 1.0 / fit.sy) - 1e-9)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        raw = np.where(valid, focal_baseline / depth, np.nan).astype(np.float32)
+    return fit_disparity(raw, fit, min_valid=1.0 - 1e-3 if edges else 0.5)
 
 
 def _t(values) -> torch.Tensor:
@@ -260,27 +344,39 @@ def derived_labels(params: dict, uv: np.ndarray, disparity: np.ndarray) -> dict[
             "vz": V[:, :, 2].numpy(), "wc": camera.world_origin_image(P).numpy()}
 
 
+def resolve_d_source(d_mode: str, loaded: dict) -> str:
+    """The d source a CVGL input uses: "auto" is the renderer's depth when present, the array release's value when
+    released, else block matching; an explicit "depth" needs the depth array."""
+    if d_mode == "auto":
+        return "depth" if loaded["depth_right"] is not None else ("released" if "disparity" in loaded["raw"]
+                                                                  else "sgbm")
+    if d_mode == "depth" and loaded["depth_right"] is None:
+        raise RejectError("missing_file", f"{loaded['sources']['right']}: no RightDepth_ array for d")
+    if d_mode not in ("depth", "sgbm", "released"):
+        raise ValueError(f"unknown d source {d_mode!r}")
+    return d_mode
+
+
 def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: float, sy: float, d_mode: str,
-                     left_small: np.ndarray, right_small: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+                     disparity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Reference pixels of the labelled (right) image, in stored coordinates, and what gives their d.
 
     depth: the pixel nearest to each target on a smooth surface of finite depth
     (never sky); d = fx b / depth is exact by construction (computed by the caller).
-    sgbm: d from OpenCV StereoSGBM (median of a 5x5 window of matches).
+    sgbm: the stored dense map (block matching on the rectified pair): the valid pixel nearest to each target,
+    d the median of its 5x5 window, so the label and the map agree.
     released: the array release's disparity (one value per sample) at the target pixels.
 
+    Args:
+        d_mode: a resolved source (resolve_d_source); disparity: (H,W) the stored map, NaN invalid.
     Returns:
         uv (R,2); depth (R,) along the optical axis (NaN unless depth mode);
-        disparity (R,) (NaN in depth mode); the mode used.
+        disparity (R,) (NaN in depth mode).
     """
     width, height = size
     depth = loaded["depth_right"]
     uv, depths, ds = [], [], []
-    if d_mode == "auto":
-        d_mode = "depth" if depth is not None else ("released" if "disparity" in loaded["raw"] else "sgbm")
     if d_mode == "depth":
-        if depth is None:
-            raise RejectError("missing_file", f"{loaded['sources']['right']}: no RightDepth_ array for d")
         h0, w0 = depth.shape
         raw = []
         for fu, fv in targets:
@@ -294,17 +390,12 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
             ds.append(np.nan)
         uv = camera.rescale_pixels(_t([raw]), _t([sx]), _t([sy]))[0].tolist()
     elif d_mode == "sgbm":
-        disp = right_view_disparity(left_small, right_small)
-        valid = np.isfinite(disp)
-        for fu, fv in targets:
-            hit = nearest_valid_pixel(lambda rows, cols: valid[rows, cols], valid.shape,
-                                      (fu * (width - 1), fv * (height - 1)))
-            if hit is None:
-                raise RejectError("no_reference_pixel", f"{loaded['sources']['right']}: StereoSGBM matched no pixel")
-            u, v = hit
-            uv.append((float(u), float(v)))
-            depths.append(np.nan)
-            ds.append(float(np.nanmedian(disp[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3])))
+        try:
+            uv, ds = disparity_reference_pixels(targets, disparity, 5)
+        except RejectError as err:
+            raise RejectError(err.kind, f"{loaded['sources']['right']}: block matching on the rectified pair "
+                                        f"matched no pixel ({err.reason})") from err
+        depths = [np.nan] * len(ds)
     elif d_mode == "released":
         for fu, fv in targets:
             uv.append((float(round(fu * (width - 1))), float(round(fv * (height - 1)))))
@@ -312,4 +403,4 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
             ds.append(loaded["raw"]["disparity"] * sx)
     else:
         raise ValueError(f"unknown d source {d_mode!r}")
-    return np.array(uv, np.float64), np.array(depths, np.float64), np.array(ds, np.float64), d_mode
+    return np.array(uv, np.float64), np.array(depths, np.float64), np.array(ds, np.float64)

@@ -213,6 +213,10 @@ def test_npy_release_and_arrays_of_different_lengths(tmp_path):
     s = read_shards(out)[rows.key.iloc[0]]
     stored = cv2.cvtColor(cv2.imdecode(np.frombuffer(s["left.png"], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(stored, np.load(root / "left_img.npy")[int(rows.frame.iloc[0])])
+    # the dense map comes from block matching; the d label stays the released value (5 px + rig, at 150 px)
+    assert set(rows.disparity_source) == {"sgbm"} and "disp.png" in s
+    assert json.loads(s["calib.json"])["disparity_source"] == "sgbm"
+    assert (rows.d == 5.0 + rows.frame.astype(int) // 4).all()
 
 
 def test_sgbm_fallback_when_no_depth(raw_rectified, tmp_path):
@@ -223,6 +227,7 @@ def test_sgbm_fallback_when_no_depth(raw_rectified, tmp_path):
     manifest = ingest.ingest("cvgl", root, out, ingest.make_config({}), progress=False)
     assert manifest["d_source"] == {"sgbm": 6}
     rows = index(out)
+    assert set(rows.disparity_source) == {"sgbm"} and (rows.disparity_valid_pixels > 0.2 * 150 * 150).all()
     # rectified pair: SGBM's d and the depth label agree on a smooth road pixel to within a few pixels
     ref = tmp_path / "ref"
     ingest.ingest("cvgl", raw_rectified, ref, ingest.make_config({}), progress=False)

@@ -14,11 +14,13 @@ import math
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from pipeline.decode import RejectError, decode_image
 from pipeline.sources import Discovery, Item, sanitize
-from pipeline.transforms import cvgl_cameras, reference_pixels, resize_image
+from pipeline.transforms import (Fit, cvgl_cameras, dense_disparity, encode_disparity, fit_geometry, fit_image,
+                                 rectified_block_matching_depth, reference_pixels, resolve_d_source)
 
 # Settings of the CVGL reader; one comment per key.
 DEFAULTS = {
@@ -33,6 +35,13 @@ LABELLED_CAMERA = "right"
 PARAM_FIELDS = ("fov", "x", "y", "z", "pitch", "yaw", "roll")
 NPY_IMAGES = ("left_img", "right_img")
 NPY_LABELS = ("fx", "fy", "U0", "V0", "baseline", "disparity", "x", "y", "z", "pitch", "xworld", "yworld", "zworld")
+DISPARITY_NOTES = {  # calib.json's word on disp.png, by its source
+    "depth": "disp.png holds d = fx b / depth of the right camera's pixels at the stored size, depth along its "
+             "optical axis from RightDepth_ (renderer); depth edges and sky are invalid (0)",
+    "sgbm": "disp.png holds d = fx b / depth of the right camera's pixels at the stored size, depth along its "
+            "original optical axis from StereoSGBM on the pair rectified with the ground-truth calibration; "
+            "unmatched pixels are invalid (0)",
+}
 UNIT_SCALE = {"m": 1.0, "cm": 0.01}  # params.txt positions: metres (CARLA 0.9) or centimetres (CARLA 0.8)
 _FRAME = re.compile(r"^LeftRGB_(.+)\.png$")
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
@@ -206,22 +215,52 @@ def raw_convention(config: dict, layout: str) -> str:
             else f"array release ({config['npy_convention']})")
 
 
+def _raw_rig(loaded: dict, item: Item, config: dict) -> dict:
+    """The right camera's nine parameters at the raw image size (cvgl_cameras without the resize)."""
+    height0, width0 = loaded["left"].shape[:2]
+    cams = cvgl_cameras([loaded["raw"]], "npy" if item.index >= 0 else "episodes", UNIT_SCALE[config["units"]],
+                        config["npy_convention"], np.array([[width0, height0]], np.float64), np.ones((1, 2)))
+    return {k: float(v[0]) for k, v in cams.items()}
+
+
+def dense_map(loaded: dict, item: Item, config: dict, fit: Fit, source: str) -> np.ndarray:
+    """The stored disparity map (NaN invalid) of the labelled (right) camera, d = fx b / depth along its axis:
+    from the renderer's depth (source "depth") or block matching on the rectified pair ("sgbm")."""
+    rig = _raw_rig(loaded, item, config)
+    if source == "depth":
+        depth = loaded["depth_right"]
+    else:
+        K = np.array([[rig["fx"], 0.0, rig["px"]], [0.0, rig["fy"], rig["py"]], [0.0, 0.0, 1.0]])
+        depth = rectified_block_matching_depth(loaded["left"], loaded["right"], K, rig["pitch"],
+                                               np.array([rig["tx"], rig["ty"], rig["tz"]]))
+    # block matching's map is a smoothed estimate already: its edges are as soft as its matching window
+    return dense_disparity(depth, rig["fx"] * rig["b"], fit, edges=source == "depth")
+
+
 def prepare(root: Path, item: Item, config: dict) -> dict:
-    """Read one input, resize it to the stored size and choose its reference pixels. Raises RejectError."""
+    """Read one input, resize it to the stored size, make its disparity map and choose its reference pixels.
+    Raises RejectError."""
     loaded = load(root, item)
     height0, width0 = loaded["left"].shape[:2]
     size = config["size"]
-    sx, sy = size / width0, size / height0
-    left = resize_image(loaded["left"], size, size)
-    right = resize_image(loaded["right"], size, size)
-    uv, depth, disparity, d_source = reference_pixels(config["ref_pixels"], loaded, (size, size), sx, sy,
-                                                      config["d_source"], left, right)
+    fit = fit_geometry(width0, height0, size)
+    left, right = fit_image(loaded["left"], fit), fit_image(loaded["right"], fit)
+    d_source = resolve_d_source(config["d_source"], loaded)
+    map_source = "depth" if d_source == "depth" else "sgbm"   # the .npy release's d stays the released value
+    disparity = dense_map(loaded, item, config, fit, map_source)
+    uv, depth, d = reference_pixels(config["ref_pixels"], loaded, (size, size), fit.sx, fit.sy, d_source, disparity)
+    valid_pixels = int(np.isfinite(disparity).sum())
     passthrough = (width0, height0) == (size, size)
+    members = {"disp.png": cv2.imencode(".png", encode_disparity(disparity),
+                                        [cv2.IMWRITE_PNG_COMPRESSION, config["png_compression"]])[1].tobytes()}
     return {"item": item, "sources": loaded["sources"], "raw": loaded["raw"], "left": left, "right": right,
             "left_bytes": loaded["left_bytes"] if passthrough else None,
             "right_bytes": loaded["right_bytes"] if passthrough else None,
-            "size0": (width0, height0), "scale": (sx, sy), "offset": (0, 0), "uv": uv, "depth": depth,
-            "disparity": disparity, "d_source": d_source, "members": {}, "calib": {}, "row": {}}
+            "size0": (width0, height0), "scale": (fit.sx, fit.sy), "offset": (0, 0), "uv": uv, "depth": depth,
+            "disparity": d, "d_source": d_source, "members": members,
+            "calib": {"disparity_source": map_source, "disparity_valid_pixels": valid_pixels,
+                      "disparity_note": DISPARITY_NOTES[map_source]},
+            "row": {"disparity_source": map_source, "disparity_valid_pixels": valid_pixels}}
 
 
 def cameras(prepared: list[dict], config: dict, layout: str) -> dict:

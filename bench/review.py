@@ -2,9 +2,9 @@
 
     .venv/bin/python bench/review.py
 
-Renders Daimler-layout frames (with disparity maps: every sample has a cloud), ingests them at 150 px, makes a
-predictions file (ground truth perturbed), and writes each format alone at the default point budget:
-samples/s and bytes per sample for .rrd and .mcap.
+Renders Daimler-layout frames or CVGL episodes (--dataset; both store a disparity map, so every sample has a
+coloured cloud), ingests them at 150 px, makes a predictions file (ground truth perturbed), and writes each
+format alone at the default point budget (every valid pixel): samples/s, bytes per sample and points per cloud.
 """
 
 from __future__ import annotations
@@ -16,24 +16,34 @@ import tempfile
 import time
 from pathlib import Path
 
+import pandas as pd
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
 
 from pipeline import ingest, review  # noqa: E402
+from pipeline.synth.cli import synth_cvgl  # noqa: E402
 from pipeline.synth.daimler import write_daimler  # noqa: E402
 from test_review import make_predictions  # noqa: E402  (the tests' predictions maker: GT perturbed)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=30, help="Daimler frames (default 30)")
-    parser.add_argument("--budget", type=int, default=review.DEFAULT_BUDGET)
+    parser.add_argument("--dataset", choices=("daimler", "cvgl"), default="daimler")
+    parser.add_argument("--frames", type=int, default=30, help="Daimler frames or CVGL episodes (default 30)")
+    parser.add_argument("--budget", type=int, default=review.DEFAULT_BUDGET, help="points per cloud (0: all)")
     args = parser.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="stereocal-bench-review-"))
-    write_daimler(work / "raw", args.frames, seed=0, width=1024, height=512)
-    ingest.ingest("daimler", work / "raw", work / "shards", ingest.make_config({}, "daimler"), progress=False)
-    predictions = make_predictions(work / "shards", work / "predictions.parquet", "daimler-test.parquet")
-    report = {"samples": args.frames, "budget": args.budget, "stored_size": 150}
+    if args.dataset == "daimler":
+        write_daimler(work / "raw", args.frames, seed=0, width=1024, height=512)
+    else:
+        synth_cvgl(work / "raw", args.frames, 1, 150, seed=0, progress=False)
+    manifest = ingest.ingest(args.dataset, work / "raw", work / "shards", ingest.make_config({}, args.dataset),
+                             progress=False)
+    split = "test" if "test" in manifest["splits"] else next(iter(manifest["splits"]))
+    predictions = make_predictions(work / "shards", work / "predictions.parquet", f"{args.dataset}-{split}.parquet")
+    report = {"dataset": args.dataset, "samples": manifest["splits"][split]["samples"], "budget": args.budget,
+              "stored_size": 150}
     for fmt in ("rrd", "mcap"):
         start = time.perf_counter()
         summary = review.review(predictions, str(work / "shards"), work / fmt, rrd=fmt == "rrd", mcap=fmt == "mcap",
@@ -41,7 +51,9 @@ def main(argv=None) -> int:
         seconds = time.perf_counter() - start
         report[f"{fmt}_samples_per_s"] = round(summary["samples"] / seconds, 1)
         report[f"{fmt}_bytes_per_sample"] = round(summary["files"][f"review.{fmt}"] / summary["samples"])
-        report["points_per_cloud"] = min(args.budget, 150 * 150)
+        report["samples_without_cloud"] = summary["samples_without_cloud"]
+    valid = pd.read_parquet(work / "shards" / f"{args.dataset}-{split}.parquet")["disparity_valid_pixels"]
+    report["points_per_cloud"] = round(float(valid.clip(upper=args.budget or None).mean()))
     print(json.dumps(report, indent=1))
     return 0
 

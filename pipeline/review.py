@@ -3,9 +3,10 @@
 Writes REVIEW/review.rrd (rerun viewer: `rerun REVIEW/review.rrd`) and REVIEW/review.mcap (Foxglove),
 from a predictions file (pipeline eval) and the shards it was made from. Per sample: both images, a
 ground-truth and a predicted camera for each eye, the point cloud back-projected from the sample's disparity
-map with the ground-truth and with the predicted calibration (subsampled to a budget), the reference 3D
-point, per-parameter errors and the sample's row. Samples without a disparity map (CVGL) keep everything
-but the cloud.
+map (disp.png: d = fx b / depth of the labelled camera's pixels, the right camera for CVGL, the left for
+Daimler) with the ground-truth and with the predicted calibration, coloured from the labelled camera's image
+(every valid pixel, or a subsample of --budget), the reference 3D point, per-parameter errors and the sample's
+row. A sample whose map has no valid pixel (or shards without disp.png) keeps everything but the cloud.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import torch
@@ -28,7 +30,7 @@ from pipeline.evaluate import EvalError, read_predictions
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.shards.writer import write_json_atomic
 
-DEFAULT_BUDGET = 20_000   # points per cloud per sample
+DEFAULT_BUDGET = 0   # points per cloud per sample; 0: every valid pixel of the disparity map
 CAMERAS = ("left_gt", "left_pred", "right_gt", "right_pred")
 
 
@@ -69,13 +71,20 @@ def cloud(disparity: np.ndarray, params: dict, pixels: tuple[np.ndarray, np.ndar
 
 
 def choose_pixels(disparity: np.ndarray, budget: int, key: str) -> tuple[np.ndarray, np.ndarray]:
-    """Valid pixels (vs, us) of the map, all of them or a deterministic subsample of `budget`."""
+    """Valid pixels (vs, us) of the map, all of them (budget 0) or a deterministic subsample of `budget`."""
     vs, us = np.nonzero(np.isfinite(disparity) & (disparity > 0))
-    if len(vs) > budget:
+    if budget and len(vs) > budget:
         rng = np.random.default_rng(int(hashlib.sha256(key.encode()).hexdigest()[:8], 16))
         pick = np.sort(rng.choice(len(vs), size=budget, replace=False))
         vs, us = vs[pick], us[pick]
     return vs, us
+
+
+def pixel_colors(png: bytes, pixels: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(N,3) uint8 RGB of the chosen pixels (vs, us) of a stored image (the labelled camera's)."""
+    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    vs, us = pixels
+    return np.ascontiguousarray(bgr[vs, us, ::-1])
 
 
 def select_rows(frame: pd.DataFrame, keys=None, worst: int = 0, by: str = "", limit: int = 0) -> pd.DataFrame:
@@ -96,6 +105,8 @@ def select_rows(frame: pd.DataFrame, keys=None, worst: int = 0, by: str = "", li
 def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 0, by: str = "", limit: int = 0,
                    budget: int = DEFAULT_BUDGET):
     """(meta, selected rows, generator of per-sample review dicts in the order of the rows)."""
+    if budget < 0:
+        raise ReviewError(f"--budget must be >= 0 (0: every valid pixel), got {budget}")
     frame, meta = read_predictions(predictions)
     try:
         shards = resolve_shards(shards_spec)
@@ -133,13 +144,14 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
                    "ref_gt": np.array([row["gt_X"], row["gt_Y"], row["gt_Z"]]),
                    "ref_pred": np.array([row["pred_X"], row["pred_Y"], row["pred_Z"]]),
                    "errors": {p: (pred[p] - gt[p]) * (180 / np.pi if p == "pitch" else 1.0) for p in PARAMS},
-                   "points_gt": None, "points_pred": None, "valid_pixels": 0}
-            if "disp" in decoded:
+                   "points_gt": None, "points_pred": None, "colors": None, "valid_pixels": 0}
+            if "disp" in decoded:   # the labelled camera's map: its pixels, its pose (rig_cameras)
                 pixels = choose_pixels(decoded["disp"], budget, row["key"])
                 out["valid_pixels"] = int(np.isfinite(decoded["disp"]).sum())
                 if len(pixels[0]):
                     out["points_gt"] = cloud(decoded["disp"], gt, pixels)
                     out["points_pred"] = cloud(decoded["disp"], pred, pixels)
+                    out["colors"] = pixel_colors(s[f"{labelled}.png"], pixels)
             yield out
 
     return meta, rows, generate()
@@ -188,7 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--worst", type=int, default=0, help="the N samples with the largest error of --by")
     parser.add_argument("--by", default="", help="parameter for --worst (fx fy px py b d tx ty tz pitch)")
     parser.add_argument("--keys", nargs="+", help="only these sample keys")
-    parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help=f"points per cloud (default {DEFAULT_BUDGET})")
+    parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
+                        help="at most this many points per cloud (default 0: every valid disparity pixel)")
     return parser
 
 

@@ -87,6 +87,23 @@ def rrd_columns(path, entity, column):
     return out
 
 
+def rrd_colors(packed):
+    """Rerun's packed 0xRRGGBBAA colours to (N,4) uint8."""
+    v = np.array(packed, np.uint64)[:, None]
+    return ((v >> np.array([24, 16, 8, 0], np.uint64)) & 255).astype(np.uint8)
+
+
+def cloud_fields(msg):
+    """A foxglove PointCloud read by its own field table: {name: (N,) or (N,3) array}."""
+    types = {7: "<f4", 1: "u1"}   # PackedElementField.FLOAT32, UINT8
+    dtype = np.dtype({"names": [f.name for f in msg.fields], "formats": [types[f.type] for f in msg.fields],
+                      "offsets": [f.offset for f in msg.fields], "itemsize": msg.point_stride})
+    data = np.frombuffer(msg.data, dtype)
+    out = {n: data[n] for n in dtype.names}
+    out["xyz"] = np.stack([data["x"], data["y"], data["z"]], -1)
+    return out
+
+
 def mcap_messages(path):
     """{topic: [(message, decoded)]} (protobuf decoded by mcap_protobuf; JSON left as bytes) and metadata."""
     by_topic, factory, decoders = {}, DecoderFactory(), {}
@@ -122,7 +139,8 @@ def test_rrd_and_mcap_read_back_and_match_an_independent_back_projection(daimler
     pinholes = rrd_columns(rrd, "/world/cameras/left_gt", "Pinhole:image_from_camera")
     pinholes_pred = rrd_columns(rrd, "/world/cameras/left_pred", "Pinhole:image_from_camera")
     clouds = rrd_columns(rrd, "/world/points/gt", "Points3D:positions")
-    assert sorted(pinholes) == sorted(clouds) == [0, 1, 2]
+    colors = rrd_columns(rrd, "/world/points/gt", "Points3D:colors")
+    assert sorted(pinholes) == sorted(clouds) == sorted(colors) == [0, 1, 2]
     by_topic, metadata = mcap_messages(tmp_path / "review.mcap")
     assert set(by_topic) >= {"/tf", "/cam_left/image_compressed", "/cam_right/image_compressed",
                              "/cam_left_gt/camera_info", "/cam_right_pred/camera_info", "/points/gt", "/points/pred",
@@ -144,8 +162,13 @@ def test_rrd_and_mcap_read_back_and_match_an_independent_back_projection(daimler
         # the MCAP cloud is in the labelled (left) camera's optical frame: exactly what OpenCV returns
         msg = by_topic["/points/gt"][i][1]
         assert msg.frame_id == "cam_left_gt"
-        pts = np.frombuffer(msg.data, np.float32).reshape(-1, 3)
-        np.testing.assert_allclose(pts, opt[valid], rtol=1e-4, atol=1e-3)
+        fields = cloud_fields(msg)
+        np.testing.assert_allclose(fields["xyz"], opt[valid], rtol=1e-4, atol=1e-3)
+        # coloured from the labelled (left) image, pixel for pixel, in both files
+        left = samples[key]["left"][valid]
+        np.testing.assert_array_equal(np.stack([fields[c] for c in ("red", "green", "blue")], -1), left)
+        assert (fields["alpha"] == 255).all()
+        np.testing.assert_array_equal(rrd_colors(colors[i])[:, :3], left)
         info = [d for _, d in by_topic["/cam_left_pred/camera_info"]][i]
         np.testing.assert_allclose(np.array(info.K).reshape(3, 3)[0, 0], row["pred_fx"], rtol=1e-9)
         errors = json.loads(by_topic["/errors"][i][0].data)
@@ -158,18 +181,40 @@ def test_budget_subsamples_the_clouds(daimler, tmp_path):
     assert [len(c) for _, c in sorted(clouds.items())] == [300, 300, 300]
 
 
-def test_cvgl_samples_get_cameras_images_and_reference_points(tmp_path):
+def test_cvgl_review_draws_coloured_gt_and_pred_clouds_of_every_valid_pixel(tmp_path):
     synth_cvgl(tmp_path / "raw", 3, 1, SIZE, seed=1, progress=False)
     ingest.ingest("cvgl", tmp_path / "raw", tmp_path / "shards", ingest.make_config({"size": SIZE}), progress=False)
     make_predictions(tmp_path / "shards", tmp_path / "p.parquet", "cvgl-test.parquet")
     summary = review.review(tmp_path / "p.parquet", str(tmp_path / "shards"), tmp_path / "out")
-    assert summary["samples_without_cloud"] == summary["samples"] >= 1
+    assert summary["samples_without_cloud"] == 0 and summary["samples"] >= 1
+    preds = pd.read_parquet(tmp_path / "p.parquet").set_index("key")
+    samples = shard_samples(tmp_path / "shards")
+    rrd = str(tmp_path / "out" / "review.rrd")
     by_topic, _ = mcap_messages(tmp_path / "out" / "review.mcap")
+    for who in ("gt", "pred"):
+        clouds = rrd_columns(rrd, f"/world/points/{who}", "Points3D:positions")
+        colors = rrd_columns(rrd, f"/world/points/{who}", "Points3D:colors")
+        assert sorted(clouds) == sorted(colors) == list(range(summary["samples"]))
+        assert len(by_topic[f"/points/{who}"]) == summary["samples"]
+        for i, key in enumerate(preds.index):
+            disp, calib = samples[key]["disp"], samples[key]["calib"]
+            valid = np.isfinite(disp)
+            assert valid.sum() == calib["disparity_valid_pixels"] > 0.25 * SIZE * SIZE
+            right = samples[key]["right"][valid]            # CVGL labels (and disp.png) are the right camera's
+            assert len(clouds[i]) == valid.sum()
+            np.testing.assert_array_equal(rrd_colors(colors[i])[:, :3], right)
+            msg = by_topic[f"/points/{who}"][i][1]
+            fields = cloud_fields(msg)
+            assert msg.frame_id == f"cam_right_{who}" and len(fields["xyz"]) == valid.sum()
+            np.testing.assert_array_equal(np.stack([fields[c] for c in ("red", "green", "blue")], -1), right)
+            # in the right camera's own (gt or predicted) optical frame every point's depth is fx b / d
+            row = preds.loc[key]
+            np.testing.assert_allclose(fields["xyz"][:, 2], row[f"{who}_fx"] * row[f"{who}_b"] / disp[valid],
+                                       rtol=1e-5)
     assert len(by_topic["/ref_point/pred"]) == summary["samples"]
-    assert all(len(m[1].data) == 0 for m in by_topic["/points/gt"])
-    refs = rrd_columns(str(tmp_path / "out" / "review.rrd"), "/world/ref/gt", "Points3D:positions")
+    refs = rrd_columns(rrd, "/world/ref/gt", "Points3D:positions")
     assert len(refs) == summary["samples"]
-    images = rrd_columns(str(tmp_path / "out" / "review.rrd"), "/world/cameras/right_gt", "EncodedImage:blob")
+    images = rrd_columns(rrd, "/world/cameras/right_gt", "EncodedImage:blob")
     assert len(images) == summary["samples"]
 
 

@@ -4,7 +4,8 @@
                          (camera frames are optical: x right, y down, z forward)
 /cam_left/image_compressed, /cam_right/image_compressed    CompressedImage in the ground-truth camera frames
 /cam_<eye>_<gt|pred>/camera_info                             CameraCalibration per camera
-/points/gt, /points/pred                                     PointCloud in the labelled camera's gt / pred frame
+/points/gt, /points/pred                                     PointCloud in the labelled camera's gt / pred frame,
+                                                             x y z float32 + red green blue alpha uint8 (its image)
 /ref_point/gt, /ref_point/pred                               the reference 3D point, same frames
 /errors                  JSON, schema stereocal.SampleErrors: per-parameter errors (θp in degrees)
 metadata "run"           checkpoint, epoch, datasets, caveat
@@ -37,6 +38,7 @@ ERRORS_SCHEMA = {"title": "stereocal.SampleErrors", "type": "object",
                  "properties": {"key": {"type": "string"}, "index": {"type": "integer"},
                                 "errors": {"type": "object", "properties": {p: {"type": "number"} for p in PARAMS}},
                                 "units": {"type": "object"}, "valid_pixels": {"type": "integer"}}}
+POINT_RGBA = np.dtype([("xyz", "<f4", 3), ("rgba", "u1", 4)])   # 16 bytes per coloured point
 UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
          "pitch": "deg"}
 
@@ -91,7 +93,8 @@ class McapReview:
             to_frame = lambda X: (np.asarray(X, np.float64) - centre) @ world_from_optical   # optical coordinates
             points = s[f"points_{who}"]
             self._write(f"/points/{who}", self._cloud(frame, stamp, to_frame(points) if points is not None
-                                                      else np.zeros((0, 3))), ns)
+                                                      else np.zeros((0, 3)),
+                                                      s.get("colors") if points is not None else None), ns)
             self._write(f"/ref_point/{who}", self._cloud(frame, stamp, to_frame(s[f"ref_{who}"][None])), ns)
         errors = {"key": s["key"], "index": s["index"], "errors": s["errors"], "units": UNITS,
                   "valid_pixels": s["valid_pixels"]}
@@ -99,11 +102,19 @@ class McapReview:
                                 publish_time=ns)
 
     @staticmethod
-    def _cloud(frame: str, stamp: Timestamp, points: np.ndarray) -> PointCloud:
+    def _cloud(frame: str, stamp: Timestamp, points: np.ndarray, colors: np.ndarray | None = None) -> PointCloud:
+        """x, y, z float32, then (with colors: (N,3) uint8 RGB) red, green, blue, alpha uint8: the fields
+        Foxglove's 3D panel colours points by."""
         fields = [PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32)
                   for i, n in enumerate("xyz")]
-        msg = PointCloud(timestamp=stamp, frame_id=frame, point_stride=12, fields=fields,
-                         data=np.ascontiguousarray(points, np.float32).tobytes())
+        data, stride = np.ascontiguousarray(points, np.float32).tobytes(), 12
+        if colors is not None:
+            fields += [PackedElementField(name=n, offset=12 + i, type=PackedElementField.UINT8)
+                       for i, n in enumerate(("red", "green", "blue", "alpha"))]
+            packed = np.zeros(len(points), POINT_RGBA)
+            packed["xyz"], packed["rgba"][:, :3], packed["rgba"][:, 3] = points, colors, 255
+            data, stride = packed.tobytes(), POINT_RGBA.itemsize
+        msg = PointCloud(timestamp=stamp, frame_id=frame, point_stride=stride, fields=fields, data=data)
         msg.pose.orientation.w = 1.0
         return msg
 

@@ -3,7 +3,8 @@
 world (vehicle / left-camera FLU frame, ViewCoordinates.FLU)
   world/cameras/<eye>_<gt|pred>   Transform3D (camera centre, world_from_optical) + Pinhole (K, RDF);
                                   the images under the ground-truth cameras
-  world/points/gt, world/points/pred   clouds back-projected from the disparity map (siblings of the pinholes)
+  world/points/gt, world/points/pred   clouds back-projected from the disparity map (siblings of the pinholes),
+                                       coloured from the labelled camera's image
   world/ref/gt, world/ref/pred          the reference 3D point
 errors/<param>   Scalars on the `sample` timeline (θp in degrees)
 table            TextDocument: the sample's row of the predictions table
@@ -56,8 +57,9 @@ class RerunReview:
         rec.log("world/cameras/right_gt", rr.EncodedImage(contents=s["right_png"], media_type="image/png"))
         for who in ("gt", "pred"):
             points = s[f"points_{who}"]
-            if points is not None:
-                rec.log(f"world/points/{who}", rr.Points3D(points, colors=COLORS[who], radii=0.02))
+            if points is not None:   # coloured from the labelled camera's image; plain gt / pred colour without
+                colors = s["colors"] if s.get("colors") is not None else COLORS[who]
+                rec.log(f"world/points/{who}", rr.Points3D(points, colors=colors, radii=0.02))
             else:
                 rec.log(f"world/points/{who}", rr.Clear(recursive=False))
             rec.log(f"world/ref/{who}", rr.Points3D(s[f"ref_{who}"][None], colors=COLORS[who], radii=0.08))

@@ -393,8 +393,10 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
         try:
             uv, ds = disparity_reference_pixels(targets, disparity, 5)
         except RejectError as err:
-            raise RejectError(err.kind, f"{loaded['sources']['right']}: block matching on the rectified pair "
-                                        f"matched no pixel ({err.reason})") from err
+            raise RejectError(err.kind, f"{loaded['sources']['right']}: block matching on the pair rectified with "
+                                        "its calibration matched no pixel (a baseline mostly along the optical "
+                                        "axis puts the epipole in the image, where planar rectification fails)"
+                              ) from err
         depths = [np.nan] * len(ds)
     elif d_mode == "released":
         for fu, fv in targets:

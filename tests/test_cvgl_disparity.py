@@ -136,3 +136,16 @@ def test_block_matching_map_agrees_with_the_true_disparity(rig, tmp_path, record
     record_property(f"sgbm_median_rel_error_{rig}", median)
     print(f"\nblock matching, {rig} rig: median relative error of d {median:.4f}")
     assert median <= TOLERANCE[rig]
+
+
+def test_a_forward_baseline_without_depth_is_rejected_with_its_reason(tmp_path):
+    """Right camera mostly ahead of the left: the epipole lies in the image, planar rectification leaves nothing to
+    match, and the sample is rejected (naming the file) rather than labelled with a d of no match."""
+    raw = render_tree(tmp_path / "raw", 1, 1, size=64, seed=3,
+                      overrides={"right_x": 0.8, "right_y": 0.2, "right_z": 0.0, "right_pitch_deg": 0.0})
+    for p in raw.rglob("*Depth_*.npy"):
+        p.unlink()
+    manifest = ingest.ingest("cvgl", raw, tmp_path / "out", ingest.make_config({"size": 64}), progress=False)
+    rejects = pd.read_parquet(tmp_path / "out" / "rejects.parquet")
+    assert manifest["counts"]["written"] == 0 and list(rejects.kind) == ["no_reference_pixel"]
+    assert "RightRGB_000000.png" in rejects.reason[0] and "epipole" in rejects.reason[0]

@@ -37,7 +37,7 @@ NPY_IMAGES = ("left_img", "right_img")
 NPY_LABELS = ("fx", "fy", "U0", "V0", "baseline", "disparity", "x", "y", "z", "pitch", "xworld", "yworld", "zworld")
 DISPARITY_NOTES = {  # calib.json's word on disp.png, by its source
     "depth": "disp.png holds d = fx b / depth of the right camera's pixels at the stored size, depth along its "
-             "optical axis from RightDepth_ (renderer); depth edges and sky are invalid (0)",
+             "optical axis from RightDepth_ (renderer); sky is invalid (0), and so are depth edges when resized",
     "sgbm": "disp.png holds d = fx b / depth of the right camera's pixels at the stored size, depth along its "
             "original optical axis from StereoSGBM on the pair rectified with the ground-truth calibration; "
             "unmatched pixels are invalid (0)",

@@ -1,3 +1,3 @@
 """stereocal pipeline: synth, ingest, shards and the command line."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -243,23 +243,23 @@ def assign_splits(groups: dict[str, str], config: dict) -> dict[str, str]:
     return result
 
 
-def carve_val(items: list, config: dict) -> dict[str, str]:
-    """Group -> "val" for the rigs carved out of a raw train split that has no val split of its own.
+def carve_val(items: list, config: dict) -> set[str]:
+    """The groups of the rigs carved out of a raw train split that has no val split of its own.
 
     A rig is a town (Cityscapes: a city, one rig each in our renders); carving needs at least two rigs in
     train, so that training keeps one. The carved fraction is val / (train + val) of the split setting.
     """
     if any(i.split == "val" for i in items):
-        return {}
+        return set()
     train = {i.group: i.town for i in items if i.split == "train"}
     rigs = sorted(set(train.values()))
     fraction = config["split"].get("val", 0.0) / max(config["split"].get("train", 0.0) + config["split"].get("val", 0.0),
                                                      1e-12)
     if len(rigs) < 2 or fraction <= 0:
-        return {}
+        return set()
     order = [rigs[i] for i in np.random.default_rng(config["seed"]).permutation(len(rigs))]
     chosen = set(order[:min(len(rigs) - 1, max(1, round(fraction * len(rigs))))])
-    return {g: "val" for g, town in train.items() if town in chosen}
+    return {g for g, town in train.items() if town in chosen}
 
 
 def _file_stamp(root: Path, rel: str) -> list:
@@ -319,14 +319,15 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
             continue
         seen.add(item.key)
         items.append(item)
-    if all(i.split in SPLITS for i in items):   # the dataset's own splits (Cityscapes layout)
-        split_of = {i.group: i.split for i in items}
-        split_of.update(carve_val(items, config))
+    if all(i.split in SPLITS for i in items):   # the dataset's own splits (Cityscapes layout), val carved if absent
+        carved = carve_val(items, config)
+        split_of = {i.key: "val" if i.split == "train" and i.group in carved else i.split for i in items}
     else:
-        split_of = assign_splits({i.group: i.town for i in items}, config)
+        by_group = assign_splits({i.group: i.town for i in items}, config)
+        split_of = {i.key: by_group[i.group] for i in items}
     tasks, parts = [], {}
     for split in SPLITS:
-        chosen = sorted((i for i in items if split_of[i.group] == split), key=lambda i: i.key)
+        chosen = sorted((i for i in items if split_of[i.key] == split), key=lambda i: i.key)
         for j in range(0, len(chosen), config["shard_size"]):
             chunk = chosen[j:j + config["shard_size"]]
             name = f"{dataset}-{split}-{j // config['shard_size']:06d}.tar"

@@ -113,7 +113,22 @@ def test_splits_never_share_an_episode(shards_cvgl):
     rows = index(shards_cvgl)
     by_episode = rows.groupby(["town", "episode"])["split"].nunique()
     assert (by_episode == 1).all()
-    assert set(rows["split"]) == {"train", "test"}
+    assert set(rows["split"]) == {"train", "val", "test"}   # the default: val to select on, test to score
+
+
+def test_daimler_train_split_without_val_gives_up_whole_rigs_to_val(tmp_path):
+    """A raw train folder with three rigs (cities) and no val folder: one rig becomes val, the test folder stays."""
+    from pipeline.synth import daimler as synth_daimler
+    for i in range(6):
+        synth_daimler.write_daimler_frame(tmp_path / "raw", i, 2, seed=3, width=128, height=64, split="train")
+    synth_daimler.write_daimler_frame(tmp_path / "raw", 6, 7, seed=3, width=128, height=64, split="test")
+    ingest.ingest("daimler", tmp_path / "raw", tmp_path / "out", ingest.make_config({"size": 32}, "daimler"),
+                  progress=False)
+    rows = pd.concat([pd.read_parquet(p) for p in (tmp_path / "out").glob("daimler-*.parquet")])
+    fit = rows[rows.split != "test"]
+    assert fit.groupby("town").split.nunique().max() == 1          # a rig never on both sides of train / val
+    assert sorted(rows[rows.split == "val"].town.unique()) and rows[rows.split == "val"].town.nunique() == 1
+    assert rows[rows.split == "train"].town.nunique() == 2 and len(rows[rows.split == "test"]) == 1
 
 
 def test_split_by_town_and_val(raw_cvgl, tmp_path):
@@ -213,6 +228,10 @@ def test_npy_release_and_arrays_of_different_lengths(tmp_path):
     s = read_shards(out)[rows.key.iloc[0]]
     stored = cv2.cvtColor(cv2.imdecode(np.frombuffer(s["left.png"], np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(stored, np.load(root / "left_img.npy")[int(rows.frame.iloc[0])])
+    # the dense map comes from block matching; the d label stays the released value (5 px + rig, at 150 px)
+    assert set(rows.disparity_source) == {"sgbm"} and "disp.png" in s
+    assert json.loads(s["calib.json"])["disparity_source"] == "sgbm"
+    assert (rows.d == 5.0 + rows.frame.astype(int) // 4).all()
 
 
 def test_sgbm_fallback_when_no_depth(raw_rectified, tmp_path):
@@ -223,6 +242,7 @@ def test_sgbm_fallback_when_no_depth(raw_rectified, tmp_path):
     manifest = ingest.ingest("cvgl", root, out, ingest.make_config({}), progress=False)
     assert manifest["d_source"] == {"sgbm": 6}
     rows = index(out)
+    assert set(rows.disparity_source) == {"sgbm"} and (rows.disparity_valid_pixels > 0.2 * 150 * 150).all()
     # rectified pair: SGBM's d and the depth label agree on a smooth road pixel to within a few pixels
     ref = tmp_path / "ref"
     ingest.ingest("cvgl", raw_rectified, ref, ingest.make_config({}), progress=False)

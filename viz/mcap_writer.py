@@ -14,7 +14,8 @@
                          of K and camera.stereo_extrinsics(pitch, t) (zero disparity: one cx', cy'), so b = |t|;
                          a rig whose baseline is mostly vertical is rectified vertically (OpenCV): then Tx = 0 and
                          Ty = -fy'·c_y, c the right camera's centre in the left rectified frame.
-/points/gt, /points/pred                                     PointCloud in the labelled camera's gt / pred frame
+/points/gt, /points/pred                                     PointCloud in the labelled camera's gt / pred frame,
+                                                             x y z float32 + red green blue alpha uint8 (its image)
 /ref_point/gt, /ref_point/pred                               the reference 3D point, same frames
 /errors                  JSON with JSON Schema stereocal.SampleErrors (ERRORS_SCHEMA): per-parameter errors
                          pred - gt in the units of its `units` field: px, m, and degrees for the pitch ("deg",
@@ -48,6 +49,7 @@ from pipeline.evaluate import UNITS   # the units people read: SI, the pitch in 
 
 START_NS = 1_700_000_000 * 10**9
 STEP_NS = 100_000_000
+POINT_RGBA = np.dtype([("xyz", "<f4", 3), ("rgba", "u1", 4)])   # 16 bytes per coloured point
 ERRORS_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "stereocal.SampleErrors",
@@ -151,7 +153,8 @@ class McapReview:
             to_frame = lambda X: (np.asarray(X, np.float64) - centre) @ world_from_optical   # optical coordinates
             points = s[f"points_{who}"]
             self._write(f"/points/{who}", self._cloud(frame, stamp, to_frame(points) if points is not None
-                                                      else np.zeros((0, 3))), ns)
+                                                      else np.zeros((0, 3)),
+                                                      s.get("colors") if points is not None else None), ns)
             self._write(f"/ref_point/{who}", self._cloud(frame, stamp, to_frame(s[f"ref_{who}"][None])), ns)
         errors = {"key": s["key"], "index": s["index"], "errors": {p: float(s["errors"][p]) for p in PARAMS},
                   "units": {p: UNITS[p] for p in PARAMS}, "valid_pixels": int(s["valid_pixels"])}
@@ -159,11 +162,19 @@ class McapReview:
                                 publish_time=ns)
 
     @staticmethod
-    def _cloud(frame: str, stamp: Timestamp, points: np.ndarray) -> PointCloud:
+    def _cloud(frame: str, stamp: Timestamp, points: np.ndarray, colors: np.ndarray | None = None) -> PointCloud:
+        """x, y, z float32, then (with colors: (N,3) uint8 RGB) red, green, blue, alpha uint8: the fields
+        Foxglove's 3D panel colours points by."""
         fields = [PackedElementField(name=n, offset=4 * i, type=PackedElementField.FLOAT32)
                   for i, n in enumerate("xyz")]
-        msg = PointCloud(timestamp=stamp, frame_id=frame, point_stride=12, fields=fields,
-                         data=np.ascontiguousarray(points, np.float32).tobytes())
+        data, stride = np.ascontiguousarray(points, np.float32).tobytes(), 12
+        if colors is not None:
+            fields += [PackedElementField(name=n, offset=12 + i, type=PackedElementField.UINT8)
+                       for i, n in enumerate(("red", "green", "blue", "alpha"))]
+            packed = np.zeros(len(points), POINT_RGBA)
+            packed["xyz"], packed["rgba"][:, :3], packed["rgba"][:, 3] = points, colors, 255
+            data, stride = packed.tobytes(), POINT_RGBA.itemsize
+        msg = PointCloud(timestamp=stamp, frame_id=frame, point_stride=stride, fields=fields, data=data)
         msg.pose.orientation.w = 1.0
         return msg
 

@@ -1,7 +1,20 @@
-"""`pipeline demo`: the whole path on a small synthetic set: synth -> ingest -> train -> eval -> review.
+"""`pipeline demo`: the whole path on a small synthetic set, every stage's output under --out.
 
-Its recipe is manifests/demo.toml (embedded below as the default); every
-stage's output goes under --out.
+stages:
+  synth   OUT/raw/cvgl      render CVGL episodes (as `pipeline synth cvgl`)
+  ingest  OUT/shards/cvgl   webdataset shards, parquet indexes, manifest.json, rejects.parquet
+  train   OUT/runs/ugcl     metrics.jsonl/.csv, curves.png, best.pt, last.pt
+  eval    OUT/eval          predictions.parquet and scores.md/.csv/.json on the held-out split
+  review  OUT/review        review.rrd (rerun) and review.mcap (Foxglove) of 20 held-out samples
+
+The recipe is a TOML file of three tables; the default is manifests/demo.toml (built in as well, so the
+demo runs from any folder). A --config recipe is merged over it key by key; unknown keys are errors.
+  [synth]   episodes, frames, size, seed, towns, supersample (the options of `pipeline synth cvgl`)
+  [ingest]  the ingest settings (size, shard_size, workers, seed, split, ...: `pipeline ingest cvgl`'s
+            options with underscores)
+  [train]   the training settings (model, backbone, fusion, loss, epochs, batch_size, lr, ...:
+            `pipeline train`'s options with underscores)
+--episodes, --frames and --epochs override the recipe (a smoke run: --episodes 4 --frames 2 --epochs 1).
 """
 
 from __future__ import annotations
@@ -38,8 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pipeline demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("demo-out"), help="output folder (default demo-out)")
-    parser.add_argument("--config", type=Path, help="recipe TOML (default: the embedded manifests/demo.toml)")
-    parser.add_argument("--episodes", type=int, help="override [synth] episodes (e.g. 3 for a smoke run)")
+    parser.add_argument("--config", type=Path, help="recipe TOML (default: manifests/demo.toml, built in)")
+    parser.add_argument("--episodes", type=int, help="override [synth] episodes")
     parser.add_argument("--frames", type=int, help="override [synth] frames")
     parser.add_argument("--epochs", type=int, help="override [train] epochs")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -89,11 +102,11 @@ def main(argv: list[str] | None = None) -> int:
     errors = ", ".join(f"{p} {last[f'{prefix}/abs_err/{p}'] * (57.29577951308232 if p == 'pitch' else 1):.3g} "
                        f"{units[p]}" for p in units)
     print(f"    last epoch, MAE on the {split} split: {errors}")
-    predictions = evaluate.predict(run, str(shards), args.out / "eval", "best", split)
+    predictions = evaluate.predict(run, str(shards), args.out / "eval", "best", split, progress=not args.quiet)
     result = evaluate.score(predictions)
     print(f"  evaluation          {args.out / 'eval'}  (predictions.parquet, scores.md, scores.csv)\n")
     print(result["markdown"])
-    summary = review.review(predictions, str(shards), args.out / "review", limit=20)
+    summary = review.review(predictions, str(shards), args.out / "review", limit=20, progress=not args.quiet)
     print(f"  review              {args.out / 'review'}  ({summary['samples']} test samples)")
     print(f"    rerun viewer:     rerun {args.out / 'review' / 'review.rrd'}")
     print(f"    Foxglove:         open {args.out / 'review' / 'review.mcap'} (app.foxglove.dev, Open local file)")

@@ -31,6 +31,7 @@ import torch
 from model.losses import projection_proxies, reference_points
 from model.network import ARCHITECTURE_KEYS, PARAMS, build_model
 from pipeline.loader import ShardError, make_loader, resolve_shards
+from pipeline.progress import progress_bar
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
 from pipeline.train import TrainError, to_device
 
@@ -57,7 +58,7 @@ def checkpoint_path(run: Path, ckpt: str) -> Path:
 
 @torch.no_grad()
 def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: str = "test", batch_size: int = 64,
-            workers: int = 0) -> Path:
+            workers: int = 0, progress: bool = True) -> Path:
     """Write out/predictions.parquet for one split; returns its path."""
     path = checkpoint_path(run, ckpt)
     if not path.exists():
@@ -91,7 +92,9 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
         train_stats = {p: {"mean": float(model.scaler.mean[i])} for i, p in enumerate(PARAMS)}
     loader, _ = make_loader(urls, total, batch_size, workers, 0, 0, train=False)
     rows, skipped = [], 0
+    bar = progress_bar(total=total, desc=f"eval {split}", unit="sample", enabled=progress)
     for batch in loader:
+        bar.update(len(batch["keys"]) + batch["skipped"])
         skipped += batch["skipped"]
         if not batch["keys"]:
             continue
@@ -106,6 +109,7 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
             row.update({f"gt_{c}": float(proxy_gt[i, j]) for j, c in enumerate(PROXIES)})
             row.update({f"pred_{c}": float(proxy_pred[i, j]) for j, c in enumerate(PROXIES)})
             rows.append(row)
+    bar.close()
     if not rows:
         raise EvalError(f"{shards.manifest_path}: the {split!r} split gave no decodable sample")
     meta = {"checkpoint": str(path.resolve()), "checkpoint_sha256": sha256_file(path), "epoch": state["epoch"],
@@ -213,8 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--split", default="test", help="split to evaluate (default test)")
     parser.add_argument("--out", type=Path, help="output folder (predictions.parquet, scores.*)")
     parser.add_argument("--score", type=Path, metavar="PREDICTIONS", help="only score this predictions file")
-    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--batch-size", type=int, default=64, help="samples per forward pass (default 64)")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -225,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
             if not (args.run and args.shards and args.out):
                 raise EvalError("--run, --shards and --out are needed to predict (or --score PREDICTIONS)")
             predictions = predict(args.run, args.shards, args.out, args.ckpt, args.split, args.batch_size,
-                                  args.workers)
+                                  args.workers, progress=not args.quiet)
         else:
             predictions = args.score
         result = score(predictions, args.out)

@@ -1,13 +1,12 @@
 """`pipeline ingest {cvgl,daimler}`: a raw dataset to webdataset shards, one parquet index per split,
-manifest.json and rejects.parquet (DESIGN.md, "Stored data").
+manifest.json and rejects.parquet.
 
-Inputs are split by episode (CVGL; Daimler keeps the dataset's own splits), sorted by key and cut into
-fixed chunks; chunk j
-of a split becomes shard j, built by one worker, written under a temporary
-name and renamed when complete, with a sidecar (_parts/<shard>.json) holding
-its rows, its rejects and the hash of its plan. A rerun reuses every shard
-whose plan and checksum match, so an interrupted ingest resumes and the
-output is byte-identical to an uninterrupted one.
+Inputs are split by episode (CVGL; Daimler keeps the dataset's own splits). Each split's inputs are
+sorted by key and cut into chunks of --shard-size; chunk j becomes shard j, built by one worker,
+written under a temporary name and renamed when complete, with a sidecar (_parts/<shard>.json)
+holding its rows, its rejects and the hash of its plan. A rerun reuses every shard whose plan and
+checksum match, so an interrupted ingest resumes and its output is byte-identical to that of an
+uninterrupted one. Inputs that cannot be used are listed in rejects.parquet with the reason.
 """
 
 from __future__ import annotations
@@ -24,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-from tqdm import tqdm
 
 from pipeline import __version__
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
+from pipeline.progress import progress_bar
 from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
 from pipeline.sources import cvgl, daimler
@@ -319,7 +318,7 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
                               "config": config, "plan": plan, "layout": found.layout})
             parts.setdefault(name, None)
     resumed = sum(1 for p in parts.values() if p is not None)
-    with tqdm(total=len(items), unit="pair", desc=f"ingest {dataset}", disable=not progress) as bar:
+    with progress_bar(total=len(items), desc=f"ingest {dataset}", unit="pair", enabled=progress) as bar:
         bar.update(sum(len(p["rows"]) + len(p["rejects"]) for p in parts.values() if p is not None))
         if config["workers"] > 1 and len(tasks) > 1:
             with mp.get_context("spawn").Pool(min(config["workers"], len(tasks)), initializer=_init_worker) as pool:
@@ -413,7 +412,7 @@ def _common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="TOML file of settings (the keys of the options, with underscores)")
     p.add_argument("--size", type=int, help=f"stored square size, px (default {INGEST_DEFAULTS['size']})")
     p.add_argument("--shard-size", type=int, help=f"samples per shard (default {INGEST_DEFAULTS['shard_size']})")
-    p.add_argument("--workers", type=int, help="worker processes (default 1)")
+    p.add_argument("--workers", type=int, help="worker processes, one shard each at a time (default 1)")
     p.add_argument("--ref-pixels", type=_refs_arg, help="reference pixel targets as u,v fractions of the image, "
                                                        "';'-separated (default '0.3,0.85;0.7,0.85')")
     p.add_argument("--png-compression", type=int, help="PNG level for re-encoded images (default 3)")
@@ -440,10 +439,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Ingest leftImg8bit/, rightImg8bit/ (optional: else the right view is warped from "
                                    "the left and the disparity), disparity/ and camera/; splits are the dataset's.")
     _common_arguments(p)
-    p.add_argument("--split", dest="splits", type=_list_arg, help="raw split folder(s) to read, e.g. test or "
+    p.add_argument("--split", dest="splits", metavar="SPLITS", type=_list_arg, help="raw split folder(s) to read, e.g. test or "
                                                                   "train,val (default: all present)")
     p.add_argument("--keep-aspect", action="store_true", default=None,
-                   help="resize keeping the aspect ratio and pad to the square (default: stretch, as the paper)")
+                   help="resize keeping the aspect ratio and pad to the square (default: stretch, as in the paper)")
     p.add_argument("--disparity-window", type=int, help="window (px) of the median d at a reference pixel (default 5)")
     return parser
 

@@ -26,6 +26,7 @@ from model.network import PARAMS
 from pipeline.decode import decode_sample
 from pipeline.evaluate import EvalError, read_predictions
 from pipeline.loader import ShardError, resolve_shards
+from pipeline.progress import progress_bar
 from pipeline.shards.writer import write_json_atomic
 
 DEFAULT_BUDGET = 20_000   # points per cloud per sample
@@ -145,7 +146,8 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
     return meta, rows, generate()
 
 
-def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mcap: bool = True, **select) -> dict:
+def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mcap: bool = True, progress: bool = True,
+           **select) -> dict:
     """Write the chosen formats; returns a summary (samples, clouds, files, bytes, seconds)."""
     from viz.mcap_writer import McapReview
     from viz.rerun_writer import RerunReview
@@ -160,11 +162,13 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
         writers.append(McapReview(out / "review.mcap", meta))
     start = time.perf_counter()
     n, without_cloud = 0, 0
-    for sample in samples:
-        for w in writers:
-            w.write(sample)
-        n += 1
-        without_cloud += sample["points_gt"] is None
+    with progress_bar(total=len(rows), desc="review", unit="sample", enabled=progress) as bar:
+        for sample in samples:
+            for w in writers:
+                w.write(sample)
+            n += 1
+            without_cloud += sample["points_gt"] is None
+            bar.update(1)
     for w in writers:
         w.close()
     summary = {"samples": n, "samples_without_cloud": without_cloud, "seconds": round(time.perf_counter() - start, 3),
@@ -189,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--by", default="", help="parameter for --worst (fx fy px py b d tx ty tz pitch)")
     parser.add_argument("--keys", nargs="+", help="only these sample keys")
     parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET, help=f"points per cloud (default {DEFAULT_BUDGET})")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -197,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     both = not (args.rrd or args.mcap)
     try:
         summary = review(args.predictions, args.shards, args.out, rrd=args.rrd or both, mcap=args.mcap or both,
-                         keys=args.keys, worst=args.worst, by=args.by, limit=args.limit, budget=args.budget)
+                         progress=not args.quiet, keys=args.keys, worst=args.worst, by=args.by, limit=args.limit,
+                         budget=args.budget)
     except (ReviewError, EvalError) as err:
         print(f"pipeline review: error: {err}", file=sys.stderr)
         return 2

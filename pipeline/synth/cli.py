@@ -8,8 +8,7 @@ import sys
 from functools import partial
 from pathlib import Path
 
-from tqdm import tqdm
-
+from pipeline.progress import progress_bar
 from pipeline.synth import cvgl, daimler
 from pipeline.synth.scene import TOWN_STYLES
 
@@ -38,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
                         + "; ".join(f"{k}={v['style']}" for k, v in TOWN_STYLES.items()) + ")")
     p.add_argument("--supersample", type=int, default=2, help="anti-aliasing factor per axis (default 2)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = sub.add_parser("daimler", help="Tsinghua-Daimler / Cityscapes layout from rectified Daimler-like rigs",
                        description="Render frames in the Cityscapes layout (leftImg8bit/, rightImg8bit/, 16-bit "
                                    "disparity/, camera/ JSON) from rectified rigs with Daimler-like calibration "
@@ -50,8 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=2048, help="image width (default 2048)")
     p.add_argument("--height", type=int, default=1024, help="image height (default 1024)")
     p.add_argument("--split", default="test", help="split folder name (default test)")
-    p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES), help="comma-separated towns, one city each")
+    p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES), help="comma-separated towns, one city each (default: all)")
     p.add_argument("--supersample", type=int, default=1, help="anti-aliasing factor per axis (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -67,7 +68,7 @@ def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int
     job = partial(_one, out=out, towns=list(towns or TOWN_STYLES), frames=frames, size=size, seed=seed,
                   supersample=supersample)
     folders = []
-    with tqdm(total=episodes * frames, unit="pair", desc="synth cvgl", disable=not progress) as bar:
+    with progress_bar(total=episodes * frames, desc="synth cvgl", unit="pair", enabled=progress) as bar:
         if workers > 1 and episodes > 1:
             with mp.get_context("spawn").Pool(min(workers, episodes)) as pool:
                 for folder in pool.imap(job, range(episodes)):
@@ -87,16 +88,18 @@ def main(argv: list[str] | None = None) -> int:
             print("pipeline synth: --frames must be >= 1 and the size >= 8", file=sys.stderr)
             return 2
         stems = []
-        for i in tqdm(range(args.frames), unit="frame", desc="synth daimler"):
-            stems += daimler.write_daimler_frame(args.out, i, args.frames, args.seed, args.width, args.height,
-                                                 args.split, args.no_right, args.towns, args.supersample)
+        with progress_bar(total=args.frames, desc="synth daimler", unit="frame", enabled=not args.quiet) as bar:
+            for i in range(args.frames):
+                stems += daimler.write_daimler_frame(args.out, i, args.frames, args.seed, args.width, args.height,
+                                                     args.split, args.no_right, args.towns, args.supersample)
+                bar.update(1)
         print(f"wrote {len(stems)} frames ({'left only' if args.no_right else 'left and right'}) to {args.out}")
         return 0
     if args.episodes < 1 or args.frames < 1 or args.size < 8:
         print("pipeline synth: --episodes and --frames must be >= 1 and --size >= 8", file=sys.stderr)
         return 2
     folders = synth_cvgl(args.out, args.episodes, args.frames, args.size, args.seed, args.towns, args.supersample,
-                         args.workers)
+                         args.workers, progress=not args.quiet)
     print(f"wrote {len(folders)} episodes x {args.frames} frames to {args.out}")
     return 0
 

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from pipeline import __version__
 
 # command -> (module with main(argv), one-line help)
 COMMANDS = {
@@ -19,23 +22,39 @@ COMMANDS = {
 
 
 def usage() -> str:
-    lines = ["usage: pipeline <command> [options]", "", "commands:"]
-    lines += [f"  {name:<8} {help_}" for name, (_, help_) in COMMANDS.items()]
-    lines += ["", "Run `pipeline <command> --help` for the options of a command."]
+    lines = ["usage: pipeline [--version] <command> [options]", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "Run `pipeline <command> --help` for the options of a command; `python -m pipeline` is the same."]
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+def dispatch(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
-        print(usage())
+        print(usage(), file=sys.stdout if argv else sys.stderr)   # no command: an error, so usage goes to stderr
         return 0 if argv else 2
+    if argv[0] == "--version":
+        print(f"stereocal {__version__}")
+        return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"pipeline: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
     return int(module.main(rest) or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        try:
+            return dispatch(argv)
+        finally:   # flush here, inside the try: a pipe closed early (`| head`) raises now, not at exit
+            sys.stdout.flush()
+    except BrokenPipeError:
+        # the reader went away: no traceback; stdout to devnull so Python's own flush at exit cannot fail again
+        # (https://docs.python.org/3/library/signal.html#note-on-sigpipe)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

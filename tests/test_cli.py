@@ -1,15 +1,23 @@
-"""Every command answers --help; unknown commands fail."""
+"""The command line: every command answers --help with help on every option, `python -m pipeline`, --version,
+a reader that stops early (`| head`), unknown commands."""
 
+import argparse
+import importlib
 import subprocess
 import sys
 
 import pytest
 
-from pipeline import cli
+from model.network import PARAMS
+from pipeline import __version__, cli, evaluate
 
 
 def run(*args):
     return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True, text=True)
+
+
+def run_module(*args):
+    return subprocess.run([sys.executable, "-m", "pipeline", *args], capture_output=True, text=True)
 
 
 def test_top_level_help_lists_commands():
@@ -27,6 +35,75 @@ def test_every_command_has_help(args):
     r = run(*args)
     assert r.returncode == 0, r.stderr
     assert "usage:" in r.stdout and "--" in r.stdout
+
+
+def parsers():
+    """(name, parser) of every command and subcommand."""
+    out = []
+    for name, (module, _) in cli.COMMANDS.items():
+        todo = [(name, importlib.import_module(module).build_parser())]
+        while todo:
+            label, parser = todo.pop()
+            out.append((label, parser))
+            for action in parser._actions:
+                if isinstance(action, argparse._SubParsersAction):
+                    todo += [(f"{label} {sub}", p) for sub, p in action.choices.items()]
+    return out
+
+
+def test_every_option_and_command_is_described():
+    missing = [f"{label} {action.option_strings[0]}" for label, parser in parsers() for action in parser._actions
+               if action.option_strings and not action.help]
+    assert not missing, f"options without help: {missing}"
+    undescribed = [label for label, parser in parsers() if not parser.description]
+    assert not undescribed, f"commands without a description: {undescribed}"
+
+
+def test_demo_help_describes_the_recipe():
+    r = run_module("demo", "--help")
+    assert r.returncode == 0
+    assert "manifests/demo.toml" in r.stdout
+    for word in ("synth", "ingest", "train", "eval", "review", "[synth]", "[ingest]", "[train]"):
+        assert word in r.stdout, word
+
+
+def test_python_dash_m_pipeline_and_version():
+    r = run_module("--help")
+    assert r.returncode == 0 and all(name in r.stdout for name in cli.COMMANDS)
+    r = run_module("--version")
+    assert r.returncode == 0 and r.stdout.split() == ["stereocal", __version__]
+    r = run_module()
+    assert r.returncode == 2 and "usage:" in r.stderr
+
+
+def closed_reader(*args) -> tuple[int, str]:
+    """Run `python -m pipeline ARGS` with its stdout a pipe whose reader is already gone, like `| head` that has
+    stopped reading: every write fails with EPIPE. Returns (exit code, stderr)."""
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    return proc.wait(), err
+
+
+def predictions_file(path, n: int = 40):
+    """A small predictions file (`pipeline eval --score` prints its tables: many lines)."""
+    rows = [{"key": f"k{i}", "split": "test", **{f"gt_{p}": 1.0 + i for p in PARAMS},
+             **{f"pred_{p}": 1.5 + i for p in PARAMS}} for i in range(n)]
+    meta = {"checkpoint": "/nonexistent/best.pt", "checkpoint_sha256": "0" * 64, "epoch": 1, "run": "/nonexistent",
+            "run_config": {"loss": "cpl"}, "architecture": {"model": "ugcl"}, "trained_on": "cvgl",
+            "dataset": "cvgl", "manifest": "m", "manifest_sha256": "1" * 64,
+            "label_stats_train": {p: {"mean": 1.0, "std": 1.0} for p in PARAMS}, "split": "test", "skipped": 0,
+            "caveat": ""}
+    return evaluate.write_predictions(path, rows, meta)
+
+
+@pytest.mark.parametrize("args", [["--help"], ["--version"], ["eval", "--score", "{predictions}"]])
+def test_output_to_a_closed_pipe_exits_quietly(args, tmp_path):
+    args = [a.format(predictions=predictions_file(tmp_path / "predictions.parquet")) if "{" in a else a for a in args]
+    code, err = closed_reader(*args)
+    assert code != 0
+    assert "Traceback" not in err and "BrokenPipe" not in err and "Exception ignored" not in err, err
 
 
 def test_unknown_command_fails():

@@ -31,6 +31,7 @@ from pipeline.convert import write_motorcycle
 from pipeline.recipe import RecipeError, merge_recipe
 from pipeline.synth.cli import synth_cvgl
 from pipeline.synth.daimler import write_daimler
+from viz.plots import plot_curves
 
 # Methods of the paper's comparison: (model, loss).
 METHODS = {"Baseline": ("ugcl", "baseline"), "CPL": ("ugcl", "cpl"), "UGCL-VP": ("ugcl", "ugcl-vp"),
@@ -88,7 +89,7 @@ def run_method(name: str, seed: int, shards: Path, out: Path, recipe: dict, prog
     config = train.make_config({**recipe["train"], "model": model, "loss": loss, "seed": seed, "shards": str(shards),
                                 "out": str(out)})
     train.train(config, progress=progress)
-    predictions = evaluate.predict(out, str(shards), out / "eval", "best", "test")
+    predictions = evaluate.predict(out, str(shards), out / "eval", "best", "test", progress=progress)
     return {"scores": evaluate.score(predictions)["scores"], "metrics": train.read_metrics(out)}
 
 
@@ -132,28 +133,6 @@ def comparison_line(results: dict) -> str:
         parts.append(f"below {other} on {below} of 10 parameters (by more than the seed spread, the larger std "
                      f"of the two, on {beyond})")
     return "UGCL-VP-WC-R is " + "; ".join(parts) + "."
-
-
-def plot_curves(results: dict, names, path: Path, key: str, title: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for name in names:
-        runs = [r["metrics"] for r in results[name]]
-        epochs = [row["epoch"] for row in runs[0]]
-        values = np.array([[row.get(key, np.nan) for row in m[:len(epochs)]] for m in runs])
-        mean = np.nanmean(values, 0)
-        ax.plot(epochs, mean, marker="o", label=name)
-        if len(runs) > 1:
-            ax.fill_between(epochs, np.nanmin(values, 0), np.nanmax(values, 0), alpha=0.15)
-    ax.set_xlabel("epoch")
-    ax.set_ylabel(key + " (normalised MAE of the ten parameters)")
-    ax.set_title(title)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def scores_table(rows: list[tuple[str, dict, str]], title: str) -> str:
@@ -220,7 +199,8 @@ def experiment(recipe: dict, out: Path, progress: bool = True) -> dict:
     for label, root in sources:
         dshards = out / "shards" / root.name
         ingest.ingest("daimler", root, dshards, ingest.make_config({"size": d["size"]}, "daimler"), progress=False)
-        predictions = evaluate.predict(model_run, str(dshards), out / "eval-daimler" / root.name, "best", "test")
+        predictions = evaluate.predict(model_run, str(dshards), out / "eval-daimler" / root.name, "best", "test",
+                                       progress=progress)
         scored = evaluate.score(predictions)
         _, meta = evaluate.read_predictions(predictions)
         drows.append((f"{model_name} on {label}", {**scored["scores"], "constant_source": meta["constant_source"]},

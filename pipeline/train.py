@@ -2,8 +2,8 @@
 
 One CPU, one GPU, or many under torchrun (DDP: gloo on the CPU, nccl on GPUs;
 only rank 0 writes). Per epoch: metrics.jsonl and metrics.csv (every loss term,
-every weight, per-parameter MAE in physical units), last.pt, and best.pt when
-the validation total improves, all written atomically. --resume continues
+every weight, per-parameter MAE in physical units), curves.png (their plot), last.pt,
+and best.pt when the validation total improves, all written atomically. --resume continues
 from last.pt with the optimiser, scheduler and RNG states.
 """
 
@@ -25,12 +25,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from tqdm import tqdm
 
 from model.losses import LOSS_DEFAULTS, build_loss
 from model.network import MODEL_DEFAULTS, build_model
 from pipeline.loader import ShardError, make_loader, resolve_shards
+from pipeline.progress import progress_bar
 from pipeline.shards.writer import write_atomic, write_json_atomic
+from viz.plots import plot_training_curves
 
 # Training settings; one comment per key (model and loss keys: MODEL_DEFAULTS, LOSS_DEFAULTS). Unknown keys
 # are errors.
@@ -288,8 +289,8 @@ def train(config: dict, progress: bool = True) -> dict:
                                         config["seed"], rank, world, config["shuffle_buffer"], train=True,
                                         dense_points=config["dense_points"], max_batches=config["max_batches"])
         sums, count, skipped, wait = defaultdict(float), 0, 0, 0.0
-        bar = tqdm(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
-                   disable=not progress or rank != 0)
+        bar = progress_bar(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
+                           enabled=progress and rank == 0)
         t_data = time.perf_counter()
         for batch in loader:
             wait += time.perf_counter() - t_data
@@ -303,7 +304,7 @@ def train(config: dict, progress: bool = True) -> dict:
                 optimizer.step()
                 count += accumulate(sums, losses, metrics)
             bar.update(1)
-            bar.set_postfix(samples_per_s=f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f}")
+            bar.set_postfix_str(f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f} samples/s")
             t_data = time.perf_counter()
         bar.close()
         scheduler.step()
@@ -332,6 +333,7 @@ def train(config: dict, progress: bool = True) -> dict:
             if improved:
                 share_file(out / "last.pt", out / "best.pt")
             write_metrics(out, rows)
+            plot_training_curves(rows, out / "curves.png")
             stop = bool(config["early_stopping"]) and bad_epochs >= config["early_stopping"]
         if world > 1:
             flag = torch.tensor([int(stop)], device=device if device.type == "cuda" else "cpu")

@@ -61,7 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pipeline convert", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="source", required=True)
-    p = sub.add_parser("middlebury", help="scikit-image's Middlebury Motorcycle pair in the Daimler layout")
+    p = sub.add_parser("middlebury", help="scikit-image's Middlebury Motorcycle pair in the Daimler layout",
+                       description="Write scikit-image's Middlebury 2014 Motorcycle pair, its disparity and its "
+                                   "published calibration in the Daimler / Cityscapes layout (leftImg8bit/, "
+                                   "rightImg8bit/, disparity/, camera/), ready for `pipeline ingest daimler`.")
     p.add_argument("--out", type=Path, required=True, help="output root (created)")
     p.add_argument("--split", default="test", help="split folder name (default test)")
     p.add_argument("--no-right", action="store_true", help="omit the right image (the ingest then warps the left)")

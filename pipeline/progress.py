@@ -27,7 +27,9 @@ def is_terminal(stream) -> bool:
         return False
 
 
-def plural(unit: str) -> str:
+def plural(unit: str, n: int) -> str:
+    if n == 1:
+        return unit
     return unit + ("es" if unit.endswith(("s", "x", "ch", "sh")) else "s")
 
 
@@ -57,10 +59,11 @@ class LineProgress:
     def _write(self, running: bool = False, stopped: bool = False) -> None:
         if self.stream is None:
             return
-        count = f"{self.n}/{self.total}" if (running or stopped) and self.total else f"{self.n}"
-        line = f"{self.desc}: {'stopped at ' if stopped else ''}{count} {plural(self.unit)}, " \
-               f"{time.perf_counter() - self.start:.1f} s" + (f", {self.postfix}" if self.postfix else "")
-        self.stream.write(line + "\n")
+        partial = (running or stopped) and self.total
+        count = f"{self.n}/{self.total} {plural(self.unit, self.total)}" if partial else \
+            f"{self.n} {plural(self.unit, self.n)}"
+        parts = [f"{'stopped at ' if stopped else ''}{count}", f"{time.perf_counter() - self.start:.1f} s"]
+        self.stream.write(f"{self.desc}: {', '.join(parts + ([self.postfix] if self.postfix else []))}\n")
         self.stream.flush()
 
     def __enter__(self):

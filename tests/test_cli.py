@@ -3,6 +3,7 @@ a reader that stops early (`| head`), unknown commands."""
 
 import argparse
 import importlib
+import os
 import subprocess
 import sys
 
@@ -63,8 +64,11 @@ def test_demo_help_describes_the_recipe():
     r = run_module("demo", "--help")
     assert r.returncode == 0
     assert "manifests/demo.toml" in r.stdout
-    for word in ("synth", "ingest", "train", "eval", "review", "[synth]", "[ingest]", "[train]"):
-        assert word in r.stdout, word
+    lines = [line.strip() for line in r.stdout.splitlines()]
+    for stage in ("synth", "ingest", "train", "eval", "review"):   # one line per stage, with its output folder
+        assert any(line.startswith(f"{stage} ") and "OUT/" in line for line in lines), stage
+    for table, key in (("synth", "episodes"), ("ingest", "shard_size"), ("train", "batch_size")):
+        assert any(line.startswith(f"[{table}]") and key in line for line in lines), table
 
 
 def test_python_dash_m_pipeline_and_version():
@@ -76,11 +80,15 @@ def test_python_dash_m_pipeline_and_version():
     assert r.returncode == 2 and "usage:" in r.stderr
 
 
-def closed_reader(*args) -> tuple[int, str]:
+def closed_reader(args, buffered: bool) -> tuple[int, str]:
     """Run `python -m pipeline ARGS` with its stdout a pipe whose reader is already gone, like `| head` that has
-    stopped reading: every write fails with EPIPE. Returns (exit code, stderr)."""
+    stopped reading: every write fails with EPIPE. Returns (exit code, stderr). buffered: stdout block-buffered
+    (a user's default: the error comes at the flush, possibly at exit), else PYTHONUNBUFFERED (at the print)."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    if not buffered:
+        env["PYTHONUNBUFFERED"] = "1"
     proc = subprocess.Popen([sys.executable, "-m", "pipeline", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, env=env)
     proc.stdout.close()
     err = proc.stderr.read()
     return proc.wait(), err
@@ -101,9 +109,10 @@ def predictions_file(path, n: int = 40):
 @pytest.mark.parametrize("args", [["--help"], ["--version"], ["eval", "--score", "{predictions}"]])
 def test_output_to_a_closed_pipe_exits_quietly(args, tmp_path):
     args = [a.format(predictions=predictions_file(tmp_path / "predictions.parquet")) if "{" in a else a for a in args]
-    code, err = closed_reader(*args)
-    assert code != 0
-    assert "Traceback" not in err and "BrokenPipe" not in err and "Exception ignored" not in err, err
+    for buffered in (True, False):
+        code, err = closed_reader(args, buffered)
+        assert code != 0, buffered
+        assert "Traceback" not in err and "BrokenPipe" not in err and "Exception ignored" not in err, (buffered, err)
 
 
 def test_unknown_command_fails():

@@ -1,6 +1,7 @@
 """pipeline demo: the checked-in recipe is the embedded default, and a small run goes end to end."""
 
 import json
+import re
 import subprocess
 import sys
 import tomllib
@@ -31,8 +32,12 @@ def test_unknown_recipe_keys_are_errors(tmp_path):
 
 def test_small_demo_runs_end_to_end(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--out", str(tmp_path), "--episodes", "4",
-                        "--frames", "2", "--epochs", "1", "--quiet"], capture_output=True, text=True)
+                        "--frames", "2", "--epochs", "1"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+    # stderr is a pipe: one progress line per stage, no carriage-return redraws
+    assert "\r" not in r.stderr
+    stages = [m.group(1) for m in re.finditer(r"^([\w /]+): \d+ \w+, [\d.]+ s", r.stderr, re.M)]
+    assert stages == ["synth cvgl", "ingest cvgl", "epoch 1/1", "eval test", "review"], r.stderr
     manifest = json.loads((tmp_path / "shards" / "cvgl" / "manifest.json").read_text())
     assert manifest["counts"]["written"] == 8
     assert str(tmp_path / "shards" / "cvgl" / "manifest.json") in r.stdout

@@ -9,6 +9,7 @@ import tarfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pandas as pd
 import pytest
@@ -17,6 +18,7 @@ import torch
 from model.losses import LOSSES
 from pipeline import demo, ingest, train
 from pipeline.synth.cli import synth_cvgl
+from viz.plots import plot_training_curves
 
 SIZE = 48
 
@@ -176,3 +178,17 @@ def test_clear_errors(shards, tmp_path):
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "train", "--shards", str(tmp_path / "none"), "--out",
                         str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and str(tmp_path / "none") in r.stderr
+
+
+def test_every_run_plots_its_curves_each_epoch(shards, tmp_path):
+    """curves.png: a decodable figure of sensible size, redrawn when an epoch ends (here: on resume)."""
+    out = tmp_path / "run"
+    _, rows = run(shards, out, loss="baseline", epochs=1, max_batches=1)
+    first = cv2.imread(str(out / "curves.png"))
+    assert first is not None and first.shape[0] >= 400 and first.shape[1] >= 600, getattr(first, "shape", None)
+    before = (out / "curves.png").read_bytes()
+    run(shards, out, loss="baseline", epochs=2, max_batches=1, resume=True)
+    assert (out / "curves.png").read_bytes() != before and not list(out.glob("*.tmp*"))
+    plot_training_curves([{k: v for k, v in r.items() if not k.startswith("val/")} for r in rows],
+                         tmp_path / "train_only.png")   # a run without validation plots its training errors
+    assert cv2.imread(str(tmp_path / "train_only.png")) is not None

@@ -29,6 +29,7 @@ from model.network import PARAMS
 from pipeline.decode import decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
+from pipeline.progress import progress_bar
 from pipeline.shards.writer import write_json_atomic
 
 DEFAULT_BUDGET = 0   # points per cloud per sample; 0: every valid pixel of the disparity map
@@ -163,7 +164,8 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
     return meta, rows, generate()
 
 
-def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mcap: bool = True, **select) -> dict:
+def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mcap: bool = True, progress: bool = True,
+           **select) -> dict:
     """Write the chosen formats; returns a summary (samples, clouds, files, bytes, seconds, recording_id).
 
     Each review gets a fresh rerun recording id (in the summary, review.rrd and review.mcap's metadata), so two
@@ -181,11 +183,13 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
         writers.append(McapReview(out / "review.mcap", meta, recording_id))
     start = time.perf_counter()
     n, without_cloud = 0, 0
-    for sample in samples:
-        for w in writers:
-            w.write(sample)
-        n += 1
-        without_cloud += sample["points_gt"] is None
+    with progress_bar(total=len(rows), desc="review", unit="sample", enabled=progress) as bar:
+        for sample in samples:
+            for w in writers:
+                w.write(sample)
+            n += 1
+            without_cloud += sample["points_gt"] is None
+            bar.update(1)
     for w in writers:
         w.close()
     summary = {"samples": n, "samples_without_cloud": without_cloud, "seconds": round(time.perf_counter() - start, 3),
@@ -212,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--keys", nargs="+", help="only these sample keys")
     parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
                         help="at most this many points per cloud (default 0: every valid disparity pixel)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -220,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     both = not (args.rrd or args.mcap)
     try:
         summary = review(args.predictions, args.shards, args.out, rrd=args.rrd or both, mcap=args.mcap or both,
-                         keys=args.keys, worst=args.worst, by=args.by, limit=args.limit, budget=args.budget)
+                         progress=not args.quiet, keys=args.keys, worst=args.worst, by=args.by, limit=args.limit,
+                         budget=args.budget)
     except (ReviewError, EvalError) as err:
         print(f"pipeline review: error: {err}", file=sys.stderr)
         return 2

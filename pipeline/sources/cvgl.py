@@ -16,7 +16,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
+from model import camera
 from pipeline.decode import RejectError, decode_image
 from pipeline.sources import Discovery, Item, sanitize
 from pipeline.transforms import (Fit, cvgl_cameras, dense_disparity, encode_disparity, fit_geometry, fit_image,
@@ -230,7 +232,8 @@ def dense_map(loaded: dict, item: Item, config: dict, fit: Fit, source: str) -> 
     if source == "depth":
         depth = loaded["depth_right"]
     else:
-        K = np.array([[rig["fx"], 0.0, rig["px"]], [0.0, rig["fy"], rig["py"]], [0.0, 0.0, 1.0]])
+        K = camera.intrinsics_matrix(*(torch.tensor([rig[n]], dtype=torch.float64)
+                                       for n in ("fx", "fy", "px", "py")))[0].numpy()
         depth = rectified_block_matching_depth(loaded["left"], loaded["right"], K, rig["pitch"],
                                                np.array([rig["tx"], rig["ty"], rig["tz"]]))
     # block matching's map is a smoothed estimate already: its edges are as soft as its matching window

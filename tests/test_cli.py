@@ -102,7 +102,7 @@ def predictions_file(path, n: int = 40):
             "run_config": {"loss": "cpl"}, "architecture": {"model": "ugcl"}, "trained_on": "cvgl",
             "dataset": "cvgl", "manifest": "m", "manifest_sha256": "1" * 64,
             "label_stats_train": {p: {"mean": 1.0, "std": 1.0} for p in PARAMS}, "split": "test", "skipped": 0,
-            "caveat": ""}
+            "caveat": "", "selection": {"split": "val", "samples": 1, "rigs": 1, "rule": "lowest validation total"}}
     return evaluate.write_predictions(path, rows, meta)
 
 

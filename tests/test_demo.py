@@ -41,7 +41,10 @@ def test_small_demo_runs_end_to_end(tmp_path):
     manifest = json.loads((tmp_path / "shards" / "cvgl" / "manifest.json").read_text())
     assert manifest["counts"]["written"] == 8
     assert str(tmp_path / "shards" / "cvgl" / "manifest.json") in r.stdout
-    assert (tmp_path / "runs" / "ugcl" / "last.pt").exists() and "MAE on the test split" in r.stdout
+    assert (tmp_path / "runs" / "ugcl" / "last.pt").exists() and "Scores on the test split" in r.stdout
+    assert "MAE on the val split (selection)" in r.stdout and "chosen on the val split" in r.stdout
     assert (tmp_path / "eval" / "scores.md").exists() and "constant (train mean)" in r.stdout
     assert (tmp_path / "review" / "review.rrd").exists() and (tmp_path / "review" / "review.mcap").exists()
     assert "rerun " in r.stdout
+    summary = json.loads((tmp_path / "review" / "review.json").read_text())
+    assert summary["samples"] >= 1 and summary["samples_without_cloud"] == 0   # CVGL shards carry disp.png

@@ -68,6 +68,10 @@ class TrainError(Exception):
     """A problem with a training run's input: reported and exit code 2."""
 
 
+class AgreedError(TrainError):
+    """A set-up error every rank raises together (agree): each reports it before any exits."""
+
+
 def make_config(overrides: dict) -> dict:
     known = {**TRAIN_DEFAULTS, **MODEL_DEFAULTS, **LOSS_DEFAULTS}
     unknown = sorted(set(overrides) - set(known))
@@ -116,7 +120,7 @@ def agree(error: str, world: int) -> None:
     failed = [(r, e) for r, e in enumerate(errors) if e]
     if failed:
         rank, message = failed[0]
-        raise TrainError(message if world == 1 else f"rank {rank}: {message}")
+        raise AgreedError(message if world == 1 else f"rank {rank}: {message}")
 
 
 def all_sum(values: dict, device, world: int) -> dict:
@@ -517,7 +521,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     except (TrainError, ShardError, ValueError, RuntimeError, OSError) as err:
-        print(f"pipeline train: error: {err}", file=sys.stderr)
+        sys.stderr.write(f"pipeline train: error: {err}\n")   # one write: ranks share the stream
+        sys.stderr.flush()
+        if isinstance(err, AgreedError) and dist.is_initialized():
+            dist.barrier()   # torchrun stops the other ranks when the first exits: let each say it first
         return 2
     finally:
         if dist.is_initialized():

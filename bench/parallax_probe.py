@@ -100,7 +100,8 @@ def main(argv=None) -> int:
     raw, shards = root / "raw", root / "shards"
     if not (shards / "manifest.json").exists():
         synth_cvgl(raw, args.episodes, 1, 48, seed=11, workers=2, progress=False)
-        ingest.ingest("cvgl", raw, shards, ingest.make_config({"size": 48, "shard_size": 25, "workers": 2}),
+        ingest.ingest("cvgl", raw, shards, ingest.make_config({"size": 48, "shard_size": 25, "workers": 2,
+                                                                 "split": {"train": 0.7, "test": 0.3}}),
                       progress=False)
     train, test = (pd.read_parquet(shards / f"cvgl-{s}.parquet") for s in ("train", "test"))
     report = {"train_samples": len(train), "test_samples": len(test),

@@ -21,7 +21,8 @@ import torch
 from torch import nn
 
 from model import camera
-from model.network import PARAMS
+from model.config import check_keys
+from model.parameters import PARAMS
 
 # Defaults of build_loss; one comment per key. Unknown keys are errors.
 LOSS_DEFAULTS = {
@@ -200,9 +201,7 @@ class CalibrationLoss(nn.Module):
 
 
 def loss_config(overrides: dict) -> dict:
-    unknown = sorted(set(overrides) - set(LOSS_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown loss config key(s) {unknown}; known: {sorted(LOSS_DEFAULTS)}")
+    check_keys(overrides, LOSS_DEFAULTS, "loss config")
     config = {**LOSS_DEFAULTS, **overrides}
     if config["loss"] not in LOSSES:
         raise ValueError(f"unknown loss {config['loss']!r}; choose from {LOSSES}")

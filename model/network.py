@@ -13,9 +13,10 @@ from torch import nn
 
 from model import camera
 from model.backbones import BACKBONES, build_backbone, conv_bn
+from model.config import check_keys
 from model.parallax import ParallaxBranch, grey
+from model.parameters import PARAMS
 
-PARAMS = ("fx", "fy", "px", "py", "b", "d", "tx", "ty", "tz", "pitch")   # the paper's column order
 
 # Defaults of build_model; one comment per key. Unknown keys are errors.
 MODEL_DEFAULTS = {
@@ -166,9 +167,7 @@ class CalibrationModel(nn.Module):
 
 
 def model_config(overrides: dict) -> dict:
-    unknown = sorted(set(overrides) - set(MODEL_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown model config key(s) {unknown}; known: {sorted(MODEL_DEFAULTS)}")
+    check_keys(overrides, MODEL_DEFAULTS, "model config")
     config = {**MODEL_DEFAULTS, **overrides}
     if config["model"] not in MODELS:
         raise ValueError(f"unknown model {config['model']!r}; choose from {MODELS}")

@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import argparse
 import copy
-import math
 import sys
 import time
 import tomllib
 from pathlib import Path
 
+from model.parameters import DISPLAY_UNITS, to_display
 from pipeline import evaluate, ingest, review, train
 from pipeline.recipe import merge_recipe
 from pipeline.synth.cli import synth_cvgl
@@ -98,9 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  training run        {run}  ({len(rows)} epochs of {recipe['train']['loss']}, {t_train:.0f} s; "
           f"metrics.csv, best.pt, last.pt)")
     prefix = "val" if any(k.startswith("val/") for k in last) else "train"
-    units = {"fx": "px", "b": "m", "pitch": "deg"}
-    errors = ", ".join(f"{p} {last[f'{prefix}/abs_err/{p}'] * (math.degrees(1) if p == 'pitch' else 1):.3g} "
-                       f"{units[p]}" for p in units)
+    errors = ", ".join(f"{p} {to_display(p, last[f'{prefix}/abs_err/{p}']):.3g} {DISPLAY_UNITS[p]}"
+                       for p in ("fx", "b", "pitch"))
     print(f"    last epoch, MAE on the {prefix} split ({'selection' if prefix == 'val' else 'training data'}): "
           f"{errors}")
     # the test split is never seen by training or by the choice of best.pt: it is scored here only

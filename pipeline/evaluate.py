@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -29,16 +28,13 @@ import pyarrow.parquet as pq
 import torch
 
 from model.losses import projection_proxies, reference_points
-from model.network import ARCHITECTURE_KEYS, PARAMS, build_model
+from model.network import ARCHITECTURE_KEYS, build_model
+from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
 from pipeline.train import TrainError, to_device
-from pipeline.transforms import UNITS as SI_UNITS
 
-UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
-         "pitch": "deg"}
-HEADERS = {"pitch": "θp"}
 PROXIES = ("X", "Y", "Z", *(f"{n}_{k}" for n in ("vx", "vy", "vz", "wc") for k in range(3)))
 META_KEY = b"stereocal"
 
@@ -152,7 +148,7 @@ def write_predictions(path: Path, rows: list[dict], meta: dict) -> Path:
     """Rows and their provenance (parquet schema metadata) in one file, atomically."""
     table = pa.Table.from_pylist(rows)
     # units in each field's metadata: the data stay in SI units (θp in radians), whatever the tables print
-    fields = [f.with_metadata({"unit": SI_UNITS.get(f.name.split("_", 1)[-1], "1")})
+    fields = [f.with_metadata({"unit": UNITS.get(f.name.split("_", 1)[-1], "1")})
               if f.name.startswith(("gt_", "pred_")) else f for f in table.schema]
     table = table.cast(pa.schema(fields)).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -182,10 +178,9 @@ def score_frame(frame: pd.DataFrame, train_means: dict) -> dict:
         raise EvalError("no predictions to score")
     out = {"N": n, "model": {"MAE": {}, "MedAE": {}, "nMAE": {}}, "constant": {"MAE": {}, "MedAE": {}, "nMAE": {}}}
     for p in PARAMS:
-        scale = 180.0 / math.pi if p == "pitch" else 1.0
-        gt = frame[f"gt_{p}"].to_numpy(np.float64) * scale
-        for who, pred in (("model", frame[f"pred_{p}"].to_numpy(np.float64) * scale),
-                          ("constant", np.full(n, train_means[p] * scale))):
+        gt = to_display(p, frame[f"gt_{p}"].to_numpy(np.float64))
+        for who, pred in (("model", to_display(p, frame[f"pred_{p}"].to_numpy(np.float64))),
+                          ("constant", np.full(n, to_display(p, train_means[p])))):
             err = np.abs(pred - gt)
             mae = float(err.sum() / n)          # divided by the number of samples scored, nothing else
             out[who]["MAE"][p] = mae
@@ -204,7 +199,7 @@ def selection_text(selection: dict) -> str:
 
 def format_tables(scores: dict, meta: dict) -> tuple[str, str]:
     """(markdown, csv) in the paper's column order."""
-    cols = [f"{HEADERS.get(p, p)} ({UNITS[p]})" for p in PARAMS]
+    cols = [f"{HEADERS.get(p, p)} ({DISPLAY_UNITS[p]})" for p in PARAMS]
     lines = [f"Scores on the {meta['split']} split of {meta['dataset']}: N = {scores['N']} samples "
              f"(errors divided by N); checkpoint epoch {meta['epoch']} ({meta['checkpoint_sha256'][:12]}), "
              f"{selection_text(meta['selection'])}.",
@@ -238,7 +233,7 @@ def score(predictions: Path, out: Path | None = None, check_checkpoint: bool = T
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "scores.md", markdown.encode())
     write_atomic(out / "scores.csv", csv_text.encode())
-    write_json_atomic(out / "scores.json", {**scores, "units": UNITS, "split": meta["split"], "dataset": meta["dataset"],
+    write_json_atomic(out / "scores.json", {**scores, "units": DISPLAY_UNITS, "split": meta["split"], "dataset": meta["dataset"],
                                             "trained_on": meta["trained_on"], "caveat": meta["caveat"],
                                             "checkpoint": meta["checkpoint"], "checkpoint_sha256":
                                                 meta["checkpoint_sha256"], "manifest_sha256": meta["manifest_sha256"],

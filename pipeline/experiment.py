@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model.network import PARAMS
+from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS
 from pipeline import evaluate, ingest, train
 from pipeline.convert import write_motorcycle
 from pipeline.recipe import RecipeError, merge_recipe
@@ -99,7 +99,7 @@ def mean_std(values: list[float]) -> tuple[float, float]:
 
 
 def _header() -> list[str]:
-    return [f"{evaluate.HEADERS.get(p, p)} ({evaluate.UNITS[p]})" for p in PARAMS]
+    return [f"{HEADERS.get(p, p)} ({DISPLAY_UNITS[p]})" for p in PARAMS]
 
 
 def results_table(results: dict, constant: dict, names, n: int, title: str) -> tuple[str, str]:

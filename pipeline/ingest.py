@@ -24,13 +24,15 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from model.config import check_keys
+from model.parameters import PARAMS, UNITS
 from pipeline import __version__
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import progress_bar
 from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
 from pipeline.sources import cvgl, daimler
-from pipeline.transforms import DERIVED, PARAMS, UNITS, VECTOR_LABELS, derived_labels
+from pipeline.transforms import DERIVED, VECTOR_LABELS, derived_labels
 
 # Ingest settings shared by the datasets; one comment per key. Unknown keys are errors.
 INGEST_DEFAULTS = {
@@ -59,9 +61,7 @@ def make_config(overrides: dict, dataset: str = "cvgl") -> dict:
     """The ingest settings of `dataset`: shared defaults, the reader's defaults, then overrides."""
     reader = DATASETS[dataset]
     config = json.loads(json.dumps({**INGEST_DEFAULTS, **reader.DEFAULTS}))
-    unknown = sorted(set(overrides) - set(config))
-    if unknown:
-        raise IngestError(f"unknown config key(s) {unknown} for {dataset}; known: {sorted(config)}")
+    check_keys(overrides, config, f"{dataset} ingest config", IngestError)
     config.update(overrides)
     for key, choices in reader.CHOICES.items():
         if config[key] not in choices:

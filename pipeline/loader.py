@@ -27,7 +27,7 @@ from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from pipeline.decode import decode_sample
-from pipeline.transforms import PARAMS
+from model.parameters import PARAMS
 
 
 class ShardError(Exception):

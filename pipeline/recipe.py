@@ -6,6 +6,8 @@ import copy
 import tomllib
 from pathlib import Path
 
+from model.config import unknown_keys_message
+
 
 class RecipeError(ValueError):
     """A recipe with a section or key the code does not know."""
@@ -20,9 +22,8 @@ def merge_recipe(defaults: dict, path: Path, checked_elsewhere: tuple = ()) -> d
         if section not in recipe:
             raise RecipeError(f"{path}: unknown section [{section}]; known: {sorted(recipe)}")
         if section not in checked_elsewhere:
-            unknown = sorted(set(values) - set(recipe[section]))
-            if unknown:
-                raise RecipeError(f"{path}: unknown key(s) {unknown} in [{section}]; known: "
-                                  f"{sorted(recipe[section])}")
+            message = unknown_keys_message(values, recipe[section], f"[{section}]")
+            if message:
+                raise RecipeError(f"{path}: {message}")
         recipe[section].update(values)
     return recipe

@@ -25,7 +25,7 @@ import torch
 import webdataset as wds
 
 from model import camera
-from model.network import PARAMS
+from model.parameters import PARAMS, to_display
 from pipeline.decode import decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
@@ -150,7 +150,7 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
                                for eye in ("left", "right")},
                    "ref_gt": np.array([row["gt_X"], row["gt_Y"], row["gt_Z"]]),
                    "ref_pred": np.array([row["pred_X"], row["pred_Y"], row["pred_Z"]]),
-                   "errors": {p: (pred[p] - gt[p]) * (180 / np.pi if p == "pitch" else 1.0) for p in PARAMS},
+                   "errors": {p: to_display(p, pred[p] - gt[p]) for p in PARAMS},
                    "points_gt": None, "points_pred": None, "colors": None, "valid_pixels": 0}
             if "disp" in decoded:   # the labelled camera's map: its pixels, its pose (rig_cameras)
                 pixels = choose_pixels(decoded["disp"], budget, row["key"])

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from model.config import check_keys
 from model.losses import LOSS_DEFAULTS, build_loss
 from model.network import MODEL_DEFAULTS, build_model
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
@@ -74,9 +75,7 @@ class AgreedError(TrainError):
 
 def make_config(overrides: dict) -> dict:
     known = {**TRAIN_DEFAULTS, **MODEL_DEFAULTS, **LOSS_DEFAULTS}
-    unknown = sorted(set(overrides) - set(known))
-    if unknown:
-        raise TrainError(f"unknown training config key(s) {unknown}; known: {sorted(known)}")
+    check_keys(overrides, known, "training config", TrainError)
     config = json.loads(json.dumps({**known, **overrides}))
     if not config["shards"] or not config["out"]:
         raise TrainError("shards and out are required")

@@ -15,9 +15,6 @@ import torch
 from model import camera
 from pipeline.decode import RejectError
 
-PARAMS = ("fx", "fy", "px", "py", "b", "d", "tx", "ty", "tz", "pitch")   # the paper's column order
-UNITS = {"fx": "px", "fy": "px", "px": "px", "py": "px", "b": "m", "d": "px", "tx": "m", "ty": "m", "tz": "m",
-         "pitch": "rad", "X": "m", "Y": "m", "Z": "m"}
 VECTOR_LABELS = ("vx", "vy", "vz", "wc")                                  # unit 3-vectors, columns vx_0..vx_2 ...
 DERIVED = ("X", "Y", "Z") + tuple(f"{n}_{k}" for n in VECTOR_LABELS for k in range(3))
 

@@ -17,7 +17,8 @@ import webdataset as wds
 
 from pipeline import ingest
 from pipeline.shards.writer import sha256_file
-from pipeline.transforms import PARAMS, cvgl_cameras
+from model.parameters import PARAMS
+from pipeline.transforms import cvgl_cameras
 
 from conftest import copy_tree, render_tree
 
@@ -143,7 +144,7 @@ def test_split_by_town_and_val(raw_cvgl, tmp_path):
 
 
 def test_unknown_config_key_is_an_error():
-    with pytest.raises(ingest.IngestError, match="unknown config key"):
+    with pytest.raises(ingest.IngestError, match="unknown cvgl ingest config key"):
         ingest.make_config({"shard_sise": 3})
 
 

@@ -194,3 +194,15 @@ def test_3d_proxy_does_not_push_a_negative_disparity_further_negative():
         g_total = torch.autograd.grad(losses["total"].sum(), pred["params"])[0][:, i]
         assert (g_proxy.abs() > 0).all() == proxy_grad_expected, (d_phys, g_proxy)
         assert (g_total < 0).all()    # gradient descent raises d towards the truth (about 8 px) in both cases
+
+
+def test_one_config_check_names_the_nearest_key():
+    from model.config import check_keys, unknown_keys_message
+    assert unknown_keys_message({"lr": 1}, {"lr": 0, "seed": 0}, "x") == ""
+    message = unknown_keys_message({"wieghting": 1, "zzz": 2}, {"weighting": 0, "loss": 0}, "loss config")
+    assert message == ("unknown loss config key(s) 'wieghting' (did you mean 'weighting'?), 'zzz'; "
+                       "known: ['loss', 'weighting']")
+    with pytest.raises(ValueError, match="did you mean 'weighting'"):
+        build_loss({"wieghting": "fixed"}, None, {})
+    with pytest.raises(KeyError, match="zzz"):
+        check_keys({"zzz": 1}, {}, "x", KeyError)

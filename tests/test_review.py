@@ -24,6 +24,7 @@ from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
 from rerun.chunk import RrdReader  # noqa: E402
 
 from model.network import PARAMS  # noqa: E402
+from model.parameters import DISPLAY_UNITS  # noqa: E402
 from pipeline import evaluate, ingest, review  # noqa: E402
 from pipeline.decode import decode_sample  # noqa: E402
 from pipeline.shards.writer import sha256_file  # noqa: E402
@@ -317,7 +318,7 @@ def test_mcap_has_one_schema_per_message_type(daimler, tmp_path):
 
 def test_check_json_schema_rejects_what_the_schema_does_not_describe():
     good = {"key": "k", "index": 0, "errors": dict.fromkeys(PARAMS, 0.5), "valid_pixels": 3,
-            "units": {p: evaluate.UNITS[p] for p in PARAMS}}
+            "units": {p: DISPLAY_UNITS[p] for p in PARAMS}}
     check_json_schema(good, ERRORS_SCHEMA)
     for bad in (dict(good, extra=1), {k: v for k, v in good.items() if k != "units"}, dict(good, index="0"),
                 dict(good, units=dict(good["units"], pitch="rad")), dict(good, valid_pixels=-1)):

@@ -287,7 +287,7 @@ def test_clear_errors(shards, tmp_path):
     run(shards, tmp_path / "arch", epochs=1, max_batches=1, loss="baseline", val_split="")
     with pytest.raises(train.TrainError, match="another architecture"):
         run(shards, tmp_path / "arch", epochs=2, max_batches=1, loss="baseline", model="deephomo", resume=True)
-    with pytest.raises(train.TrainError, match="unknown training config key"):
+    with pytest.raises(train.TrainError, match=r"training config key\(s\) 'epochz' \(did you mean 'epochs'\?\)"):
         train.make_config({"shards": "s", "out": "o", "epochz": 3})
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "train", "--shards", str(tmp_path / "none"), "--out",
                         str(tmp_path / "o")], capture_output=True, text=True)

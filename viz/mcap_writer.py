@@ -44,8 +44,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
 from model import camera
-from model.network import PARAMS
-from pipeline.evaluate import UNITS   # the units people read: SI, the pitch in degrees
+from model.parameters import DISPLAY_UNITS as UNITS, PARAMS   # the units people read: the pitch in degrees
 
 START_NS = 1_700_000_000 * 10**9
 STEP_NS = 100_000_000

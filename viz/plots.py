@@ -8,7 +8,6 @@ Files are written atomically: a reader (or a viewer left open) never sees half a
 from __future__ import annotations
 
 import io
-import math
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from pipeline.shards.writer import write_atomic
-from pipeline.transforms import PARAMS, UNITS
+from model.parameters import DISPLAY_UNITS, PARAMS, to_display
 
 __all__ = ["plot_curves", "plot_training_curves"]
 
@@ -55,10 +54,9 @@ def plot_training_curves(rows: list[dict], path: Path) -> None:
         ax.legend(fontsize=8)
     split = "val" if has_val else "train"
     for ax, p in zip(axes[len(LOSS_KEYS):], PARAMS):
-        degrees = UNITS[p] == "rad"   # shown in degrees, as the evaluation tables
-        ax.plot(epochs, _series(rows, f"{split}/abs_err/{p}", 180 / math.pi if degrees else 1.0), marker="o",
+        ax.plot(epochs, _series(rows, f"{split}/abs_err/{p}", to_display(p, 1.0)), marker="o",
                 ms=3, color="C1" if has_val else "C0")
-        ax.set_title(f"{split} MAE {'θp' if p == 'pitch' else p} ({'deg' if degrees else UNITS[p]})", fontsize=9)
+        ax.set_title(f"{split} MAE {'θp' if p == 'pitch' else p} ({DISPLAY_UNITS[p]})", fontsize=9)
     for ax in axes:
         ax.set_xlabel("epoch", fontsize=8)
         ax.tick_params(labelsize=7)

@@ -16,21 +16,14 @@ The recording id is fresh per review (review.json has it too), so two reviews op
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import rerun as rr
 import rerun.blueprint as rrb
 
-from model.network import PARAMS
-from pipeline.evaluate import UNITS   # the units people read: SI, the pitch in degrees
+from model.parameters import DISPLAY_UNITS as UNITS, PARAMS, to_display   # UNITS: what people read
 
 COLORS = {"gt": (40, 200, 80), "pred": (230, 60, 60)}
-
-
-def _shown(p: str, value: float) -> float:
-    """A parameter's value in the unit people read (UNITS): the stored radians of the pitch in degrees."""
-    return math.degrees(value) if p == "pitch" else value
 
 
 def blueprint() -> rrb.Blueprint:
@@ -81,7 +74,7 @@ class RerunReview:
         lines = [f"### {s['key']}", "", "| parameter | unit | ground truth | predicted | error |",
                  "|---|---|---|---|---|"]
         # s["errors"] is already in UNITS (review_samples); the row holds the stored SI values
-        lines += [f"| {p} | {UNITS[p]} | {_shown(p, row[f'gt_{p}']):.5g} | {_shown(p, row[f'pred_{p}']):.5g} | "
+        lines += [f"| {p} | {UNITS[p]} | {to_display(p, row[f'gt_{p}']):.5g} | {to_display(p, row[f'pred_{p}']):.5g} | "
                   f"{s['errors'][p]:.4g} |" for p in PARAMS]
         lines += ["", f"valid disparity pixels: {s['valid_pixels']}"]
         rec.log("table", rr.TextDocument("\n".join(lines), media_type="text/markdown"))

@@ -20,7 +20,7 @@ import sys
 import time
 import tomllib
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -318,6 +318,179 @@ def select_split(shards, config: dict) -> Selection:
 
 # --- the run ----------------------------------------------------------------------------------
 
+@dataclass
+class Run:
+    """One training run's state, passed between its steps (set_up, resume, train_one_epoch, end_epoch)."""
+    config: dict
+    rank: int
+    world: int
+    device: torch.device
+    out: Path
+    shards: object              # loader.ShardSet
+    trained_on: dict
+    train_urls: list
+    selection: Selection
+    model: torch.nn.Module
+    loss: torch.nn.Module
+    module: TrainModule
+    optimizer: torch.optim.Optimizer
+    scheduler: object
+    amp: bool
+    start: int = 0               # epochs done before this process (resume)
+    best: float = math.inf       # lowest validation total so far
+    bad_epochs: int = 0          # epochs since it last improved
+    rows: list = field(default_factory=list)        # metrics rows, one per epoch
+    seen_keys: list = field(default_factory=list)   # record_keys: the keys this rank trained on
+    ddp: torch.nn.Module | None = None
+
+    def checkpoint(self, epoch: int) -> dict:
+        return {"model": self.model.state_dict(), "loss": self.loss.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "rng": rng_state(), "epoch": epoch, "best": self.best, "bad_epochs": self.bad_epochs,
+                "config": self.config, "architecture": self.model.architecture, "dataset": self.shards.dataset,
+                "manifest_sha256": self.shards.manifest_sha256, "trained_on": self.trained_on,
+                "selection": self.selection.record()}
+
+
+def set_up(config: dict, rank: int, world: int, device) -> Run:
+    """Shards, selection, model, loss and optimiser of a run (no file written)."""
+    try:
+        shards = resolve_shards(config["shards"])
+        trained_on = shards.trained_on()
+    except ShardError as err:
+        raise TrainError(str(err)) from err
+    if config["dataset"] and shards.dataset != config["dataset"]:
+        raise TrainError(f"{shards.manifest_path}: shards of dataset {shards.dataset!r}, the model expects "
+                         f"{config['dataset']!r}")
+    train_urls, _ = shards.urls("train")
+    if not train_urls:
+        raise TrainError(f"{shards.manifest_path}: no train split among {sorted(shards.splits)}")
+    selection = select_split(shards, config)
+    if rank == 0:
+        print(f"pipeline train: {selection.describe()}", file=sys.stderr)
+    torch.manual_seed(config["seed"])
+    random.seed(config["seed"])
+    np.random.seed(config["seed"])
+    stats = shards.manifest["label_stats"]
+    if config["derotate"] == "auto":   # CVGL's pitch rotates the right view against the left; Daimler pairs are rectified
+        config = {**config, "derotate": shards.dataset == "cvgl"}
+    model = build_model(_subset(config, MODEL_DEFAULTS), stats)
+    loss = build_loss(_subset(config, LOSS_DEFAULTS), model.scaler, stats)
+    module = TrainModule(model, loss).to(device)
+    amp = bool(config["amp"]) and device.type == "cuda"
+    if amp:
+        module = module.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(module.parameters(), lr=config["lr"], weight_decay=config["weight_decay"])
+    scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, config["epochs"]))
+                 if config["scheduler"] == "cosine" else torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: 1.0))
+    return Run(config, rank, world, device, Path(config["out"]), shards, trained_on, train_urls, selection, model,
+               loss, module, optimizer, scheduler, amp)
+
+
+def resume(run: Run) -> None:
+    """Continue from out/last.pt: weights, optimiser, scheduler, RNG states, epoch, selection state and rows."""
+    path = run.out / "last.pt"
+    ckpt = load_checkpoint(path)
+    check_compatible(ckpt, run.model.architecture, run.shards.dataset, path)
+    if ckpt.get("selection") != run.selection.record():
+        raise TrainError(f"{path}: selected on {ckpt.get('selection')}, this run would select on "
+                         f"{run.selection.record()} (same shards and val_split / val_fraction / seed to resume)")
+    run.model.load_state_dict(ckpt["model"])
+    run.loss.load_state_dict(ckpt["loss"])
+    run.optimizer.load_state_dict(ckpt["optimizer"])
+    run.scheduler.load_state_dict(ckpt["scheduler"])
+    set_rng_state(ckpt["rng"])
+    run.start, run.best, run.bad_epochs = ckpt["epoch"], ckpt["best"], ckpt["bad_epochs"]
+    run.rows = [r for r in read_metrics(run.out) if r["epoch"] <= run.start]
+
+
+def write_run_config(run: Run) -> None:
+    run.out.mkdir(parents=True, exist_ok=True)
+    if run.selection.split == "train":   # which samples were held out, for anyone who checks
+        write_json_atomic(run.out / "val_keys.json", sorted(run.selection.keys.keep), indent=None)
+    write_json_atomic(run.out / "config.json", {**run.config, "world_size": run.world,
+                                                "dataset_trained": run.shards.dataset,
+                                                "manifest": str(run.shards.manifest_path),
+                                                "manifest_sha256": run.shards.manifest_sha256,
+                                                "architecture": run.model.architecture, "trained_on": run.trained_on,
+                                                "selection": run.selection.record()})
+
+
+def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
+    """One pass over this rank's share of the train split; returns the epoch's metrics row (summed over ranks)."""
+    config, world = run.config, run.world
+    t0 = time.perf_counter()
+    loader, n_batches = make_loader(run.train_urls, run.selection.train_total, config["batch_size"],
+                                    config["workers"], epoch, config["seed"], run.rank, world,
+                                    config["shuffle_buffer"], train=True, dense_points=config["dense_points"],
+                                    max_batches=config["max_batches"], keys=run.selection.train_keys)
+    sums, count, skipped, wait = defaultdict(float), 0, 0, 0.0
+    bar = progress_bar(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
+                       enabled=progress and run.rank == 0)
+    t_data = time.perf_counter()
+    for batch in loader:
+        wait += time.perf_counter() - t_data
+        skipped += batch["skipped"]
+        if batch["keys"]:
+            if config["record_keys"]:
+                run.seen_keys.extend(batch["keys"])
+            losses, metrics = run.ddp(to_device(batch, run.device, run.amp), run.amp)
+            run.optimizer.zero_grad(set_to_none=True)
+            losses["total"].mean().backward()
+            run.optimizer.step()
+            count += accumulate(sums, losses, metrics)
+        bar.update(1)
+        bar.set_postfix_str(f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f} samples/s")
+        t_data = time.perf_counter()
+    bar.close()
+    run.scheduler.step()
+    elapsed = time.perf_counter() - t0
+    totals = all_sum({**sums, "__count": count, "__skipped": skipped, "__wait": wait}, run.device, world)
+    row = {"epoch": epoch + 1, "lr": run.optimizer.param_groups[0]["lr"], "time_s": round(elapsed, 3),
+           "train_samples": int(totals["__count"]), "skipped": int(totals["__skipped"]),
+           "samples_per_s": totals["__count"] / max(elapsed, 1e-9),
+           "data_wait_fraction": totals["__wait"] / world / max(elapsed, 1e-9)}
+    row.update({f"train/{k}": v / max(totals["__count"], 1) for k, v in totals.items() if not k.startswith("__")})
+    return row
+
+
+def end_epoch(run: Run, row: dict) -> bool:
+    """Rank 0 validates, checkpoints (best.pt when the selection total improves) and writes metrics and curves;
+    every rank learns whether to stop early."""
+    stop = False
+    if run.rank == 0:
+        if run.selection.split:
+            val = evaluate(run.module, run.selection, run.config, run.device, run.amp, run.amp)
+            row.update({f"val/{k}": v / max(val["count"], 1) for k, v in val["sums"].items()})
+            row["val_samples"], row["val_skipped"] = val["count"], val["skipped"]
+            improved = row["val/total"] < run.best
+            run.best, run.bad_epochs = (row["val/total"], 0) if improved else (run.best, run.bad_epochs + 1)
+        else:   # nothing to select on: best.pt is the last epoch, and there is no early stop
+            improved = True
+        run.rows.append(row)
+        save_checkpoint(run.out / "last.pt", run.checkpoint(row["epoch"]))
+        if improved:
+            share_file(run.out / "last.pt", run.out / "best.pt")
+        write_metrics(run.out, run.rows)
+        plot_training_curves(run.rows, run.out / "curves.png")
+        patience = run.config["early_stopping"]
+        stop = bool(patience and run.selection.split) and run.bad_epochs >= patience
+    if run.world > 1:
+        flag = torch.tensor([int(stop)], device=run.device if run.device.type == "cuda" else "cpu")
+        dist.broadcast(flag, 0)
+        stop = bool(flag.item())
+    return stop
+
+
+def record_keys(run: Run) -> None:
+    gathered = [run.seen_keys]
+    if run.world > 1:
+        gathered = [None] * run.world
+        dist.all_gather_object(gathered, run.seen_keys)
+    if run.rank == 0:
+        write_json_atomic(run.out / "keys.json", {str(r): k for r, k in enumerate(gathered)}, indent=None)
+
+
 def train(config: dict, progress: bool = True) -> dict:
     """Train with a config of make_config; returns a summary (best validation total, epochs, paths)."""
     rank, world, device = setup_distributed()
@@ -326,140 +499,26 @@ def train(config: dict, progress: bool = True) -> dict:
     # every rank sets up, then all learn whether any failed: one rank's error stops all of them cleanly
     # instead of leaving the others blocked in a collective
     try:
-        out = Path(config["out"])
-        try:
-            shards = resolve_shards(config["shards"])
-            trained_on = shards.trained_on()
-        except ShardError as err:
-            raise TrainError(str(err)) from err
-        if config["dataset"] and shards.dataset != config["dataset"]:
-            raise TrainError(f"{shards.manifest_path}: shards of dataset {shards.dataset!r}, the model expects "
-                             f"{config['dataset']!r}")
-        train_urls, _ = shards.urls("train")
-        if not train_urls:
-            raise TrainError(f"{shards.manifest_path}: no train split among {sorted(shards.splits)}")
-        selection = select_split(shards, config)
-        if rank == 0:
-            print(f"pipeline train: {selection.describe()}", file=sys.stderr)
-
-        torch.manual_seed(config["seed"])
-        random.seed(config["seed"])
-        np.random.seed(config["seed"])
-        stats = shards.manifest["label_stats"]
-        if config["derotate"] == "auto":   # CVGL's pitch rotates the right view against the left; Daimler pairs are rectified
-            config = {**config, "derotate": shards.dataset == "cvgl"}
-        model = build_model(_subset(config, MODEL_DEFAULTS), stats)
-        loss = build_loss(_subset(config, LOSS_DEFAULTS), model.scaler, stats)
-        module = TrainModule(model, loss).to(device)
-        amp = bool(config["amp"]) and device.type == "cuda"
-        channels_last = amp
-        if channels_last:
-            module = module.to(memory_format=torch.channels_last)
-        optimizer = torch.optim.Adam(module.parameters(), lr=config["lr"], weight_decay=config["weight_decay"])
-        scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, config["epochs"]))
-                     if config["scheduler"] == "cosine" else torch.optim.lr_scheduler.LambdaLR(optimizer, lambda e: 1.0))
-        start, best, bad_epochs, rows = 0, math.inf, 0, []
+        run = set_up(config, rank, world, device)
         if config["resume"]:
-            ckpt = load_checkpoint(out / "last.pt")
-            check_compatible(ckpt, model.architecture, shards.dataset, out / "last.pt")
-            if ckpt.get("selection") != selection.record():
-                raise TrainError(f"{out / 'last.pt'}: selected on {ckpt.get('selection')}, this run would select on "
-                                 f"{selection.record()} (same shards and val_split / val_fraction / seed to resume)")
-            model.load_state_dict(ckpt["model"])
-            loss.load_state_dict(ckpt["loss"])
-            optimizer.load_state_dict(ckpt["optimizer"])
-            scheduler.load_state_dict(ckpt["scheduler"])
-            set_rng_state(ckpt["rng"])
-            start, best, bad_epochs = ckpt["epoch"], ckpt["best"], ckpt["bad_epochs"]
-            rows = [r for r in read_metrics(out) if r["epoch"] <= start]
+            resume(run)
         error = ""
     except (TrainError, ShardError, ValueError, OSError, RuntimeError) as err:
         error = str(err)
     agree(error, world)
-    ddp = torch.nn.parallel.DistributedDataParallel(module, find_unused_parameters=True) if world > 1 else module
+    run.ddp = torch.nn.parallel.DistributedDataParallel(run.module, find_unused_parameters=True) if world > 1 \
+        else run.module
     if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        if selection.split == "train":   # which samples were held out, for anyone who checks
-            write_json_atomic(out / "val_keys.json", sorted(selection.keys.keep), indent=None)
-        write_json_atomic(out / "config.json", {**config, "world_size": world, "dataset_trained": shards.dataset,
-                                                "manifest": str(shards.manifest_path),
-                                                "manifest_sha256": shards.manifest_sha256,
-                                                "architecture": model.architecture, "trained_on": trained_on,
-                                                "selection": selection.record()})
-    seen_keys = []
-    for epoch in range(start, config["epochs"]):
-        t0 = time.perf_counter()
-        loader, n_batches = make_loader(train_urls, selection.train_total, config["batch_size"], config["workers"],
-                                        epoch, config["seed"], rank, world, config["shuffle_buffer"], train=True,
-                                        dense_points=config["dense_points"], max_batches=config["max_batches"],
-                                        keys=selection.train_keys)
-        sums, count, skipped, wait = defaultdict(float), 0, 0, 0.0
-        bar = progress_bar(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
-                           enabled=progress and rank == 0)
-        t_data = time.perf_counter()
-        for batch in loader:
-            wait += time.perf_counter() - t_data
-            skipped += batch["skipped"]
-            if batch["keys"]:
-                if config["record_keys"]:
-                    seen_keys.extend(batch["keys"])
-                losses, metrics = ddp(to_device(batch, device, channels_last), amp)
-                optimizer.zero_grad(set_to_none=True)
-                losses["total"].mean().backward()
-                optimizer.step()
-                count += accumulate(sums, losses, metrics)
-            bar.update(1)
-            bar.set_postfix_str(f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f} samples/s")
-            t_data = time.perf_counter()
-        bar.close()
-        scheduler.step()
-        elapsed = time.perf_counter() - t0
-        totals = all_sum({**sums, "__count": count, "__skipped": skipped, "__wait": wait}, device, world)
-        row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], "time_s": round(elapsed, 3),
-               "train_samples": int(totals["__count"]), "skipped": int(totals["__skipped"]),
-               "samples_per_s": totals["__count"] / max(elapsed, 1e-9),
-               "data_wait_fraction": totals["__wait"] / world / max(elapsed, 1e-9)}
-        row.update({f"train/{k}": v / max(totals["__count"], 1) for k, v in totals.items() if not k.startswith("__")})
-        stop = False
-        if rank == 0:
-            if selection.split:
-                val = evaluate(module, selection, config, device, amp, channels_last)
-                row.update({f"val/{k}": v / max(val["count"], 1) for k, v in val["sums"].items()})
-                row["val_samples"], row["val_skipped"] = val["count"], val["skipped"]
-                improved = row["val/total"] < best
-                best, bad_epochs = (row["val/total"], 0) if improved else (best, bad_epochs + 1)
-            else:   # nothing to select on: best.pt is the last epoch, and there is no early stop
-                improved = True
-            rows.append(row)
-            payload = {"model": model.state_dict(), "loss": loss.state_dict(), "optimizer": optimizer.state_dict(),
-                       "scheduler": scheduler.state_dict(), "rng": rng_state(), "epoch": epoch + 1, "best": best,
-                       "bad_epochs": bad_epochs, "config": config, "architecture": model.architecture,
-                       "dataset": shards.dataset, "manifest_sha256": shards.manifest_sha256,
-                       "trained_on": trained_on, "selection": selection.record()}
-            save_checkpoint(out / "last.pt", payload)
-            if improved:
-                share_file(out / "last.pt", out / "best.pt")
-            write_metrics(out, rows)
-            plot_training_curves(rows, out / "curves.png")
-            stop = bool(config["early_stopping"] and selection.split) and bad_epochs >= config["early_stopping"]
-        if world > 1:
-            flag = torch.tensor([int(stop)], device=device if device.type == "cuda" else "cpu")
-            dist.broadcast(flag, 0)
-            stop = bool(flag.item())
-        if stop:
+        write_run_config(run)
+    for epoch in range(run.start, run.config["epochs"]):
+        if end_epoch(run, train_one_epoch(run, epoch, progress)):
             break
-    if config["record_keys"]:
-        gathered = [None] * world
-        if world > 1:
-            dist.all_gather_object(gathered, seen_keys)
-        else:
-            gathered = [seen_keys]
-        if rank == 0:
-            write_json_atomic(out / "keys.json", {str(r): k for r, k in enumerate(gathered)}, indent=None)
+    if run.config["record_keys"]:
+        record_keys(run)
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
-    return {"out": str(out), "epochs": len(rows), "best": best, "rank": rank, "world": world}
+    return {"out": str(run.out), "epochs": len(run.rows), "best": run.best, "rank": rank, "world": world}
 
 
 # --- command line ---------------------------------------------------------------------------

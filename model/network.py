@@ -76,7 +76,7 @@ class ParamHeads(nn.Module):
     def forward(self, f):
         params = torch.cat([h(f) for h in self.heads], -1)
         # start at A, the world-to-optical rotation of a level camera, plus a learned correction
-        base = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], device=f.device, dtype=f.dtype)
+        base = torch.tensor(camera.FLU_TO_OPTICAL, device=f.device, dtype=f.dtype)
         return {"params": params, "rotation": base + self.rotation(f).view(-1, 3, 3)}
 
 

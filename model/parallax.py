@@ -5,7 +5,7 @@ pooled per-image features (the paper's late fusion) cannot express a displacemen
 The branch rotates the right image into the left camera's orientation with the network's own prediction
 of K and the relative pitch (model.camera.rotation_homography), so what remains between the two is
 parallax (plus the prediction's error), measures it densely by block matching, and runs a small CNN
-over the displacement field. Measured on rendered CVGL rigs, see the closing note of issue 4.
+over the displacement field. Measured on rendered CVGL rigs, see bench/parallax_probe.py and the README.
 """
 
 from __future__ import annotations

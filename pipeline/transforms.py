@@ -1,6 +1,7 @@
 """Transforms from raw inputs to stored samples: resizing, reference pixels, labels.
 
-All geometry is model/camera.py; this module only prepares its inputs.
+The formulas are model/camera.py's; this module prepares their inputs and runs OpenCV (resizing, stereo
+rectification and block matching, the disparity warp) on images.
 """
 
 from __future__ import annotations

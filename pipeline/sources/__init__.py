@@ -3,7 +3,7 @@
 - DEFAULTS: its settings, one comment per key;
 - discover(root, config) -> Discovery: the inputs, cheaply (no image decoded), and those rejected outright;
 - prepare(root, item, config) -> dict: one input read, resized and given its reference pixels (in a worker);
-- cameras(prepared, config) -> {param: (B,) array}: the nine camera parameters of a batch (all but d);
+- cameras(prepared, config, layout) -> {param: (B,) array}: the nine camera parameters of a batch (all but d);
 - EXTRINSICS, LABELLED_CAMERA and raw_convention(config, layout): what the labels mean, for the manifest.
 """
 

@@ -372,8 +372,11 @@ def set_up(config: dict, rank: int, world: int, device) -> Run:
     random.seed(config["seed"])
     np.random.seed(config["seed"])
     stats = shards.manifest["label_stats"]
-    if config["derotate"] == "auto":   # CVGL's pitch rotates the right view against the left; Daimler pairs are rectified
-        config = {**config, "derotate": shards.dataset == "cvgl"}
+    if config["derotate"] == "auto":
+        # from the manifest's semantics: labels of the right camera relative to the left (CVGL) carry a relative
+        # pitch that rotates one view against the other; labels of the left camera's pose (Daimler) come with a
+        # rectified pair
+        config = {**config, "derotate": shards.manifest.get("labelled_camera") == "right"}
     model = build_model(_subset(config, MODEL_DEFAULTS), stats)
     loss = build_loss(_subset(config, LOSS_DEFAULTS), model.scaler, stats)
     module = TrainModule(model, loss).to(device)

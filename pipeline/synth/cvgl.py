@@ -80,7 +80,7 @@ def rig_poses(rig: dict, scene: sc.Scene, frames: int, x_start: float) -> list[d
 def intrinsics(fov_deg: float, size: int) -> np.ndarray:
     f = camera.horizontal_fov_to_focal(_t(math.radians(fov_deg)), _t(float(size)))[0].item()
     c = (size - 1) / 2.0
-    return np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
+    return camera.intrinsics_matrix(_t(f), _t(f), _t(c), _t(c))[0].numpy()
 
 
 def write_episode(out: Path, town: str, episode: int, frames: int, size: int, seed: int, supersample: int = 2,

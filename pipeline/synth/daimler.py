@@ -60,13 +60,13 @@ def camera_poses(rig: dict, scene: sc.Scene, frame: int, x_start: float) -> dict
     rot = camera.pitch_to_rotation(_t(e["pitch"]))[0].numpy()
     vehicle = np.array([x_start + rig["step"] * frame, sc.rig_lateral(scene), 0.0])
     left = vehicle + np.array([e["x"], e["y"], e["z"]])
-    return {"left_rot": rot, "left_centre": left, "right_rot": rot,
-            "right_centre": left + rot @ np.array([0.0, -e["baseline"], 0.0])}
+    right = camera.rectified_partner_centre(_t(e["pitch"]), torch.from_numpy(left)[None], _t(e["baseline"]))
+    return {"left_rot": rot, "left_centre": left, "right_rot": rot, "right_centre": right[0].numpy()}
 
 
 def intrinsics_matrix(rig: dict) -> np.ndarray:
     i = rig["intrinsic"]
-    return np.array([[i["fx"], 0.0, i["u0"]], [0.0, i["fy"], i["v0"]], [0.0, 0.0, 1.0]])
+    return camera.intrinsics_matrix(_t(i["fx"]), _t(i["fy"]), _t(i["u0"]), _t(i["v0"]))[0].numpy()
 
 
 @functools.lru_cache(maxsize=8)

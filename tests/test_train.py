@@ -306,3 +306,16 @@ def test_every_run_plots_its_curves_each_epoch(shards, tmp_path):
     plot_training_curves([{k: v for k, v in r.items() if not k.startswith("val/")} for r in rows],
                          tmp_path / "train_only.png")   # a run without validation plots its training errors
     assert cv2.imread(str(tmp_path / "train_only.png")) is not None
+
+
+def test_derotation_follows_the_manifests_semantics(shards, tmp_path):
+    """auto: on for labels of the right camera relative to the left (a relative pitch), off for a left camera's
+    pose (a rectified pair), whatever the dataset is called."""
+    import shutil
+    config = train.make_config({"shards": str(shards), "out": str(tmp_path / "o"), "workers": 0})
+    assert train.set_up(config, 0, 1, torch.device("cpu")).model.architecture["derotate"] is True
+    other = shutil.copytree(shards, tmp_path / "left")
+    manifest = json.loads((other / "manifest.json").read_text())
+    (other / "manifest.json").write_text(json.dumps({**manifest, "labelled_camera": "left"}))
+    run_ = train.set_up({**config, "shards": str(other)}, 0, 1, torch.device("cpu"))
+    assert run_.model.architecture["derotate"] is False and run_.shards.dataset == "cvgl"

@@ -31,7 +31,7 @@ from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import progress_bar
 from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
-from pipeline.sources import cvgl, daimler
+from pipeline.sources import cvgl, daimler, hold_out
 from pipeline.transforms import DERIVED, VECTOR_LABELS, derived_labels
 
 # Ingest settings shared by the datasets; one comment per key. Unknown keys are errors.
@@ -251,13 +251,8 @@ def carve_val(items: list, config: dict) -> set[str]:
     if any(i.split == "val" for i in items):
         return set()
     train = {i.group: i.town for i in items if i.split == "train"}
-    rigs = sorted(set(train.values()))
-    fraction = config["split"].get("val", 0.0) / max(config["split"].get("train", 0.0) + config["split"].get("val", 0.0),
-                                                     1e-12)
-    if len(rigs) < 2 or fraction <= 0:
-        return set()
-    order = [rigs[i] for i in np.random.default_rng(config["seed"]).permutation(len(rigs))]
-    chosen = set(order[:min(len(rigs) - 1, max(1, round(fraction * len(rigs))))])
+    val, fit = config["split"].get("val", 0.0), config["split"].get("train", 0.0)
+    chosen = hold_out(sorted(set(train.values())), val / max(val + fit, 1e-12), config["seed"])
     return {g for g, town in train.items() if town in chosen}
 
 

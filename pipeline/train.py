@@ -32,6 +32,7 @@ from model.losses import LOSS_DEFAULTS, build_loss
 from model.network import MODEL_DEFAULTS, build_model
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
+from pipeline.sources import hold_out
 from pipeline.shards.writer import write_atomic, write_json_atomic
 from viz.plots import plot_training_curves
 
@@ -239,7 +240,7 @@ def read_metrics(out: Path) -> list[dict]:
 # --- evaluation of one pass ----------------------------------------------------------------
 
 @torch.no_grad()
-def evaluate(module: TrainModule, selection: "Selection", config: dict, device, amp: bool,
+def evaluate(module: TrainModule, selection: Selection, config: dict, device, amp: bool,
              channels_last: bool) -> dict:
     module.eval()
     loader, _ = make_loader(selection.urls, 0, config["batch_size"], config["workers"], 0, config["seed"],
@@ -305,14 +306,11 @@ def select_split(shards, config: dict) -> Selection:
         return Selection("val", urls, total, rigs, KeyFilter(), KeyFilter(), train_total)
     if mode == "carve":
         rows = _split_rows(shards, "train", train_urls)
-        rigs = sorted(set(zip(rows.town, rows.episode)))
-        n = min(len(rigs) - 1, max(1, round(config["val_fraction"] * len(rigs))))
-        if n >= 1:
-            pick = np.random.default_rng(config["seed"]).permutation(len(rigs))[:n]
-            chosen = {rigs[i] for i in pick}
+        chosen = hold_out(sorted(set(zip(rows.town, rows.episode))), config["val_fraction"], config["seed"])
+        if chosen:
             keys = frozenset(k for k, t, e in zip(rows.key, rows.town, rows.episode) if (t, e) in chosen)
-            return Selection("train", train_urls, len(keys), n, KeyFilter(keep=keys), KeyFilter(drop=keys),
-                             train_total - len(keys))
+            return Selection("train", train_urls, len(keys), len(chosen), KeyFilter(keep=keys),
+                             KeyFilter(drop=keys), train_total - len(keys))
     return Selection("", [], 0, 0, KeyFilter(), KeyFilter(), train_total)
 
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class Item:
@@ -39,6 +41,14 @@ class Discovery:
     layout: str
     items: list
     rejects: list = field(default_factory=list)   # [key, source, kind, reason]
+
+
+def hold_out(rigs: list, fraction: float, seed: int) -> set:
+    """A seeded choice of whole rigs to hold out for selection: round(fraction x count), at least one, and never
+    all of them (training keeps at least one); none when there are fewer than two or fraction <= 0."""
+    n = min(len(rigs) - 1, max(1, round(fraction * len(rigs)))) if fraction > 0 else 0
+    order = np.random.default_rng(seed).permutation(len(rigs))
+    return {rigs[i] for i in order[:n]} if n >= 1 else set()
 
 
 def sanitize(text: str) -> str:

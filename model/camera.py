@@ -50,6 +50,8 @@ __all__ = [
     "warp_by_homography",
     "stereo_extrinsics",
     "rectified_disparity_to_depth",
+    "depth_to_disparity",
+    "as_float64",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -62,6 +64,11 @@ def _flu_to_optical(like: Tensor) -> Tensor:
 def _require(ok: bool, what: str, tensor: Tensor) -> None:
     if not ok:
         raise ValueError(f"{what}, got shape {tuple(tensor.shape)}")
+
+
+def as_float64(values) -> Tensor:
+    """Numpy arrays, lists or numbers as a float64 tensor: how numpy callers (ingest, renderer, review) come in."""
+    return torch.as_tensor(values, dtype=torch.float64)
 
 
 def intrinsics_matrix(fx: Tensor, fy: Tensor, px: Tensor, py: Tensor) -> Tensor:
@@ -395,6 +402,24 @@ def stereo_extrinsics(pitch: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
     return R, T
 
 
+def depth_to_disparity(depth: Tensor, fx: Tensor, baseline: Tensor) -> Tensor:
+    """d = fx b / depth: the disparity of pixels of a camera at the given depth along its optical axis.
+
+    For a rectified pair this is the ordinary disparity; for any rig it is the d of the paper's back-projection
+    (disparity_to_points returns the true point for it).
+
+    Args:
+        depth: (B,...) metres (inf: nothing there); fx: (B,) px; baseline: (B,) metres.
+    Returns:
+        d: (B,...) px in depth's dtype (fx b rounded to it first); depth 0 gives inf and inf gives 0, for the
+        caller to mask.
+    """
+    _require(depth.dim() >= 1 and fx.shape == baseline.shape == depth.shape[:1], "depth must be (B,...), fx and "
+             "baseline (B,)", depth)
+    focal_baseline = (fx * baseline).to(depth.dtype).reshape(-1, *([1] * (depth.dim() - 1)))
+    return focal_baseline / depth
+
+
 def rectified_disparity_to_depth(uv: Tensor, disparity: Tensor, K: Tensor, R_rect: Tensor,
                                  focal_baseline: Tensor) -> Tensor:
     """Depth along a camera's own optical axis of its pixels, from the disparity its rectified view has there.
@@ -423,32 +448,34 @@ def rectified_disparity_to_depth(uv: Tensor, disparity: Tensor, K: Tensor, R_rec
 
 
 def rotation_homography(K: Tensor, R: Tensor) -> Tensor:
-    """H = K R K^-1: where a pixel of one camera lands in a camera of the same K rotated by R (no translation).
+    """G = K R K^-1: where a pixel of one camera lands in a camera of the same K rotated by R (no translation).
 
     Args:
         K: (B,3,3) intrinsics of both cameras; R: (B,3,3) optical-to-optical rotation (relative_optical_rotation).
     Returns:
-        H: (B,3,3) acting on homogeneous pixels (pixel centres at integers).
+        G: (B,3,3) acting on homogeneous pixels (pixel centres at integers).
     """
     _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and R.shape == K.shape, "K and R must both be (B,3,3)", R)
     return K @ R @ torch.linalg.inv(K)
 
 
-def warp_by_homography(image: Tensor, H: Tensor) -> tuple[Tensor, Tensor]:
-    """Resample `image` at H x for every pixel x of the output (bilinear), e.g. to undo a rotation between views.
+def warp_by_homography(image: Tensor, homography: Tensor) -> tuple[Tensor, Tensor]:
+    """Resample `image` at G x for every pixel x of the output (bilinear), G the homography, e.g. to undo a
+    rotation between views.
 
     Args:
-        image: (B,C,H,W); H: (B,3,3) from output pixels to input pixels (pixel centres at integers).
+        image: (B,C,H,W); homography: (B,3,3) from output pixels to input pixels (pixel centres at integers).
     Returns:
         warped: (B,C,H,W), zero where H x falls outside the image or behind the camera;
         valid: (B,1,H,W) 1 where it falls inside.
     """
-    _require(image.dim() == 4 and H.shape == (image.shape[0], 3, 3), "image must be (B,C,H,W) and H (B,3,3)", H)
+    G = homography
+    _require(image.dim() == 4 and G.shape == (image.shape[0], 3, 3), "image must be (B,C,H,W), homography (B,3,3)", G)
     b, _, h, w = image.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=H.dtype, device=H.device),
-                          torch.arange(w, dtype=H.dtype, device=H.device), indexing="ij")
+    v, u = torch.meshgrid(torch.arange(h, dtype=G.dtype, device=G.device),
+                          torch.arange(w, dtype=G.dtype, device=G.device), indexing="ij")
     pixels = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, -1, 3)
-    mapped = pixels @ H.transpose(-1, -2)
+    mapped = pixels @ G.transpose(-1, -2)
     z = mapped[..., 2:]
     front = z > 1e-9
     uv = mapped[..., :2] / torch.where(front, z, torch.ones_like(z))

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.transforms import encode_disparity
+from pipeline.shards.schema import encode_disparity
 
 MOTORCYCLE = {"fx": 994.978, "fy": 994.978, "u0": 311.193, "v0": 254.877, "dx": 31.086, "baseline": 0.193001}
 STEM = "middlebury_000000_000000"   # city "middlebury", sequence 0, frame 0

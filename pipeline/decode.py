@@ -7,6 +7,8 @@ import json
 import cv2
 import numpy as np
 
+from pipeline.shards import schema
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_END = b"IEND\xaeB`\x82"
 
@@ -59,21 +61,13 @@ def decode_sample(sample: dict, images: bool = True, disparity: bool = True) -> 
     Disparity follows the Cityscapes encoding d = (p - 1) / 256, p = 0 invalid (NaN here). images / disparity:
     False skips decoding those members.
     """
-    out = {"__key__": sample["__key__"], "calib": json.loads(sample["calib.json"])}
-    for name in ("left", "right") if images else ():
-        bgr = cv2.imdecode(np.frombuffer(sample[f"{name}.png"], np.uint8), cv2.IMREAD_COLOR)
+    out = {"__key__": sample["__key__"], "calib": json.loads(sample[schema.CALIB])}
+    for name, member in schema.IMAGE.items() if images else ():
+        bgr = cv2.imdecode(np.frombuffer(sample[member], np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise ValueError(f"{sample['__key__']}: {name}.png does not decode")
+            raise ValueError(f"{sample['__key__']}: {member} does not decode")
         out[name] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    if disparity and "disp.png" in sample:
-        out["disp"] = disparity_from_png(cv2.imdecode(np.frombuffer(sample["disp.png"], np.uint8), cv2.IMREAD_UNCHANGED))
+    if disparity and schema.DISP in sample:
+        out["disp"] = schema.decode_disparity(cv2.imdecode(np.frombuffer(sample[schema.DISP], np.uint8),
+                                                           cv2.IMREAD_UNCHANGED))
     return out
-
-
-def disparity_from_png(values: np.ndarray) -> np.ndarray:
-    """Cityscapes disparity encoding to pixels: d = (p - 1) / 256, p = 0 invalid (NaN)."""
-    d = values.astype(np.float32)
-    d -= 1.0
-    d *= 1.0 / 256.0
-    d[values == 0] = np.nan
-    return d

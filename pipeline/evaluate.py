@@ -32,10 +32,10 @@ from model.network import ARCHITECTURE_KEYS, build_model
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
+from pipeline.shards.schema import DERIVED
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
 from pipeline.train import TrainError, to_device
 
-PROXIES = ("X", "Y", "Z", *(f"{n}_{k}" for n in ("vx", "vy", "vz", "wc") for k in range(3)))
 META_KEY = b"stereocal"
 
 
@@ -46,7 +46,7 @@ class EvalError(Exception):
 def _proxies(params: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     X = reference_points(params, uv)
     V, W = projection_proxies(params)
-    return torch.cat([X, V[:, :, 0], V[:, :, 1], V[:, :, 2], W], -1)   # (B, 15) in PROXIES order
+    return torch.cat([X, V[:, :, 0], V[:, :, 1], V[:, :, 2], W], -1)   # (B, 15) in DERIVED order
 
 
 def check_scorable(state: dict, shards, split: str, path: Path) -> None:
@@ -128,8 +128,8 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
             row = {"key": key, "split": split}
             row.update({f"gt_{p}": float(gt[i, j]) for j, p in enumerate(PARAMS)})
             row.update({f"pred_{p}": float(pred[i, j]) for j, p in enumerate(PARAMS)})
-            row.update({f"gt_{c}": float(proxy_gt[i, j]) for j, c in enumerate(PROXIES)})
-            row.update({f"pred_{c}": float(proxy_pred[i, j]) for j, c in enumerate(PROXIES)})
+            row.update({f"gt_{c}": float(proxy_gt[i, j]) for j, c in enumerate(DERIVED)})
+            row.update({f"pred_{c}": float(proxy_pred[i, j]) for j, c in enumerate(DERIVED)})
             rows.append(row)
     bar.close()
     if not rows:

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from model import camera
 from model.config import check_keys
 from model.parameters import PARAMS, UNITS
 from pipeline import __version__
@@ -32,7 +33,9 @@ from pipeline.progress import progress_bar
 from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
 from pipeline.sources import cvgl, daimler, hold_out
-from pipeline.transforms import DERIVED, VECTOR_LABELS, derived_labels
+from pipeline.shards import schema
+from pipeline.shards.schema import DERIVED, REF_FIELDS, VECTOR_LABELS
+from pipeline.transforms import derived_labels
 
 # Ingest settings shared by the datasets; one comment per key. Unknown keys are errors.
 INGEST_DEFAULTS = {
@@ -78,13 +81,6 @@ def make_config(overrides: dict, dataset: str = "cvgl") -> dict:
 
 # --- one sample -----------------------------------------------------------------
 
-# Column order of the parquet indexes (rows reloaded from sidecars come back with sorted keys);
-# a reader's own columns (prepared["row"]) follow, in their order.
-INDEX_COLUMNS = ("key", "shard", "split", "town", "episode", "frame", *PARAMS, "u", "v", *DERIVED,
-                 *(f"ref_{c}" for c in ("u", "v", "d", "X", "Y", "Z")), "width", "height", "orig_width",
-                 "orig_height", "scale_x", "scale_y", "offset_x", "offset_y", "d_source", "source_left",
-                 "source_right", "left_sha256")
-
 LABEL_BATCH = 64  # samples labelled together: the camera model runs batched, not once per sample
 
 
@@ -93,8 +89,9 @@ def label_batch(prepared: list[dict], reader, config: dict, layout: str) -> tupl
     cams = reader.cameras(prepared, config, layout)
     depth = np.stack([p["depth"] for p in prepared])
     given = np.stack([p["disparity"] for p in prepared])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        disparity = np.where(np.isnan(given), (cams["fx"] * cams["b"])[:, None] / depth, given)
+    from_depth = camera.depth_to_disparity(camera.as_float64(depth), camera.as_float64(cams["fx"]),
+                                           camera.as_float64(cams["b"])).numpy()
+    disparity = np.where(np.isnan(given), from_depth, given)
     good = np.all(np.isfinite(disparity) & (disparity > 0), axis=1)
     rejects = [[p["item"].key, p["item"].source, "bad_disparity",
                 f"{p['item'].source}: reference disparity {disparity[i].tolist()} is not finite and positive"]
@@ -109,8 +106,7 @@ def label_batch(prepared: list[dict], reader, config: dict, layout: str) -> tupl
     labelled = []
     for j, i in enumerate(keep.tolist()):
         labelled.append({**prepared[i], "params": {k: float(params[k][j]) for k in PARAMS},
-                         "refs": [{"u": float(u), "v": float(v), "d": float(d), "X": float(p[0]), "Y": float(p[1]),
-                                   "Z": float(p[2])}
+                         "refs": [dict(zip(REF_FIELDS, map(float, (u, v, d, *p))))
                                   for (u, v), d, p in zip(uv[j], disparity[j], derived["points"][j])],
                          "derived": {n: derived[n][j].tolist() for n in VECTOR_LABELS}})
     return labelled, rejects
@@ -118,30 +114,16 @@ def label_batch(prepared: list[dict], reader, config: dict, layout: str) -> tupl
 
 def encode_sample(s: dict, dataset: str, reader, config: dict, layout: str) -> tuple[dict, dict]:
     """A labelled input to (webdataset sample, index row)."""
-    item, size = s["item"], config["size"]
-    (width0, height0), (sx, sy), (ox, oy), params, refs = s["size0"], s["scale"], s["offset"], s["params"], s["refs"]
+    key, size = s["item"].key, config["size"]
     images = {}
     for name in ("left", "right"):
         source = s[f"{name}_bytes"]
         images[name] = source if source is not None and is_plain_rgb_png(source) else \
             encode_png(s[name], config["png_compression"])
-    calib = {
-        "key": item.key, "dataset": dataset, "params": params, "units": {k: UNITS[k] for k in PARAMS},
-        "image_size": [size, size], "original_size": [width0, height0], "scale": [sx, sy], "offset": [ox, oy],
-        "ref_pixels": refs, "d_source": s["d_source"], "labelled_camera": reader.LABELLED_CAMERA,
-        "derived": {"X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"], **s["derived"]},
-        "town": item.town, "episode": item.episode, "frame": item.frame,
-        "source": s["sources"], "raw": s["raw"], "raw_convention": reader.raw_convention(config, layout), **s["calib"],
-    }
-    row = {"key": item.key, "town": item.town, "episode": item.episode, "frame": item.frame, **params,
-           "u": refs[0]["u"], "v": refs[0]["v"], "X": refs[0]["X"], "Y": refs[0]["Y"], "Z": refs[0]["Z"],
-           **{f"{n}_{k}": s["derived"][n][k] for n in VECTOR_LABELS for k in range(3)},
-           **{f"ref_{c}": [r[c] for r in refs] for c in ("u", "v", "d", "X", "Y", "Z")},
-           "width": size, "height": size, "orig_width": width0, "orig_height": height0, "scale_x": sx, "scale_y": sy,
-           "offset_x": ox, "offset_y": oy, "d_source": s["d_source"], "source_left": s["sources"]["left"],
-           "source_right": s["sources"].get("right", ""), "left_sha256": sha256_bytes(images["left"]), **s["row"]}
-    sample = {"__key__": item.key, "left.png": images["left"], "right.png": images["right"], **s["members"],
-              "calib.json": json.dumps(calib, sort_keys=True).encode()}
+    calib = schema.make_calib(key, dataset, s["params"], size, s, reader, reader.raw_convention(config, layout))
+    row = schema.index_row(key, s["params"], size, s, sha256_bytes(images["left"]))
+    sample = {"__key__": key, schema.LEFT: images["left"], schema.RIGHT: images["right"], **s["members"],
+              schema.CALIB: json.dumps(calib, sort_keys=True).encode()}
     return sample, row
 
 
@@ -324,7 +306,7 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
         chosen = sorted((i for i in items if split_of[i.key] == split), key=lambda i: i.key)
         for j in range(0, len(chosen), config["shard_size"]):
             chunk = chosen[j:j + config["shard_size"]]
-            name = f"{dataset}-{split}-{j // config['shard_size']:06d}.tar"
+            name = schema.shard_name(dataset, split, j // config["shard_size"])
             plan = plan_hash(root, chunk, config, found.layout, split)
             part = reusable_part(out, name, plan)
             if part is not None:
@@ -348,7 +330,7 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
                 parts[part["shard"]] = part
                 bar.update(len(part["rows"]) + len(part["rejects"]))
     # shards of an earlier, larger plan are not part of this dataset any more
-    for old in out.glob(f"{dataset}-*-*.tar"):
+    for old in out.glob(schema.shard_glob(dataset)):
         if old.name not in parts:
             old.unlink()
             (out / PARTS / f"{old.name}.json").unlink(missing_ok=True)
@@ -365,20 +347,19 @@ def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) ->
             continue
         rows = [r for p in mine for r in p["rows"]]
         rows_by_split[split] = rows
-        index = f"{dataset}-{split}.parquet"
-        columns = INDEX_COLUMNS + tuple(sorted(set(rows[0]) - set(INDEX_COLUMNS))) if rows else INDEX_COLUMNS
-        write_parquet_atomic(out / index, pa.Table.from_pylist([{c: r[c] for c in columns} for r in rows]))
+        index = schema.index_name(dataset, split)
+        write_parquet_atomic(out / index, schema.index_table(rows))
         splits[split] = {"samples": len(rows), "index": index, "index_sha256": sha256_file(out / index),
                          "episodes": len({(r["town"], r["episode"]) for r in rows}),
                          "shards": [{"path": p["shard"], "samples": p["samples"], "bytes": p["bytes"],
                                      "sha256": p["sha256"]} for p in mine]}
     rejects = sorted(rejects + [r for p in ordered for r in p["rejects"]], key=lambda r: (r[1], r[0]))
-    write_parquet_atomic(out / "rejects.parquet", pa.table(
-        {c: pa.array([r[i] for r in rejects], pa.string()) for i, c in enumerate(("key", "source", "kind", "reason"))}))
+    write_parquet_atomic(out / schema.REJECTS, pa.table(
+        {c: pa.array([r[i] for r in rejects], pa.string()) for i, c in enumerate(schema.REJECT_COLUMNS)}))
     written = sum(len(r) for r in rows_by_split.values())
     train = rows_by_split.get("train") or [r for rows in rows_by_split.values() for r in rows]
     manifest = {
-        "format": "stereocal-shards/1",
+        "format": schema.FORMAT,
         "dataset": dataset,
         "layout": layout,
         "extrinsic_semantics": DATASETS[dataset].EXTRINSICS,
@@ -395,9 +376,10 @@ def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) ->
         "counts": {"inputs_seen": seen,
                    "written": written, "rejected": len(rejects),
                    "rejected_by_kind": dict(sorted(Counter(r[2] for r in rejects).items()))},
-        "rejects": "rejects.parquet",
+        "rejects": schema.REJECTS,
     }
-    write_json_atomic(out / "manifest.json", manifest)
+    assert set(manifest) == set(schema.MANIFEST_FIELDS), sorted(set(manifest) ^ set(schema.MANIFEST_FIELDS))
+    write_json_atomic(out / schema.MANIFEST, manifest)
     manifest["_resumed_shards"] = resumed
     return manifest
 
@@ -490,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
           f"({manifest['_resumed_shards']} shards reused); "
           + ", ".join(f"{s} {v['samples']} in {len(v['shards'])} shards" for s, v in manifest["splits"].items()))
     if counts["rejected"]:
-        print(f"  rejects by kind: {counts['rejected_by_kind']} (details: {args.out / 'rejects.parquet'})")
+        print(f"  rejects by kind: {counts['rejected_by_kind']} (details: {args.out / schema.REJECTS})")
     return 0
 
 

@@ -21,13 +21,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 import webdataset as wds
 from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from pipeline.decode import decode_sample
 from model.parameters import PARAMS
+from pipeline.decode import decode_sample
+from pipeline.shards import schema
 
 
 class ShardError(Exception):
@@ -62,6 +64,10 @@ class ShardSet:
                 "extrinsic_semantics": self.manifest.get("extrinsic_semantics", ""),
                 "labelled_camera": self.manifest.get("labelled_camera", "")}
 
+    def index(self, split: str, columns: list[str] | None = None) -> pd.DataFrame:
+        """The split's parquet index (schema.INDEX_COLUMNS), or those columns of it."""
+        return pd.read_parquet(self.manifest_path.parent / self.manifest["splits"][split]["index"], columns=columns)
+
     def urls(self, split: str) -> tuple[list[str], int]:
         shards = self.splits.get(split, [])
         return [u for u, _ in shards], sum(n for _, n in shards)
@@ -71,20 +77,23 @@ def resolve_shards(spec: str) -> ShardSet:
     """SHARDS folder, its manifest.json, or a brace/glob pattern of shard files beside their manifest."""
     path = Path(spec)
     if path.is_dir():
-        manifest_path, chosen = path / "manifest.json", None
+        manifest_path, chosen = path / schema.MANIFEST, None
     elif path.suffix == ".json":
         manifest_path, chosen = path, None
     else:
         files = sorted({f for pattern in braceexpand(spec) for f in glob.glob(pattern)})
         if not files:
             raise ShardError(f"{spec}: the shard pattern matches no file")
-        manifest_path, chosen = Path(files[0]).parent / "manifest.json", {Path(f).resolve() for f in files}
+        manifest_path, chosen = Path(files[0]).parent / schema.MANIFEST, {Path(f).resolve() for f in files}
     if not manifest_path.exists():
-        raise ShardError(f"{manifest_path}: no manifest.json (run pipeline ingest first)")
+        raise ShardError(f"{manifest_path}: no {schema.MANIFEST} (run pipeline ingest first)")
     try:
         manifest = json.loads(manifest_path.read_text())
     except json.JSONDecodeError as err:
         raise ShardError(f"{manifest_path}: not a readable manifest ({err})") from err
+    if manifest.get("format") != schema.FORMAT:
+        raise ShardError(f"{manifest_path}: field 'format' is {manifest.get('format')!r}, this stereocal reads "
+                         f"{schema.FORMAT!r} (ingest again)")
     splits = {}
     for split, info in manifest.get("splits", {}).items():
         shards = [(str(manifest_path.parent / s["path"]), s["samples"]) for s in info["shards"]]

@@ -30,6 +30,7 @@ from pipeline.decode import decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.progress import progress_bar
+from pipeline.shards import schema
 from pipeline.shards.writer import write_json_atomic
 
 DEFAULT_BUDGET = 0   # points per cloud per sample; 0: every valid pixel of the disparity map
@@ -40,8 +41,11 @@ class ReviewError(Exception):
     """Inputs that do not belong together: reported and exit code 2."""
 
 
-def _t(values) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(values, np.float64))
+def _rig(params: dict) -> tuple:
+    """K (1,3,3), pitch (1,), t (1,3), b (1,) float64 tensors of a dict of the ten parameters."""
+    K = camera.intrinsics_matrix(*camera.as_float64([[params[n]] for n in ("fx", "fy", "px", "py")]))
+    pitch, b = camera.as_float64([[params["pitch"]], [params["b"]]])
+    return K, pitch, camera.as_float64([[params["tx"], params["ty"], params["tz"]]]), b
 
 
 def rig_cameras(params: dict, labelled: str) -> dict:
@@ -51,8 +55,8 @@ def rig_cameras(params: dict, labelled: str) -> dict:
     Daimler (labelled "left"): the labels are the left camera's pose in the vehicle frame; the rectified right
     camera sits b metres to its right.
     """
-    K = camera.intrinsics_matrix(*(_t([params[n]]) for n in ("fx", "fy", "px", "py")))[0].numpy()
-    pitch, t, b = _t([params["pitch"]]), _t([[params["tx"], params["ty"], params["tz"]]]), _t([params["b"]])
+    K, pitch, t, b = _rig(params)
+    K = K[0].numpy()
     posed = camera.optical_to_world_rotation(camera.pitch_to_rotation(pitch))[0].numpy()
     if labelled == "right":
         level = camera.optical_to_world_rotation(camera.pitch_to_rotation(torch.zeros(1, dtype=torch.float64)))[0]
@@ -64,12 +68,10 @@ def rig_cameras(params: dict, labelled: str) -> dict:
 def cloud(disparity: np.ndarray, params: dict, pixels: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """Points (N,3) in W of the chosen pixels (vs, us) of a disparity map, by the paper's back-projection."""
     vs, us = pixels
-    K = camera.intrinsics_matrix(*(_t([params[n]]) for n in ("fx", "fy", "px", "py")))
-    uv = _t(np.stack([us, vs], -1)[None].astype(np.float64))
-    d = _t(disparity[vs, us][None].astype(np.float64))
-    points = camera.disparity_to_points(uv, d, K, _t([params["b"]]), _t([params["pitch"]]),
-                                        _t([[params["tx"], params["ty"], params["tz"]]]))
-    return points[0].numpy()
+    K, pitch, t, b = _rig(params)
+    uv = camera.as_float64(np.stack([us, vs], -1)[None])
+    d = camera.as_float64(disparity[vs, us][None])
+    return camera.disparity_to_points(uv, d, K, b, pitch, t)[0].numpy()
 
 
 def choose_pixels(disparity: np.ndarray, budget: int, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -123,8 +125,8 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
         raise ReviewError(f"{predictions} was made from other shards: manifest {meta['manifest_sha256'][:12]}, "
                           f"{shards.manifest_path} is {shards.manifest_sha256[:12]}")
     rows = select_rows(frame, keys, worst, by, limit)
-    index = pd.concat([pd.read_parquet(shards.manifest_path.parent / info["index"])[["key", "shard"]]
-                       for info in shards.manifest["splits"].values()], ignore_index=True)
+    index = pd.concat([shards.index(split, ["key", "shard"]) for split in shards.manifest["splits"]],
+                      ignore_index=True)
     where = dict(zip(index.key, index.shard))
     missing = sorted(set(rows.key) - set(where))
     if missing:
@@ -143,7 +145,7 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
             decoded = decode_sample(s, images=False)   # the images are logged as stored
             gt = {p: row[f"gt_{p}"] for p in PARAMS}
             pred = {p: row[f"pred_{p}"] for p in PARAMS}
-            out = {"index": i, "key": row["key"], "row": row, "left_png": s["left.png"], "right_png": s["right.png"],
+            out = {"index": i, "key": row["key"], "row": row, "left_png": s[schema.LEFT], "right_png": s[schema.RIGHT],
                    "size": tuple(decoded["calib"]["image_size"]), "labelled": labelled, "gt": gt, "pred": pred,
                    "cameras": {f"{eye}_{who}": cams[eye] for who, cams in (("gt", rig_cameras(gt, labelled)),
                                                                          ("pred", rig_cameras(pred, labelled)))
@@ -158,7 +160,7 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
                 if len(pixels[0]):
                     out["points_gt"] = cloud(decoded["disp"], gt, pixels)
                     out["points_pred"] = cloud(decoded["disp"], pred, pixels)
-                    out["colors"] = pixel_colors(s[f"{labelled}.png"], pixels)
+                    out["colors"] = pixel_colors(s[schema.IMAGE[labelled]], pixels)
             yield out
 
     return meta, rows, generate()

@@ -282,12 +282,11 @@ class Selection:
 
 def _split_rows(shards, split: str, urls: list[str]):
     """The index rows (key, town, episode) of the selected shards of a split."""
-    import pandas as pd
-    info = shards.manifest["splits"][split]
     try:
-        rows = pd.read_parquet(shards.manifest_path.parent / info["index"], columns=["key", "shard", "town", "episode"])
+        rows = shards.index(split, ["key", "shard", "town", "episode"])
     except (OSError, ValueError, KeyError) as err:
-        raise TrainError(f"{shards.manifest_path.parent / info['index']}: unreadable {split} index ({err})") from err
+        index = shards.manifest_path.parent / shards.manifest["splits"][split]["index"]
+        raise TrainError(f"{index}: unreadable {split} index ({err})") from err
     names = {Path(u).name for u in urls}
     return rows[rows.shard.isin(names)]
 

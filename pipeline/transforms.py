@@ -16,10 +16,6 @@ import torch
 from model import camera
 from pipeline.decode import RejectError
 
-VECTOR_LABELS = ("vx", "vy", "vz", "wc")                                  # unit 3-vectors, columns vx_0..vx_2 ...
-DERIVED = ("X", "Y", "Z") + tuple(f"{n}_{k}" for n in VECTOR_LABELS for k in range(3))
-
-
 def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     if image.shape[1] == width and image.shape[0] == height:
         return image
@@ -124,13 +120,6 @@ def warp_left_to_right(left: np.ndarray, disparity: np.ndarray) -> tuple[np.ndar
     return right, valid
 
 
-def encode_disparity(disparity: np.ndarray) -> np.ndarray:
-    """Cityscapes encoding: p = 256 d + 1 (uint16, rounded), 0 = invalid (NaN or <= 0)."""
-    valid = np.isfinite(disparity) & (disparity > 0)
-    p = np.clip(np.round(np.where(valid, disparity, 0) * 256.0 + 1.0), 1, 65535)
-    return np.where(valid, p, 0).astype(np.uint16)
-
-
 def smooth_depth_mask(depth: np.ndarray, max_ratio: float = 1.05) -> np.ndarray:
     """Pixels with finite positive depth whose 3x3 neighbourhood lies on one surface (no depth edge)."""
     finite = np.isfinite(depth) & (depth > 0)
@@ -204,7 +193,7 @@ def rectified_block_matching_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, 
     which camera.rectified_disparity_to_depth turns into depth along the original right axis.
     """
     height, width = right_bgr.shape[:2]
-    R, T = (x[0].numpy() for x in camera.stereo_extrinsics(_t([pitch]), _t(np.asarray(t, np.float64)[None])))
+    R, T = (x[0].numpy() for x in camera.stereo_extrinsics(camera.as_float64([pitch]), camera.as_float64(np.asarray(t)[None])))
     none = np.zeros(5)
     R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(K, none, K, none, (width, height), R, T.reshape(3, 1))
     axis = 0 if abs(P2[0, 3]) >= abs(P2[1, 3]) else 1        # stereoRectify picks the dominant baseline axis
@@ -226,8 +215,9 @@ def rectified_block_matching_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, 
                         borderValue=np.nan)
     valid = np.isfinite(sampled) & (sampled > 0)
     safe = np.where(valid, sampled, 1.0).reshape(1, -1)
-    depth = camera.rectified_disparity_to_depth(_t(uv.reshape(1, -1, 2)), _t(safe), _t(K[None]), _t(R2[None]),
-                                                _t([abs(focal_baseline)]))[0].numpy().reshape(height, width)
+    depth = camera.rectified_disparity_to_depth(
+        camera.as_float64(uv.reshape(1, -1, 2)), camera.as_float64(safe), camera.as_float64(K[None]),
+        camera.as_float64(R2[None]), camera.as_float64([abs(focal_baseline)]))[0].numpy().reshape(height, width)
     return np.where(valid & (depth > 0), depth, np.nan).astype(np.float32)
 
 
@@ -253,7 +243,7 @@ def planar_depth_mask(depth: np.ndarray, radius: int = 1, tolerance: float = 0.0
     return planar
 
 
-def dense_disparity(depth: np.ndarray, focal_baseline: float, fit: Fit, edges: bool) -> np.ndarray:
+def dense_disparity(depth: np.ndarray, fx: float, baseline: float, fit: Fit, edges: bool) -> np.ndarray:
     """The stored disparity map d = fx b / depth (NaN invalid) of a raw depth map (inf / NaN: sky, no match).
 
     focal_baseline = fx b at the raw size (fit_disparity scales d by sx to the stored size). When the map is
@@ -267,61 +257,10 @@ def dense_disparity(depth: np.ndarray, focal_baseline: float, fit: Fit, edges: b
     resized = fit.resized != (depth.shape[1], depth.shape[0])
     if edges and resized:
         valid = planar_depth_mask(depth, radius=max(1, math.ceil(max(1.0 / fit.sx, 1.0 / fit.sy) - 1e-9)))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        raw = np.where(valid, focal_baseline / depth, np.nan).astype(np.float32)
+    d = camera.depth_to_disparity(torch.from_numpy(np.ascontiguousarray(depth))[None], camera.as_float64([fx]),
+                                  camera.as_float64([baseline]))[0].numpy()
+    raw = np.where(valid, d, np.nan).astype(np.float32)
     return fit_disparity(raw, fit, min_valid=1.0 - 1e-3 if edges else 0.5)
-
-
-def _t(values) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(values, np.float64))
-
-
-def cvgl_cameras(raws: list[dict], layout: str, unit_scale: float, npy_convention: str, sizes0: np.ndarray,
-                 scales: np.ndarray) -> dict[str, np.ndarray]:
-    """The nine camera parameters (all but d) of the right cameras of a batch, at the stored resolution.
-
-    CVGL: W is the left camera's FLU frame, (tx, ty, tz, pitch) the right camera relative to it, b = |t|.
-
-    Args:
-        raws: B dicts of raw values (params.txt fields, or the array release's columns);
-        unit_scale: metres per params.txt position unit;
-        sizes0: (B,2) original (width, height); scales: (B,2) resize factors (sx, sy).
-    Returns:
-        {name: (B,) float64} for fx, fy, px, py, b, tx, ty, tz, pitch.
-    """
-    col = lambda name: _t([r[name] for r in raws])
-    position = torch.stack([col("x"), col("y"), col("z")], -1)
-    if layout == "episodes":
-        t, pitch = camera.carla_to_world(position * unit_scale, col("pitch"))
-        width0, height0 = _t(sizes0[:, 0]), _t(sizes0[:, 1])
-        f0 = camera.horizontal_fov_to_focal(torch.deg2rad(col("fov")), width0)
-        K0 = camera.intrinsics_matrix(f0, f0, (width0 - 1) / 2.0, (height0 - 1) / 2.0)
-        b = torch.linalg.norm(t, dim=-1)
-    else:
-        t, pitch = camera.carla_to_world(position, col("pitch")) if npy_convention == "carla" else (position,
-                                                                                                     col("pitch"))
-        K0 = camera.intrinsics_matrix(col("fx"), col("fy"), col("U0"), col("V0"))
-        b = col("baseline")
-    K = camera.rescale_intrinsics(K0, _t(scales[:, 0]), _t(scales[:, 1]))
-    fx, fy, px, py = camera.matrix_to_intrinsics(K)
-    out = {"fx": fx, "fy": fy, "px": px, "py": py, "b": b, "tx": t[:, 0], "ty": t[:, 1], "tz": t[:, 2],
-           "pitch": pitch}
-    return {k: v.numpy() for k, v in out.items()}
-
-
-def pinhole_cameras(raws: list[dict], fits: list[Fit]) -> dict[str, np.ndarray]:
-    """The nine camera parameters (all but d) from Cityscapes-style calibration, at the stored resolution.
-
-    Daimler: W is the vehicle frame, (x, y, z, pitch) the left camera's pose, b the rig's baseline.
-    """
-    col = lambda name: _t([r[name] for r in raws])
-    K0 = camera.intrinsics_matrix(col("fx"), col("fy"), col("u0"), col("v0"))
-    K = camera.rescale_intrinsics(K0, _t([f.sx for f in fits]), _t([f.sy for f in fits]), _t([f.ox for f in fits]),
-                                  _t([f.oy for f in fits]))
-    fx, fy, px, py = camera.matrix_to_intrinsics(K)
-    out = {"fx": fx, "fy": fy, "px": px, "py": py, "b": col("baseline"), "tx": col("x"), "ty": col("y"),
-           "tz": col("z"), "pitch": col("pitch")}
-    return {k: v.numpy() for k, v in out.items()}
 
 
 def derived_labels(params: dict, uv: np.ndarray, disparity: np.ndarray) -> dict[str, np.ndarray]:
@@ -332,10 +271,11 @@ def derived_labels(params: dict, uv: np.ndarray, disparity: np.ndarray) -> dict[
     Returns:
         {"points": (B,R,3), "vx", "vy", "vz", "wc": (B,3)}
     """
-    K = camera.intrinsics_matrix(*(_t(params[n]) for n in ("fx", "fy", "px", "py")))
-    t = torch.stack([_t(params["tx"]), _t(params["ty"]), _t(params["tz"])], -1)
-    pitch = _t(params["pitch"])
-    points = camera.disparity_to_points(_t(uv), _t(disparity), K, _t(params["b"]), pitch, t)
+    K = camera.intrinsics_matrix(*(camera.as_float64(params[n]) for n in ("fx", "fy", "px", "py")))
+    t = camera.as_float64(np.stack([params["tx"], params["ty"], params["tz"]], -1))
+    pitch = camera.as_float64(params["pitch"])
+    points = camera.disparity_to_points(camera.as_float64(uv), camera.as_float64(disparity), K,
+                                        camera.as_float64(params["b"]), pitch, t)
     P = camera.camera_projection_matrix(K, pitch, t)
     V = camera.vanishing_points(P)
     return {"points": points.numpy(), "vx": V[:, :, 0].numpy(), "vy": V[:, :, 1].numpy(),
@@ -386,7 +326,7 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
             raw.append(hit)
             depths.append(float(depth[hit[1], hit[0]]))
             ds.append(np.nan)
-        uv = camera.rescale_pixels(_t([raw]), _t([sx]), _t([sy]))[0].tolist()
+        uv = camera.rescale_pixels(camera.as_float64([raw]), camera.as_float64([sx]), camera.as_float64([sy]))[0].tolist()
     elif d_mode == "sgbm":
         try:
             uv, ds = disparity_reference_pixels(targets, disparity, 5)

@@ -17,7 +17,8 @@ import webdataset as wds
 from model import camera
 from pipeline import ingest
 from pipeline.convert import MOTORCYCLE, motorcycle, write_motorcycle
-from pipeline.decode import decode_sample, disparity_from_png
+from pipeline.decode import decode_sample
+from pipeline.shards.schema import decode_disparity as disparity_from_png
 from pipeline.synth import daimler as synth_daimler
 from pipeline.synth import render
 from pipeline.transforms import warp_left_to_right

@@ -18,7 +18,7 @@ import webdataset as wds
 from pipeline import ingest
 from pipeline.shards.writer import sha256_file
 from model.parameters import PARAMS
-from pipeline.transforms import cvgl_cameras
+from pipeline.sources.cvgl import camera_parameters as cvgl_cameras
 
 from conftest import copy_tree, render_tree
 
@@ -74,6 +74,21 @@ def test_round_trip_pixels_labels_and_manifest(raw_cvgl, shards_cvgl):
     train = rows[rows["split"] == "train"]
     assert manifest["label_stats"]["fx"]["mean"] == pytest.approx(train["fx"].mean())
     assert manifest["label_stats"]["fx"]["std"] == pytest.approx(train["fx"].std(ddof=0))
+
+
+def test_index_columns_and_units_follow_the_schema(shards_cvgl):
+    import pyarrow.parquet as pq
+    from model.parameters import UNITS
+    from pipeline.shards import schema
+    fields = pq.read_schema(shards_cvgl / "cvgl-train.parquet")
+    assert fields.names[:len(schema.INDEX_COLUMNS)] == list(schema.INDEX_COLUMNS)
+    units = {f.name: schema.column_unit(f) for f in fields}
+    assert {p: units[p] for p in PARAMS} == {p: UNITS[p] for p in PARAMS} and units["pitch"] == "rad"
+    assert units["u"] == units["ref_d"] == "px" and units["X"] == units["ref_Z"] == "m" and units["vz_1"] == "1"
+    assert units["key"] == "" and fields.field("ref_u").type == schema.INDEX_COLUMNS["ref_u"][0]
+    sample = next(iter(read_shards(shards_cvgl).values()))
+    assert set(sample) - {"__key__", "__url__", "__local_path__"} == set(schema.MEMBERS)
+    assert set(json.loads(sample[schema.CALIB])) >= set(schema.CALIB_FIELDS)
 
 
 def test_labels_follow_the_camera_model(shards_cvgl):

@@ -20,8 +20,9 @@ import torch
 
 from model import camera
 from pipeline.decode import RejectError, decode_image
+from pipeline.shards import schema
 from pipeline.sources import Discovery, Item, sanitize
-from pipeline.transforms import (Fit, cvgl_cameras, dense_disparity, encode_disparity, fit_geometry, fit_image,
+from pipeline.transforms import (Fit, dense_disparity, fit_geometry, fit_image,
                                  rectified_block_matching_depth, reference_pixels, resolve_d_source)
 
 # Settings of the CVGL reader; one comment per key.
@@ -218,10 +219,10 @@ def raw_convention(config: dict, layout: str) -> str:
 
 
 def _raw_rig(loaded: dict, item: Item, config: dict) -> dict:
-    """The right camera's nine parameters at the raw image size (cvgl_cameras without the resize)."""
+    """The right camera's nine parameters at the raw image size (camera_parameters without the resize)."""
     height0, width0 = loaded["left"].shape[:2]
-    cams = cvgl_cameras([loaded["raw"]], "npy" if item.index >= 0 else "episodes", UNIT_SCALE[config["units"]],
-                        config["npy_convention"], np.array([[width0, height0]], np.float64), np.ones((1, 2)))
+    cams = camera_parameters([loaded["raw"]], "npy" if item.index >= 0 else "episodes", UNIT_SCALE[config["units"]],
+                             config["npy_convention"], np.array([[width0, height0]], np.float64), np.ones((1, 2)))
     return {k: float(v[0]) for k, v in cams.items()}
 
 
@@ -232,12 +233,11 @@ def dense_map(loaded: dict, item: Item, config: dict, fit: Fit, source: str) -> 
     if source == "depth":
         depth = loaded["depth_right"]
     else:
-        K = camera.intrinsics_matrix(*(torch.tensor([rig[n]], dtype=torch.float64)
-                                       for n in ("fx", "fy", "px", "py")))[0].numpy()
+        K = camera.intrinsics_matrix(*(camera.as_float64([rig[n]]) for n in ("fx", "fy", "px", "py")))[0].numpy()
         depth = rectified_block_matching_depth(loaded["left"], loaded["right"], K, rig["pitch"],
                                                np.array([rig["tx"], rig["ty"], rig["tz"]]))
     # block matching's map is a smoothed estimate already: its edges are as soft as its matching window
-    return dense_disparity(depth, rig["fx"] * rig["b"], fit, edges=source == "depth")
+    return dense_disparity(depth, rig["fx"], rig["b"], fit, edges=source == "depth")
 
 
 def prepare(root: Path, item: Item, config: dict) -> dict:
@@ -254,7 +254,7 @@ def prepare(root: Path, item: Item, config: dict) -> dict:
     uv, depth, d = reference_pixels(config["ref_pixels"], loaded, (size, size), fit.sx, fit.sy, d_source, disparity)
     valid_pixels = int(np.isfinite(disparity).sum())
     passthrough = (width0, height0) == (size, size)
-    members = {"disp.png": cv2.imencode(".png", encode_disparity(disparity),
+    members = {schema.DISP: cv2.imencode(".png", schema.encode_disparity(disparity),
                                         [cv2.IMWRITE_PNG_COMPRESSION, config["png_compression"]])[1].tobytes()}
     return {"item": item, "sources": loaded["sources"], "raw": loaded["raw"], "left": left, "right": right,
             "left_bytes": loaded["left_bytes"] if passthrough else None,
@@ -267,6 +267,39 @@ def prepare(root: Path, item: Item, config: dict) -> dict:
 
 
 def cameras(prepared: list[dict], config: dict, layout: str) -> dict:
-    return cvgl_cameras([p["raw"] for p in prepared], layout, UNIT_SCALE[config["units"]], config["npy_convention"],
-                        np.array([p["size0"] for p in prepared], np.float64),
-                        np.array([p["scale"] for p in prepared], np.float64))
+    return camera_parameters([p["raw"] for p in prepared], layout, UNIT_SCALE[config["units"]],
+                             config["npy_convention"], np.array([p["size0"] for p in prepared], np.float64),
+                             np.array([p["scale"] for p in prepared], np.float64))
+
+
+def camera_parameters(raws: list[dict], layout: str, unit_scale: float, npy_convention: str, sizes0: np.ndarray,
+                 scales: np.ndarray) -> dict[str, np.ndarray]:
+    """The nine camera parameters (all but d) of the right cameras of a batch, at the stored resolution.
+
+    CVGL: W is the left camera's FLU frame, (tx, ty, tz, pitch) the right camera relative to it, b = |t|.
+
+    Args:
+        raws: B dicts of raw values (params.txt fields, or the array release's columns);
+        unit_scale: metres per params.txt position unit;
+        sizes0: (B,2) original (width, height); scales: (B,2) resize factors (sx, sy).
+    Returns:
+        {name: (B,) float64} for fx, fy, px, py, b, tx, ty, tz, pitch.
+    """
+    col = lambda name: camera.as_float64([r[name] for r in raws])
+    position = torch.stack([col("x"), col("y"), col("z")], -1)
+    if layout == "episodes":
+        t, pitch = camera.carla_to_world(position * unit_scale, col("pitch"))
+        width0, height0 = camera.as_float64(sizes0[:, 0]), camera.as_float64(sizes0[:, 1])
+        f0 = camera.horizontal_fov_to_focal(torch.deg2rad(col("fov")), width0)
+        K0 = camera.intrinsics_matrix(f0, f0, (width0 - 1) / 2.0, (height0 - 1) / 2.0)
+        b = torch.linalg.norm(t, dim=-1)
+    else:
+        t, pitch = camera.carla_to_world(position, col("pitch")) if npy_convention == "carla" else (position,
+                                                                                                     col("pitch"))
+        K0 = camera.intrinsics_matrix(col("fx"), col("fy"), col("U0"), col("V0"))
+        b = col("baseline")
+    K = camera.rescale_intrinsics(K0, camera.as_float64(scales[:, 0]), camera.as_float64(scales[:, 1]))
+    fx, fy, px, py = camera.matrix_to_intrinsics(K)
+    out = {"fx": fx, "fy": fy, "px": px, "py": py, "b": b, "tx": t[:, 0], "ty": t[:, 1], "tz": t[:, 2],
+           "pitch": pitch}
+    return {k: v.numpy() for k, v in out.items()}

@@ -21,10 +21,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.decode import RejectError, decode_image, disparity_from_png, encode_png
+from model import camera
+from pipeline.decode import RejectError, decode_image, encode_png
+from pipeline.shards import schema
 from pipeline.sources import Discovery, Item, sanitize
-from pipeline.transforms import (disparity_reference_pixels, encode_disparity, fit_disparity, fit_geometry,
-                                 fit_image, pinhole_cameras, warp_left_to_right)
+from pipeline.transforms import (Fit, disparity_reference_pixels, fit_disparity, fit_geometry,
+                                 fit_image, warp_left_to_right)
 
 # Settings of the Daimler reader; one comment per key.
 DEFAULTS = {
@@ -136,7 +138,7 @@ def load_disparity(data: bytes, rel: str, shape: tuple[int, int]) -> np.ndarray:
     if values.shape != shape:
         raise RejectError("size_mismatch", f"{rel}: disparity is {values.shape[1]}x{values.shape[0]}, the image is "
                                            f"{shape[1]}x{shape[0]}")
-    disparity = disparity_from_png(values)
+    disparity = schema.decode_disparity(values)
     if not np.isfinite(disparity).any():
         raise RejectError("disparity_empty", f"{rel}: the disparity map has no valid pixel")
     return disparity
@@ -180,7 +182,7 @@ def prepare(root: Path, item: Item, config: dict) -> dict:
         uv, d = disparity_reference_pixels(config["ref_pixels"], disparity, config["disparity_window"])
     except RejectError as err:
         raise RejectError(err.kind, f"{item.file('disparity')}: {err.reason}") from err
-    members["disp.png"] = cv2.imencode(".png", encode_disparity(disparity),
+    members[schema.DISP] = cv2.imencode(".png", schema.encode_disparity(disparity),
                                        [cv2.IMWRITE_PNG_COMPRESSION, config["png_compression"]])[1].tobytes()
     valid_pixels = int(np.isfinite(disparity).sum())
     return {"item": item, "sources": loaded["sources"], "raw": loaded["raw"],
@@ -194,4 +196,19 @@ def prepare(root: Path, item: Item, config: dict) -> dict:
 
 
 def cameras(prepared: list[dict], config: dict, layout: str) -> dict:
-    return pinhole_cameras([p["raw"] for p in prepared], [p["fit"] for p in prepared])
+    return camera_parameters([p["raw"] for p in prepared], [p["fit"] for p in prepared])
+
+
+def camera_parameters(raws: list[dict], fits: list[Fit]) -> dict[str, np.ndarray]:
+    """The nine camera parameters (all but d) from Cityscapes-style calibration, at the stored resolution.
+
+    Daimler: W is the vehicle frame, (x, y, z, pitch) the left camera's pose, b the rig's baseline.
+    """
+    col = lambda name: camera.as_float64([r[name] for r in raws])
+    K0 = camera.intrinsics_matrix(col("fx"), col("fy"), col("u0"), col("v0"))
+    sx, sy, ox, oy = camera.as_float64([[f.sx, f.sy, f.ox, f.oy] for f in fits]).T
+    K = camera.rescale_intrinsics(K0, sx, sy, ox, oy)
+    fx, fy, px, py = camera.matrix_to_intrinsics(K)
+    out = {"fx": fx, "fy": fy, "px": px, "py": py, "b": col("baseline"), "tx": col("x"), "ty": col("y"),
+           "tz": col("z"), "pitch": col("pitch")}
+    return {k: v.numpy() for k, v in out.items()}

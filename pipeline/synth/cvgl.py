@@ -15,7 +15,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from model import camera
 from pipeline.synth import render
@@ -54,18 +53,15 @@ def sample_episode(rng: np.random.Generator, overrides: dict | None = None) -> d
     return r
 
 
-def _t(x) -> torch.Tensor:
-    return torch.tensor([x], dtype=torch.float64)
-
-
 def rig_poses(rig: dict, scene: sc.Scene, frames: int, x_start: float) -> list[dict]:
     """Left and right camera poses (world_from_flu, centre) in the scene frame, per frame."""
     p = rig["params"]
-    t_rel, pitch_rel = camera.carla_to_world(torch.tensor([[p["x"], p["y"], p["z"]]], dtype=torch.float64),
-                                             _t(p["pitch"]))
+    t_rel, pitch_rel = camera.carla_to_world(camera.as_float64([[p["x"], p["y"], p["z"]]]),
+                                             camera.as_float64([p["pitch"]]))
     right_from_left = camera.pitch_to_rotation(pitch_rel)[0].numpy()
-    left_rot = camera.euler_to_rotation(_t(0.0), _t(math.radians(rig["left_pitch_deg"])),
-                                        _t(math.radians(rig["left_yaw_deg"])))[0].numpy()
+    roll_pitch_yaw = camera.as_float64([[0.0], [math.radians(rig["left_pitch_deg"])],
+                                        [math.radians(rig["left_yaw_deg"])]])
+    left_rot = camera.euler_to_rotation(*roll_pitch_yaw)[0].numpy()
     heading = left_rot[:, 0] * np.array([1.0, 1.0, 0.0])
     heading /= np.linalg.norm(heading)
     start = np.array([x_start, sc.rig_lateral(scene) + rig["lateral_jitter"], rig["left_height"]])
@@ -78,9 +74,10 @@ def rig_poses(rig: dict, scene: sc.Scene, frames: int, x_start: float) -> list[d
 
 
 def intrinsics(fov_deg: float, size: int) -> np.ndarray:
-    f = camera.horizontal_fov_to_focal(_t(math.radians(fov_deg)), _t(float(size)))[0].item()
+    fov, width = camera.as_float64([[math.radians(fov_deg)], [float(size)]])
+    f = camera.horizontal_fov_to_focal(fov, width)[0].item()
     c = (size - 1) / 2.0
-    return camera.intrinsics_matrix(_t(f), _t(f), _t(c), _t(c))[0].numpy()
+    return camera.intrinsics_matrix(*camera.as_float64([[f], [f], [c], [c]]))[0].numpy()
 
 
 def write_episode(out: Path, town: str, episode: int, frames: int, size: int, seed: int, supersample: int = 2,

@@ -18,12 +18,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from model import camera
 from pipeline.synth import render
 from pipeline.synth import scene as sc
-from pipeline.transforms import encode_disparity
+from pipeline.shards.schema import encode_disparity
 
 # Daimler-like rectified rigs, sampled once per city; each key is a range.
 RIG_RANGES = {
@@ -50,23 +49,20 @@ def sample_rig(rng: np.random.Generator, width: int, height: int) -> dict:
             "step": r["step"]}
 
 
-def _t(x) -> torch.Tensor:
-    return torch.tensor([x], dtype=torch.float64)
-
-
 def camera_poses(rig: dict, scene: sc.Scene, frame: int, x_start: float) -> dict:
     """Left and right camera (world_from_flu, centre) in the scene frame; the rig is rectified."""
     e = rig["extrinsic"]
-    rot = camera.pitch_to_rotation(_t(e["pitch"]))[0].numpy()
+    rot = camera.pitch_to_rotation(camera.as_float64([e["pitch"]]))[0].numpy()
     vehicle = np.array([x_start + rig["step"] * frame, sc.rig_lateral(scene), 0.0])
     left = vehicle + np.array([e["x"], e["y"], e["z"]])
-    right = camera.rectified_partner_centre(_t(e["pitch"]), torch.from_numpy(left)[None], _t(e["baseline"]))
+    pitch, baseline = camera.as_float64([[e["pitch"]], [e["baseline"]]])
+    right = camera.rectified_partner_centre(pitch, camera.as_float64(left[None]), baseline)
     return {"left_rot": rot, "left_centre": left, "right_rot": rot, "right_centre": right[0].numpy()}
 
 
 def intrinsics_matrix(rig: dict) -> np.ndarray:
     i = rig["intrinsic"]
-    return camera.intrinsics_matrix(_t(i["fx"]), _t(i["fy"]), _t(i["u0"]), _t(i["v0"]))[0].numpy()
+    return camera.intrinsics_matrix(*camera.as_float64([[i["fx"]], [i["fy"]], [i["u0"]], [i["v0"]]]))[0].numpy()
 
 
 @functools.lru_cache(maxsize=8)
@@ -103,8 +99,8 @@ def write_daimler_frame(out: Path, i: int, frames: int, seed: int, width: int = 
     if not no_right:
         rgb_r, _ = render.render_view(scene, K, pose["right_rot"], pose["right_centre"], height, width, supersample)
         cv2.imwrite(str(paths["right"]), cv2.cvtColor(rgb_r, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    with np.errstate(divide="ignore"):
-        disparity = rig["intrinsic"]["fx"] * rig["extrinsic"]["baseline"] / depth.astype(np.float64)
+    disparity = camera.depth_to_disparity(camera.as_float64(depth)[None], camera.as_float64([rig["intrinsic"]["fx"]]),
+                                          camera.as_float64([rig["extrinsic"]["baseline"]]))[0].numpy()
     disparity[disparity * 256.0 + 1.0 > 65535] = np.nan   # nearer than the 16-bit range: invalid, not clipped
     cv2.imwrite(str(paths["disparity"]), encode_disparity(disparity))
     paths["camera"].write_text(json.dumps({k: rig[k] for k in ("extrinsic", "intrinsic")}, indent=2, sort_keys=True))

@@ -3,8 +3,9 @@
     .venv/bin/python bench/review.py
 
 Renders Daimler-layout frames or CVGL episodes (--dataset; both store a disparity map, so every sample has a
-coloured cloud), ingests them at 150 px, makes a predictions file (ground truth perturbed), and writes each
-format alone at the default point budget (every valid pixel): samples/s, bytes per sample and points per cloud.
+coloured cloud), ingests them at 150 px, trains a model for one batch and predicts with it (pipeline train and
+pipeline eval: what review reads; the predictions' quality does not matter here), and writes each format alone at
+the default point budget (every valid pixel): samples/s, bytes per sample and points per cloud.
 """
 
 from __future__ import annotations
@@ -19,12 +20,24 @@ from pathlib import Path
 import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path.insert(0, str(ROOT))
 
-from pipeline import ingest, review  # noqa: E402
+from pipeline import evaluate, ingest, review, train  # noqa: E402
 from pipeline.synth.cli import synth_cvgl  # noqa: E402
 from pipeline.synth.daimler import write_daimler  # noqa: E402
-from test_review import make_predictions  # noqa: E402  (the tests' predictions maker: GT perturbed)
+
+
+def make_predictions(work: Path, dataset: str, split: str) -> Path:
+    """Predictions of a model trained for one batch on a small set of its own (the last epoch: nothing selected)."""
+    if dataset == "daimler":
+        write_daimler(work / "train_raw", 4, seed=1, width=256, height=128, split="train")
+    else:
+        synth_cvgl(work / "train_raw", 4, 1, 150, seed=1, progress=False)
+    ingest.ingest(dataset, work / "train_raw", work / "train_shards", ingest.make_config({}, dataset), progress=False)
+    train.train(train.make_config({"shards": str(work / "train_shards"), "out": str(work / "run"), "epochs": 1,
+                                   "max_batches": 1, "workers": 0, "val_split": ""}), progress=False)
+    return evaluate.predict(work / "run", str(work / "shards"), work / "eval", ckpt="last", split=split,
+                            progress=False)
 
 
 def main(argv=None) -> int:
@@ -41,7 +54,7 @@ def main(argv=None) -> int:
     manifest = ingest.ingest(args.dataset, work / "raw", work / "shards", ingest.make_config({}, args.dataset),
                              progress=False)
     split = "test" if "test" in manifest["splits"] else next(iter(manifest["splits"]))
-    predictions = make_predictions(work / "shards", work / "predictions.parquet", f"{args.dataset}-{split}.parquet")
+    predictions = make_predictions(work, args.dataset, split)
     report = {"dataset": args.dataset, "samples": manifest["splits"][split]["samples"], "budget": args.budget,
               "stored_size": 150}
     for fmt in ("rrd", "mcap"):

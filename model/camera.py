@@ -33,6 +33,7 @@ __all__ = [
     "projection_matrix",
     "camera_projection_matrix",
     "project_points",
+    "world_to_optical_points",
     "disparity_to_points",
     "points_to_disparity",
     "disparity_map_to_points",
@@ -157,6 +158,19 @@ def projection_matrix(K: Tensor, R: Tensor, t: Tensor) -> Tensor:
 def camera_projection_matrix(K: Tensor, pitch: Tensor, t: Tensor) -> Tensor:
     """P of a camera with intrinsics K (B,3,3), pitch (B,) rad and centre t (B,3) in W: (B,3,4)."""
     return projection_matrix(K, world_to_optical_rotation(pitch_to_rotation(pitch)), t)
+
+
+def world_to_optical_points(points: Tensor, R: Tensor, centre: Tensor) -> Tensor:
+    """Points of W in a camera's optical frame: p_opt = R (X - t).
+
+    Args:
+        points: (B,N,3) in W; R: (B,3,3) world-to-optical rotation; centre: (B,3) the camera centre t in W.
+    Returns:
+        (B,N,3) optical coordinates (x right, y down, z forward), metres.
+    """
+    _require(points.dim() == 3 and points.shape[-1] == 3 and R.shape == (points.shape[0], 3, 3)
+             and centre.shape == (points.shape[0], 3), "points must be (B,N,3), R (B,3,3) and centre (B,3)", points)
+    return (points - centre.unsqueeze(1)) @ R.transpose(-1, -2)
 
 
 def project_points(P: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:

@@ -10,7 +10,7 @@ output k only. Fixes of the published code (docs/method.md):
   (V_y at infinity is fine; no "+1" added to P);
 - the rotation terms constrain the network's free rotation head (orthonormality,
   ground truth, and consistency with the pitch head), not R(predicted pitch),
-  which is orthonormal by construction (see published_rotation_terms);
+  which is orthonormal by construction (tests/test_losses.py shows it);
 - besides the paper's sigmoid weights, which collapse to 0, an uncertainty
   weighting that cannot collapse, and fixed weights.
 """
@@ -81,14 +81,6 @@ def rotation_terms(rotation: torch.Tensor, pitch_pred: torch.Tensor, pitch_gt: t
             + (torch.linalg.det(rotation) - 1).abs(),
             "r_gt": (rotation - R_gt).abs().mean((-1, -2)),
             "r_cons": (rotation - R_pitch).abs().mean((-1, -2))}
-
-
-def published_rotation_terms(pitch_pred: torch.Tensor) -> torch.Tensor:
-    """The published code's rotation loss: orthonormality of R(predicted pitch). It is zero for every
-    prediction and so has zero gradient: kept only so a test can show it."""
-    R = camera.world_to_optical_rotation(camera.pitch_to_rotation(pitch_pred))
-    eye = torch.eye(3, dtype=R.dtype, device=R.device)
-    return (R @ R.transpose(-1, -2) - eye).abs().mean((-1, -2)) + (torch.linalg.det(R) - 1).abs()
 
 
 class Weighting(nn.Module):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import os
 import sys
@@ -19,6 +20,27 @@ COMMANDS = {
     "review": ("pipeline.review", "log predictions and reprojected point clouds to rerun (.rrd) and MCAP"),
     "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
 }
+
+
+def command_parser(command: str, doc: str | None, quiet: bool = True) -> argparse.ArgumentParser:
+    """The parser of `pipeline <command>`, its module's docstring as the help, laid out as written, with --quiet
+    unless the command has subcommands (add_quiet on each)."""
+    parser = argparse.ArgumentParser(prog=f"pipeline {command}", description=doc,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    return add_quiet(parser) if quiet else parser
+
+
+def add_quiet(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """--quiet: no progress bar (long work shows one on a terminal, and lines in a log; docs/README)."""
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def report_error(command: str, err: object) -> int:
+    """A command's error as one write to stderr (DDP ranks share the stream); returns the exit status 2."""
+    sys.stderr.write(f"pipeline {command}: error: {err}\n")
+    sys.stderr.flush()
+    return 2
 
 
 def usage() -> str:

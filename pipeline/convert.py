@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.cli import command_parser, report_error
 from pipeline.shards.schema import encode_disparity
 
 MOTORCYCLE = {"fx": 994.978, "fy": 994.978, "u0": 311.193, "v0": 254.877, "dx": 31.086, "baseline": 0.193001}
@@ -58,8 +59,7 @@ def write_motorcycle(out: Path, split: str = "test", with_right: bool = True) ->
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline convert", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser("convert", __doc__)
     sub = parser.add_subparsers(dest="source", required=True)
     p = sub.add_parser("middlebury", help="scikit-image's Middlebury Motorcycle pair in the Daimler layout",
                        description="Write scikit-image's Middlebury 2014 Motorcycle pair, its disparity and its "
@@ -76,8 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         paths = write_motorcycle(args.out, args.split, not args.no_right)
     except RuntimeError as err:
-        print(f"pipeline convert: error: {err}", file=sys.stderr)
-        return 2
+        return report_error("convert", err)
     print(f"wrote the Middlebury Motorcycle pair to {args.out} ({', '.join(sorted(paths))})")
     return 0
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 from model.parameters import DISPLAY_UNITS, to_display
 from pipeline import evaluate, ingest, review, train
+from pipeline.cli import command_parser, report_error
 from pipeline.recipe import merge_recipe
 from pipeline.synth.cli import synth_cvgl
 
@@ -49,14 +50,12 @@ def load_recipe(path: Path | None) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline demo", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser("demo", __doc__)
     parser.add_argument("--out", type=Path, default=Path("demo-out"), help="output folder (default demo-out)")
     parser.add_argument("--config", type=Path, help="recipe TOML (default: manifests/demo.toml, built in)")
     parser.add_argument("--episodes", type=int, help="override [synth] episodes")
     parser.add_argument("--frames", type=int, help="override [synth] frames")
     parser.add_argument("--epochs", type=int, help="override [train] epochs")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
 
 
@@ -65,8 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         recipe = load_recipe(args.config)
     except (OSError, ValueError, tomllib.TOMLDecodeError, ingest.IngestError, train.TrainError) as err:
-        print(f"pipeline demo: error: {err}", file=sys.stderr)
-        return 2
+        return report_error("demo", err)
     for key in ("episodes", "frames"):
         if getattr(args, key) is not None:
             recipe["synth"][key] = getattr(args, key)

@@ -30,6 +30,7 @@ import torch
 from model.losses import projection_proxies, reference_points
 from model.network import ARCHITECTURE_KEYS, build_model
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
+from pipeline.cli import command_parser, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
 from pipeline.shards.schema import DERIVED
@@ -243,8 +244,7 @@ def score(predictions: Path, out: Path | None = None, check_checkpoint: bool = T
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline eval", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser("eval", __doc__)
     parser.add_argument("--run", type=Path, help="training run folder (with best.pt / last.pt)")
     parser.add_argument("--ckpt", default="best", help="best, last, or a checkpoint path (default best)")
     parser.add_argument("--shards", help="SHARDS folder, manifest.json or brace pattern")
@@ -253,7 +253,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--score", type=Path, metavar="PREDICTIONS", help="only score this predictions file")
     parser.add_argument("--batch-size", type=int, default=64, help="samples per forward pass (default 64)")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -269,8 +268,7 @@ def main(argv: list[str] | None = None) -> int:
             predictions = args.score
         result = score(predictions, args.out)
     except (EvalError, TrainError) as err:
-        print(f"pipeline eval: error: {err}", file=sys.stderr)
-        return 2
+        return report_error("eval", err)
     print(result["markdown"])
     print(f"written: {predictions}, {(args.out or predictions.parent) / 'scores.md'}, scores.csv, scores.json")
     return 0

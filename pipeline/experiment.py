@@ -27,6 +27,7 @@ import numpy as np
 
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS
 from pipeline import evaluate, ingest, train
+from pipeline.cli import command_parser, report_error
 from pipeline.convert import write_motorcycle
 from pipeline.recipe import RecipeError, merge_recipe
 from pipeline.synth.cli import synth_cvgl
@@ -215,11 +216,9 @@ def experiment(recipe: dict, out: Path, progress: bool = True) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline experiment", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser("experiment", __doc__)
     parser.add_argument("--config", type=Path, required=True, help="recipe TOML (manifests/ablation-cpu.toml)")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
     return parser
 
 
@@ -230,8 +229,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = experiment(recipe, args.out, progress=not args.quiet)
     except (ExperimentError, train.TrainError, evaluate.EvalError, ingest.IngestError, OSError,
             tomllib.TOMLDecodeError) as err:
-        print(f"pipeline experiment: error: {err}", file=sys.stderr)
-        return 2
+        return report_error("experiment", err)
     for name in ("table1.md", "ablation.md", "cross_town.md", "daimler.md"):
         print((args.out / name).read_text())
     print(f"wall time {summary['wall_s']} s, commit {summary['commit']}; figures: {args.out / 'curves.png'}, "

@@ -28,13 +28,14 @@ from model import camera
 from model.config import check_keys
 from model.parameters import PARAMS, UNITS
 from pipeline import __version__
+from pipeline.cli import add_quiet, command_parser, report_error
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import progress_bar
+from pipeline.shards import schema
+from pipeline.shards.schema import DERIVED, REF_FIELDS, VECTOR_LABELS
 from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
 from pipeline.sources import cvgl, daimler, hold_out
-from pipeline.shards import schema
-from pipeline.shards.schema import DERIVED, REF_FIELDS, VECTOR_LABELS
 from pipeline.transforms import derived_labels
 
 # Ingest settings shared by the datasets; one comment per key. Unknown keys are errors.
@@ -415,12 +416,11 @@ def _common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ref-pixels", type=_refs_arg, help="reference pixel targets as u,v fractions of the image, "
                                                        "';'-separated (default '0.3,0.85;0.7,0.85')")
     p.add_argument("--png-compression", type=int, help="PNG level for re-encoded images (default 3)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline ingest", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser("ingest", __doc__, quiet=False)
     sub = parser.add_subparsers(dest="dataset", required=True)
     p = sub.add_parser("cvgl", help="CVGL (CARLA): episode layout or the .npy array release",
                        description="Ingest CVGL: <root>/<town>/episode_<n>/ folders or the .npy array release.")
@@ -465,8 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         manifest = ingest(args.dataset, args.root, args.out, config_from_args(args), progress=not args.quiet)
     except IngestError as err:
-        print(f"pipeline ingest: error: {err}", file=sys.stderr)
-        return 2
+        return report_error("ingest", err)
     counts = manifest["counts"]
     print(f"{args.out}: {counts['written']} samples written, {counts['rejected']} rejected "
           f"({manifest['_resumed_shards']} shards reused); "

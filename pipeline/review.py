@@ -26,6 +26,7 @@ import webdataset as wds
 
 from model import camera
 from model.parameters import PARAMS, to_display
+from pipeline.cli import command_parser, report_error
 from pipeline.decode import decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
@@ -203,8 +204,7 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline review", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser("review", __doc__)
     parser.add_argument("--predictions", type=Path, required=True, help="EVAL/predictions.parquet")
     parser.add_argument("--shards", required=True, help="the shards the predictions were made from")
     parser.add_argument("--out", type=Path, required=True, help="output folder")
@@ -218,7 +218,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--keys", nargs="+", help="only these sample keys")
     parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
                         help="at most this many points per cloud (default 0: every valid disparity pixel)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -230,8 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                          progress=not args.quiet, keys=args.keys, worst=args.worst, by=args.by, limit=args.limit,
                          budget=args.budget)
     except (ReviewError, EvalError) as err:
-        print(f"pipeline review: error: {err}", file=sys.stderr)
-        return 2
+        return report_error("review", err)
     print(f"{summary['samples']} samples ({summary['samples_without_cloud']} without a point cloud) in "
           f"{summary['seconds']} s: " + ", ".join(f"{args.out / k} ({v} bytes)" for k, v in summary["files"].items()))
     if "review.rrd" in summary["files"]:

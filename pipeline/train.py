@@ -27,13 +27,15 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from model.backbones import BACKBONES
 from model.config import check_keys
-from model.losses import LOSS_DEFAULTS, build_loss
-from model.network import MODEL_DEFAULTS, build_model
+from model.losses import LOSS_DEFAULTS, LOSSES, WEIGHTINGS, build_loss
+from model.network import FUSIONS, MODEL_DEFAULTS, MODELS, build_model
+from pipeline.cli import command_parser, report_error
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
-from pipeline.sources import hold_out
 from pipeline.shards.writer import write_atomic, write_json_atomic
+from pipeline.sources import hold_out
 from viz.plots import plot_training_curves
 
 # Training settings; one comment per key (model and loss keys: MODEL_DEFAULTS, LOSS_DEFAULTS). Unknown keys
@@ -240,7 +242,7 @@ def read_metrics(out: Path) -> list[dict]:
 # --- evaluation of one pass ----------------------------------------------------------------
 
 @torch.no_grad()
-def evaluate(module: TrainModule, selection: Selection, config: dict, device, amp: bool,
+def validation_loss(module: TrainModule, selection: Selection, config: dict, device, amp: bool,
              channels_last: bool) -> dict:
     module.eval()
     loader, _ = make_loader(selection.urls, 0, config["batch_size"], config["workers"], 0, config["seed"],
@@ -460,7 +462,7 @@ def end_epoch(run: Run, row: dict) -> bool:
     stop = False
     if run.rank == 0:
         if run.selection.split:
-            val = evaluate(run.module, run.selection, run.config, run.device, run.amp, run.amp)
+            val = validation_loss(run.module, run.selection, run.config, run.device, run.amp, run.amp)
             row.update({f"val/{k}": v / max(val["count"], 1) for k, v in val["sums"].items()})
             row["val_samples"], row["val_skipped"] = val["count"], val["skipped"]
             improved = row["val/total"] < run.best
@@ -524,25 +526,23 @@ def train(config: dict, progress: bool = True) -> dict:
 # --- command line ---------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline train", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser("train", __doc__)
     parser.add_argument("--config", type=Path, help="TOML recipe (its [train] table, or the top level)")
     parser.add_argument("--shards", help="SHARDS folder, its manifest.json, or a brace pattern of shards")
     parser.add_argument("--out", help="run folder")
-    parser.add_argument("--model", choices=("ugcl", "deepfocal", "deephomo"), help="default ugcl")
-    parser.add_argument("--backbone", choices=("small", "resnet18", "inception_v3"), help="default small")
+    parser.add_argument("--model", choices=MODELS, help=f"default {MODEL_DEFAULTS['model']}")
+    parser.add_argument("--backbone", choices=BACKBONES, help=f"default {MODEL_DEFAULTS['backbone']}")
     parser.add_argument("--separate-towers", dest="shared_towers", action="store_false", default=None,
                         help="separate tower weights for the two images (default: shared)")
     parser.add_argument("--weights", help="local file of pretrained backbone weights")
-    parser.add_argument("--fusion", choices=("auto", "late", "parallax"),
+    parser.add_argument("--fusion", choices=("auto", *FUSIONS),
                         help="late: the paper's; parallax: adds a derotated block-matching branch that learns b and t "
                              "(default auto: parallax for ugcl, late for the single-tower peers)")
     parser.add_argument("--val-split", choices=SELECTIONS,
                         help="what selects best.pt: val, carve (rigs held out of train) or '' (the last epoch); "
                              "default auto: val if the shards have it, else carve. Never test")
-    parser.add_argument("--loss", choices=("baseline", "cpl", "ugcl-vp", "ugcl-vp-wc", "ugcl-vp-wc-r"),
-                        help="default ugcl-vp-wc-r")
-    parser.add_argument("--weighting", choices=("sigmoid", "uncertainty", "fixed"), help="default uncertainty")
+    parser.add_argument("--loss", choices=LOSSES, help=f"default {LOSS_DEFAULTS['loss']}")
+    parser.add_argument("--weighting", choices=WEIGHTINGS, help=f"default {LOSS_DEFAULTS['weighting']}")
     parser.add_argument("--dense-points", type=int, help="dense CPL over this many disparity pixels (default 0)")
     parser.add_argument("--epochs", type=int, help="default 10")
     parser.add_argument("--batch-size", type=int, help="default 32")
@@ -554,7 +554,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dataset", help="dataset the model expects (default: any)")
     parser.add_argument("--record-keys", action="store_true", default=None, help="write keys.json")
     parser.add_argument("--resume", action="store_true", default=None, help="continue from OUT/last.pt")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -575,15 +574,12 @@ def main(argv: list[str] | None = None) -> int:
                 overrides[key] = value
         summary = train(make_config(overrides), progress=not args.quiet)
     except dist.DistBackendError as err:   # a peer died: its own message says why
-        print(f"pipeline train: error: lost contact with another rank, whose error is above ({type(err).__name__})",
-              file=sys.stderr)
-        return 2
+        return report_error("train", f"lost contact with another rank, whose error is above ({type(err).__name__})")
     except (TrainError, ShardError, ValueError, RuntimeError, OSError) as err:
-        sys.stderr.write(f"pipeline train: error: {err}\n")   # one write: ranks share the stream
-        sys.stderr.flush()
+        status = report_error("train", err)
         if isinstance(err, AgreedError) and dist.is_initialized():
             dist.barrier()   # torchrun stops the other ranks when the first exits: let each say it first
-        return 2
+        return status
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

@@ -436,3 +436,29 @@ def test_rectified_disparity_to_depth_of_the_right_camera_matches_cv2_project_po
     disparity = np.abs(rect1[:, axis] - rect2[:, axis])
     truth = (left @ R.T + T)[:, 2]
     np.testing.assert_allclose(_depth(uv[:, 0], disparity, K, R2, abs(P2[axis, 3])), truth, rtol=1e-7)
+
+
+def test_world_to_optical_points_agree_with_cv2_project_points():
+    K, pitch, t = random_cameras(3)
+    X, _, _ = points_in_front(K, pitch, t, 20)
+    R = cam.world_to_optical_rotation(cam.pitch_to_rotation(pitch))
+    p_opt = cam.world_to_optical_points(X, R, t)
+    assert (p_opt[..., 2] > 0).all()
+    for i in range(3):
+        rvec, _ = cv2.Rodrigues(R[i].numpy())
+        tvec = -R[i].numpy() @ t[i].numpy()
+        expected, _ = cv2.projectPoints(X[i].numpy(), rvec, tvec, K[i].numpy(), None)
+        uv = (p_opt[i] @ K[i].T)[:, :2] / p_opt[i][:, 2:]
+        np.testing.assert_allclose(uv.numpy(), expected[:, 0], atol=1e-8)
+
+
+def test_depth_to_disparity_inverts_the_back_projection_and_keeps_the_dtype():
+    K, pitch, t = random_cameras(2)
+    X, uv, disp = points_in_front(K, pitch, t, 10)
+    R = cam.world_to_optical_rotation(cam.pitch_to_rotation(pitch))
+    depth = cam.world_to_optical_points(X, R, t)[..., 2]
+    d = cam.depth_to_disparity(depth, K[:, 0, 0], torch.full((2,), 0.5, dtype=torch.float64))
+    torch.testing.assert_close(d, disp, rtol=1e-12, atol=1e-12)
+    assert cam.depth_to_disparity(depth.float(), K[:, 0, 0], torch.full((2,), 0.5)).dtype == torch.float32
+    with pytest.raises(ValueError, match=r"got shape \(2, 10\)"):
+        cam.depth_to_disparity(depth, K[:1, 0, 0], torch.full((1,), 0.5))

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from model import camera
-from model.losses import (DENSE_PARAMS, LOSSES, VP_PARAMS, WC_PARAMS, WEIGHTINGS, build_loss, published_rotation_terms,
+from model.losses import (DENSE_PARAMS, LOSSES, VP_PARAMS, WC_PARAMS, WEIGHTINGS, build_loss,
                           rotation_terms)
 from model.network import PARAMS, ParamScaler, build_model
 
@@ -96,6 +96,13 @@ def test_projection_terms_exclude_what_they_do_not_depend_on():
     assert g_rot.abs().max() == 0
     for name in VP_PARAMS:
         assert g_params[:, PARAMS.index(name)].abs().sum() > 0, name
+
+
+def published_rotation_terms(pitch_pred: torch.Tensor) -> torch.Tensor:
+    """The published code's rotation loss: orthonormality of R(predicted pitch), zero for every prediction."""
+    R = camera.world_to_optical_rotation(camera.pitch_to_rotation(pitch_pred))
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    return (R @ R.transpose(-1, -2) - eye).abs().mean((-1, -2)) + (torch.linalg.det(R) - 1).abs()
 
 
 def test_rotation_terms_constrain_the_rotation_head_and_the_published_ones_do_not():

@@ -70,6 +70,12 @@ ERRORS_SCHEMA = {
     "additionalProperties": False}
 
 
+def _in_camera(points: np.ndarray, world_from_optical: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(N,3) points of W in the optical frame of the camera at `centre` (what a camera_info's frame means)."""
+    R, t, X = (camera.as_float64(np.asarray(a)[None]) for a in (world_from_optical.T, centre, points))
+    return camera.world_to_optical_points(X, R, t)[0].numpy()
+
+
 def _stamp(ns: int) -> Timestamp:
     return Timestamp(seconds=ns // 10**9, nanos=ns % 10**9)
 
@@ -149,12 +155,12 @@ class McapReview:
                         ns)
         for who in ("gt", "pred"):
             frame, world_from_optical, centre = frames[f"{s['labelled']}_{who}"]
-            to_frame = lambda X: (np.asarray(X, np.float64) - centre) @ world_from_optical   # optical coordinates
             points = s[f"points_{who}"]
-            self._write(f"/points/{who}", self._cloud(frame, stamp, to_frame(points) if points is not None
-                                                      else np.zeros((0, 3)),
+            self._write(f"/points/{who}", self._cloud(frame, stamp, _in_camera(points, world_from_optical, centre)
+                                                      if points is not None else np.zeros((0, 3)),
                                                       s.get("colors") if points is not None else None), ns)
-            self._write(f"/ref_point/{who}", self._cloud(frame, stamp, to_frame(s[f"ref_{who}"][None])), ns)
+            self._write(f"/ref_point/{who}", self._cloud(frame, stamp, _in_camera(s[f"ref_{who}"][None], world_from_optical,
+                                                                                centre)), ns)
         errors = {"key": s["key"], "index": s["index"], "errors": {p: float(s["errors"][p]) for p in PARAMS},
                   "units": {p: UNITS[p] for p in PARAMS}, "valid_pixels": int(s["valid_pixels"])}
         self.writer.add_message(self.channels["/errors"], log_time=ns, data=json.dumps(errors).encode(),

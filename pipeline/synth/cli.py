@@ -8,6 +8,7 @@ import sys
 from functools import partial
 from pathlib import Path
 
+from pipeline.cli import add_quiet, command_parser
 from pipeline.progress import progress_bar
 from pipeline.synth import cvgl, daimler
 from pipeline.synth.scene import TOWN_STYLES
@@ -22,7 +23,7 @@ def _towns(text: str) -> list[str]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pipeline synth", description=__doc__)
+    parser = command_parser("synth", __doc__, quiet=False)
     sub = parser.add_subparsers(dest="dataset", required=True)
     p = sub.add_parser("cvgl", help="CVGL (CARLA) episode layout with ground-truth depth for both cameras",
                        description="Render episodes in the CVGL episode layout: params.txt in CARLA's convention, "
@@ -37,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
                         + "; ".join(f"{k}={v['style']}" for k, v in TOWN_STYLES.items()) + ")")
     p.add_argument("--supersample", type=int, default=2, help="anti-aliasing factor per axis (default 2)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(p)
     p = sub.add_parser("daimler", help="Tsinghua-Daimler / Cityscapes layout from rectified Daimler-like rigs",
                        description="Render frames in the Cityscapes layout (leftImg8bit/, rightImg8bit/, 16-bit "
                                    "disparity/, camera/ JSON) from rectified rigs with Daimler-like calibration "
@@ -52,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test", help="split folder name (default test)")
     p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES), help="comma-separated towns, one city each (default: all)")
     p.add_argument("--supersample", type=int, default=1, help="anti-aliasing factor per axis (default 1)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(p)
     return parser
 
 

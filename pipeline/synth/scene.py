@@ -35,7 +35,8 @@ TOWN_STYLES = {
         facade_colors=((150, 140, 130), (120, 120, 128), (170, 150, 120), (95, 90, 88), (185, 180, 170)),
         yard=(110, 110, 112),     # colour of the ground between sidewalk and buildings
         parked_car_spacing=(6.0, 14.0),
-        moving_cars=3,
+        lane_cars=3,              # cars standing in the traffic lanes (the scene is static: every frame
+                                  # of an episode sees the same world, so the rig motion is the only motion)
         pole_spacing=(18.0, 26.0),
         tree_spacing=None,        # None: no trees
         center_line=(235, 235, 235),
@@ -48,7 +49,7 @@ TOWN_STYLES = {
         window_spacing=(2.2, 3.5),
         facade_colors=((200, 190, 170), (160, 170, 180), (210, 200, 190), (140, 120, 100)),
         yard=(125, 120, 115),
-        parked_car_spacing=(12.0, 30.0), moving_cars=6, pole_spacing=(25.0, 35.0), tree_spacing=(9.0, 14.0),
+        parked_car_spacing=(12.0, 30.0), lane_cars=6, pole_spacing=(25.0, 35.0), tree_spacing=(9.0, 14.0),
         center_line=(240, 200, 40), sky=((215, 220, 225), (130, 165, 215)),
     ),
     "Town03": dict(
@@ -58,7 +59,7 @@ TOWN_STYLES = {
         window_spacing=(2.5, 4.0),
         facade_colors=((230, 225, 210), (200, 170, 140), (170, 190, 200), (220, 200, 170), (150, 100, 80)),
         yard=(70, 125, 55),
-        parked_car_spacing=(15.0, 40.0), moving_cars=1, pole_spacing=(30.0, 45.0), tree_spacing=(6.0, 12.0),
+        parked_car_spacing=(15.0, 40.0), lane_cars=1, pole_spacing=(30.0, 45.0), tree_spacing=(6.0, 12.0),
         center_line=(240, 240, 240), sky=((205, 220, 235), (90, 140, 210)),
     ),
 }
@@ -239,11 +240,10 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
     end_color = np.array(st["facade_colors"][rng.integers(len(st["facade_colors"]))])
     b.box((x_hi, -150, 0), (x_hi + 15, 150, rng.uniform(15, 30)), {"-x": FACADE, "+z": ROOF}, end_color,
           faces=("-x", "+z"), param=(rng.uniform(*st["window_spacing"]), st["floor_height"]))
-    # moving traffic in the lanes
-    # (never in the rig's lane: rig_lateral)
+    # traffic standing in the lanes (never in the rig's lane: rig_lateral)
     lane_centres = [s * (st["median"] / 2 + (k + 0.5) * st["lane_width"]) for s in (-1, 1)
                     for k in range(lanes_per_side) if (s, k) != (-1, 0)]
-    for _ in range(st["moving_cars"]):
+    for _ in range(st["lane_cars"]):
         _car(b, rng, rng.uniform(20, x_hi - 20), lane_centres[rng.integers(len(lane_centres))])
     return b.build(dict(st, town=town), seed, road_half_width=half, markings=markings)
 

@@ -49,6 +49,8 @@ __all__ = [
     "rotation_homography",
     "warp_by_homography",
     "stereo_extrinsics",
+    "rig_stereo_extrinsics",
+    "rectified_points_to_world",
     "rectified_disparity_to_depth",
 ]
 
@@ -390,9 +392,49 @@ def stereo_extrinsics(pitch: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
         R: (B,3,3); T: (B,3) metres.
     """
     _require(t.dim() == 2 and t.shape[-1] == 3 and pitch.shape == t.shape[:1], "t must be (B,3) and pitch (B,)", t)
-    R = relative_optical_rotation(pitch)
-    T = -(R @ (_flu_to_optical(t) @ t.unsqueeze(-1))).squeeze(-1)
+    return rig_stereo_extrinsics(pitch_to_rotation(pitch), t)
+
+
+def rig_stereo_extrinsics(world_from_flu: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    """OpenCV's stereo extrinsics (R, T) of a rig whose left camera is W and whose right camera has any orientation.
+
+    Convention: W is the left camera's FLU frame; the right camera has world_from_flu (e.g. euler_to_rotation(roll,
+    pitch, yaw), or pitch_to_rotation(pitch) as in stereo_extrinsics) and centre t in W. Then x_right_opt =
+    R x_left_opt + T with R = A world_from_flu^T A^T and T = -R A t (stereoCalibrate's R, T).
+
+    Args:
+        world_from_flu: (B,3,3) the right camera's orientation in W; t: (B,3) its centre in W, metres.
+    Returns:
+        R: (B,3,3); T: (B,3) metres.
+    """
+    _require(world_from_flu.dim() == 3 and world_from_flu.shape[-2:] == (3, 3)
+             and t.shape == (world_from_flu.shape[0], 3),
+             f"world_from_flu must be (B,3,3) and t (B,3); t {tuple(t.shape)}", world_from_flu)
+    A = _flu_to_optical(t)
+    R = world_to_optical_rotation(world_from_flu) @ A.T
+    T = -(R @ (A @ t.unsqueeze(-1))).squeeze(-1)
     return R, T
+
+
+def rectified_points_to_world(points: Tensor, R_rect: Tensor, world_from_flu: Tensor, centre: Tensor) -> Tensor:
+    """Points given in a camera's rectified frame (e.g. cv2.reprojectImageTo3D with stereoRectify's Q) to W.
+
+    Convention: R_rect is cv2.stereoRectify's R1 (or R2) of the camera, x_rect = R_rect x_opt about the same centre;
+    the camera has world_from_flu and centre in W, so X = world_from_flu A^T R_rect^T x_rect + centre.
+
+    Args:
+        points: (B,N,3) in the rectified optical frame (x right, y down, z forward), metres.
+        R_rect: (B,3,3); world_from_flu: (B,3,3) the camera's orientation in W; centre: (B,3) its centre in W.
+    Returns:
+        (B,N,3) in W.
+    """
+    B = R_rect.shape[0]
+    _require(points.dim() == 3 and points.shape[0] == B and points.shape[-1] == 3 and R_rect.shape == (B, 3, 3)
+             and world_from_flu.shape == (B, 3, 3) and centre.shape == (B, 3),
+             f"points must be (B,N,3), R_rect and world_from_flu (B,3,3), centre (B,3) with B={B}; "
+             f"world_from_flu {tuple(world_from_flu.shape)}, centre {tuple(centre.shape)}", points)
+    world_from_rect = optical_to_world_rotation(world_from_flu) @ R_rect.transpose(-1, -2)
+    return points @ world_from_rect.transpose(-1, -2) + centre.unsqueeze(1)
 
 
 def rectified_disparity_to_depth(uv: Tensor, disparity: Tensor, K: Tensor, R_rect: Tensor,

@@ -171,25 +171,65 @@ def nearest_valid_pixel(valid_in, shape: tuple[int, int], target: tuple[float, f
     return None
 
 
-def block_matching_disparity(image_bgr: np.ndarray, other_bgr: np.ndarray, other_side: str) -> np.ndarray:
+# StereoSGBM settings of block_matching_disparity (the ingest's d and `pipeline calibrate`'s point cloud); one
+# comment per key.
+SGBM_DEFAULTS = {
+    "width_fraction": 0.5,     # numDisparities: this fraction of the image width, rounded down to a multiple of 16
+    "max_disparities": 256,    # ... and at most this many (SGBM's time and memory grow with it)
+    "block_size": 5,           # px, the matched window (odd)
+    "p1_per_pixel": 4,         # P1 = this x block_size^2: 4, not the usual 8: on rendered 150 px rigs the median
+                               # error of d fell from 4.7 to 4.2 %
+    "p2_per_pixel": 32,        # P2 = this x block_size^2 (OpenCV's suggestion), the penalty of a disparity jump
+    "uniqueness_ratio": 10,    # %, the best match must beat the second best by this margin
+    "speckle_window_size": 50,  # px, connected regions smaller than this are speckles and dropped
+    "speckle_range": 2,        # px (x16 inside SGBM), disparity variation allowed inside one region
+    "disp12_max_diff": 1,      # px, left-right consistency check
+}
+
+
+def block_matching_disparity(image_bgr: np.ndarray, other_bgr: np.ndarray, other_side: str,
+                             settings: dict | None = None) -> np.ndarray:
     """Disparity of `image`'s pixels against `other` by OpenCV StereoSGBM (float32, NaN where unmatched), for a
     row-aligned (rectified) pair.
 
     other_side "right": `other` was taken from the right, a point at column u appears at u - d there (SGBM's own
     case, image = its left view); "left": from the left, the point appears at u + d (the right view of a pair):
-    mirroring both images turns that into SGBM's case.
+    mirroring both images turns that into SGBM's case. settings: overrides of SGBM_DEFAULTS.
     """
     if other_side not in ("left", "right"):
         raise ValueError(f"other_side must be 'left' or 'right', got {other_side!r}")
+    unknown = sorted(set(settings or {}) - set(SGBM_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown StereoSGBM setting(s) {unknown}; known: {sorted(SGBM_DEFAULTS)}")
+    s = {**SGBM_DEFAULTS, **(settings or {})}
     mirror = (lambda a: np.ascontiguousarray(a[:, ::-1])) if other_side == "left" else np.ascontiguousarray
     first, second = (mirror(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)) for a in (image_bgr, other_bgr))
-    num = max(16, min(256, int(first.shape[1] / 2) // 16 * 16))
-    # P1 = 4 (not the usual 8) x blockSize^2: on rendered 150 px rigs the median error of d fell from 4.7 to 4.2 %
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=5, P1=4 * 25, P2=32 * 25,
-                                 uniquenessRatio=10, speckleWindowSize=50, speckleRange=2, disp12MaxDiff=1,
+    num = max(16, min(int(s["max_disparities"]), int(first.shape[1] * s["width_fraction"]) // 16 * 16))
+    area = s["block_size"] ** 2
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=s["block_size"],
+                                 P1=s["p1_per_pixel"] * area, P2=s["p2_per_pixel"] * area,
+                                 uniquenessRatio=s["uniqueness_ratio"], speckleWindowSize=s["speckle_window_size"],
+                                 speckleRange=s["speckle_range"], disp12MaxDiff=s["disp12_max_diff"],
                                  mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     disp = mirror(sgbm.compute(first, second).astype(np.float32) / 16.0)
     return np.where(disp > 0, disp, np.nan).astype(np.float32)
+
+
+# cv2.stereoRectify's settings, the same for every rectification of the project (the ingest's block matching, the
+# review's camera_info, `pipeline calibrate`'s files); both are OpenCV's defaults, written out.
+RECTIFY_FLAGS = cv2.CALIB_ZERO_DISPARITY   # one principal point for both rectified views: infinity has disparity 0
+RECTIFY_ALPHA = -1.0                       # no zoom: the rectified focal length stays near the original one. alpha 0
+                                           # would crop to pixels valid in both views, which for a strongly rotated
+                                           # pair (CVGL: up to 30 degrees) leaves a sliver or nothing
+
+
+def stereo_rectify(K: np.ndarray, R: np.ndarray, T: np.ndarray, size: tuple[int, int]) -> tuple:
+    """cv2.stereoRectify of two distortion-free cameras sharing K (3,3), with stereoCalibrate's R (3,3), T (3,) and
+    size (width, height): (R1, R2, P1, P2, Q, roi1, roi2) with RECTIFY_FLAGS and RECTIFY_ALPHA."""
+    none = np.zeros(5)
+    return cv2.stereoRectify(np.asarray(K, np.float64), none, np.asarray(K, np.float64), none,
+                             (int(size[0]), int(size[1])), np.asarray(R, np.float64),
+                             np.asarray(T, np.float64).reshape(3, 1), flags=RECTIFY_FLAGS, alpha=RECTIFY_ALPHA)
 
 
 def rectified_block_matching_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, K: np.ndarray, pitch: float,
@@ -206,7 +246,7 @@ def rectified_block_matching_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, 
     height, width = right_bgr.shape[:2]
     R, T = (x[0].numpy() for x in camera.stereo_extrinsics(_t([pitch]), _t(np.asarray(t, np.float64)[None])))
     none = np.zeros(5)
-    R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(K, none, K, none, (width, height), R, T.reshape(3, 1))
+    R1, R2, P1, P2, _, _, _ = stereo_rectify(K, R, T, (width, height))
     axis = 0 if abs(P2[0, 3]) >= abs(P2[1, 3]) else 1        # stereoRectify picks the dominant baseline axis
     focal_baseline = float(P2[axis, 3])
     if not np.isfinite(focal_baseline) or focal_baseline == 0:

@@ -23,6 +23,7 @@
 metadata "run"           checkpoint, epoch, datasets, caveat, split, the review's recording_id (as in review.rrd)
 One schema per message type (5: four foxglove protobuf types and stereocal.SampleErrors).
 log_time: one sample per 100 ms from a fixed start, so samples play in order.
+McapCalibration writes `pipeline calibrate`'s calibration.mcap (its layout in its docstring).
 """
 
 from __future__ import annotations
@@ -30,7 +31,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -45,6 +45,7 @@ from mcap_protobuf.schema import register_schema
 
 from model import camera
 from model.parameters import DISPLAY_UNITS as UNITS, PARAMS   # the units people read: the pitch in degrees
+from pipeline.transforms import stereo_rectify
 
 START_NS = 1_700_000_000 * 10**9
 STEP_NS = 100_000_000
@@ -88,26 +89,20 @@ def stereo_calibration(K: np.ndarray, params: dict, labelled: str, size: tuple[i
     pitch = torch.tensor([float(params["pitch"])], dtype=torch.float64)
     t = torch.tensor([[float(params[n]) for n in ("tx", "ty", "tz")]], dtype=torch.float64)
     R, T = (v[0].numpy() for v in camera.stereo_extrinsics(pitch, t))
-    # zero disparity: one principal point for both rectified images; alpha -1: OpenCV's focal length, no zoom
-    R1, R2, P1, P2, *_ = cv2.stereoRectify(K, np.zeros(5), K, np.zeros(5), tuple(int(v) for v in size), R,
-                                           T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+    # the project's rectification (zero disparity: one principal point for both rectified images; no zoom)
+    R1, R2, P1, P2, *_ = stereo_rectify(K, R, T, size)
     return {"left": (R1, P1), "right": (R2, P2)}
 
 
-class McapReview:
-    def __init__(self, path: Path, meta: dict, recording_id: str):
+class McapFile:
+    """An MCAP file of foxglove protobuf messages: one schema per message type, one channel per topic."""
+
+    def __init__(self, path: Path):
         self.path = Path(path)
         self.file = open(self.path, "wb")
         self.writer = Writer(self.file, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library="stereocal")
         self.channels, self.schemas = {}, {}
-        self.schemas["stereocal.SampleErrors"] = self.writer.register_schema(
-            "stereocal.SampleErrors", SchemaEncoding.JSONSchema, json.dumps(ERRORS_SCHEMA).encode())
-        self.channels["/errors"] = self.writer.register_channel("/errors", MessageEncoding.JSON,
-                                                                self.schemas["stereocal.SampleErrors"])
-        run = {k: str(meta[k]) for k in ("checkpoint", "checkpoint_sha256", "epoch", "dataset", "trained_on",
-                                         "caveat", "split")}
-        self.writer.add_metadata("run", dict(run, recording_id=recording_id))
 
     def _schema(self, message_type) -> int:
         # one schema record per message type, shared by every topic of that type
@@ -122,43 +117,21 @@ class McapReview:
                                                                 self._schema(type(message)))
         self.writer.add_message(self.channels[topic], log_time=ns, data=message.SerializeToString(), publish_time=ns)
 
-    def write(self, s: dict) -> None:
-        ns = START_NS + s["index"] * STEP_NS
+    def _camera(self, frame: str, pose: tuple, rectified: tuple, size: tuple[int, int], ns: int) -> None:
+        """/tf base_link -> frame and /<frame>/camera_info of a camera: pose (K, world_from_optical, centre in W),
+        rectified (R, P) in the ROS stereo convention (see the module docstring)."""
+        K, world_from_optical, centre = pose
         stamp = _stamp(ns)
-        width, height = s["size"]
-        rectified = {who: stereo_calibration(s["cameras"][f"left_{who}"][0], s[who], s["labelled"], s["size"])
-                     for who in ("gt", "pred")}
-        frames = {}
-        for name, (K, world_from_optical, centre) in s["cameras"].items():
-            frame = f"cam_{name}"
-            frames[name] = (frame, world_from_optical, centre)
-            q = camera.rotation_to_quaternion(torch.as_tensor(world_from_optical)[None])[0].tolist()
-            tf = FrameTransform(timestamp=stamp, parent_frame_id="base_link", child_frame_id=frame)
-            tf.translation.x, tf.translation.y, tf.translation.z = (float(c) for c in centre)
-            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
-            self._write("/tf", tf, ns)
-            eye, who = name.split("_")
-            R, P = rectified[who][eye]
-            info = CameraCalibration(timestamp=stamp, frame_id=frame, width=int(width), height=int(height),
-                                     distortion_model="plumb_bob", D=[0.0] * 5, K=np.ravel(K).tolist(),
-                                     R=np.ravel(R).tolist(), P=np.ravel(P).tolist())
-            self._write(f"/cam_{name}/camera_info", info, ns)
-        for eye in ("left", "right"):
-            self._write(f"/cam_{eye}/image_compressed",
-                        CompressedImage(timestamp=stamp, frame_id=f"cam_{eye}_gt", data=s[f"{eye}_png"], format="png"),
-                        ns)
-        for who in ("gt", "pred"):
-            frame, world_from_optical, centre = frames[f"{s['labelled']}_{who}"]
-            to_frame = lambda X: (np.asarray(X, np.float64) - centre) @ world_from_optical   # optical coordinates
-            points = s[f"points_{who}"]
-            self._write(f"/points/{who}", self._cloud(frame, stamp, to_frame(points) if points is not None
-                                                      else np.zeros((0, 3)),
-                                                      s.get("colors") if points is not None else None), ns)
-            self._write(f"/ref_point/{who}", self._cloud(frame, stamp, to_frame(s[f"ref_{who}"][None])), ns)
-        errors = {"key": s["key"], "index": s["index"], "errors": {p: float(s["errors"][p]) for p in PARAMS},
-                  "units": {p: UNITS[p] for p in PARAMS}, "valid_pixels": int(s["valid_pixels"])}
-        self.writer.add_message(self.channels["/errors"], log_time=ns, data=json.dumps(errors).encode(),
-                                publish_time=ns)
+        q = camera.rotation_to_quaternion(torch.as_tensor(world_from_optical)[None])[0].tolist()
+        tf = FrameTransform(timestamp=stamp, parent_frame_id="base_link", child_frame_id=frame)
+        tf.translation.x, tf.translation.y, tf.translation.z = (float(c) for c in centre)
+        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = q
+        self._write("/tf", tf, ns)
+        R, P = rectified
+        info = CameraCalibration(timestamp=stamp, frame_id=frame, width=int(size[0]), height=int(size[1]),
+                                 distortion_model="plumb_bob", D=[0.0] * 5, K=np.ravel(K).tolist(),
+                                 R=np.ravel(R).tolist(), P=np.ravel(P).tolist())
+        self._write(f"/{frame}/camera_info", info, ns)
 
     @staticmethod
     def _cloud(frame: str, stamp: Timestamp, points: np.ndarray, colors: np.ndarray | None = None) -> PointCloud:
@@ -180,3 +153,68 @@ class McapReview:
     def close(self) -> None:
         self.writer.finish()
         self.file.close()
+
+
+class McapReview(McapFile):
+    def __init__(self, path: Path, meta: dict, recording_id: str):
+        super().__init__(path)
+        self.schemas["stereocal.SampleErrors"] = self.writer.register_schema(
+            "stereocal.SampleErrors", SchemaEncoding.JSONSchema, json.dumps(ERRORS_SCHEMA).encode())
+        self.channels["/errors"] = self.writer.register_channel("/errors", MessageEncoding.JSON,
+                                                                self.schemas["stereocal.SampleErrors"])
+        run = {k: str(meta[k]) for k in ("checkpoint", "checkpoint_sha256", "epoch", "dataset", "trained_on",
+                                         "caveat", "split")}
+        self.writer.add_metadata("run", dict(run, recording_id=recording_id))
+
+    def write(self, s: dict) -> None:
+        ns = START_NS + s["index"] * STEP_NS
+        stamp = _stamp(ns)
+        width, height = s["size"]
+        rectified = {who: stereo_calibration(s["cameras"][f"left_{who}"][0], s[who], s["labelled"], s["size"])
+                     for who in ("gt", "pred")}
+        frames = {}
+        for name, pose in s["cameras"].items():
+            frames[name] = (f"cam_{name}", pose[1], pose[2])
+            eye, who = name.split("_")
+            self._camera(f"cam_{name}", pose, rectified[who][eye], (width, height), ns)
+        for eye in ("left", "right"):
+            self._write(f"/cam_{eye}/image_compressed",
+                        CompressedImage(timestamp=stamp, frame_id=f"cam_{eye}_gt", data=s[f"{eye}_png"], format="png"),
+                        ns)
+        for who in ("gt", "pred"):
+            frame, world_from_optical, centre = frames[f"{s['labelled']}_{who}"]
+            to_frame = lambda X: (np.asarray(X, np.float64) - centre) @ world_from_optical   # optical coordinates
+            points = s[f"points_{who}"]
+            self._write(f"/points/{who}", self._cloud(frame, stamp, to_frame(points) if points is not None
+                                                      else np.zeros((0, 3)),
+                                                      s.get("colors") if points is not None else None), ns)
+            self._write(f"/ref_point/{who}", self._cloud(frame, stamp, to_frame(s[f"ref_{who}"][None])), ns)
+        errors = {"key": s["key"], "index": s["index"], "errors": {p: float(s["errors"][p]) for p in PARAMS},
+                  "units": {p: UNITS[p] for p in PARAMS}, "valid_pixels": int(s["valid_pixels"])}
+        self.writer.add_message(self.channels["/errors"], log_time=ns, data=json.dumps(errors).encode(),
+                                publish_time=ns)
+
+
+class McapCalibration(McapFile):
+    """calibration.mcap of `pipeline calibrate` (one pair, one message per topic at START_NS), for Foxglove.
+
+    /tf                                   base_link (W, the left camera's FLU frame) -> cam_left, cam_right (optical)
+    /cam_left/camera_info, /cam_right/camera_info   CameraCalibration: K, D zero, R and P of cv2.stereoRectify
+                                          (R1, P1 / R2, P2: ROS's stereo convention, as in the review)
+    /cam_left/image_compressed, /cam_right/image_compressed   the user's images (PNG) in their camera frames
+    /points                               PointCloud in base_link, x y z float32 + red green blue alpha uint8
+    metadata "calibration"                what the caller gives (calibrate: model, inliers, the ten parameters, ...)
+    """
+
+    def __init__(self, path: Path, metadata: dict):
+        super().__init__(path)
+        self.writer.add_metadata("calibration", {k: str(v) for k, v in metadata.items()})
+
+    def write(self, rig: dict) -> None:
+        """rig as RerunCalibration.write's, plus "rectified" {"left", "right": (R (3,3), P (3,4))}."""
+        ns = START_NS
+        for eye, pose in rig["cameras"].items():
+            self._camera(f"cam_{eye}", pose, rig["rectified"][eye], rig["size"], ns)
+            self._write(f"/cam_{eye}/image_compressed", CompressedImage(
+                timestamp=_stamp(ns), frame_id=f"cam_{eye}", data=rig["images"][eye], format="png"), ns)
+        self._write("/points", self._cloud("base_link", _stamp(ns), rig["points"], rig["colors"]), ns)

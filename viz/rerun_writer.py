@@ -11,6 +11,7 @@ errors/<param>   Scalars (pred - gt) on the `sample` timeline, the unit in the s
 table            TextDocument: the sample's row of the predictions table, with a unit per row (pitch in deg)
 run              TextDocument (JSON): checkpoint, epoch, datasets, caveat and the review's recording_id
 The recording id is fresh per review (review.json has it too), so two reviews open side by side in one viewer.
+RerunCalibration writes `pipeline calibrate`'s calibration.rrd (its layout in its docstring).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import rerun.blueprint as rrb
 from model.parameters import DISPLAY_UNITS as UNITS, PARAMS, to_display   # UNITS: what people read
 
 COLORS = {"gt": (40, 200, 80), "pred": (230, 60, 60)}
+CALIBRATION_COLORS = {"left": (60, 140, 230), "right": (230, 150, 40)}
 
 
 def blueprint() -> rrb.Blueprint:
@@ -34,6 +36,14 @@ def blueprint() -> rrb.Blueprint:
         rrb.Vertical(rrb.TimeSeriesView(origin="errors", name="errors (pred - gt)"),
                      rrb.TextDocumentView(origin="table", name="sample")),
         column_shares=[3, 2, 2]))
+
+
+def log_pinhole(rec: rr.RecordingStream, path: str, pose: tuple, size: tuple[int, int], color) -> None:
+    """A camera at its pose in W: pose = (K (3,3), world_from_optical (3,3), centre (3,)), size = (width, height)."""
+    K, world_from_optical, centre = pose
+    rec.log(path, rr.Transform3D(translation=centre, mat3x3=world_from_optical))
+    rec.log(path, rr.Pinhole(image_from_camera=K, resolution=list(size), camera_xyz=rr.ViewCoordinates.RDF,
+                             color=color))
 
 
 class RerunReview:
@@ -52,12 +62,8 @@ class RerunReview:
         rec = self.rec
         rec.set_time("sample", sequence=s["index"])
         width, height = s["size"]
-        for name, (K, world_from_optical, centre) in s["cameras"].items():
-            who = name.rsplit("_", 1)[1]
-            path = f"world/cameras/{name}"
-            rec.log(path, rr.Transform3D(translation=centre, mat3x3=world_from_optical))
-            rec.log(path, rr.Pinhole(image_from_camera=K, resolution=[width, height],
-                                     camera_xyz=rr.ViewCoordinates.RDF, color=COLORS[who]))
+        for name, pose in s["cameras"].items():
+            log_pinhole(rec, f"world/cameras/{name}", pose, (width, height), COLORS[name.rsplit("_", 1)[1]])
         rec.log("world/cameras/left_gt", rr.EncodedImage(contents=s["left_png"], media_type="image/png"))
         rec.log("world/cameras/right_gt", rr.EncodedImage(contents=s["right_png"], media_type="image/png"))
         for who in ("gt", "pred"):
@@ -78,6 +84,41 @@ class RerunReview:
                   f"{s['errors'][p]:.4g} |" for p in PARAMS]
         lines += ["", f"valid disparity pixels: {s['valid_pixels']}"]
         rec.log("table", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+class RerunCalibration:
+    """calibration.rrd of `pipeline calibrate` (one pair): `rerun calibration.rrd`.
+
+    world (the left camera's FLU frame, ViewCoordinates.FLU)
+      world/cameras/left, world/cameras/right   Transform3D (centre, world_from_optical) + Pinhole (K, RDF), with the
+                                                user's (unrectified) image under each
+      world/points                              Points3D: the block-matching cloud in W, coloured from the left image
+    calibration                                 TextDocument: calibration.json
+    """
+
+    def __init__(self, path: Path, recording_id: str):
+        self.path = Path(path)
+        self.rec = rr.RecordingStream("stereocal_calibration", recording_id=recording_id)
+        self.rec.save(str(self.path), default_blueprint=rrb.Blueprint(rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="3D"),
+            rrb.Vertical(rrb.Spatial2DView(origin="world/cameras/left", name="left"),
+                         rrb.Spatial2DView(origin="world/cameras/right", name="right")),
+            rrb.TextDocumentView(origin="calibration", name="calibration.json"), column_shares=[3, 2, 2])))
+        self.rec.log("world", rr.ViewCoordinates.FLU, static=True)
+
+    def write(self, rig: dict) -> None:
+        """rig: "size" (width, height), "cameras" {"left", "right": (K, world_from_optical, centre)}, "images"
+        {"left", "right": PNG bytes}, "points" (N,3) in W, "colors" (N,3) uint8 RGB, "text" (calibration.json)."""
+        for eye, pose in rig["cameras"].items():
+            log_pinhole(self.rec, f"world/cameras/{eye}", pose, rig["size"], CALIBRATION_COLORS[eye])
+            self.rec.log(f"world/cameras/{eye}", rr.EncodedImage(contents=rig["images"][eye], media_type="image/png"),
+                         static=True)
+        self.rec.log("world/points", rr.Points3D(rig["points"], colors=rig["colors"], radii=0.02), static=True)
+        self.rec.log("calibration", rr.TextDocument(rig["text"], media_type="text/plain"), static=True)
 
     def close(self) -> None:
         self.rec.flush()

@@ -1,0 +1,494 @@
+"""A user's stereo calibration and the files `pipeline calibrate` writes from it (docs/calibration-outputs.md).
+
+Calibration is the solver's result, the input of every writer here:
+    calibration.json   Calibration.to_json / from_json: the ten parameters with sigma and unit, yaw, roll, the model,
+                       the fit's quality and flags
+    calibration.yaml   write_opencv_yaml: cv2.FileStorage, stereoCalibrate's K1 D1 K2 D2 R T plus stereoRectify's
+    camera.json        write_cityscapes_json: the rectified rig as a Cityscapes camera JSON (`pipeline ingest daimler`)
+    calib.txt          write_kitti_calib: the rectified rig as KITTI's P0..P3 (and R0_rect)
+    left_rect.png, right_rect.png   rectify_pair: the pair remapped by the rectification
+    calibration.rrd, calibration.mcap   write_review: both cameras and the block-matching cloud (rectified_cloud)
+write_all writes them all.
+
+Convention: the left camera is the reference and W is its FLU frame (x forward, y left, z up). The right camera
+has world_from_flu = camera.euler_to_rotation(roll, pitch, yaw) = R_z(yaw) R_y(pitch) R_x(roll) (R_y(pitch) when
+yaw = roll = 0; pitch positive looks down) and centre t = (tx, ty, tz) in W, metres, b = |t|. Both share
+K = [[fx,0,px],[0,fy,py],[0,0,1]] in pixels of the original image, pixel centres at integers, no distortion.
+The rectification is cv2.stereoRectify's with transforms.RECTIFY_FLAGS and RECTIFY_ALPHA (transforms.stereo_rectify).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import uuid
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from model import camera
+from model.parameters import PARAMS, UNITS
+from pipeline.shards.writer import write_atomic
+from pipeline.transforms import RECTIFY_ALPHA, block_matching_disparity, stereo_rectify
+
+FORMAT, VERSION = "stereocal.calibration", 1
+MODELS = ("general", "rotation", "prior")   # two-view model the solver kept; "prior": no geometric fit
+SOURCES = ("geometry", "prior", "geometry+prior", "fixed")
+ANGLES = ("yaw", "roll")                    # the right camera's other two angles, beside the ten parameters
+B_TOLERANCE = 1e-4                          # relative: b must be |t| (the solver gives both)
+CONVENTION = ("W is the left camera's FLU frame (x forward, y left, z up, metres); the right camera has "
+              "world_from_flu = R_z(yaw) R_y(pitch) R_x(roll) (pitch positive looks down) and centre (tx, ty, tz) in "
+              "W, b = |t|; shared K = [[fx,0,px],[0,fy,py],[0,0,1]] in pixels of the original image (pixel centres "
+              "at integers), no distortion; d = fx b / depth of the reference pixel")
+# Settings of rectified_cloud; one comment per key.
+CLOUD_DEFAULTS = {
+    "sgbm": {"width_fraction": 0.25},   # overrides of transforms.SGBM_DEFAULTS: numDisparities = width / 4 (in steps
+                                        # of 16, at most 256): a user's full-resolution pair needs more than the
+                                        # ingest's small images, whose width / 2 would blind half of a large image
+    "min_disparity_px": 1.0,            # px: farther points (one pixel of disparity or less) are too uncertain to show
+    "min_texture": 2.0,                 # grey levels: pixels whose window varies less are dropped; SGBM's costs tie
+                                        # on a uniform patch and its uniqueness test then passes any disparity
+    "texture_window": 7,                # px, the window of that standard deviation
+    "max_points": 1_000_000,            # a regular subsample beyond this, so the viewers' files stay small
+}
+FILES = {"json": "calibration.json", "yaml": "calibration.yaml", "cityscapes": "camera.json", "kitti": "calib.txt",
+         "left_rect": "left_rect.png", "right_rect": "right_rect.png", "rrd": "calibration.rrd",
+         "mcap": "calibration.mcap"}
+
+
+def _finite(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    return float(value)
+
+
+@dataclass
+class Calibration:
+    """The calibration of one stereo pair (the solver's result): see the module docstring for the convention.
+
+    params: the ten parameters (model.parameters.PARAMS), SI units, pitch in rad, pixels of the original image.
+    sigma: their standard deviations, same keys and units. yaw, roll (rad) and sigma_yaw, sigma_roll: the right
+    camera's other angles. image_size: (width, height) of the original images. model: MODELS. inliers: matches kept
+    by the two-view model; sampson_rms_px: their Sampson RMS (None without a geometric fit). flags: e.g.
+    f_unobservable, t_unobservable, b_from_prior. reference_pixels: [(u, v)] of the left image (d's pixel first).
+    sources: per parameter (and yaw, roll), where it came from (SOURCES); missing keys follow default_sources.
+    """
+    params: dict
+    sigma: dict
+    image_size: tuple
+    model: str = "general"
+    yaw: float = 0.0
+    roll: float = 0.0
+    sigma_yaw: float = 0.0
+    sigma_roll: float = 0.0
+    inliers: int = 0
+    sampson_rms_px: float | None = None
+    flags: dict = field(default_factory=dict)
+    reference_pixels: list = field(default_factory=list)
+    sources: dict = field(default_factory=dict)
+    notes: list = field(default_factory=list)
+
+    def validate(self) -> "Calibration":
+        """Raise ValueError naming the field at fault; returns self."""
+        for name, values in (("params", self.params), ("sigma", self.sigma)):
+            if not isinstance(values, dict):
+                raise ValueError(f"{name} must be a dict of the ten parameters, got {type(values).__name__}")
+            missing, extra = [p for p in PARAMS if p not in values], sorted(set(values) - set(PARAMS))
+            if missing or extra:
+                raise ValueError(f"{name}: missing {missing}, unknown {extra} (expected {list(PARAMS)})")
+            for p in PARAMS:
+                v = _finite(values[p], f"{name}['{p}']")
+                if name == "sigma" and v < 0:
+                    raise ValueError(f"sigma['{p}'] must be >= 0, got {v}")
+        for name in ("yaw", "roll", "sigma_yaw", "sigma_roll"):
+            if _finite(getattr(self, name), name) < 0 and name.startswith("sigma"):
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for p in ("fx", "fy", "b"):
+            if self.params[p] <= 0:
+                raise ValueError(f"params['{p}'] must be positive, got {self.params[p]}")
+        size = tuple(self.image_size) if isinstance(self.image_size, (tuple, list)) else ()
+        if len(size) != 2 or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0
+                                     for v in size):
+            raise ValueError(f"image_size must be (width, height), two positive integers, got {self.image_size!r}")
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, got {self.model!r}")
+        if isinstance(self.inliers, bool) or not isinstance(self.inliers, (int, np.integer)) or self.inliers < 0:
+            raise ValueError(f"inliers must be an integer >= 0, got {self.inliers!r}")
+        if self.sampson_rms_px is not None and _finite(self.sampson_rms_px, "sampson_rms_px") < 0:
+            raise ValueError(f"sampson_rms_px must be >= 0, got {self.sampson_rms_px}")
+        bad = {k: v for k, v in self.flags.items() if not isinstance(k, str) or not isinstance(v, (bool, np.bool_))}
+        if bad:
+            raise ValueError(f"flags must map names to booleans, got {bad}")
+        for i, uv in enumerate(self.reference_pixels):
+            if len(uv) != 2:
+                raise ValueError(f"reference_pixels[{i}] must be (u, v), got {uv!r}")
+            _finite(uv[0], f"reference_pixels[{i}][0]"), _finite(uv[1], f"reference_pixels[{i}][1]")
+        bad = {k: v for k, v in self.sources.items() if k not in PARAMS + ANGLES or v not in SOURCES}
+        if bad:
+            raise ValueError(f"sources: {bad}: keys must be parameters or {ANGLES}, values one of {SOURCES}")
+        length = math.sqrt(sum(self.params[n] ** 2 for n in ("tx", "ty", "tz")))
+        if abs(length - self.params["b"]) > B_TOLERANCE * self.params["b"]:
+            raise ValueError(f"params['b'] = {self.params['b']} m must equal |t| = |(tx, ty, tz)| = {length} m "
+                             f"(relative tolerance {B_TOLERANCE})")
+        return self
+
+    def to_json(self) -> str:
+        """calibration.json's text (docs/calibration-outputs.md#calibrationjson)."""
+        self.validate()
+        sources = {**default_sources(self.model, self.flags), **self.sources}
+        entry = lambda name, value, sigma: {"value": float(value), "sigma": float(sigma), "unit": UNITS.get(name, "rad"),
+                                            "source": sources[name]}
+        data = {"format": FORMAT, "version": VERSION, "convention": CONVENTION,
+                "image_size": {"width": int(self.image_size[0]), "height": int(self.image_size[1])},
+                "parameters": {p: entry(p, self.params[p], self.sigma[p]) for p in PARAMS},
+                "yaw": entry("yaw", self.yaw, self.sigma_yaw), "roll": entry("roll", self.roll, self.sigma_roll),
+                "model": self.model, "inliers": int(self.inliers),
+                "sampson_rms_px": None if self.sampson_rms_px is None else float(self.sampson_rms_px),
+                "flags": {k: bool(v) for k, v in sorted(self.flags.items())},
+                "reference_pixels": [[float(u), float(v)] for u, v in self.reference_pixels],
+                "notes": [str(n) for n in self.notes]}
+        return json.dumps(data, indent=1) + "\n"
+
+    @classmethod
+    def from_json(cls, text: str) -> "Calibration":
+        """Inverse of to_json; raises ValueError naming the field at fault."""
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise ValueError(f"calibration.json is not JSON: {err}") from err
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise ValueError(f"calibration.json: 'format' must be {FORMAT!r}")
+        if data.get("version") != VERSION:
+            raise ValueError(f"calibration.json: version {data.get('version')!r} is not {VERSION}")
+
+        def get(*keys):
+            node = data
+            for k in keys:
+                if not isinstance(node, dict) or k not in node:
+                    raise ValueError(f"calibration.json: field '{'.'.join(keys)}' is missing")
+                node = node[k]
+            return node
+
+        params = {p: get("parameters", p, "value") for p in PARAMS}
+        sigma = {p: get("parameters", p, "sigma") for p in PARAMS}
+        sources = {p: get("parameters", p, "source") for p in PARAMS}
+        sources.update({a: get(a, "source") for a in ANGLES})
+        return cls(params=params, sigma=sigma, image_size=(get("image_size", "width"), get("image_size", "height")),
+                   model=get("model"), yaw=get("yaw", "value"), roll=get("roll", "value"),
+                   sigma_yaw=get("yaw", "sigma"), sigma_roll=get("roll", "sigma"), inliers=get("inliers"),
+                   sampson_rms_px=get("sampson_rms_px"), flags=get("flags"),
+                   reference_pixels=[tuple(uv) for uv in get("reference_pixels")], sources=sources,
+                   notes=list(data.get("notes", []))).validate()
+
+
+def default_sources(model: str, flags: dict) -> dict:
+    """Where each parameter came from when the solver does not say: the prior carries what two views cannot see
+    (b always; f for a rectified pair; t and d for a pure rotation), px, py stay at the prior's image centre unless
+    flags["principal_point_fitted"]."""
+    if model == "prior":
+        out = {p: "prior" for p in PARAMS + ANGLES}
+    else:
+        no_t = model == "rotation" or bool(flags.get("t_unobservable"))
+        out = {"fx": "prior" if flags.get("f_unobservable") else "geometry", "b": "prior",
+               "d": "prior" if no_t else "geometry", "pitch": "geometry", "yaw": "geometry", "roll": "geometry",
+               # the direction of t from the geometry, its length b from the prior
+               **{n: "prior" if no_t else "geometry+prior" for n in ("tx", "ty", "tz")}}
+        out["fy"] = out["fx"]
+    fitted = bool(flags.get("principal_point_fitted"))
+    out.update({p: ("geometry" if fitted and model != "prior" else "fixed") for p in ("px", "py")})
+    return out
+
+
+# --- the rig, through model/camera.py (numpy wrappers) ------------------------------------------------------------
+
+def _t(values) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(values, np.float64))
+
+
+def intrinsics(cal: Calibration) -> np.ndarray:
+    """K (3,3) of both cameras."""
+    return camera.intrinsics_matrix(*(_t([cal.params[n]]) for n in ("fx", "fy", "px", "py")))[0].numpy()
+
+
+def right_orientation(cal: Calibration) -> np.ndarray:
+    """world_from_flu (3,3) of the right camera: R_z(yaw) R_y(pitch) R_x(roll)."""
+    return camera.euler_to_rotation(_t([cal.roll]), _t([cal.params["pitch"]]), _t([cal.yaw]))[0].numpy()
+
+
+def right_centre(cal: Calibration) -> np.ndarray:
+    return np.array([cal.params[n] for n in ("tx", "ty", "tz")], np.float64)
+
+
+def stereo_extrinsics(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
+    """stereoCalibrate's R (3,3) and T (3,) metres: x_right_opt = R x_left_opt + T."""
+    R, T = camera.rig_stereo_extrinsics(_t(right_orientation(cal)[None]), _t(right_centre(cal)[None]))
+    return R[0].numpy(), T[0].numpy()
+
+
+def rig_cameras(cal: Calibration) -> dict:
+    """{"left", "right": (K, world_from_optical (3,3), centre (3,))} in W, as the viewers place cameras."""
+    K = intrinsics(cal)
+    level = camera.optical_to_world_rotation(_t(np.eye(3)[None]))[0].numpy()
+    posed = camera.optical_to_world_rotation(_t(right_orientation(cal)[None]))[0].numpy()
+    return {"left": (K, level, np.zeros(3)), "right": (K, posed, right_centre(cal))}
+
+
+@dataclass
+class Rectification:
+    """cv2.stereoRectify's result for a calibration: x_rect = R1 x_left_opt (R2 for the right camera); P1, P2
+    project points given in the left rectified frame; Q maps (u, v, disparity, 1) of the left rectified view to
+    that frame. K: the original cameras' intrinsics; size: (width, height) of the rectified images (the original
+    size)."""
+    K: np.ndarray
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+    size: tuple
+
+    @property
+    def horizontal(self) -> bool:
+        """stereoRectify aligns rows (horizontal baseline) or, for a mostly vertical baseline, columns."""
+        return abs(self.P2[0, 3]) >= abs(self.P2[1, 3])
+
+    def maps(self, eye: str) -> tuple[np.ndarray, np.ndarray]:
+        """cv2.remap's maps (float32 x, y) from the rectified view of `eye` ("left", "right") to its original image."""
+        R, P = (self.R1, self.P1) if eye == "left" else (self.R2, self.P2)
+        return cv2.initUndistortRectifyMap(self.K, np.zeros(5), R, P, self.size, cv2.CV_32FC1)
+
+    def valid(self, eye: str) -> np.ndarray:
+        """(H,W) bool: rectified pixels of `eye` interpolated from its original image alone (all four bilinear
+        neighbours inside it; the others blend in the black border)."""
+        mapx, mapy = self.maps(eye)
+        return (mapx >= 0) & (mapx <= self.size[0] - 1) & (mapy >= 0) & (mapy <= self.size[1] - 1)
+
+    @property
+    def baseline(self) -> float:
+        """Metres between the rectified centres along the rectified x axis (b for a horizontal rig)."""
+        return float(-self.P2[0, 3] / self.P2[0, 0])
+
+
+def rectification(cal: Calibration) -> Rectification:
+    cal.validate()
+    R, T = stereo_extrinsics(cal)
+    R1, R2, P1, P2, Q, _, _ = stereo_rectify(intrinsics(cal), R, T, cal.image_size)
+    rect = Rectification(intrinsics(cal), R1, R2, P1, P2, Q, tuple(int(v) for v in cal.image_size))
+    if rect.horizontal and rect.baseline < 0:
+        raise ValueError(f"params['ty'] = {cal.params['ty']} m: the right camera sits to the left of the left one "
+                         "(W's y points left): the images are swapped; give LEFT first")
+    return rect
+
+
+def _require_horizontal(rect: Rectification, what: str) -> None:
+    if not rect.horizontal:
+        raise ValueError(f"{what} describes a horizontal rig; this baseline is mostly vertical (|ty| < |tz|), which "
+                         "stereoRectify rectifies by columns")
+
+
+# --- the files --------------------------------------------------------------------------------------------------
+
+def _replace_from_tmp(path: Path, write) -> Path:
+    """write(tmp) then rename: readers never see a partial file; the temporary name keeps the suffix (cv2 reads
+    the format from it)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    write(tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def write_calibration_json(cal: Calibration, path: Path) -> Path:
+    write_atomic(Path(path), cal.to_json().encode())
+    return Path(path)
+
+
+def write_opencv_yaml(cal: Calibration, path: Path) -> Path:
+    """OpenCV YAML (cv2.FileStorage): K1 D1 K2 D2 R T of stereoCalibrate, image_size (1x2: width, height), and
+    stereoRectify's R1 R2 P1 P2 Q of the project's rectification."""
+    R, T = stereo_extrinsics(cal)
+    rect, K = rectification(cal), intrinsics(cal)
+
+    def write(tmp: Path) -> None:
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
+        fs.writeComment("stereocal calibration, OpenCV stereoCalibrate convention: x_right = R x_left + T "
+                        "(optical frames, metres); K, image_size in pixels of the original images")
+        for name, value in (("K1", K), ("D1", np.zeros((1, 5))), ("K2", K), ("D2", np.zeros((1, 5))), ("R", R),
+                            ("T", T.reshape(3, 1)), ("image_size", np.array([cal.image_size], np.int32))):
+            fs.write(name, value)
+        fs.writeComment(f"cv2.stereoRectify(K1, D1, K2, D2, image_size, R, T, flags=CALIB_ZERO_DISPARITY, "
+                        f"alpha={RECTIFY_ALPHA:g})")
+        for name in ("R1", "R2", "P1", "P2", "Q"):
+            fs.write(name, getattr(rect, name))
+        fs.release()
+
+    return _replace_from_tmp(path, write)
+
+
+def write_cityscapes_json(cal: Calibration, path: Path) -> Path:
+    """The rectified rig as a Cityscapes camera JSON: intrinsic fx, fy, u0, v0 of the rectified images, extrinsic
+    baseline, the left rectified camera at the origin with no rotation (no vehicle frame is known)."""
+    rect = rectification(cal)
+    _require_horizontal(rect, "a Cityscapes camera JSON")
+    P1 = rect.P1
+    data = {"extrinsic": {"baseline": rect.baseline, "pitch": 0.0, "roll": 0.0, "yaw": 0.0, "x": 0.0, "y": 0.0,
+                          "z": 0.0},
+            "intrinsic": {"fx": float(P1[0, 0]), "fy": float(P1[1, 1]), "u0": float(P1[0, 2]), "v0": float(P1[1, 2])}}
+    write_atomic(Path(path), (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+    return Path(path)
+
+
+def write_kitti_calib(cal: Calibration, path: Path) -> Path:
+    """KITTI calib.txt of the rectified rig: P0 = P2 = the left P_rect, P1 = P3 = the right one (one pair serves as
+    KITTI's grey and colour cameras), 12 numbers each, row-major; R0_rect = R1 (9 numbers), the rotation from the
+    left camera's optical frame into the rectified frame the P act on."""
+    rect = rectification(cal)
+    _require_horizontal(rect, "a KITTI calib")
+    row = lambda name, matrix: f"{name}: " + " ".join(f"{v:.12e}" for v in np.ravel(matrix)) + "\n"
+    text = "".join(row(f"P{i}", rect.P1 if i % 2 == 0 else rect.P2) for i in range(4)) + row("R0_rect", rect.R1)
+    write_atomic(Path(path), text.encode())
+    return Path(path)
+
+
+def read_kitti_calib(path: Path) -> dict:
+    """{"P0".."P3": (3,4), "R0_rect": (3,3)} of a KITTI calib.txt (lines `NAME: numbers`)."""
+    out = {}
+    for line in Path(path).read_text().splitlines():
+        name, _, numbers = line.partition(":")
+        if numbers.strip():
+            values = np.array([float(v) for v in numbers.split()])
+            out[name.strip()] = values.reshape(3, 4) if values.size == 12 else values.reshape(3, 3)
+    return out
+
+
+def check_images(cal: Calibration, left: np.ndarray, right: np.ndarray) -> None:
+    """8-bit BGR (H,W,3) or grey (H,W) images of the calibration's size; ValueError naming the one at fault."""
+    for name, image in (("left image", left), ("right image", right)):
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or not (
+                image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+            raise ValueError(f"{name} must be an 8-bit BGR (H,W,3) or grey (H,W) array, got "
+                             f"{getattr(image, 'dtype', type(image).__name__)} {getattr(image, 'shape', '')}")
+    if left.shape[:2] != right.shape[:2]:
+        raise ValueError(f"right image is {right.shape[1]}x{right.shape[0]}, left image is "
+                         f"{left.shape[1]}x{left.shape[0]}: the images must have the same size")
+    if (left.shape[1], left.shape[0]) != tuple(cal.image_size):
+        raise ValueError(f"left image is {left.shape[1]}x{left.shape[0]}, image_size is {tuple(cal.image_size)}")
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image
+
+
+def rectify_pair(cal: Calibration, left: np.ndarray, right: np.ndarray,
+                 rect: Rectification | None = None) -> tuple[np.ndarray, np.ndarray, Rectification]:
+    """The pair remapped by the rectification (bilinear, black outside the original image): (left_rect, right_rect,
+    rect), the images BGR of the original size."""
+    cal.validate()
+    check_images(cal, left, right)
+    rect = rect or rectification(cal)
+    views = [cv2.remap(_bgr(image), *rect.maps(eye), cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+             for eye, image in (("left", left), ("right", right))]
+    return views[0], views[1], rect
+
+
+def rectified_cloud(left_rect: np.ndarray, right_rect: np.ndarray, rect: Rectification,
+                    settings: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Coloured points of the rectified pair: StereoSGBM (transforms.block_matching_disparity with
+    CLOUD_DEFAULTS["sgbm"]) on the left rectified view, cv2.reprojectImageTo3D with Q, moved into W
+    (camera.rectified_points_to_world). Returns (points (N,3) float32 in W, colors (N,3) uint8 RGB of the left
+    rectified view); empty for a vertical rig (rows are not aligned) or when nothing matches."""
+    unknown = sorted(set(settings or {}) - set(CLOUD_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown cloud setting(s) {unknown}; known: {sorted(CLOUD_DEFAULTS)}")
+    s = {**CLOUD_DEFAULTS, **(settings or {})}
+    empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+    if not rect.horizontal:
+        return empty
+    disparity = block_matching_disparity(left_rect, right_rect, "right", s["sgbm"])
+    # only pixels that saw the scene (the rectified view's black border is no surface) and have texture
+    window = (int(s["texture_window"]),) * 2
+    inside = cv2.erode(rect.valid("left").astype(np.uint8), np.ones(window, np.uint8)) > 0   # border: no texture
+    grey = cv2.cvtColor(left_rect, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    variance = cv2.boxFilter(grey * grey, -1, window) - cv2.boxFilter(grey, -1, window) ** 2
+    textured = variance >= s["min_texture"] ** 2
+    vs, us = np.nonzero(np.isfinite(disparity) & (disparity >= s["min_disparity_px"]) & inside & textured)
+    if s["max_points"] and len(vs) > s["max_points"]:
+        keep = np.linspace(0, len(vs) - 1, int(s["max_points"])).astype(np.int64)   # regular, deterministic
+        vs, us = vs[keep], us[keep]
+    if not len(vs):
+        return empty
+    rect_points = cv2.reprojectImageTo3D(np.nan_to_num(disparity, nan=0.0), rect.Q)[vs, us].astype(np.float64)
+    world = camera.rectified_points_to_world(_t(rect_points[None]), _t(rect.R1[None]), _t(np.eye(3)[None]),
+                                             _t(np.zeros((1, 3))))[0].numpy()
+    return world.astype(np.float32), np.ascontiguousarray(left_rect[vs, us, ::-1])
+
+
+def _png(image: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
+
+
+def write_review(cal: Calibration, left: np.ndarray, right: np.ndarray, out: Path,
+                 cloud: tuple | None = None) -> dict:
+    """calibration.rrd (rerun) and calibration.mcap (Foxglove) in folder `out`: both cameras at their poses in W
+    with their images, and the coloured cloud (rectified_cloud's, or `cloud` = (points, colors) when given).
+    Returns {"rrd": path, "mcap": path}."""
+    from viz.mcap_writer import McapCalibration
+    from viz.rerun_writer import RerunCalibration
+    cal.validate()
+    check_images(cal, left, right)
+    rect = rectification(cal)
+    if cloud is None:
+        cloud = rectified_cloud(*rectify_pair(cal, left, right, rect)[:2], rect)
+    text = cal.to_json()
+    rig = {"size": tuple(cal.image_size), "cameras": rig_cameras(cal), "points": cloud[0], "colors": cloud[1],
+           "images": {"left": _png(left), "right": _png(right)}, "text": text,
+           "rectified": {"left": (rect.R1, rect.P1), "right": (rect.R2, rect.P2)}}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    recording_id = str(uuid.uuid4())
+    rrd = RerunCalibration(out / FILES["rrd"], recording_id)
+    rrd.write(rig)
+    rrd.close()
+    summary = json.loads(text)
+    mcap = McapCalibration(out / FILES["mcap"], {
+        "recording_id": recording_id, "model": cal.model, "inliers": cal.inliers,
+        "sampson_rms_px": cal.sampson_rms_px, "image_size": list(cal.image_size), "points": len(cloud[0]),
+        **{p: summary["parameters"][p]["value"] for p in PARAMS}, "yaw": cal.yaw, "roll": cal.roll})
+    mcap.write(rig)
+    mcap.close()
+    return {"rrd": out / FILES["rrd"], "mcap": out / FILES["mcap"]}
+
+
+def write_all(cal: Calibration, left: np.ndarray, right: np.ndarray, out_dir: Path) -> dict:
+    """Every file of docs/calibration-outputs.md into out_dir (FILES); returns {key of FILES: path}. A rig whose
+    baseline is mostly vertical gets no Cityscapes or KITTI file (both formats are horizontal) and no cloud: a
+    warning says so. Bad input (images of different sizes, non-finite parameters, ...) raises ValueError naming
+    the field before anything is written."""
+    cal.validate()
+    check_images(cal, left, right)
+    rect = rectification(cal)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": write_calibration_json(cal, out / FILES["json"]),
+             "yaml": write_opencv_yaml(cal, out / FILES["yaml"])}
+    if rect.horizontal:
+        paths["cityscapes"] = write_cityscapes_json(cal, out / FILES["cityscapes"])
+        paths["kitti"] = write_kitti_calib(cal, out / FILES["kitti"])
+    else:
+        warnings.warn(f"{out}: vertical baseline: no {FILES['cityscapes']}, {FILES['kitti']} or point cloud "
+                      "(those describe horizontal rigs)", stacklevel=2)
+    left_rect, right_rect, _ = rectify_pair(cal, left, right, rect)
+    for key, image in (("left_rect", left_rect), ("right_rect", right_rect)):
+        write_atomic(out / FILES[key], _png(image))
+        paths[key] = out / FILES[key]
+    paths.update(write_review(cal, left, right, out, cloud=rectified_cloud(left_rect, right_rect, rect)))
+    return paths

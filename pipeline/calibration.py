@@ -76,7 +76,8 @@ class Calibration:
     sigma: their standard deviations, same keys and units. yaw, roll (rad) and sigma_yaw, sigma_roll: the right
     camera's other angles. image_size: (width, height) of the original images. model: MODELS. inliers: matches kept
     by the two-view model; sampson_rms_px: their Sampson RMS (None without a geometric fit). flags: e.g.
-    f_unobservable, t_unobservable, b_from_prior. reference_pixels: [(u, v)] of the left image (d's pixel first).
+    f_unobservable, t_unobservable, b_from_prior, principal_point_fitted (default_sources reads them).
+    reference_pixels: [(u, v)] of the left image (d's pixel first).
     sources: per parameter (and yaw, roll), where it came from (SOURCES); missing keys follow default_sources.
     """
     params: dict
@@ -122,6 +123,9 @@ class Calibration:
             raise ValueError(f"inliers must be an integer >= 0, got {self.inliers!r}")
         if self.sampson_rms_px is not None and _finite(self.sampson_rms_px, "sampson_rms_px") < 0:
             raise ValueError(f"sampson_rms_px must be >= 0, got {self.sampson_rms_px}")
+        for name in ("flags", "sources"):
+            if not isinstance(getattr(self, name), dict):
+                raise ValueError(f"{name} must be a dict, got {type(getattr(self, name)).__name__}")
         bad = {k: v for k, v in self.flags.items() if not isinstance(k, str) or not isinstance(v, (bool, np.bool_))}
         if bad:
             raise ValueError(f"flags must map names to booleans, got {bad}")
@@ -142,8 +146,8 @@ class Calibration:
         """calibration.json's text (docs/calibration-outputs.md#calibrationjson)."""
         self.validate()
         sources = {**default_sources(self.model, self.flags), **self.sources}
-        entry = lambda name, value, sigma: {"value": float(value), "sigma": float(sigma), "unit": UNITS.get(name, "rad"),
-                                            "source": sources[name]}
+        entry = lambda name, value, sigma: {"value": float(value), "sigma": float(sigma),
+                                            "unit": UNITS.get(name, "rad"), "source": sources[name]}   # yaw, roll: rad
         data = {"format": FORMAT, "version": VERSION, "convention": CONVENTION,
                 "image_size": {"width": int(self.image_size[0]), "height": int(self.image_size[1])},
                 "parameters": {p: entry(p, self.params[p], self.sigma[p]) for p in PARAMS},

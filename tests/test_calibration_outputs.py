@@ -120,7 +120,8 @@ def test_rectified_points_to_world_undoes_r1():
 def test_opencv_yaml_read_back_rectifies_gt_correspondences(rig, tmp_path):
     path = C.write_opencv_yaml(make_cal(rig), tmp_path / "calibration.yaml")
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    node = {n: fs.getNode(n).mat() for n in ("K1", "D1", "K2", "D2", "R", "T", "image_size", "R1", "P1", "P2")}
+    node = {n: fs.getNode(n).mat() for n in ("K1", "D1", "K2", "D2", "R", "T", "image_size", "R1", "R2", "P1", "P2",
+                                             "Q")}
     fs.release()
     K, R, T = true_rig(rig)
     np.testing.assert_allclose(node["K1"], K, atol=1e-12)
@@ -129,10 +130,11 @@ def test_opencv_yaml_read_back_rectifies_gt_correspondences(rig, tmp_path):
     np.testing.assert_allclose(node["R"], R, atol=1e-12)
     np.testing.assert_allclose(node["T"][:, 0], T, atol=1e-12)
     assert tuple(node["image_size"].ravel()) == SIZE
-    R1, R2, P1, P2, *_ = cv2.stereoRectify(node["K1"], node["D1"], node["K2"], node["D2"],
-                                           tuple(int(v) for v in node["image_size"].ravel()), node["R"], node["T"])
-    np.testing.assert_allclose(node["P1"], P1, atol=1e-9)
-    np.testing.assert_allclose(node["P2"], P2, atol=1e-9)
+    # OpenCV's default flags and alpha give the stored rectification
+    R1, R2, P1, P2, Q, *_ = cv2.stereoRectify(node["K1"], node["D1"], node["K2"], node["D2"],
+                                              tuple(int(v) for v in node["image_size"].ravel()), node["R"], node["T"])
+    for name, value in (("R1", R1), ("R2", R2), ("P1", P1), ("P2", P2), ("Q", Q)):
+        np.testing.assert_allclose(node[name], value, atol=1e-9, err_msg=name)
     _, uv_l, uv_r = gt_correspondences(rig)
     rect_l = cv2.undistortPoints(uv_l[:, None], node["K1"], node["D1"], R=R1, P=P1)[:, 0]
     rect_r = cv2.undistortPoints(uv_r[:, None], node["K2"], node["D2"], R=R2, P=P2)[:, 0]
@@ -231,7 +233,8 @@ def test_rectify_pair_aligns_rows_of_tracked_features(rendered):
 def test_rectified_cloud_depth_matches_the_renderer(rendered):
     left, right, depth = rendered
     cal = make_cal(RENDER, (256, 128))
-    points, colors = C.rectified_cloud(*C.rectify_pair(cal, left, right))
+    left_rect, right_rect, rect = C.rectify_pair(cal, left, right)
+    points, colors = C.rectified_cloud(left_rect, right_rect, rect)
     assert len(points) > 10_000 and colors.shape == (len(points), 3) and colors.dtype == np.uint8
     # each point in W projected into the left image (K [A | 0]) must sit at the renderer's depth there
     K = true_rig(RENDER)[0]
@@ -244,9 +247,11 @@ def test_rectified_cloud_depth_matches_the_renderer(rendered):
     rel = np.abs(x_opt[inside][seen, 2] - truth[seen]) / truth[seen]
     assert np.median(rel) < 0.05                                                # measured 2.0 %
     assert np.median(points[:, 0]) == pytest.approx(np.median(truth[seen]), rel=0.05)   # x forward = depth
-    # the colour is the left image's at that pixel (the rectified view's copy of it)
-    diff = np.abs(colors[inside][seen].astype(int) - left[uv[inside][seen, 1], uv[inside][seen, 0], ::-1])
-    assert np.median(diff) < 20
+    # each point is a pixel of the left rectified view (P1 R1 x_opt) and has its colour, as RGB
+    h = (x_opt @ rect.R1.T) @ rect.P1[:, :3].T
+    pixel = np.round(h[:, :2] / h[:, 2:]).astype(int)
+    np.testing.assert_allclose(h[:, :2] / h[:, 2:], pixel, atol=1e-3)
+    np.testing.assert_array_equal(colors, left_rect[pixel[:, 1], pixel[:, 0], ::-1])
 
 
 # --- viewers' files, write_all, calibration.json ------------------------------------------------------------------

@@ -31,7 +31,7 @@ def command_parser(command: str, doc: str | None, quiet: bool = True) -> argpars
 
 
 def add_quiet(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """--quiet: no progress bar (long work shows one on a terminal, and lines in a log; docs/README)."""
+    """--quiet: no progress bar (long work shows one on a terminal and plain lines in a log)."""
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 

@@ -18,6 +18,7 @@ COMMANDS = {
     "eval": ("pipeline.evaluate", "predict a split to predictions.parquet, then score it (per-parameter tables)"),
     "experiment": ("pipeline.experiment", "train and evaluate the paper's methods and ablation over seeds"),
     "review": ("pipeline.review", "log predictions and reprojected point clouds to rerun (.rrd) and MCAP"),
+    "calibrate": ("pipeline.calibrate", "calibrate your own stereo pair(s): network prior + two-view geometry"),
     "demo": ("pipeline.demo", "run the whole path on a small synthetic set"),
 }
 

@@ -243,6 +243,54 @@ def score(predictions: Path, out: Path | None = None, check_checkpoint: bool = T
     return {"scores": scores, "markdown": markdown}
 
 
+# --- pipeline calibrate's results (calibrations.parquet): network, geometry and hybrid on the same pairs -------
+
+def _direction_error_deg(frame: pd.DataFrame, who: str) -> np.ndarray:
+    t = frame[[f"{who}_{c}" for c in ("tx", "ty", "tz")]].to_numpy(np.float64)
+    g = frame[[f"gt_{c}" for c in ("tx", "ty", "tz")]].to_numpy(np.float64)
+    cos = (t * g).sum(1) / (np.linalg.norm(t, axis=1) * np.linalg.norm(g, axis=1))
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def calibration_scores(frame: pd.DataFrame) -> pd.DataFrame:
+    """One row per method over the pairs every method answered (same N): raw errors in physical units, the
+    fraction of errors inside the 1-sigma (68 %) interval, and the pairs without a geometric fit."""
+    common = set.intersection(*(set(g.key) for _, g in frame.groupby("method")))
+    rows = []
+    for method, g in frame[frame.key.isin(common)].groupby("method", sort=False):
+        fx_rel = (g.pred_fx - g.gt_fx).abs() / g.gt_fx * 100
+        pitch = to_display("pitch", (g.pred_pitch - g.gt_pitch).abs())
+        direction = _direction_error_deg(g, "pred")
+        inside = {p: float(((g[f"pred_{p}"] - g[f"gt_{p}"]).abs() <= g[f"sigma_{p}"]).mean())
+                  for p in ("fx", "pitch", "b")}
+        rows.append({"method": method, "N": len(g), "fx rel. error mean %": fx_rel.mean(),
+                     "fx rel. error median %": fx_rel.median(), "θp MAE deg": pitch.mean(),
+                     "θp median deg": pitch.median(), "t-direction mean deg": direction.mean(),
+                     "t-direction median deg": float(np.median(direction)),
+                     "t-direction > 10 deg %": float((direction > 10).mean() * 100),
+                     "d nMAE %": float(((g.pred_d - g.gt_d).abs() / g.gt_d).mean() * 100),
+                     "b MAE m": float((g.pred_b - g.gt_b).abs().mean()),
+                     "68 % holds fx": inside["fx"], "68 % holds θp": inside["pitch"], "68 % holds b": inside["b"],
+                     "no geometric fit": int((g.model == "prior").sum()) if method != "network" else 0})
+    return pd.DataFrame(rows)
+
+
+def score_calibrations(path: Path) -> str:
+    """The markdown table of calibration_scores for a calibrations.parquet (needs its gt_ columns)."""
+    try:
+        frame = pd.read_parquet(path)
+    except (OSError, ValueError) as err:
+        raise EvalError(f"{path}: not a readable calibrations file ({err})") from err
+    missing = [f"gt_{p}" for p in PARAMS if f"gt_{p}" not in frame]
+    if missing:
+        raise EvalError(f"{path}: no ground truth (columns {missing[:3]}...): calibrate --shards writes it")
+    table = calibration_scores(frame)
+    header = "| " + " | ".join(table.columns) + " |\n|" + "---|" * len(table.columns) + "\n"
+    body = "".join("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r) + " |\n"
+                   for r in table.itertuples(index=False))
+    return f"Calibration of {path} (errors in original-image pixels; 68 %: |error| <= sigma)\n\n" + header + body
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("eval", __doc__)
     parser.add_argument("--run", type=Path, help="training run folder (with best.pt / last.pt)")
@@ -251,6 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--split", default="test", help="split to evaluate (default test)")
     parser.add_argument("--out", type=Path, help="output folder (predictions.parquet, scores.*)")
     parser.add_argument("--score", type=Path, metavar="PREDICTIONS", help="only score this predictions file")
+    parser.add_argument("--calibrations", type=Path, metavar="CALIBRATIONS",
+                        help="score pipeline calibrate's calibrations.parquet (network, geometry, hybrid rows)")
     parser.add_argument("--batch-size", type=int, default=64, help="samples per forward pass (default 64)")
     parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0)")
     return parser
@@ -259,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.calibrations is not None:
+            print(score_calibrations(args.calibrations))
+            return 0
         if args.score is None:
             if not (args.run and args.shards and args.out):
                 raise EvalError("--run, --shards and --out are needed to predict (or --score PREDICTIONS)")

@@ -1,0 +1,326 @@
+"""`pipeline calibrate`: the calibration of your own stereo pair(s), in the original images' pixels.
+
+    pipeline calibrate LEFT RIGHT --out OUT [--run RUN]      one pair
+    pipeline calibrate FOLDER --out OUT [--run RUN]          every pair found in a folder
+    pipeline calibrate --shards SHARDS --split test --out OUT --run RUN    the raw pairs a split's index points to
+
+Per pair: SIFT matches and MAGSAC++ two-view models (pipeline/matching.py) on the full-resolution images, then
+the MAP solver (model/solver.py): Levenberg-Marquardt on a robust Sampson error plus a prior on every parameter.
+Without --run the prior is weak and generic; with a trained run the network's prediction and its sigma are the
+prior (the resize to the network's input undone exactly). What two views cannot give (b and |t|: metric scale;
+f of a rectified pair; t of a pure rotation) comes from the prior and calibration.json says so.
+
+A folder's pairs: LEFT/RIGHT subfolders (left/ and right/, any case) with the same file names, or files whose
+names differ only in left <-> right (LeftRGB_0001.png / RightRGB_0001.png, x_leftImg8bit.png / x_rightImg8bit.png)
+or im0 <-> im1 (Middlebury). Each pair's files go to OUT/<pair>/ (OUT itself for one pair): calibration.json,
+calibration.yaml (OpenCV), camera.json (Cityscapes), calib.txt (KITTI), left_rect.png / right_rect.png,
+calibration.rrd / calibration.mcap (docs/calibration-outputs.md). OUT/calibrations.parquet has a row per pair and
+method (geometry, and with --run also network and hybrid), with the ground truth when --shards gives it; `pipeline
+eval --calibrations OUT/calibrations.parquet` scores it. A pair that cannot be used is listed in OUT/rejects.json
+with the reason and the others go on; the exit status is 0 when every pair was calibrated, 1 when some were
+rejected, 2 when none was (or the inputs are unusable).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from model import camera, solver
+from model.config import check_keys
+from model.parameters import PARAMS
+from pipeline import matching
+from pipeline.calibration import Calibration, write_all
+from pipeline.cli import command_parser, report_error
+from pipeline.decode import RejectError, decode_image
+from pipeline.progress import progress_bar
+from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
+from pipeline.transforms import resize_image
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
+METHODS = ("network", "geometry", "hybrid")   # rows of calibrations.parquet: the prior alone, geometry with the
+                                              # generic prior, geometry with the network's prior
+# Settings of calibrate; one comment per key. Unknown keys are errors.
+DEFAULTS = {
+    "reference_pixels": [[0.3, 0.85], [0.7, 0.85]],   # d's pixels as (u, v) fractions of the right image (the
+                                                      # ingest's targets: low in the image, where the road is)
+    "min_contrast": 2.0,                              # grey-level std below which an image counts as blank
+    "matching": {},                                   # overrides of pipeline/matching.py's DEFAULTS
+    "solver": {},                                     # overrides of model/solver.py's DEFAULTS
+}
+
+
+class CalibrateError(Exception):
+    """Inputs that cannot be calibrated at all: reported and exit code 2."""
+
+
+@dataclass
+class Pair:
+    name: str                 # OUT/<name>/ for this pair; [A-Za-z0-9_-.]
+    left: Path
+    right: Path
+    truth: dict | None = None  # the ten parameters (original pixels) when the pair comes from shards
+    refs: list | None = None   # d's reference pixels (original pixels of the right image); None: the defaults
+
+
+# --- finding the pairs ------------------------------------------------------------------------------------------
+
+_SIDES = ((re.compile("left", re.I), "right"), (re.compile(r"(?<![0-9])im0(?![0-9])"), "im1"))
+
+
+def _partner(name: str) -> str | None:
+    """The right image's file name of a left image's, or None: left -> right (case kept), im0 -> im1."""
+    for pattern, other in _SIDES:
+        if pattern.search(name):
+            return pattern.sub(lambda m: other.upper() if m.group().isupper() else
+                               other.capitalize() if m.group()[0].isupper() else other, name)
+    return None
+
+
+def _safe(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "pair"
+
+
+def find_pairs(inputs: list[str]) -> list[Pair]:
+    """LEFT RIGHT, or one FOLDER of pairs (see the module docstring); CalibrateError when nothing is found."""
+    paths = [Path(p) for p in inputs]
+    if len(paths) == 2 and all(p.is_file() for p in paths):
+        return [Pair(_safe(paths[0].stem), paths[0], paths[1])]
+    if len(paths) != 1 or not paths[0].is_dir():
+        missing = [str(p) for p in paths if not p.exists()]
+        raise CalibrateError(f"{', '.join(missing) or ' '.join(inputs)}: give LEFT RIGHT image files or one folder "
+                             "of pairs" + (" (not found)" if missing else ""))
+    root = paths[0]
+    images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    pairs = []
+    for left in images:
+        rel = left.relative_to(root)
+        parts = list(rel.parts)
+        sides = [i for i, part in enumerate(parts[:-1]) if part.lower() == "left"]
+        if sides:   # LEFT/ and RIGHT/ folders with the same names
+            parts[sides[-1]] = _partner(parts[sides[-1]])
+            right = root.joinpath(*parts)
+        else:
+            other = _partner(rel.name)
+            right = left.with_name(other) if other else None
+        if right is not None and right != left and right.is_file():
+            pairs.append(Pair(_safe(str(rel.with_suffix(""))), left, right))
+    if not pairs:
+        raise CalibrateError(f"{root}: no stereo pair found (left/ and right/ folders, or names with left/right or "
+                             "im0/im1)")
+    return pairs
+
+
+def shard_pairs(spec: str, split: str) -> list[Pair]:
+    """The raw pairs a split of ingested shards points to (index source_left / source_right under the ingest's
+    root), each with its ground truth in the raw images' pixels."""
+    from pipeline.loader import ShardError, resolve_shards
+    try:
+        shards = resolve_shards(spec)
+        rows = shards.index(split)
+    except (ShardError, KeyError, OSError) as err:
+        raise CalibrateError(f"{spec}: {err!r} (split {split!r})") from err
+    root = Path(shards.manifest["config"]["root"])
+    if shards.manifest.get("labelled_camera") != "right":
+        raise CalibrateError(f"{shards.manifest_path}: calibrate scores rigs labelled as the right camera relative "
+                             f"to the left (CVGL), these are {shards.manifest.get('labelled_camera')!r}")
+    pairs = []
+    for r in rows.to_dict("records"):
+        sx, sy, ox, oy = r["scale_x"], r["scale_y"], r["offset_x"], r["offset_y"]
+        truth = stored_to_original({p: r[p] for p in PARAMS}, sx, sy, ox, oy)
+        refs = [((u + 0.5 - ox) / sx - 0.5, (v + 0.5 - oy) / sy - 0.5) for u, v in zip(r["ref_u"], r["ref_v"])]
+        pairs.append(Pair(_safe(r["key"]), root / r["source_left"], root / r["source_right"], truth, refs))
+    return pairs
+
+
+# --- the network's prior ----------------------------------------------------------------------------------------
+
+def stored_to_original(values: dict, sx: float, sy: float, ox: float = 0.0, oy: float = 0.0,
+                       sigma: bool = False) -> dict:
+    """Parameters (or, sigma=True, their sigmas) at a stored size back in the original image's pixels: the resize
+    u' = (u + 0.5) s - 0.5 + o undone (camera.rescale_intrinsics with the inverse factors); d scales with fx."""
+    out = dict(values)
+    if sigma:
+        for p, s in (("fx", sx), ("fy", sy), ("px", sx), ("py", sy), ("d", sx)):
+            out[p] = values[p] / s
+        return out
+    K = camera.intrinsics_matrix(*camera.as_float64([[values[p]] for p in ("fx", "fy", "px", "py")]))
+    inverse = camera.as_float64([[1.0 / sx], [1.0 / sy], [-ox / sx], [-oy / sy]])
+    fx, fy, px, py = (float(v[0]) for v in camera.matrix_to_intrinsics(camera.rescale_intrinsics(K, *inverse)))
+    out.update(fx=fx, fy=fy, px=px, py=py, d=values["d"] / sx)
+    return out
+
+
+class NetworkPrior:
+    """A trained run's predictions, with sigma, as a prior {name: (mu, sigma)} in the original image's pixels."""
+
+    def __init__(self, run: Path, ckpt: str = "best"):
+        from pipeline.evaluate import EvalError, load_model
+        try:
+            self.model, state = load_model(run, ckpt)
+        except EvalError as err:
+            raise CalibrateError(str(err)) from err
+        self.size = state["trained_on"]["image_size"]
+        self.relative = state["trained_on"].get("labelled_camera") == "right"
+
+    @torch.no_grad()
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> dict:
+        height0, width0 = left.shape[:2]
+        w, h = self.size
+        batch = {name: torch.from_numpy(np.ascontiguousarray(resize_image(image, w, h)[:, :, ::-1]
+                                                                .transpose(2, 0, 1))).float()[None] / 255.0
+                 for name, image in (("left", left), ("right", right))}
+        out = self.model.predict_with_sigma(batch)
+        mu = {p: float(v) for p, v in zip(PARAMS, out["params"][0].double())}
+        sd = {p: float(v) for p, v in zip(PARAMS, out["sigma"][0].double())}
+        sx, sy = w / width0, h / height0
+        mu, sd = stored_to_original(mu, sx, sy), stored_to_original(sd, sx, sy, sigma=True)
+        names = PARAMS if self.relative else ("fx", "fy", "px", "py", "b", "d")   # an absolute pose says nothing of
+        return {p: (mu[p], max(sd[p], 1e-9)) for p in names}                       # the right camera's relative one
+
+
+# --- one pair ---------------------------------------------------------------------------------------------------
+
+def read_image(path: Path) -> np.ndarray:
+    try:
+        return decode_image(path.read_bytes(), str(path))
+    except OSError as err:
+        raise RejectError("unreadable_image", f"{path}: {err.strerror or err}") from err
+
+
+def check_pair(left: np.ndarray, right: np.ndarray, pair: Pair, config: dict) -> None:
+    """Reject what no calibration can come from: different sizes, a blank image, the same image twice."""
+    if left.shape != right.shape:
+        raise RejectError("size_mismatch", f"{pair.right}: {right.shape[1]}x{right.shape[0]}, but {pair.left} is "
+                                           f"{left.shape[1]}x{left.shape[0]}: a stereo pair shares one image size")
+    for path, image in ((pair.left, left), (pair.right, right)):
+        if float(image.std()) < config["min_contrast"]:
+            raise RejectError("blank_image", f"{path}: blank image (grey-level std {image.std():.2f})")
+    if np.array_equal(left, right):
+        raise RejectError("identical_images", f"{pair.left} and {pair.right} are the same image: no stereo")
+
+
+def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list) -> Calibration:
+    flags = {k: bool(v) for k, v in result.flags.items()}
+    sources = {k: ("geometry+prior" if v == "geometry" else "geometry" if v == "triangulation" else v)
+               for k, v in result.sources.items()}
+    return Calibration(params=dict(result.params), sigma=dict(result.sigma), image_size=size, model=result.model,
+                       yaw=result.yaw, roll=result.roll, sigma_yaw=result.sigma_yaw, sigma_roll=result.sigma_roll,
+                       inliers=int(result.inliers),
+                       sampson_rms_px=None if result.model == "prior" or not math.isfinite(result.sampson_rms_px)
+                       else float(result.sampson_rms_px),
+                       flags=flags, reference_pixels=[tuple(map(float, r)) for r in refs], sources=sources)
+
+
+def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Path) -> list[dict]:
+    """Calibrate one pair, write its files to `out`; returns its rows of calibrations.parquet."""
+    left, right = read_image(pair.left), read_image(pair.right)
+    check_pair(left, right, pair, config)
+    height, width = left.shape[:2]
+    refs = pair.refs or [((width - 1) * u, (height - 1) * v) for u, v in config["reference_pixels"]]
+    matches = matching.match_pair(left, right, config["matching"])
+    network = prior(left, right) if prior is not None else None
+    results = {"geometry": solver.solve(matches, None, refs, config["solver"])}
+    if network is not None:
+        results["hybrid"] = solver.solve(matches, network, refs, config["solver"])
+    chosen = results.get("hybrid", results["geometry"])
+    write_all(to_calibration(chosen, (width, height), refs), left, right, out)
+    rows = [_row(pair, method, r.params, r.sigma, r.model, r.flags, r.inliers, r.seconds)
+            for method, r in results.items()]
+    if network is not None:
+        filled = solver.merge_prior(network, width, height)
+        rows.append(_row(pair, "network", {p: filled[p][0] for p in PARAMS}, {p: filled[p][1] for p in PARAMS},
+                         "prior", {}, 0, 0.0))
+    return rows
+
+
+def _row(pair: Pair, method: str, params: dict, sigma: dict, model: str, flags: dict, inliers: int,
+         seconds: float) -> dict:
+    row = {"key": pair.name, "method": method, "model": model, "inliers": int(inliers), "seconds": float(seconds),
+           **{f"pred_{p}": float(params[p]) for p in PARAMS}, **{f"sigma_{p}": float(sigma[p]) for p in PARAMS},
+           **{f"flag_{k}": bool(v) for k, v in flags.items()}}
+    if pair.truth is not None:
+        row.update({f"gt_{p}": float(pair.truth[p]) for p in PARAMS})
+    return row
+
+
+# --- the command ------------------------------------------------------------------------------------------------
+
+def make_config(overrides: dict) -> dict:
+    check_keys(overrides, DEFAULTS, "calibrate config", CalibrateError)
+    config = json.loads(json.dumps({**DEFAULTS, **overrides}))
+    try:
+        matching.make_config(config["matching"])
+        solver.make_config(config["solver"])
+    except ValueError as err:
+        raise CalibrateError(str(err)) from err
+    return config
+
+
+def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, progress: bool = True) -> dict:
+    """Calibrate every pair; returns {"rows": n, "calibrated": n, "rejects": [...]}."""
+    prior = NetworkPrior(run) if run is not None else None
+    out.mkdir(parents=True, exist_ok=True)
+    rows, rejects = [], []
+    with progress_bar(total=len(pairs), desc="calibrate", unit="pair", enabled=progress) as bar:
+        for pair in pairs:
+            try:
+                rows += calibrate_pair(pair, prior, config, out if len(pairs) == 1 else out / pair.name)
+            except RejectError as err:
+                rejects.append({"pair": pair.name, "left": str(pair.left), "right": str(pair.right),
+                                "kind": err.kind, "reason": err.reason})
+            except ValueError as err:   # the matcher's or the writers' word on an input they cannot use
+                rejects.append({"pair": pair.name, "left": str(pair.left), "right": str(pair.right),
+                                "kind": "unusable_input", "reason": f"{pair.left}: {err}"})
+            bar.update(1)
+    if rows:
+        import pyarrow as pa
+        write_parquet_atomic(out / "calibrations.parquet", pa.Table.from_pylist(rows))
+    write_json_atomic(out / "rejects.json", rejects)
+    return {"rows": len(rows), "calibrated": len({r["key"] for r in rows}), "rejects": rejects}
+
+
+def build_parser():
+    parser = command_parser("calibrate", __doc__)
+    parser.add_argument("inputs", nargs="*", help="LEFT RIGHT image files, or one folder of pairs")
+    parser.add_argument("--shards", help="calibrate the raw pairs of a split of these shards instead")
+    parser.add_argument("--split", default="test", help="with --shards: the split (default test)")
+    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--run", type=Path, help="a trained run (pipeline train): its network is the prior")
+    parser.add_argument("--config", type=Path, help="TOML of settings (DEFAULTS' keys; [matching], [solver])")
+    parser.add_argument("--limit", type=int, default=0, help="at most this many pairs (0: all)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        import tomllib
+        overrides = tomllib.loads(args.config.read_text()) if args.config else {}
+        config = make_config(overrides)
+        if bool(args.shards) == bool(args.inputs):
+            raise CalibrateError("give LEFT RIGHT, a FOLDER, or --shards (one of them)")
+        pairs = shard_pairs(args.shards, args.split) if args.shards else find_pairs(args.inputs)
+        pairs = pairs[:args.limit] if args.limit else pairs
+        summary = calibrate(pairs, args.out, args.run, config, progress=not args.quiet)
+    except (CalibrateError, OSError, ValueError) as err:
+        return report_error("calibrate", err)
+    for reject in summary["rejects"]:
+        print(f"pipeline calibrate: rejected {reject['pair']}: {reject['reason']}", file=sys.stderr)
+    print(f"{args.out}: {summary['calibrated']} of {len(pairs)} pairs calibrated"
+          + (f", {len(summary['rejects'])} rejected (rejects.json)" if summary["rejects"] else ""))
+    if not summary["calibrated"]:
+        return 2
+    return 1 if summary["rejects"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -13,6 +13,9 @@ output k only. Fixes of the published code (docs/method.md):
   which is orthonormal by construction (see published_rotation_terms);
 - besides the paper's sigmoid weights, which collapse to 0, an uncertainty
   weighting that cannot collapse, and fixed weights.
+Beyond the paper: a Laplace NLL trains the σ heads (model/uncertainty.py) with the
+predicted values detached, so it leaves the paper's terms and their gradients as
+they are; it is added to the total with its own weight, outside the weighting.
 """
 
 from __future__ import annotations
@@ -23,12 +26,15 @@ from torch import nn
 from model import camera
 from model.config import check_keys
 from model.parameters import PARAMS
+from model.uncertainty import STD_PER_SCALE, half_width, laplace_nll
 
 # Defaults of build_loss; one comment per key. Unknown keys are errors.
 LOSS_DEFAULTS = {
     "loss": "ugcl-vp-wc-r",     # baseline, cpl, ugcl-vp, ugcl-vp-wc, ugcl-vp-wc-r
     "weighting": "uncertainty",  # sigmoid (the paper's learnable omega), uncertainty (Kendall; cannot collapse), fixed
     "dense_points": 0,          # > 0: add a dense CPL term over this many pixels of the stored disparity map
+    "sigma_weight": 1.0,        # weight of the σ heads' Laplace NLL in the total (>= 0; 0: the σ heads stay
+                                # untrained). It never changes the predicted values' gradient
 }
 LOSSES = ("baseline", "cpl", "ugcl-vp", "ugcl-vp-wc", "ugcl-vp-wc-r")
 WEIGHTINGS = ("sigmoid", "uncertainty", "fixed")
@@ -123,6 +129,7 @@ class CalibrationLoss(nn.Module):
         self.d_floor = d_floor
         config = loss_config(config)
         self.name, self.dense_points = config["loss"], config["dense_points"]
+        self.sigma_weight = float(config["sigma_weight"])
         self.scaler = scaler
         self.register_buffer("proxy_scale", proxy_scale.float().clamp_min(1e-3))
         groups = ("cam",) if self.name == "baseline" else ("cam", "3d") if self.name == "cpl" else ("cam", "3d", "con")
@@ -181,7 +188,26 @@ class CalibrationLoss(nn.Module):
         else:
             losses["total"], weights = self.weighting(losses)
             metrics.update(weights)
+        losses["sigma"] = self.sigma_term(pred, gt_norm, metrics)
+        losses["total"] = losses["total"] + self.sigma_weight * losses["sigma"]
         return losses, metrics
+
+    def sigma_term(self, pred: dict, gt_norm: torch.Tensor, metrics: dict) -> torch.Tensor:
+        """The σ heads' Laplace NLL on the normalised parameters, mean over the ten, with μ detached: its
+        gradient reaches the σ heads only. Metrics: each σ (std) in physical units and whether the error lies
+        in its 68 % interval."""
+        if "log_scale" not in pred:
+            raise ValueError("the prediction has no 'log_scale' (the σ heads' output); models of "
+                             "model/network.py give it")
+        log_scale = pred["log_scale"].to(gt_norm.dtype)
+        nll = laplace_nll(pred["params"].detach(), log_scale, gt_norm)
+        sigma = STD_PER_SCALE * torch.exp(log_scale.detach())      # normalised units: the error is too
+        err = (pred["params"].detach() - gt_norm).abs()
+        std = self.scaler.std.to(gt_norm.dtype)
+        for i, p in enumerate(PARAMS):
+            metrics[f"sigma/{p}"] = sigma[:, i] * std[i]
+            metrics[f"in68/{p}"] = (err[:, i] <= half_width(sigma[:, i], 0.68)).to(gt_norm.dtype)
+        return nll.mean(-1)
 
     def dense_term(self, pred_phys, gt_phys, batch, scale):
         """CPL over many pixels of the stored disparity map (d from the map), disentangled like the paper's."""
@@ -207,6 +233,8 @@ def loss_config(overrides: dict) -> dict:
         raise ValueError(f"unknown loss {config['loss']!r}; choose from {LOSSES}")
     if config["weighting"] not in WEIGHTINGS:
         raise ValueError(f"unknown weighting {config['weighting']!r}; choose from {WEIGHTINGS}")
+    if not (isinstance(config["sigma_weight"], (int, float)) and config["sigma_weight"] >= 0):
+        raise ValueError(f"sigma_weight must be a number >= 0, got {config['sigma_weight']!r}")
     return config
 
 

@@ -2,8 +2,10 @@
 
 Every model maps a batch {"left": (B,3,H,W), "right": (B,3,H,W)} (images in
 [0,1]) to {"params": (B,10) in the normalised space of the manifest's label
-statistics, "rotation": (B,3,3) a free (not orthonormalised) world-to-optical
-rotation}; `ParamScaler` converts to physical units.
+statistics, "log_scale": (B,10) the log of each parameter's Laplace scale in
+that space (model/uncertainty.py), "rotation": (B,3,3) a free (not
+orthonormalised) world-to-optical rotation}; `ParamScaler` converts to physical
+units, and `CalibrationModel.predict_with_sigma` gives values and σ (std) in them.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from model.backbones import BACKBONES, build_backbone, conv_bn
 from model.config import check_keys
 from model.parallax import ParallaxBranch, grey
 from model.parameters import PARAMS
+from model.uncertainty import STD_PER_SCALE, floor_log_scale
 
 
 # Defaults of build_model; one comment per key. Unknown keys are errors.
@@ -58,7 +61,12 @@ class ParamScaler(nn.Module):
 
 
 class ParamHeads(nn.Module):
-    """One small MLP per parameter (120-84-1 in the paper) and a free 3x3 rotation head."""
+    """One small MLP per parameter (120-84-1 in the paper), a free 3x3 rotation head, and a σ head: one MLP of
+    the same shape with a log-scale output per parameter (model/uncertainty.py).
+
+    The σ head reads the features detached: its loss trains it alone, so the paper's heads, towers and losses
+    learn exactly what they learn without it.
+    """
 
     def __init__(self, features: int, hidden=(120, 84), names=PARAMS):
         super().__init__()
@@ -72,12 +80,17 @@ class ParamHeads(nn.Module):
 
         self.heads = nn.ModuleList(mlp(1) for _ in names)
         self.rotation = mlp(9)
+        # drawn from a fork of the RNG: every other weight starts as it did before the σ heads existed, so a
+        # seed trains the paper's network to the same weights with and without them
+        with torch.random.fork_rng(devices=[]):
+            self.log_scale = mlp(len(names))
 
     def forward(self, f):
         params = torch.cat([h(f) for h in self.heads], -1)
         # start at A, the world-to-optical rotation of a level camera, plus a learned correction
         base = torch.tensor(camera.FLU_TO_OPTICAL, device=f.device, dtype=f.dtype)
-        return {"params": params, "rotation": base + self.rotation(f).view(-1, 3, 3)}
+        return {"params": params, "log_scale": floor_log_scale(self.log_scale(f.detach())),
+                "rotation": base + self.rotation(f).view(-1, 3, 3)}
 
 
 class StereoNet(nn.Module):
@@ -113,8 +126,10 @@ class StereoNet(nn.Module):
         K = camera.intrinsics_matrix(p["fx"].clamp_min(1.0), p["fy"].clamp_min(1.0), p["px"], p["py"])
         g = self.parallax(batch["left"], batch["right"], K, p["pitch"])
         # the towers' features are context here, not trained by it: the towers learn K, d and pitch, the branch b and t
-        second = self.parallax_heads(torch.cat([f.detach(), g], -1))["params"]
-        return {"params": torch.cat([out["params"], second], -1)[:, self.order], "rotation": out["rotation"]}
+        second = self.parallax_heads(torch.cat([f.detach(), g], -1))
+        return {"params": torch.cat([out["params"], second["params"]], -1)[:, self.order],
+                "log_scale": torch.cat([out["log_scale"], second["log_scale"]], -1)[:, self.order],
+                "rotation": out["rotation"]}
 
 
 class DeepFocal(nn.Module):
@@ -164,6 +179,26 @@ class CalibrationModel(nn.Module):
 
     def forward(self, batch):
         return self.net(batch)
+
+    def predict_with_sigma(self, batch) -> dict:
+        """{"params": (B,10), "sigma": (B,10)} in physical units: the values and the standard deviation of each
+        one's predicted Laplace (√2 · scale · the label std; model/uncertainty.py)."""
+        out = self.net(batch)
+        return {"params": self.scaler.physical(out["params"]),
+                "sigma": STD_PER_SCALE * torch.exp(out["log_scale"]) * self.scaler.std}
+
+
+class CheckpointError(ValueError):
+    """Weights that do not fit the model built for them."""
+
+
+def load_weights(model: CalibrationModel, state: dict, source) -> None:
+    """load_state_dict, with a clear error for a checkpoint made before the σ heads existed."""
+    missing = [k for k in model.state_dict() if k not in state]
+    if missing and all(".log_scale." in k for k in missing):
+        raise CheckpointError(f"{source}: a checkpoint without σ heads (made before per-parameter uncertainty; "
+                              f"no {missing[0]!r}): train it again")
+    model.load_state_dict(state)
 
 
 def model_config(overrides: dict) -> dict:

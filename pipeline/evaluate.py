@@ -1,8 +1,9 @@
 """`pipeline eval`: predict to a file, then score from that file (the paper's per-parameter tables, honestly).
 
 predict: EVAL/predictions.parquet, one row per sample of the split: key, split, every ground-truth and
-predicted parameter in physical units (gt_<p>, pred_<p>), and the proxies (X, Y, Z of the reference pixel,
-vanishing points, world-origin image) from both. The file's metadata names the checkpoint (path, sha256,
+predicted parameter in physical units (gt_<p>, pred_<p>), the predicted standard deviation of each
+(sigma_<p>, same units; model/uncertainty.py), and the proxies (X, Y, Z of the reference pixel, vanishing
+points, world-origin image) from both. The file's metadata names the checkpoint (path, sha256,
 epoch), the run and the shard manifest (sha256).
 
 score (also alone: `pipeline eval --score EVAL/predictions.parquet`): per-parameter MAE, median absolute
@@ -10,7 +11,8 @@ error and normalised MAE (MAE / mean |GT|, labelled so), divided by the true cou
 physical units (θp in degrees), in the paper's column order, with a constant-predictor row (the training
 split's mean, from the manifest) in every table. Refuses predictions made with another checkpoint than the
 one now in the run. The published notebooks divided the test error sum by the training-set size and the
-Daimler fx error by 10; these tables do neither.
+Daimler fx error by 10; these tables do neither. Then the σ calibration (pipeline/sigma_eval.py): the fraction
+of errors inside the 68 % and 95 % intervals, AUSE, and the sparsification plot (EVAL/sparsification.png).
 """
 
 from __future__ import annotations
@@ -28,12 +30,14 @@ import pyarrow.parquet as pq
 import torch
 
 from model.losses import projection_proxies, reference_points
-from model.network import ARCHITECTURE_KEYS, build_model
+from model.network import ARCHITECTURE_KEYS, CheckpointError, build_model, load_weights
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
+from pipeline.sigma_eval import format_sigma_tables, sigma_scores
 from pipeline.train import TrainError, to_device
+from viz.plots import plot_sparsification
 
 PROXIES = ("X", "Y", "Z", *(f"{n}_{k}" for n in ("vx", "vy", "vz", "wc") for k in range(3)))
 META_KEY = b"stereocal"
@@ -99,7 +103,10 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
                          "weights": ""}, {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
     if model.architecture != state["architecture"]:
         raise EvalError(f"{path}: architecture {state['architecture']} does not rebuild ({model.architecture})")
-    model.load_state_dict(state["model"])
+    try:
+        load_weights(model, state["model"], path)
+    except CheckpointError as err:
+        raise EvalError(str(err)) from err
     model.eval()
     caveat = ""
     if state["dataset"] != shards.dataset:
@@ -121,13 +128,15 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
         if not batch["keys"]:
             continue
         b = to_device(batch, torch.device("cpu"), False)
-        pred = model.scaler.physical(model(b)["params"]).double()
+        predicted = model.predict_with_sigma(b)
+        pred, sigma = predicted["params"].double(), predicted["sigma"].double()
         gt = batch["params"].double()
         proxy_pred, proxy_gt = _proxies(pred, batch["uv"].double()), _proxies(gt, batch["uv"].double())
         for i, key in enumerate(batch["keys"]):
             row = {"key": key, "split": split}
             row.update({f"gt_{p}": float(gt[i, j]) for j, p in enumerate(PARAMS)})
             row.update({f"pred_{p}": float(pred[i, j]) for j, p in enumerate(PARAMS)})
+            row.update({f"sigma_{p}": float(sigma[i, j]) for j, p in enumerate(PARAMS)})
             row.update({f"gt_{c}": float(proxy_gt[i, j]) for j, c in enumerate(PROXIES)})
             row.update({f"pred_{c}": float(proxy_pred[i, j]) for j, c in enumerate(PROXIES)})
             rows.append(row)
@@ -149,7 +158,7 @@ def write_predictions(path: Path, rows: list[dict], meta: dict) -> Path:
     table = pa.Table.from_pylist(rows)
     # units in each field's metadata: the data stay in SI units (θp in radians), whatever the tables print
     fields = [f.with_metadata({"unit": UNITS.get(f.name.split("_", 1)[-1], "1")})
-              if f.name.startswith(("gt_", "pred_")) else f for f in table.schema]
+              if f.name.startswith(("gt_", "pred_", "sigma_")) else f for f in table.schema]
     table = table.cast(pa.schema(fields)).replace_schema_metadata({META_KEY: json.dumps(meta).encode()})
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
@@ -220,7 +229,8 @@ def format_tables(scores: dict, meta: dict) -> tuple[str, str]:
 
 
 def score(predictions: Path, out: Path | None = None, check_checkpoint: bool = True) -> dict:
-    """Score a predictions file; writes scores.md, scores.csv, scores.json and run_config.json beside it."""
+    """Score a predictions file; writes scores.md, scores.csv, scores.json and run_config.json beside it, and
+    with sigma_<p> columns sigma.csv and sparsification.png."""
     frame, meta = read_predictions(predictions)
     out = out or predictions.parent
     ckpt = Path(meta["checkpoint"])
@@ -230,16 +240,23 @@ def score(predictions: Path, out: Path | None = None, check_checkpoint: bool = T
     train_means = {p: meta["label_stats_train"][p]["mean"] for p in PARAMS}
     scores = score_frame(frame, train_means)
     markdown, csv_text = format_tables(scores, meta)
+    sigma = sigma_scores(frame)
+    sigma_md, sigma_csv = format_sigma_tables(sigma)
+    markdown += "\n" + sigma_md
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "scores.md", markdown.encode())
     write_atomic(out / "scores.csv", csv_text.encode())
-    write_json_atomic(out / "scores.json", {**scores, "units": DISPLAY_UNITS, "split": meta["split"], "dataset": meta["dataset"],
+    if sigma is not None:
+        write_atomic(out / "sigma.csv", sigma_csv.encode())
+        plot_sparsification(sigma, out / "sparsification.png", f"Sparsification on the {meta['split']} split of "
+                            f"{meta['dataset']}, N = {sigma['N']} samples")
+    write_json_atomic(out / "scores.json", {**scores, "sigma": sigma, "units": DISPLAY_UNITS, "split": meta["split"], "dataset": meta["dataset"],
                                             "trained_on": meta["trained_on"], "caveat": meta["caveat"],
                                             "checkpoint": meta["checkpoint"], "checkpoint_sha256":
                                                 meta["checkpoint_sha256"], "manifest_sha256": meta["manifest_sha256"],
                                             "predictions_sha256": sha256_file(predictions)})
     write_json_atomic(out / "run_config.json", meta["run_config"])
-    return {"scores": scores, "markdown": markdown}
+    return {"scores": scores, "sigma": sigma, "markdown": markdown}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -272,7 +289,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"pipeline eval: error: {err}", file=sys.stderr)
         return 2
     print(result["markdown"])
-    print(f"written: {predictions}, {(args.out or predictions.parent) / 'scores.md'}, scores.csv, scores.json")
+    print(f"written: {predictions}, {(args.out or predictions.parent) / 'scores.md'}, scores.csv, scores.json"
+          + (", sigma.csv, sparsification.png" if result["sigma"] is not None else ""))
     return 0
 
 

@@ -29,7 +29,7 @@ import torch.distributed as dist
 
 from model.config import check_keys
 from model.losses import LOSS_DEFAULTS, build_loss
-from model.network import MODEL_DEFAULTS, build_model
+from model.network import MODEL_DEFAULTS, CheckpointError, build_model, load_weights
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
 from pipeline.sources import hold_out
@@ -64,6 +64,8 @@ TRAIN_DEFAULTS = {
 
 
 SELECTIONS = ("auto", "val", "carve", "")
+# the σ heads' NLL is left out of the choice of best.pt: the paper's method picks the same epoch with or without them
+SELECTION_RULE = "lowest validation total, σ NLL excluded"
 
 
 class TrainError(Exception):
@@ -277,7 +279,7 @@ class Selection:
 
     def record(self) -> dict:
         return {"split": self.split, "samples": self.samples, "rigs": self.rigs,
-                "rule": "lowest validation total" if self.split else "last epoch"}
+                "rule": SELECTION_RULE if self.split else "last epoch"}
 
 
 def _split_rows(shards, split: str, urls: list[str]):
@@ -335,7 +337,7 @@ class Run:
     scheduler: object
     amp: bool
     start: int = 0               # epochs done before this process (resume)
-    best: float = math.inf       # lowest validation total so far
+    best: float = math.inf       # lowest validation total so far (SELECTION_RULE)
     bad_epochs: int = 0          # epochs since it last improved
     rows: list = field(default_factory=list)        # metrics rows, one per epoch
     seen_keys: list = field(default_factory=list)   # record_keys: the keys this rank trained on
@@ -396,7 +398,10 @@ def resume(run: Run) -> None:
     if ckpt.get("selection") != run.selection.record():
         raise TrainError(f"{path}: selected on {ckpt.get('selection')}, this run would select on "
                          f"{run.selection.record()} (same shards and val_split / val_fraction / seed to resume)")
-    run.model.load_state_dict(ckpt["model"])
+    try:
+        load_weights(run.model, ckpt["model"], path)
+    except CheckpointError as err:
+        raise TrainError(str(err)) from err
     run.loss.load_state_dict(ckpt["loss"])
     run.optimizer.load_state_dict(ckpt["optimizer"])
     run.scheduler.load_state_dict(ckpt["scheduler"])
@@ -464,8 +469,9 @@ def end_epoch(run: Run, row: dict) -> bool:
             val = evaluate(run.module, run.selection, run.config, run.device, run.amp, run.amp)
             row.update({f"val/{k}": v / max(val["count"], 1) for k, v in val["sums"].items()})
             row["val_samples"], row["val_skipped"] = val["count"], val["skipped"]
-            improved = row["val/total"] < run.best
-            run.best, run.bad_epochs = (row["val/total"], 0) if improved else (run.best, run.bad_epochs + 1)
+            row["val/selected_on"] = row["val/total"] - run.loss.sigma_weight * row["val/sigma"]   # SELECTION_RULE
+            improved = row["val/selected_on"] < run.best
+            run.best, run.bad_epochs = (row["val/selected_on"], 0) if improved else (run.best, run.bad_epochs + 1)
         else:   # nothing to select on: best.pt is the last epoch, and there is no early stop
             improved = True
         run.rows.append(row)
@@ -545,6 +551,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="default ugcl-vp-wc-r")
     parser.add_argument("--weighting", choices=("sigmoid", "uncertainty", "fixed"), help="default uncertainty")
     parser.add_argument("--dense-points", type=int, help="dense CPL over this many disparity pixels (default 0)")
+    parser.add_argument("--sigma-weight", type=float,
+                        help="weight of the σ heads' Laplace NLL in the total (default 1.0; 0: σ untrained)")
     parser.add_argument("--epochs", type=int, help="default 10")
     parser.add_argument("--batch-size", type=int, help="default 32")
     parser.add_argument("--lr", type=float, help="default 1e-3")
@@ -589,7 +597,7 @@ def main(argv: list[str] | None = None) -> int:
         if dist.is_initialized():
             dist.destroy_process_group()
     if summary["rank"] == 0:
-        chosen = (f"best validation total {summary['best']:.4f}" if math.isfinite(summary["best"])
+        chosen = (f"best validation total {summary['best']:.4f} (σ NLL excluded)" if math.isfinite(summary["best"])
                   else "no selection split: best.pt is the last epoch")
         print(f"{summary['out']}: {summary['epochs']} epochs, {chosen} (metrics.csv, best.pt, last.pt)")
     return 0

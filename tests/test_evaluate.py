@@ -81,6 +81,69 @@ def test_stale_predictions_are_refused(tmp_path):
         evaluate.score(path)
 
 
+def laplace_rows(n: int, seed: int, sigma_factor: float = 1.0) -> list[dict]:
+    """Rows whose errors are drawn from a Laplace of a known scale per sample (scales spread over 20x), with
+    sigma_<p> = sigma_factor x its standard deviation √2 x scale."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in range(n):
+        row = {"key": f"k{i}", "split": "test"}
+        for p, v in TRAIN_MEANS.items():
+            scale = 0.01 * (1 + abs(v)) * 10 ** rng.uniform(0, 1.3)
+            row.update({f"gt_{p}": v, f"pred_{p}": v + rng.laplace(0.0, scale),
+                        f"sigma_{p}": sigma_factor * math.sqrt(2) * scale})
+        rows.append(row)
+    return rows
+
+
+def test_sigma_coverage_of_laplace_errors(tmp_path):
+    """Errors drawn from the predicted Laplace: about 68 % and 95 % inside the intervals (binomial sd at
+    N = 4000: 0.007 and 0.0035); a σ twice too large covers far more. Table, csv, json and plot written."""
+    import cv2
+    import pyarrow.parquet as pq
+    path = evaluate.write_predictions(tmp_path / "predictions.parquet", laplace_rows(4000, 0), meta())
+    assert pq.read_schema(path).field("sigma_pitch").metadata == {b"unit": b"rad"}
+    result = evaluate.score(path)
+    sigma = result["sigma"]
+    for p in PARAMS:
+        assert sigma["coverage"]["0.68"][p] == pytest.approx(0.68, abs=0.025), p
+        assert sigma["coverage"]["0.95"][p] == pytest.approx(0.95, abs=0.012), p
+        assert sigma["ause"][p] > 0   # a σ that knows the scale, not the draw: short of the oracle
+    wide = evaluate.score(evaluate.write_predictions(tmp_path / "wide" / "predictions.parquet",
+                                                     laplace_rows(4000, 0, 2.0), meta()))["sigma"]
+    assert all(wide["coverage"]["0.68"][p] > 0.85 for p in PARAMS)   # 1 - 0.32^2 = 0.90 expected
+    table = (tmp_path / "scores.md").read_text()
+    assert "σ calibration: N = 4000 samples" in table and "| in 68% interval |" in table and "θp (deg)" in table
+    assert json.loads((tmp_path / "scores.json").read_text())["sigma"]["N"] == 4000
+    assert pd.read_csv(tmp_path / "sigma.csv")["N"].eq(4000).all()
+    image = cv2.imread(str(tmp_path / "sparsification.png"))
+    assert image is not None and image.shape[1] >= 800
+
+
+def test_sparsification_curves_by_hand():
+    from pipeline.sigma_eval import FRACTIONS, ause, sparsification
+    err = np.array([4.0, 3.0, 2.0, 1.0])
+    quarter = int(np.flatnonzero(FRACTIONS == 0.25)[0])
+    right, oracle = sparsification(err, 0.5 * err)                        # σ proportional to |error|
+    np.testing.assert_array_equal(right, oracle)
+    assert right[0] == 1.0 and right[quarter] == pytest.approx(2.0 / 2.5)   # the 4 gone: mean(3, 2, 1) / 2.5
+    assert (np.diff(right) <= 0).all() and ause(FRACTIONS, right, oracle) == 0
+    wrong, _ = sparsification(err, 1.0 / err)                             # the smallest errors seem the surest
+    assert wrong[quarter] == pytest.approx(3.0 / 2.5) and (np.diff(wrong) >= 0).all()
+    assert ause(FRACTIONS, wrong, oracle) > 0.4
+    rng = np.random.default_rng(1)
+    big = rng.laplace(0.0, 1.0, 5000) * np.repeat([0.2, 5.0], 2500)       # σ that knows which half is noisy
+    by_sigma, by_error = sparsification(big, np.repeat([0.2, 5.0], 2500))
+    assert by_sigma[10] < 0.2 and (by_error <= by_sigma + 1e-12).all()    # half removed: only the quiet half left
+
+
+def test_predictions_without_sigma_are_scored_without_the_sigma_table(tmp_path):
+    path = evaluate.write_predictions(tmp_path / "p.parquet", rows_with(lambda g: g, [TRAIN_MEANS]), meta())
+    result = evaluate.score(path)
+    assert result["sigma"] is None and "σ calibration not scored" in result["markdown"]
+    assert not (tmp_path / "sparsification.png").exists()
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
@@ -106,6 +169,9 @@ def test_eval_end_to_end(trained, tmp_path):
     scores = json.loads((tmp_path / "scores.json").read_text())
     assert scores["N"] == len(test) and (tmp_path / "run_config.json").exists()
     assert "constant (train mean)" in r.stdout
+    assert f"σ calibration: N = {len(test)} samples" in r.stdout and (tmp_path / "sparsification.png").exists()
+    rows = train.read_metrics(trained / "run")
+    assert rows[0]["val/selected_on"] == pytest.approx(rows[0]["val/total"] - rows[0]["val/sigma"])
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--score", str(tmp_path / "predictions.parquet")],
                        capture_output=True, text=True)
     assert r.returncode == 0 and "N = " in r.stdout
@@ -143,6 +209,11 @@ def test_predictions_keep_si_units_in_the_field_metadata(trained, tmp_path):
     schema = pq.read_schema(path)
     assert schema.field("gt_pitch").metadata == {b"unit": b"rad"} and schema.field("pred_b").metadata == {b"unit": b"m"}
     assert schema.field("pred_fx").metadata == {b"unit": b"px"} and schema.field("gt_vx_0").metadata == {b"unit": b"1"}
+    # σ of every parameter after one epoch: finite, positive, in the parameter's unit
+    assert schema.field("sigma_pitch").metadata == {b"unit": b"rad"} and schema.field("sigma_b").metadata == {b"unit": b"m"}
+    frame, _ = evaluate.read_predictions(path)
+    sigma = frame[[f"sigma_{p}" for p in PARAMS]].to_numpy()
+    assert np.isfinite(sigma).all() and (sigma > 0).all()
 
 
 def test_eval_on_other_dataset_prints_the_caveat(trained, tmp_path):

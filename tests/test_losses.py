@@ -39,7 +39,9 @@ def prediction(b, noise=0.3, requires_grad=True):
     norm = scaler.normalise(b["params"]) + noise * torch.randn(b["params"].shape, generator=g, dtype=torch.float64)
     R = camera.world_to_optical_rotation(camera.pitch_to_rotation(b["params"][:, 9]))
     rot = R + 0.1 * torch.randn(R.shape, generator=g, dtype=torch.float64)   # not orthonormal
-    return {"params": norm.requires_grad_(requires_grad), "rotation": rot.requires_grad_(requires_grad)}
+    log_scale = 0.5 * torch.randn(norm.shape, generator=g, dtype=torch.float64) - 1.0
+    return {"params": norm.requires_grad_(requires_grad), "rotation": rot.requires_grad_(requires_grad),
+            "log_scale": log_scale.requires_grad_(requires_grad)}
 
 
 @pytest.mark.parametrize("loss", LOSSES)
@@ -157,7 +159,8 @@ def test_perfect_prediction_gives_zero_proxy_terms():
     b = batch(pitch=0.0)
     scaler = ParamScaler(STATS).double()
     R = camera.world_to_optical_rotation(camera.pitch_to_rotation(b["params"][:, 9]))
-    losses, _ = make("ugcl-vp-wc-r", "fixed")({"params": scaler.normalise(b["params"]), "rotation": R}, b)
+    losses, _ = make("ugcl-vp-wc-r", "fixed")({"params": scaler.normalise(b["params"]), "rotation": R,
+                                               "log_scale": torch.zeros(4, 10, dtype=torch.float64)}, b)
     for name in ("cam", "3d", "vp", "wc", "rot", "total"):
         assert losses[name].abs().max() < 1e-9, name
 
@@ -206,3 +209,101 @@ def test_one_config_check_names_the_nearest_key():
         build_loss({"wieghting": "fixed"}, None, {})
     with pytest.raises(KeyError, match="zzz"):
         check_keys({"zzz": 1}, {}, "x", KeyError)
+
+
+# --- the σ heads: a Laplace NLL beside the paper's losses -----------------------------------
+
+def test_sigma_nll_by_hand():
+    """|x - μ| / s + log s on the normalised parameters, mean over the ten, and σ (std) = √2 s std in metrics."""
+    import math
+    b = batch(B=2)
+    scaler = ParamScaler(STATS).double()
+    offsets = torch.linspace(-0.5, 0.4, 10, dtype=torch.float64)            # μ - x, normalised
+    scales = torch.linspace(0.1, 1.0, 10, dtype=torch.float64)              # s, normalised
+    pred = {"params": scaler.normalise(b["params"]) + offsets, "log_scale": scales.log().repeat(2, 1),
+            "rotation": camera.world_to_optical_rotation(camera.pitch_to_rotation(b["params"][:, 9]))}
+    by_hand = sum(abs(o) / s + math.log(s) for o, s in zip(offsets.tolist(), scales.tolist())) / 10
+    for weight in (0.0, 2.0):
+        loss = build_loss({"loss": "cpl", "weighting": "fixed", "sigma_weight": weight}, scaler, STATS).double()
+        losses, metrics = loss(pred, b)
+        assert losses["sigma"].tolist() == pytest.approx([by_hand] * 2, abs=1e-12)
+        paper = (losses["cam"] + losses["3d"]) / 2                          # fixed weighting, two groups
+        assert torch.allclose(losses["total"], paper + weight * by_hand, atol=1e-12)
+    fx = PARAMS.index("fx")
+    assert metrics["sigma/fx"].tolist() == pytest.approx([math.sqrt(2) * scales[fx].item() * 20.0] * 2)
+    # fx: |μ - x| = 0.5 against the 68 % half-width s ln(1/0.32) = 0.114: outside; θp: 0.4 against 1.14: inside
+    assert metrics["in68/fx"].tolist() == [0.0, 0.0] and metrics["in68/pitch"].tolist() == [1.0, 1.0]
+
+
+@pytest.mark.parametrize("loss", LOSSES)
+def test_sigma_term_gives_mu_no_gradient(loss):
+    b = batch(pitch=0.1)
+    pred = prediction(b)
+    losses, _ = make(loss)(pred, b)
+    g_mu, g_rot = grad_of(losses["sigma"], pred)
+    assert g_mu.abs().max() == 0 and g_rot.abs().max() == 0
+    (g_s,) = torch.autograd.grad(losses["sigma"].sum(), pred["log_scale"], retain_graph=True)
+    assert (g_s.abs() > 0).all()
+    # the total's gradient on μ is the paper's, whatever the σ weight
+    g_total = grad_of(losses["total"], pred)[0]
+    scaler = ParamScaler(STATS).double()
+    off = build_loss({"loss": loss, "sigma_weight": 0.0}, scaler, STATS).double()(pred, b)[0]["total"]
+    assert torch.equal(g_total, grad_of(off, pred)[0])
+
+
+@pytest.mark.parametrize("name", ["ugcl", "deephomo"])
+def test_sigma_heads_leave_every_other_weight_gradient_unchanged(name):
+    """The σ heads read detached features: with or without their NLL, every weight but theirs gets the same
+    gradient (towers, parallax branch, heads, rotation), and theirs get one only from the NLL."""
+    torch.manual_seed(0)
+    model = build_model({"model": name}, STATS)
+    x = {"left": torch.rand(2, 3, 48, 48), "right": torch.rand(2, 3, 48, 48), "uv": torch.full((2, 2), 20.0),
+         "params": batch(B=2, pitch=0.05, dtype=torch.float32)["params"]}
+    grads = {}
+    for weight in (0.0, 1.0):
+        loss = build_loss({"sigma_weight": weight}, model.scaler, STATS)
+        model.zero_grad()
+        loss(model(x), x)[0]["total"].sum().backward()
+        grads[weight] = {k: None if p.grad is None else p.grad.clone() for k, p in model.named_parameters()}
+    sigma_keys = [k for k in grads[1.0] if ".log_scale." in k]
+    assert sigma_keys
+    for k, g in grads[1.0].items():
+        if k in sigma_keys:
+            assert grads[0.0][k].abs().max() == 0 and g.abs().max() > 0, k
+        else:
+            assert (g is None and grads[0.0][k] is None) or torch.equal(g, grads[0.0][k]), k
+
+
+def test_sigma_heads_learn_where_the_labels_are_noisy():
+    """Features (x, flag): the label is x plus Laplace noise of scale 0.05 (flag 0) or 0.4 (flag 1), normalised.
+    The heads, trained on the baseline loss with the σ term, learn s of about those scales per group."""
+    from model.network import ParamHeads
+    g = torch.Generator().manual_seed(0)
+    n = 1024
+    flag = (torch.arange(n) % 2).double()
+    feats = torch.stack([torch.randn(n, generator=g, dtype=torch.float64), flag], -1)
+    u = torch.rand(n, 10, generator=g, dtype=torch.float64) - 0.5
+    noise = -u.sign() * torch.log1p(-2 * u.abs()) * (0.05 + 0.35 * flag)[:, None]     # Laplace(0, 0.05 or 0.4)
+    scaler = ParamScaler(STATS).double()
+    gt = scaler.physical(feats[:, :1] + noise)
+    heads = ParamHeads(2, (32,)).double()
+    loss = build_loss({"loss": "baseline"}, scaler, STATS).double()
+    opt = torch.optim.Adam(heads.parameters(), lr=1e-2)
+    for _ in range(300):
+        opt.zero_grad()
+        loss(heads(feats), {"params": gt})[0]["total"].mean().backward()
+        opt.step()
+    s = heads(feats)["log_scale"].detach().exp()
+    quiet, noisy = s[flag == 0].median().item(), s[flag == 1].median().item()
+    assert 0.03 < quiet < 0.09 and 0.3 < noisy < 0.55, (quiet, noisy)
+
+
+def test_a_checkpoint_without_sigma_heads_is_refused_clearly():
+    from model.network import CheckpointError, load_weights
+    model = build_model({"model": "deepfocal"}, STATS)
+    old = {k: v for k, v in model.state_dict().items() if ".log_scale." not in k}
+    with pytest.raises(CheckpointError, match="without σ heads"):
+        load_weights(model, old, "old.pt")
+    load_weights(model, model.state_dict(), "new.pt")
+    with pytest.raises(ValueError, match="sigma_weight must be a number >= 0"):
+        build_loss({"sigma_weight": -1.0}, ParamScaler(STATS), STATS)

@@ -207,7 +207,7 @@ def test_without_a_val_split_training_holds_out_train_rigs(shards, tmp_path, mon
     rigs = index[index.key.isin(held)].groupby(["town", "episode"]).ngroups
     n_rigs = index.groupby(["town", "episode"]).ngroups
     assert state["selection"] == {"split": "train", "samples": len(held), "rigs": rigs,
-                                  "rule": "lowest validation total"} and rigs == round(0.1 * n_rigs)
+                                  "rule": train.SELECTION_RULE} and rigs == round(0.1 * n_rigs)
     # whole rigs: every rig is either held out with all its samples or not at all
     assert index.assign(held=index.key.isin(held)).groupby(["town", "episode"]).held.nunique().max() == 1
     trained = set(json.loads((tmp_path / "run" / "keys.json").read_text())["0"])

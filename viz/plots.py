@@ -2,6 +2,7 @@
 
 plot_training_curves: one run's metrics rows (pipeline train's metrics.jsonl) to RUN/curves.png.
 plot_curves: one metric over epochs for several methods, mean and seed range (pipeline experiment).
+plot_sparsification: per parameter, the MAE left after removing the most uncertain samples (pipeline eval).
 Files are written atomically: a reader (or a viewer left open) never sees half a PNG.
 """
 
@@ -15,9 +16,9 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from pipeline.shards.writer import write_atomic
-from model.parameters import DISPLAY_UNITS, PARAMS, to_display
+from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, to_display
 
-__all__ = ["plot_curves", "plot_training_curves"]
+__all__ = ["plot_curves", "plot_sparsification", "plot_training_curves"]
 
 DPI = 90
 LOSS_KEYS = (("total", "loss (total)"), ("cam", "normalised MAE of the ten parameters"))
@@ -84,3 +85,28 @@ def plot_curves(results: dict, names, path: Path, key: str, title: str) -> None:
     ax.legend()
     fig.tight_layout()
     _save(fig, path, dpi=110)
+
+
+def plot_sparsification(scores: dict, path: Path, title: str = "") -> None:
+    """One panel per parameter: MAE of the samples left / MAE of all N against the fraction removed, the most
+    uncertain (largest σ) first, beside the oracle (largest error first) and random removal (1).
+
+    scores: pipeline/sigma_eval.sigma_scores' dict ("fractions", "curves" {p: {"sigma", "oracle"}}, "ause", "N").
+    """
+    x = np.asarray(scores["fractions"])
+    fig = Figure(figsize=(14, 6))
+    fig.subplots_adjust(left=0.05, right=0.98, bottom=0.1, top=0.86, wspace=0.3, hspace=0.45)
+    axes = fig.subplots(2, 5).ravel()
+    for ax, p in zip(axes, PARAMS):
+        curves = scores["curves"][p]
+        ax.plot(x, curves["sigma"], marker="o", ms=3, label="by σ")
+        ax.plot(x, curves["oracle"], ls="--", color="k", label="oracle (by error)")
+        ax.axhline(1.0, color="0.6", lw=0.8, label="random")
+        ax.set_title(f"{HEADERS.get(p, p)}: AUSE {scores['ause'][p]:.3f}", fontsize=9)
+        ax.set_ylim(bottom=0)
+        ax.set_xlabel("fraction removed", fontsize=8)
+        ax.tick_params(labelsize=7)
+    axes[0].set_ylabel("MAE left / MAE of all", fontsize=8)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title or f"Sparsification, N = {scores['N']} samples", fontsize=10)
+    _save(fig, path)

@@ -274,7 +274,16 @@ def test_sigma_heads_leave_every_other_weight_gradient_unchanged(name):
             assert (g is None and grads[0.0][k] is None) or torch.equal(g, grads[0.0][k]), k
 
 
-def test_sigma_heads_learn_where_the_labels_are_noisy():
+@pytest.fixture
+def one_thread():
+    """Tiny tensors: with two threads on a busy machine each step waits on the pool (0.2 s instead of 7 ms)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_sigma_heads_learn_where_the_labels_are_noisy(one_thread):
     """Features (x, flag): the label is x plus Laplace noise of scale 0.05 (flag 0) or 0.4 (flag 1), normalised.
     The heads, trained on the baseline loss with the σ term, learn s of about those scales per group."""
     from model.network import ParamHeads

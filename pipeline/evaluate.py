@@ -57,9 +57,6 @@ def _proxies(params: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
 def check_scorable(state: dict, shards, split: str, path: Path) -> None:
     """Refuse what would give wrong or optimistic numbers: shards of another image size than the model was
     trained on (K would be read at the wrong scale), and the split that chose the checkpoint."""
-    if "trained_on" not in state or "selection" not in state:
-        raise EvalError(f"{path}: checkpoint without 'trained_on' / 'selection' records (made by an older stereocal); "
-                        "train it again")
     check_image_size(state["trained_on"]["image_size"], shards, path)
     chosen = state["selection"]["split"]
     if chosen and chosen == split and state["manifest_sha256"] == shards.manifest_sha256:

@@ -50,6 +50,16 @@ __all__ = [
     "warp_by_homography",
     "stereo_extrinsics",
     "rectified_disparity_to_depth",
+    "skew",
+    "axis_angle_to_rotation",
+    "rotation_to_axis_angle",
+    "rotation_to_euler",
+    "rig_to_stereo_extrinsics",
+    "stereo_extrinsics_to_rig",
+    "fundamental_from_pose",
+    "sampson_distance",
+    "homography_transfer",
+    "triangulate_points",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -458,3 +468,184 @@ def warp_by_homography(image: Tensor, H: Tensor) -> tuple[Tensor, Tensor]:
     warped = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
     valid = (grid.abs() <= 1).all(-1, keepdim=True).permute(0, 3, 1, 2).to(image.dtype)
     return warped, valid
+
+
+# --- two-view geometry (the calibration solver, model/solver.py) -----------------------------------------------
+
+
+def skew(v: Tensor) -> Tensor:
+    """Cross-product matrices [v]x, so that [v]x w = v x w.
+
+    Args:
+        v: (B,3).
+    Returns:
+        (B,3,3) = [[0,-z,y],[z,0,-x],[-y,x,0]].
+    """
+    _require(v.dim() == 2 and v.shape[-1] == 3, "v must be (B,3)", v)
+    x, y, z = v.unbind(-1)
+    zero = torch.zeros_like(x)
+    return torch.stack([torch.stack([zero, -z, y], -1), torch.stack([z, zero, -x], -1),
+                        torch.stack([-y, x, zero], -1)], -2)
+
+
+def axis_angle_to_rotation(w: Tensor) -> Tensor:
+    """Rotation matrices exp([w]x) of rotation vectors (axis times angle, radians; cv2.Rodrigues' convention).
+
+    torch.linalg.matrix_exp is exact at w = 0 and differentiable in forward and reverse mode, which the solver's
+    Jacobians (torch.func.jacfwd) need; a hand-written Rodrigues formula needs a series branch there.
+
+    Args:
+        w: (B,3) rotation vectors.
+    Returns:
+        R: (B,3,3).
+    """
+    _require(w.dim() == 2 and w.shape[-1] == 3, "w must be (B,3)", w)
+    return torch.linalg.matrix_exp(skew(w))
+
+
+def rotation_to_axis_angle(R: Tensor) -> Tensor:
+    """Rotation vectors (B,3), angle in [0, pi], of rotation matrices R (B,3,3) (inverse of axis_angle_to_rotation)."""
+    q = rotation_to_quaternion(R)                                        # (x, y, z, w), w >= 0
+    v, w = q[:, :3], q[:, 3]
+    s = v.norm(dim=-1)
+    # 2 atan2(s, w) / s tends to 2 / w as the angle goes to 0
+    scale = torch.where(s > 1e-12, 2.0 * torch.atan2(s, w) / s.clamp_min(1e-12), 2.0 / w.clamp_min(1e-12))
+    return v * scale.unsqueeze(-1)
+
+
+def rotation_to_euler(world_from_flu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(roll, pitch, yaw), each (B,) radians, of R = R_z(yaw) R_y(pitch) R_x(roll) (inverse of euler_to_rotation).
+
+    Convention: as euler_to_rotation (pitch positive looks down, yaw positive turns left, roll positive tilts the
+    left side up); pitch in [-pi/2, pi/2], gimbal lock at |pitch| = pi/2.
+
+    Args:
+        world_from_flu: (B,3,3).
+    Returns:
+        roll, pitch, yaw: (B,) each.
+    """
+    _require(world_from_flu.dim() == 3 and world_from_flu.shape[-2:] == (3, 3), "world_from_flu must be (B,3,3)",
+             world_from_flu)
+    m = world_from_flu
+    # row 2 is (-sin p, cos p sin r, cos p cos r), column 0 is cos p (cos y, sin y, .)
+    pitch = torch.atan2(-m[:, 2, 0], torch.sqrt(m[:, 0, 0] ** 2 + m[:, 1, 0] ** 2))
+    return torch.atan2(m[:, 2, 1], m[:, 2, 2]), pitch, torch.atan2(m[:, 1, 0], m[:, 0, 0])
+
+
+def rig_to_stereo_extrinsics(roll: Tensor, pitch: Tensor, yaw: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    """OpenCV's stereo extrinsics of a rig whose right camera is rotated by (roll, pitch, yaw) and centred at t.
+
+    Convention: W is the left camera's FLU frame; the right camera has world_from_flu = euler_to_rotation(roll,
+    pitch, yaw) and centre t in W. x_right_opt = R x_left_opt + T with R = A E^T A^T, T = -R A t (stereo_extrinsics
+    for pitch only).
+
+    Args:
+        roll, pitch, yaw: (B,) radians; t: (B,3) metres (or any unit: T scales with it).
+    Returns:
+        R: (B,3,3); T: (B,3).
+    """
+    _require(t.dim() == 2 and t.shape[-1] == 3 and roll.shape == pitch.shape == yaw.shape == t.shape[:1],
+             "t must be (B,3) and roll, pitch, yaw (B,)", t)
+    A = _flu_to_optical(t)
+    R = A @ euler_to_rotation(roll, pitch, yaw).transpose(-1, -2) @ A.T
+    return R, -(R @ (A @ t.unsqueeze(-1))).squeeze(-1)
+
+
+def stereo_extrinsics_to_rig(R: Tensor, T: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The right camera's (roll, pitch, yaw, centre t in W) from OpenCV's stereo extrinsics (inverse of
+    rig_to_stereo_extrinsics).
+
+    Convention: x_right_opt = R x_left_opt + T; W is the left camera's FLU frame, so world_from_flu = A^T R^T A
+    and t = -A^T R^T T (a unit T gives the unit direction of t).
+
+    Args:
+        R: (B,3,3); T: (B,3).
+    Returns:
+        roll, pitch, yaw: (B,) radians; t: (B,3) in T's unit.
+    """
+    _require(R.dim() == 3 and R.shape[-2:] == (3, 3) and T.shape == (R.shape[0], 3), "R must be (B,3,3) and T (B,3)",
+             T)
+    A = _flu_to_optical(R)
+    Rt = R.transpose(-1, -2)
+    roll, pitch, yaw = rotation_to_euler(A.T @ Rt @ A)
+    return roll, pitch, yaw, -(A.T @ (Rt @ T.unsqueeze(-1))).squeeze(-1)
+
+
+def fundamental_from_pose(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor) -> Tensor:
+    """Fundamental matrix F = K2^-T [T]x R K1^-1 of a camera pair, so that x2^T F x1 = 0 for homogeneous pixels.
+
+    Convention: x_2_opt = R x_1_opt + T (OpenCV's stereo extrinsics, camera 1 = left); pixels with centres at
+    integers. F is defined up to scale; this one keeps T's scale.
+
+    Args:
+        K1, K2: (B,3,3); R: (B,3,3); T: (B,3).
+    Returns:
+        F: (B,3,3).
+    """
+    _require(K1.dim() == 3 and K1.shape[-2:] == (3, 3) and K2.shape == R.shape == K1.shape
+             and T.shape == (K1.shape[0], 3), f"K1, K2, R must be (B,3,3) and T (B,3); T {tuple(T.shape)}", K1)
+    return torch.linalg.inv(K2).transpose(-1, -2) @ skew(T) @ R @ torch.linalg.inv(K1)
+
+
+def _homogeneous(uv: Tensor) -> Tensor:
+    return torch.cat([uv, torch.ones_like(uv[..., :1])], -1)
+
+
+def sampson_distance(F: Tensor, x1: Tensor, x2: Tensor, eps: float = 1e-18) -> Tensor:
+    """Signed Sampson distance of correspondences to the epipolar geometry F, in pixels.
+
+    The first-order distance of (x1, x2) from the variety x2^T F x1 = 0 in the joint 4D pixel space:
+    e = x2^T F x1 / sqrt((F x1)_0^2 + (F x1)_1^2 + (F^T x2)_0^2 + (F^T x2)_1^2). e^2 is cv2.sampsonDistance;
+    the sign (that of x2^T F x1) makes e a smooth least-squares residual. Invariant to the scale of F.
+
+    Args:
+        F: (B,3,3); x1: (B,N,2) pixels of image 1; x2: (B,N,2) pixels of image 2.
+    Returns:
+        e: (B,N) pixels.
+    """
+    _require(F.dim() == 3 and F.shape[-2:] == (3, 3) and x1.dim() == 3 and x1.shape == x2.shape
+             and x1.shape[0] == F.shape[0] and x1.shape[-1] == 2,
+             f"F must be (B,3,3) and x1, x2 (B,N,2); x2 {tuple(x2.shape)}", x1)
+    h1, h2 = _homogeneous(x1), _homogeneous(x2)
+    f_x1 = h1 @ F.transpose(-1, -2)                                      # epipolar lines in image 2
+    ft_x2 = h2 @ F                                                       # epipolar lines in image 1
+    numerator = (h2 * f_x1).sum(-1)
+    denominator = f_x1[..., 0] ** 2 + f_x1[..., 1] ** 2 + ft_x2[..., 0] ** 2 + ft_x2[..., 1] ** 2
+    return numerator / torch.sqrt(denominator.clamp_min(eps))
+
+
+def homography_transfer(H: Tensor, uv: Tensor) -> Tensor:
+    """Pixels mapped by homographies: the dehomogenised H (u, v, 1).
+
+    Args:
+        H: (B,3,3); uv: (B,N,2) pixels (centres at integers).
+    Returns:
+        (B,N,2); points mapped to infinity come back non-finite.
+    """
+    _require(H.dim() == 3 and H.shape[-2:] == (3, 3) and uv.dim() == 3 and uv.shape[0] == H.shape[0]
+             and uv.shape[-1] == 2, f"H must be (B,3,3) and uv (B,N,2); uv {tuple(uv.shape)}", H)
+    mapped = _homogeneous(uv) @ H.transpose(-1, -2)
+    return mapped[..., :2] / mapped[..., 2:]
+
+
+def triangulate_points(P1: Tensor, P2: Tensor, x1: Tensor, x2: Tensor) -> Tensor:
+    """Points seen at x1 by camera P1 and at x2 by P2, by the homogeneous linear (DLT) method of
+    cv2.triangulatePoints: the right singular vector of the smallest singular value of the 4x4 system
+    [u1 P1_2 - P1_0; v1 P1_2 - P1_1; u2 P2_2 - P2_0; v2 P2_2 - P2_1]. Differentiable (distinct singular values).
+
+    Args:
+        P1, P2: (B,3,4); x1, x2: (B,N,2) pixels.
+    Returns:
+        points: (B,N,3) in the frame of the P's; non-finite for points at infinity.
+    """
+    _require(P1.dim() == 3 and P1.shape[-2:] == (3, 4) and P2.shape == P1.shape and x1.dim() == 3
+             and x1.shape == x2.shape and x1.shape[0] == P1.shape[0] and x1.shape[-1] == 2,
+             f"P1, P2 must be (B,3,4) and x1, x2 (B,N,2); x1 {tuple(x1.shape)}", P1)
+
+    def rows(P: Tensor, uv: Tensor) -> Tensor:
+        P = P.unsqueeze(1)                                               # (B,1,3,4)
+        return torch.stack([uv[..., 0:1] * P[:, :, 2] - P[:, :, 0], uv[..., 1:2] * P[:, :, 2] - P[:, :, 1]], -2)
+
+    system = torch.cat([rows(P1, x1), rows(P2, x2)], -2)                  # (B,N,4,4)
+    homog = torch.linalg.svd(system).Vh[..., -1, :]
+    return homog[..., :3] / homog[..., 3:]

@@ -1,0 +1,138 @@
+"""How well the geometric solver (pipeline/matching.py + model/solver.py) recovers rendered rigs, printed as JSON.
+Run by hand, not as a test:
+
+    .venv/bin/python bench/solver.py [--seed 21] [--episodes 100] [--size 300] [--mode both] [--root DIR]
+
+Renders (or reuses under --root) one-frame CVGL episodes at --size px with a seed of their own (21 is the held-out
+seed of the figures we report; tune on another, e.g. 7), matches each pair at that size and solves it:
+- geometry: weak generic priors only (solver.generic_prior);
+- prior: a simulated network prior, fx ~ truth (1 + N(0, 0.1)), pitch ~ truth + N(0, 3 deg), b ~ truth
+  (1 + N(0, 0.1)), each with that width as its sigma (the other parameters keep the generic prior).
+Per parameter: fx relative error, pitch error (deg), the angle between the true and the solved t direction (deg),
+d's nMAE (MAE / mean |truth|) at the ingest's first reference pixel, the share of errors inside the reported
+1-sigma interval (68 % when sigma is calibrated), the pairs the solver could not fit (model "prior"), and the
+seconds per pair (matching + solving, one process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from model import solver  # noqa: E402
+from pipeline import matching  # noqa: E402
+from pipeline.sources import cvgl as cvgl_source  # noqa: E402
+from pipeline.synth.cli import synth_cvgl  # noqa: E402
+from pipeline.transforms import cvgl_cameras, reference_pixels  # noqa: E402
+
+REF_TARGET = [(0.3, 0.85)]          # the ingest's first reference-pixel target (fractions of the right image)
+PRIOR_WIDTHS = {"fx": 0.10, "pitch": math.radians(3.0), "b": 0.10}   # simulated network: relative, rad, relative
+
+
+def truth_of(folder: Path) -> dict:
+    """The right camera's parameters at the stored size and d at the ingest's first reference pixel."""
+    raw = cvgl_source.parse_params(folder / "params.txt")
+    left = cv2.imread(str(folder / "LeftRGB_000000.png"))
+    h, w = left.shape[:2]
+    cams = {k: float(v[0]) for k, v in cvgl_cameras([raw], "episodes", 1.0, "carla", np.array([[w, h]], float),
+                                                      np.ones((1, 2))).items()}
+    depth = np.load(folder / "RightDepth_000000.npy").astype(np.float64)
+    loaded = {"depth_right": depth, "sources": {"right": str(folder)}, "raw": raw}
+    uv, z, _ = reference_pixels(REF_TARGET, loaded, (w, h), 1.0, 1.0, "depth", None)
+    cams["d"] = cams["fx"] * cams["b"] / float(z[0])
+    cams["ref"] = uv[0].tolist()
+    return cams
+
+
+def simulated_prior(truth: dict, rng: np.random.Generator) -> dict:
+    fx = truth["fx"] * (1.0 + rng.normal(0.0, PRIOR_WIDTHS["fx"]))
+    pitch = truth["pitch"] + rng.normal(0.0, PRIOR_WIDTHS["pitch"])
+    b = truth["b"] * (1.0 + rng.normal(0.0, PRIOR_WIDTHS["b"]))
+    return {"fx": (fx, PRIOR_WIDTHS["fx"] * fx), "fy": (fx, PRIOR_WIDTHS["fx"] * fx),
+            "pitch": (pitch, PRIOR_WIDTHS["pitch"]), "b": (b, PRIOR_WIDTHS["b"] * b)}
+
+
+def errors_of(result: solver.SolveResult, truth: dict) -> dict:
+    p, s = result.params, result.sigma
+    t_true = np.array([truth["tx"], truth["ty"], truth["tz"]])
+    t_est = np.array([p["tx"], p["ty"], p["tz"]])
+    cos = float(t_true @ t_est / (np.linalg.norm(t_true) * np.linalg.norm(t_est)))
+    out = {"fx_rel": abs(p["fx"] - truth["fx"]) / truth["fx"], "pitch_deg": math.degrees(abs(p["pitch"] -
+                                                                                             truth["pitch"])),
+           "t_deg": math.degrees(math.acos(max(-1.0, min(1.0, cos)))), "d_abs": abs(p["d"] - truth["d"]),
+           "d_true": truth["d"], "model": result.model, "f_unobservable": bool(result.flags["f_unobservable"]),
+           "answered": all(math.isfinite(v) and v > 0 for v in s.values()), "seconds": result.seconds}
+    for name in ("fx", "pitch", "b", "d", "tx", "ty", "tz"):
+        out[f"in_sigma_{name}"] = abs(p[name] - truth[name]) <= s[name]
+    return out
+
+
+def summarise(rows: list) -> dict:
+    col = lambda k: np.array([r[k] for r in rows], dtype=float)
+    fx, pitch, t = col("fx_rel"), col("pitch_deg"), col("t_deg")
+    return {"N": len(rows),
+            "fx_rel_error": {"mean": float(fx.mean()), "median": float(np.median(fx))},
+            "pitch_error_deg": {"MAE": float(pitch.mean()), "median": float(np.median(pitch))},
+            "t_direction_error_deg": {"mean": float(t.mean()), "median": float(np.median(t)),
+                                      "fraction_beyond_10deg": float((t > 10).mean())},
+            "d_nMAE": float(col("d_abs").mean() / np.abs(col("d_true")).mean()),
+            "fraction_in_1sigma": {n: float(col(f"in_sigma_{n}").mean())
+                                   for n in ("fx", "pitch", "b", "d", "tx", "ty", "tz")},
+            "fails": int(sum(r["model"] == "prior" for r in rows)),
+            "models": {m: int(sum(r["model"] == m for r in rows)) for m in ("general", "rotation", "prior")},
+            "f_unobservable": int(col("f_unobservable").sum()),
+            "answered_with_sigma": int(col("answered").sum()),
+            "seconds_per_pair": float(col("seconds").mean())}
+
+
+def run(root: Path, episodes: int, size: int, seed: int, modes: list, workers: int) -> dict:
+    folders = sorted(root.glob("*/episode_*"))
+    if len(folders) < episodes:
+        synth_cvgl(root, episodes, 1, size, seed, workers=workers, progress=False)
+        folders = sorted(root.glob("*/episode_*"))
+    folders = sorted(folders, key=lambda f: f.name)[:episodes]
+    rows = {mode: [] for mode in modes}
+    for folder in folders:
+        truth = truth_of(folder)
+        left, right = (cv2.imread(str(folder / f"{s}RGB_000000.png")) for s in ("Left", "Right"))
+        started = time.perf_counter()
+        matches = matching.match_pair(left, right)
+        match_seconds = time.perf_counter() - started
+        episode = int(folder.name.split("_")[-1])
+        for mode in modes:
+            prior = simulated_prior(truth, np.random.default_rng([seed, episode, 99])) if mode == "prior" else None
+            result = solver.solve(matches, prior, reference_pixels=[truth["ref"]])
+            result.seconds += match_seconds
+            rows[mode].append(errors_of(result, truth))
+    return {"seed": seed, "size": size, "episodes": len(folders), "root": str(root),
+            **{mode: summarise(r) for mode, r in rows.items()}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seed", type=int, default=21, help="render seed (default 21, the held-out one)")
+    parser.add_argument("--episodes", type=int, default=100, help="pairs (default 100)")
+    parser.add_argument("--size", type=int, default=300, help="image size in px (default 300)")
+    parser.add_argument("--mode", choices=("geometry", "prior", "both"), default="both")
+    parser.add_argument("--root", type=Path, default=None, help="render here (reused when present)")
+    parser.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
+    args = parser.parse_args(argv)
+    modes = ["geometry", "prior"] if args.mode == "both" else [args.mode]
+    root = args.root or Path(tempfile.gettempdir()) / f"stereocal-bench-solver-s{args.seed}-{args.size}"
+    print(json.dumps(run(root, args.episodes, args.size, args.seed, modes, args.workers), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

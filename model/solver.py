@@ -1,0 +1,788 @@
+"""The geometric calibration solver: matches in, MAP calibration + covariance out (docs/calibrate.md).
+
+Unknowns (the left camera is the reference, W its FLU frame): a shared focal length f (log f; fx = fy unless
+`shared_focal` is off), the right camera's rotation relative to the left (three angles, updated on SO(3)), the
+direction of its centre t (two degrees of freedom on the sphere) and, when asked, the principal point. The
+residuals are a robust (Cauchy or Huber) Sampson distance of the inlier matches, whitened by the matching noise,
+plus one row (theta - mu) / sigma per prior. Levenberg-Marquardt runs batched over several starts (the prior,
+PoseLib's shared-focal relative pose, OpenCV's essential matrix with the prior's f) with autograd Jacobians
+(torch.func.jacfwd); the rotation-only model (x2 ~ K R K^-1 x1, no t) is fitted alike and GRIC chooses between
+the two. The posterior covariance is the inverse Gauss-Newton Hessian of the whitened residuals (prior rows
+included). What two views cannot give (b = |t|, metric scale; f of a pair without relative rotation; t of a pure
+rotation) is the prior's, with its sigma, and flagged. d = fx b / depth of the reference pixel(s) along the right
+camera's optical axis comes from the triangulated inliers around it (scale-free: depth / |t| is observable).
+
+Pixels are those of the images the matches were made on (the original images): the caller's priors must be too.
+All formulas are model/camera.py's; this module holds the optimisation and the bookkeeping.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import poselib
+import torch
+from torch.func import jacfwd
+
+from model import camera
+from model.config import check_keys
+from model.parameters import PARAMS
+
+__all__ = ["DEFAULTS", "PRIOR_NAMES", "SolveResult", "make_config", "generic_prior", "merge_prior", "solve",
+           "prior_result", "focal_from_rotation_homography", "gric"]
+
+# Settings of the solver; one comment per key.
+DEFAULTS = {
+    "min_inliers": 15,             # fewer F inliers than this: no fit, the prior is returned (flag few_matches)
+    "loss": "cauchy",              # robust loss on the whitened Sampson residual: cauchy or huber
+    "loss_scale": 2.0,             # the robust loss's scale, in units of the matching noise
+    "noise_px": None,              # matching noise (px) per match; None: robust estimate (MAD) from the inliers
+    "noise_floor_px": 0.25,        # least noise the estimate may give (renders can match to a tenth of a pixel)
+    "noise_inflation": 1.0,        # sigma multiplier for what the independent-noise model misses (correlated matches)
+    "fit_principal_point": False,  # also fit px, py (otherwise fixed at the image centre, sigma from the prior)
+    "shared_focal": True,          # fx = fy (otherwise log(fy / fx) is fitted too, with its prior)
+    "max_iterations": 60,          # Levenberg-Marquardt iterations per start
+    "poselib_threshold_px": 1.0,   # PoseLib's epipolar threshold (px) for the shared-focal start
+    "f_unobservable_ratio": 0.9,   # f is "prior" when the posterior sigma of log f exceeds this x the prior's
+    "t_unobservable_ratio": 0.9,   # t direction is "prior" when its posterior sigma exceeds this x the prior's
+    "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
+    "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
+}
+# The names a prior may give (mu, sigma) for: the ten parameters plus the two other angles of the rotation.
+PRIOR_NAMES = PARAMS + ("yaw", "roll")
+LOSSES = ("cauchy", "huber")
+DTYPE = torch.float64
+
+
+@dataclass
+class SolveResult:
+    """One pair's calibration in the project's frame and units (docs/conventions.md), pixels of the original image.
+
+    params, sigma: the ten PARAMS (fx, fy, px, py in px; b, tx, ty, tz in m; d in px; pitch in rad) and one sigma
+    each; yaw, roll (rad) and their sigmas: the rest of the right camera's relative rotation;
+    model: "general" (F), "rotation" (K R K^-1, no translation) or "prior" (no fit);
+    sources: per parameter "geometry" (fitted, prior fused in), "prior" (unobservable or not fitted) or
+    "triangulation" (d);
+    inliers: matches the chosen model used; sampson_rms_px: RMS first-order geometric error of those matches;
+    flags: few_matches, f_unobservable, t_unobservable, d_from_prior, b_from_prior (always: metric scale);
+    covariance: (n,n) over covariance_names (fx ... yaw, roll, d), the fit's posterior with the prior's variance
+    for what was not fitted; R, T: OpenCV's stereo extrinsics, x_right_opt = R x_left_opt + T, T in metres;
+    d_all, sigma_d_all: d at every reference pixel; noise_px: the matching noise used; gric: both models' scores.
+    """
+    params: dict
+    sigma: dict
+    yaw: float
+    roll: float
+    sigma_yaw: float
+    sigma_roll: float
+    model: str
+    sources: dict
+    inliers: int
+    sampson_rms_px: float
+    flags: dict
+    covariance: np.ndarray
+    covariance_names: tuple
+    R: np.ndarray
+    T: np.ndarray
+    d_all: list = field(default_factory=list)
+    sigma_d_all: list = field(default_factory=list)
+    noise_px: float = float("nan")
+    gric: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+def make_config(overrides: dict | None = None) -> dict:
+    """DEFAULTS updated by `overrides`; an unknown key or loss is a ValueError naming it."""
+    check_keys(overrides or {}, DEFAULTS, "solver")
+    config = {**DEFAULTS, **(overrides or {})}
+    if config["loss"] not in LOSSES:
+        raise ValueError(f"unknown solver loss {config['loss']!r}; choose from {LOSSES}")
+    return config
+
+
+def generic_prior(width: int, height: int) -> dict:
+    """Weak priors for a camera nothing is known about: {name: (mu, sigma)} for PRIOR_NAMES.
+
+    f: log-normal around the image width, one sigma a factor 2 (fields of view 28-90 deg); principal point at the
+    image centre +- 3 % of the width; the relative rotation 0 +- 10 deg per angle; t: the right camera 0.5 m to the
+    right (W: -y) +- 0.3 m per axis; d: that baseline seeing a point 10 m away.
+    """
+    w = float(width)
+    deg10 = math.radians(10.0)
+    prior = {"fx": (w, w * math.log(2.0)), "fy": (w, w * math.log(2.0)), "px": ((width - 1) / 2.0, 0.03 * w),
+             "py": ((height - 1) / 2.0, 0.03 * w), "b": (0.5, 0.5), "tx": (0.0, 0.3), "ty": (-0.5, 0.3),
+             "tz": (0.0, 0.3), "pitch": (0.0, deg10), "yaw": (0.0, deg10), "roll": (0.0, deg10),
+             "d": (0.05 * w, 0.05 * w)}
+    return {k: prior[k] for k in PRIOR_NAMES}
+
+
+def merge_prior(prior: dict | None, width: int, height: int) -> dict:
+    """The generic prior overridden by `prior`'s (mu, sigma) entries; unknown names or sigma <= 0 are ValueErrors."""
+    prior = prior or {}
+    check_keys(prior, PRIOR_NAMES, "prior")
+    merged = generic_prior(width, height)
+    for name, value in prior.items():
+        mu, sigma = (float(v) for v in value)
+        if not (math.isfinite(mu) and math.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"prior {name!r}: need a finite mu and a sigma > 0, got ({mu}, {sigma})")
+        merged[name] = (mu, sigma)
+    if merged["fx"][0] <= 0 or merged["b"][0] <= 0:
+        raise ValueError(f"prior fx and b must be positive, got fx {merged['fx'][0]}, b {merged['b'][0]}")
+    return merged
+
+
+# --- the models: parameters, residuals, priors ------------------------------------------------------------------
+
+
+@dataclass
+class _Model:
+    """Which local parameters a model has: log f, rotation increment (3), t on the sphere (2), pp (2), aspect."""
+    translation: bool
+    principal_point: bool
+    aspect: bool
+
+    @property
+    def names(self) -> tuple:
+        names = ("log_f", "w1", "w2", "w3") + (("t1", "t2") if self.translation else ())
+        return names + (("px", "py") if self.principal_point else ()) + (("log_aspect",) if self.aspect else ())
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def _tangent_basis(T: torch.Tensor) -> torch.Tensor:
+    """(B,3,2) two unit vectors orthogonal to each unit T (B,3): the sphere's local coordinates at T."""
+    axis = torch.zeros_like(T)
+    axis[torch.arange(T.shape[0]), T.abs().argmin(-1)] = 1.0          # the axis least aligned with T
+    e1 = torch.nn.functional.normalize(torch.linalg.cross(T, axis), dim=-1)
+    return torch.stack([e1, torch.linalg.cross(T, e1)], -1)
+
+
+def _apply(state: dict, delta: torch.Tensor, model: _Model) -> dict:
+    """The state moved by local increments delta (B,p): f and pp additively, R on SO(3), T on the sphere."""
+    out = dict(state)
+    out["log_f"] = state["log_f"] + delta[:, 0]
+    out["R"] = camera.axis_angle_to_rotation(delta[:, 1:4]) @ state["R"]
+    if model.translation:
+        moved = state["T"] + (state["basis"] @ delta[:, 4:6].unsqueeze(-1)).squeeze(-1)
+        out["T"] = moved / moved.norm(dim=-1, keepdim=True)
+    if model.principal_point:
+        out["pp"] = state["pp"] + delta[:, model.index("px"):model.index("px") + 2]
+    if model.aspect:
+        out["log_aspect"] = state["log_aspect"] + delta[:, model.index("log_aspect")]
+    return out
+
+
+def _intrinsics(state: dict) -> torch.Tensor:
+    f = torch.exp(state["log_f"])
+    return camera.intrinsics_matrix(f, f * torch.exp(state["log_aspect"]), state["pp"][:, 0], state["pp"][:, 1])
+
+
+def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Model) -> torch.Tensor:
+    """(B,N,c) pixel residuals: the signed Sampson distance (c = 1) or, for a rotation, half the transfer errors
+    both ways (c = 4), whose squared norm approximates the 4D geometric error as Sampson's does."""
+    K = _intrinsics(state)
+    B = K.shape[0]
+    x1, x2 = x1.expand(B, -1, -1), x2.expand(B, -1, -1)
+    if model.translation:
+        return camera.sampson_distance(camera.fundamental_from_pose(K, K, state["R"], state["T"]), x1, x2).unsqueeze(-1)
+    H = camera.rotation_homography(K, state["R"])
+    forward = x2 - camera.homography_transfer(H, x1)
+    backward = x1 - camera.homography_transfer(torch.linalg.inv(H), x2)
+    return 0.5 * torch.cat([forward, backward], -1)
+
+
+def _reported(state: dict) -> dict:
+    """What the priors and the result speak of, as (B,) tensors: log fx, log fy, px, py, angles, t direction."""
+    R = state["R"]
+    T = state.get("T", torch.zeros(R.shape[0], 3, dtype=R.dtype))    # a rotation has no t: u comes out 0
+    roll, pitch, yaw, u = camera.stereo_extrinsics_to_rig(R, T)
+    return {"log_fx": state["log_f"], "log_fy": state["log_f"] + state["log_aspect"], "px": state["pp"][:, 0],
+            "py": state["pp"][:, 1], "pitch": pitch, "yaw": yaw, "roll": roll, "ux": u[:, 0], "uy": u[:, 1],
+            "uz": u[:, 2]}
+
+
+def _prior_rows(prior: dict, model: _Model) -> list:
+    """(reported name, mu, sigma) of each prior row the model has, in the units of _reported."""
+    rows = [("log_fx", math.log(prior["fx"][0]), prior["fx"][1] / prior["fx"][0])]
+    if model.aspect:
+        rows.append(("log_fy", math.log(prior["fy"][0]), prior["fy"][1] / prior["fy"][0]))
+    if model.principal_point:
+        rows += [("px", *prior["px"]), ("py", *prior["py"])]
+    rows += [(name, *prior[name]) for name in ("pitch", "yaw", "roll")]
+    if model.translation:
+        rows += _direction_prior(prior)
+    return rows
+
+
+def _direction_prior(prior: dict) -> list:
+    """The t prior as rows on the unit direction: mu_t / |mu_t|, sigma_t / |mu_t| (clipped to 0.02..1)."""
+    mu = np.array([prior[k][0] for k in ("tx", "ty", "tz")])
+    norm = float(np.linalg.norm(mu))
+    if norm < 1e-9:
+        raise ValueError("the t prior (tx, ty, tz) has no direction: its mean is the zero vector")
+    return [(f"u{axis}", mu[i] / norm, float(np.clip(prior[f"t{axis}"][1] / norm, 0.02, 1.0)))
+            for i, axis in enumerate("xyz")]
+
+
+def _residuals(state: dict, delta: torch.Tensor, data: dict, model: _Model) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whitened data residuals (B,N,c) (pixels / noise) and prior rows (B,P) at state + delta."""
+    moved = _apply(state, delta, model)
+    data_rows = _data_residuals(moved, data["x1"], data["x2"], model) / data["noise"]
+    reported = _reported(moved)
+    values = torch.stack([reported[name] for name, _, _ in data["prior_rows"]], -1)
+    return data_rows, (values - data["prior_mu"]) / data["prior_sigma"]
+
+
+# --- Levenberg-Marquardt, batched over starts -------------------------------------------------------------------
+
+
+def _robust(s: torch.Tensor, config: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Robust loss rho(s) of squared whitened residuals s and its IRLS weight rho'(s)."""
+    c2 = config["loss_scale"] ** 2
+    if config["loss"] == "cauchy":
+        return c2 * torch.log1p(s / c2), 1.0 / (1.0 + s / c2)
+    root = torch.sqrt(s)
+    inside = root <= config["loss_scale"]
+    return (torch.where(inside, s, 2.0 * config["loss_scale"] * root - c2),
+            torch.where(inside, torch.ones_like(s), config["loss_scale"] / root.clamp_min(1e-12)))
+
+
+def _cost(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
+    """(B,) robust cost: sum of rho over matches plus the squared prior rows."""
+    zero = torch.zeros(state["R"].shape[0], len(model.names), dtype=DTYPE)
+    rows, prior = _residuals(state, zero, data, model)
+    return _robust((rows ** 2).sum(-1), config)[0].sum(-1) + (prior ** 2).sum(-1)
+
+
+def _jacobian(state: dict, data: dict, model: _Model) -> tuple:
+    """Residuals and their Jacobians w.r.t. the local parameters, (B,N,c), (B,P), (B,N,c,p), (B,P,p).
+
+    One forward-mode pass: every start is repeated p times and copy k moves along parameter k's tangent, so a
+    single torch.func.jvp gives all p columns of every start's Jacobian (the starts are independent rows of one
+    batch); vmap over jvp (jacfwd) gives the same numbers about 20x slower on the CPU.
+    """
+    B, p = state["R"].shape[0], len(model.names)
+    repeated = {k: v.repeat_interleave(p, 0) for k, v in state.items()}
+    tangent = torch.eye(p, dtype=DTYPE).repeat(B, 1)
+    (rows, prior), (j_rows, j_prior) = torch.func.jvp(lambda d: _residuals(repeated, d, data, model),
+                                                      (torch.zeros(B * p, p, dtype=DTYPE),), (tangent,))
+    n, c = rows.shape[1:]
+    return (rows.view(B, p, n, c)[:, 0], prior.view(B, p, -1)[:, 0],
+            j_rows.view(B, p, n, c).permute(0, 2, 3, 1), j_prior.view(B, p, -1).transpose(-1, -2))
+
+
+def _normal_equations(state: dict, data: dict, model: _Model, config: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gauss-Newton Hessian (B,p,p) and gradient (B,p) of the IRLS-weighted whitened residuals at the state."""
+    B, p = state["R"].shape[0], len(model.names)
+    rows, prior, j_rows, j_prior = _jacobian(state, data, model)
+    root_w = torch.sqrt(_robust((rows ** 2).sum(-1), config)[1])[..., None]
+    J = torch.cat([(root_w[..., None] * j_rows).reshape(B, -1, p), j_prior], 1)
+    r = torch.cat([(root_w * rows).reshape(B, -1), prior], 1)
+    return J.transpose(-1, -2) @ J, (J.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
+
+
+def _select(accept: torch.Tensor, new: dict, old: dict) -> dict:
+    out = {}
+    for key, value in old.items():
+        mask = accept.view(-1, *([1] * (value.dim() - 1)))
+        out[key] = torch.where(mask, new[key], value)
+    return out
+
+
+def levenberg_marquardt(state: dict, data: dict, model: _Model, config: dict) -> tuple[dict, torch.Tensor]:
+    """Minimise the robust cost from every start at once; returns the states and their costs (B,).
+
+    Marquardt's damping (H + lambda diag H), lambda per start; a step is kept only if it lowers the true robust
+    cost (the IRLS weights are refreshed every iteration); a start stops when its cost no longer moves.
+    """
+    B = state["R"].shape[0]
+    lam = torch.full((B,), 1e-3, dtype=DTYPE)
+    cost = _cost(state, data, model, config)
+    done = torch.zeros(B, dtype=torch.bool)
+    for _ in range(config["max_iterations"]):
+        H, g = _normal_equations(state, data, model, config)
+        diag = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12)
+        step = -torch.linalg.solve(H + lam.view(-1, 1, 1) * torch.diag_embed(diag), g.unsqueeze(-1)).squeeze(-1)
+        step = torch.where(done.unsqueeze(-1) | ~torch.isfinite(step), torch.zeros_like(step), step)
+        trial = _apply(state, step, model)
+        if model.translation:
+            trial["basis"] = _tangent_basis(trial["T"])
+        new_cost = _cost(trial, data, model, config)
+        accept = torch.isfinite(new_cost) & (new_cost < cost) & ~done
+        decrease = torch.where(accept, cost - new_cost, torch.zeros_like(cost))
+        state = _select(accept, trial, state)
+        cost = torch.where(accept, new_cost, cost)
+        lam = torch.where(accept, lam / 10.0, lam * 10.0).clamp(1e-10, 1e10)
+        done |= (accept & (decrease <= 1e-10 * cost.clamp_min(1e-12))) | (lam >= 1e10) | (step.abs().amax(-1) < 1e-12)
+        if bool(done.all()):
+            break
+    return state, cost
+
+
+def _covariance(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
+    """(B,p,p) posterior covariance of the local parameters: the inverse Gauss-Newton Hessian (prior rows in)."""
+    H, _ = _normal_equations(state, data, model, config)
+    return torch.linalg.pinv(H, hermitian=True)
+
+
+# --- starts -----------------------------------------------------------------------------------------------------
+
+
+def _t64(values) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(values, np.float64), dtype=DTYPE)
+
+
+def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> dict:
+    """Batched state of starts [(f, R (3,3), T (3,) or None)]."""
+    B = len(starts)
+    state = {"log_f": _t64([math.log(f) for f, _, _ in starts]), "R": _t64([R for _, R, _ in starts]),
+             "pp": _t64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE)}
+    if model.translation:
+        T = _t64([T for _, _, T in starts])
+        state["T"] = T / T.norm(dim=-1, keepdim=True)
+        state["basis"] = _tangent_basis(state["T"])
+    return state
+
+
+def _prior_pose(prior: dict) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV (R, unit T) of the prior's angles and t direction."""
+    angle = lambda name: _t64([prior[name][0]])
+    t = _t64([[prior["tx"][0], prior["ty"][0], prior["tz"][0]]])
+    R, T = camera.rig_to_stereo_extrinsics(angle("roll"), angle("pitch"), angle("yaw"), t)
+    return R[0].numpy(), (T[0] / T[0].norm()).numpy()
+
+
+def _poselib_start(x1: np.ndarray, x2: np.ndarray, pp: np.ndarray, config: dict) -> tuple | None:
+    """PoseLib's shared-focal relative pose (6-point LO-RANSAC + refinement): (f, R, unit T), or None."""
+    if len(x1) < 7:
+        return None
+    try:
+        pair, info = poselib.estimate_shared_focal_relative_pose(
+            x1, x2, pp, {"max_epipolar_error": config["poselib_threshold_px"], "seed": 0}, {})
+    except RuntimeError:
+        return None
+    f, t = pair.camera1.focal(), np.asarray(pair.pose.t, np.float64)
+    if not (math.isfinite(f) and f > 0 and np.linalg.norm(t) > 0 and info.get("num_inliers", 0) >= 7):
+        return None
+    return f, np.asarray(pair.pose.R, np.float64), t / np.linalg.norm(t)
+
+
+def _essential_start(F: np.ndarray | None, x1: np.ndarray, x2: np.ndarray, f: float, pp: np.ndarray) -> tuple | None:
+    """The MAGSAC F read with the prior's f: E = K^T F K, decomposed by cv2.recoverPose (cheirality): (f, R, T)."""
+    if F is None or len(x1) < 5:
+        return None
+    K = np.array([[f, 0, pp[0]], [0, f, pp[1]], [0, 0, 1.0]])
+    E = K.T @ F @ K
+    _, R, T, _ = cv2.recoverPose(E, x1, x2, K)
+    return f, R, T.ravel() / max(np.linalg.norm(T), 1e-12)
+
+
+def focal_from_rotation_homography(H: np.ndarray, pp: np.ndarray, width: int) -> tuple[float, np.ndarray]:
+    """(f, R) of the rotation homography nearest to H: the f in [0.1, 10] x width for which K^-1 H K is closest to
+    a scaled rotation (a log-spaced search, refined once), and the nearest rotation (SVD) at that f.
+
+    OpenCV and PoseLib decompose a homography for a known K only; with K unknown a one-dimensional search over f
+    is simple and exact enough as a start (Levenberg-Marquardt refines it). A rotation about the optical axis
+    alone (or none) leaves f free: the search then returns an arbitrary f, which the prior corrects.
+    """
+    shift = np.array([[1.0, 0, pp[0]], [0, 1, pp[1]], [0, 0, 1]])
+    centred = np.linalg.inv(shift) @ H @ shift
+
+    def deviation(f: float) -> tuple[float, np.ndarray]:
+        K = np.diag([f, f, 1.0])
+        M = np.linalg.inv(K) @ centred @ K
+        M = M / np.cbrt(np.linalg.det(M)) if abs(np.linalg.det(M)) > 1e-300 else M
+        return float(np.linalg.norm(M @ M.T - np.eye(3))), M
+
+    grid = width * np.logspace(-1, 1, 121)
+    best = grid[int(np.argmin([deviation(f)[0] for f in grid]))]
+    fine = best * np.logspace(-0.02, 0.02, 41)
+    f = float(fine[int(np.argmin([deviation(f)[0] for f in fine]))])
+    U, _, Vt = np.linalg.svd(deviation(f)[1])
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return f, R
+
+
+# --- model checks: cheirality, GRIC ---------------------------------------------------------------------------
+
+
+def _projections(state: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """P1 = K [I | 0], P2 = K [R | T] (|T| = 1) of each start, left optical frame."""
+    K = _intrinsics(state)
+    B = K.shape[0]
+    eye = torch.eye(3, dtype=DTYPE).expand(B, 3, 3)
+    zero = torch.zeros(B, 3, 1, dtype=DTYPE)
+    return K @ torch.cat([eye, zero], -1), K @ torch.cat([state["R"], state["T"].unsqueeze(-1)], -1)
+
+
+def _depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depths (B,N) of the triangulated matches along the left and the right optical axis, in units of |t|."""
+    P1, P2 = _projections(state)
+    B = P1.shape[0]
+    X = camera.triangulate_points(P1, P2, x1.expand(B, -1, -1), x2.expand(B, -1, -1))
+    right = (X @ state["R"].transpose(-1, -2) + state["T"].unsqueeze(1))[..., 2]
+    return X[..., 2], right
+
+
+def _in_front(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
+    """(B,) fraction of matches triangulated in front of both cameras (the sign of T that the data choose)."""
+    z1, z2 = _depths(state, x1, x2)
+    return ((z1 > 0) & (z2 > 0)).to(DTYPE).mean(-1)
+
+
+def gric(e2: np.ndarray, sigma: float, manifold_dim: int, n_params: int) -> float:
+    """Torr's Geometric Robust Information Criterion of a model with squared geometric errors e2 (N,) px^2.
+
+    GRIC = sum min(e2 / sigma^2, 2 (4 - d)) + N d ln 4 + k ln(4 N) for correspondences in 4D (r = 4), a model
+    manifold of dimension d (F: 3, H: 2) and k parameters; the lower score wins.
+    """
+    n = len(e2)
+    return float(np.minimum(e2 / sigma ** 2, 2.0 * (4 - manifold_dim)).sum() + n * manifold_dim * math.log(4.0)
+                 + n_params * math.log(4.0 * max(n, 1)))
+
+
+def _noise(e: np.ndarray, config: dict) -> float:
+    """Matching noise sigma (px) from first-order geometric errors e of all matches: a MAD estimate, then the RMS
+    of those within 3 of it (corrected for the cut); at least noise_floor_px."""
+    if config["noise_px"] is not None:
+        return float(config["noise_px"])
+    e = np.abs(e[np.isfinite(e)])
+    if len(e) == 0:
+        return float(config["noise_floor_px"])
+    sigma = 1.4826 * float(np.median(e))
+    inside = e[e < 3.0 * sigma]
+    if len(inside) >= 5:
+        sigma = float(np.sqrt(np.mean(inside ** 2))) / 0.9866
+    return max(sigma, float(config["noise_floor_px"]))
+
+
+# --- the two fits -----------------------------------------------------------------------------------------------
+
+
+def _data(x1: np.ndarray, x2: np.ndarray, noise: float, prior: dict, model: _Model) -> dict:
+    rows = _prior_rows(prior, model)
+    return {"x1": _t64(x1).unsqueeze(0), "x2": _t64(x2).unsqueeze(0), "noise": float(noise), "prior_rows": rows,
+            "prior_mu": _t64([mu for _, mu, _ in rows]), "prior_sigma": _t64([sigma for _, _, sigma in rows])}
+
+
+def _best(state: dict, cost: torch.Tensor, usable: torch.Tensor) -> tuple[dict, float]:
+    """The start with the lowest cost among the usable ones (all when none is), as a batch of one."""
+    masked = torch.where(usable, cost, torch.full_like(cost, float("inf")))
+    b = int(torch.argmin(masked if bool(usable.any()) else cost))
+    return {k: v[b:b + 1] for k, v in state.items()}, float(cost[b])
+
+
+def _fit_general(x1: np.ndarray, x2: np.ndarray, F: np.ndarray | None, prior: dict, pp: np.ndarray, noise: float,
+                 config: dict) -> dict:
+    """MAP fit of the general model (f, R, t direction) from the prior's, PoseLib's and the essential starts."""
+    model = _Model(True, config["fit_principal_point"], not config["shared_focal"])
+    f0 = prior["fx"][0]
+    R0, T0 = _prior_pose(prior)
+    starts = [(f0, R0, T0)] + [s for s in (_poselib_start(x1, x2, pp, config), _essential_start(F, x1, x2, f0, pp))
+                               if s is not None]
+    data = _data(x1, x2, noise, prior, model)
+    state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
+    state, cost = levenberg_marquardt(state, data, model, config)
+    # Sampson's error cannot tell T from -T: the side on which the points triangulate can
+    behind = _in_front(state, data["x1"], data["x2"]) < 0.5
+    if bool(behind.any()):
+        state["T"] = torch.where(behind.unsqueeze(-1), -state["T"], state["T"])
+        state["basis"] = _tangent_basis(state["T"])
+        state, cost = levenberg_marquardt(state, data, model, config)
+    front = _in_front(state, data["x1"], data["x2"])
+    best, best_cost = _best(state, cost, front >= 0.5)
+    return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts),
+            "in_front": float(front.max())}
+
+
+def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: dict, pp: np.ndarray, noise: float,
+                  width: int, config: dict, extra_start: tuple | None) -> dict:
+    """MAP fit of the rotation-only model x2 ~ K R K^-1 x1 (f, R) from the prior's and the homography's starts."""
+    model = _Model(False, config["fit_principal_point"], not config["shared_focal"])
+    starts = [(prior["fx"][0], _prior_pose(prior)[0], None)]
+    if H is not None and np.all(np.isfinite(H)):
+        starts.append((*focal_from_rotation_homography(H, pp, width), None))
+    if extra_start is not None:
+        starts.append(extra_start)
+    data = _data(x1, x2, noise, prior, model)
+    state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
+    state, cost = levenberg_marquardt(state, data, model, config)
+    best, best_cost = _best(state, cost, torch.ones_like(cost, dtype=torch.bool))
+    return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts)}
+
+
+def _squared_errors(fit: dict, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(N,) squared first-order geometric errors (px^2) of matches under a fitted model."""
+    rows = _data_residuals(fit["state"], _t64(x1).unsqueeze(0), _t64(x2).unsqueeze(0), fit["model"])
+    return (rows ** 2).sum(-1)[0].numpy()
+
+
+# --- d of the reference pixels ----------------------------------------------------------------------------------
+
+
+def _plane_coefficients(uv: np.ndarray, d: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, float]:
+    """Weights c (k,) with d(ref) = c . d of a robust affine fit d = a u + b v + c0 around ref, and its variance.
+
+    On a plane the inverse depth, hence d, is affine in the pixel coordinates, so the fit is exact for the road
+    or a facade; Cauchy IRLS (five rounds, scale from the MAD) drops neighbours on other surfaces. Collinear or
+    too few neighbours fall back to a robust mean.
+    """
+    X = np.column_stack([uv - ref, np.ones(len(d))])
+    if len(d) < 6 or np.linalg.cond(X.T @ X) > 1e10:
+        X = X[:, 2:]
+    w = np.ones(len(d))
+    for _ in range(5):
+        A = X.T @ (w[:, None] * X)
+        beta = np.linalg.solve(A, X.T @ (w * d))
+        residual = d - X @ beta
+        scale = max(1.4826 * float(np.median(np.abs(residual))), 1e-6 * float(np.median(np.abs(d))), 1e-12)
+        w = 1.0 / (1.0 + (residual / (2.0 * scale)) ** 2)
+    coeffs = np.linalg.solve(X.T @ (w[:, None] * X), (w[:, None] * X).T)[-1]
+    dof = max(len(d) - X.shape[1], 1)
+    variance = float((w * residual ** 2).sum() / dof) * float((coeffs ** 2 / w).sum())
+    return coeffs, variance
+
+
+def _disparity_plans(fit: dict, refs: np.ndarray, config: dict) -> list:
+    """Per reference pixel (right image): its neighbours among the triangulated inliers and the fit's weights."""
+    state, data = fit["state"], fit["data"]
+    z1, z2 = (z[0] for z in _depths(state, data["x1"], data["x2"]))
+    d = (torch.exp(state["log_f"][0]) / z2).numpy()
+    rows = _data_residuals(state, data["x1"], data["x2"], fit["model"])[0, :, 0].numpy() / data["noise"]
+    valid = np.flatnonzero((z1 > 0).numpy() & (z2 > 0).numpy() & np.isfinite(d) & (np.abs(rows) < 3.0))
+    x2 = data["x2"][0].numpy()
+    plans = []
+    for ref in refs:
+        order = valid[np.argsort(np.linalg.norm(x2[valid] - ref, axis=-1))][:config["d_neighbours"]]
+        if len(order) < config["d_min_neighbours"]:
+            plans.append(None)
+            continue
+        coeffs, variance = _plane_coefficients(x2[order], d[order], ref)
+        plans.append({"index": torch.as_tensor(order), "coeffs": _t64(coeffs), "variance": variance})
+    return plans
+
+
+def _disparity(state: dict, data: dict, plan: dict) -> torch.Tensor:
+    """(1,) d at a reference pixel: the plan's weights on fx / depth (|t| = 1) of its triangulated neighbours."""
+    index = plan["index"]
+    _, z2 = _depths(state, data["x1"][:, index], data["x2"][:, index])
+    return (torch.exp(state["log_f"]).unsqueeze(-1) / z2 * plan["coeffs"]).sum(-1)
+
+
+# --- the result -------------------------------------------------------------------------------------------------
+
+COVARIANCE_NAMES = PRIOR_NAMES            # fx fy px py b d tx ty tz pitch yaw roll
+# Reference pixels when the caller gives none: fractions (u / (W-1), v / (H-1)) of the right image, the ingest's
+# default targets (the road, off the image centre).
+DEFAULT_REFERENCE = ((0.3, 0.85), (0.7, 0.85))
+
+
+def _prior_direction(prior: dict) -> tuple[np.ndarray, np.ndarray]:
+    rows = _direction_prior(prior)
+    return np.array([mu for _, mu, _ in rows]), np.array([s for _, _, s in rows])
+
+
+def _output_covariance(fit: dict, plan: dict | None, prior: dict, config: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Values (12,) and covariance (12,12) over COVARIANCE_NAMES: the fit's posterior pushed through the outputs
+    (b = |t| an independent input with the prior's sigma), plus the prior's variance where nothing was fitted."""
+    model, state, data = fit["model"], fit["state"], fit["data"]
+    p = len(model.names)
+    u_prior, su_prior = _prior_direction(prior)
+    d_prior = prior["d"][0]
+
+    def outputs(z: torch.Tensor) -> torch.Tensor:
+        moved = _apply(state, z[:p].unsqueeze(0), model)
+        rep = {k: v[0] for k, v in _reported(moved).items()}
+        b = z[p]
+        u = torch.stack([rep["ux"], rep["uy"], rep["uz"]]) if model.translation else _t64(u_prior)
+        d = _disparity(moved, data, plan)[0] if plan is not None else _t64(d_prior)
+        return torch.stack([torch.exp(rep["log_fx"]), torch.exp(rep["log_fy"]), rep["px"], rep["py"], b, d,
+                            b * u[0], b * u[1], b * u[2], rep["pitch"], rep["yaw"], rep["roll"]])
+
+    z0 = torch.cat([torch.zeros(p, dtype=DTYPE), _t64([prior["b"][0]])])
+    G = jacfwd(outputs)(z0)
+    inputs = torch.zeros(p + 1, p + 1, dtype=DTYPE)
+    inputs[:p, :p] = _covariance(state, data, model, config)[0]
+    inputs[p, p] = prior["b"][1] ** 2
+    cov = (G @ inputs @ G.T).numpy()
+    extra = np.zeros(len(COVARIANCE_NAMES))
+    if not model.principal_point:
+        extra[2], extra[3] = prior["px"][1] ** 2, prior["py"][1] ** 2
+    extra[5] = plan["variance"] if plan is not None else prior["d"][1] ** 2
+    if not model.translation:
+        extra[6:9] = (prior["b"][0] * su_prior) ** 2
+    return outputs(z0).detach().numpy(), cov + np.diag(extra)
+
+
+def _fuse(value: float, variance: float, mu: float, sigma: float) -> tuple[float, float]:
+    """Inverse-variance combination of an estimate with an independent prior."""
+    w1, w2 = 1.0 / max(variance, 1e-300), 1.0 / sigma ** 2
+    return (w1 * value + w2 * mu) / (w1 + w2), 1.0 / (w1 + w2)
+
+
+def _replace(values: np.ndarray, cov: np.ndarray, index: int, mu: float, sigma: float) -> None:
+    """Make entry `index` the prior's (mu, sigma), uncorrelated with the rest (in place)."""
+    values[index] = mu
+    cov[index, :] = 0.0
+    cov[:, index] = 0.0
+    cov[index, index] = sigma ** 2
+
+
+def _sources(model: _Model, flags: dict) -> dict:
+    """Where each reported value comes from: "geometry", "prior" or "triangulation"."""
+    src = {name: "geometry" for name in COVARIANCE_NAMES}
+    src["b"] = "prior"
+    if not model.principal_point:
+        src["px"] = src["py"] = "prior"
+    if flags["f_unobservable"]:
+        src["fx"] = src["fy"] = "prior"
+    direction = "prior" if flags["t_unobservable"] else "geometry"
+    for name in ("tx", "ty", "tz"):
+        src[name] = f"direction: {direction}, length: prior"
+    src["d"] = "prior" if flags["d_from_prior"] else "triangulation"
+    return src
+
+
+def _result(fit: dict, prior: dict, given: set, refs: np.ndarray, noise: float, scores: dict, config: dict,
+            started: float) -> SolveResult:
+    """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
+    model = fit["model"]
+    idx = {name: i for i, name in enumerate(COVARIANCE_NAMES)}
+    plans = _disparity_plans(fit, refs, config) if model.translation else [None] * len(refs)
+    values, cov = _output_covariance(fit, plans[0], prior, config)
+    ratio = math.sqrt(cov[0, 0]) / values[0] / (prior["fx"][1] / prior["fx"][0])
+    flags = {"few_matches": False, "f_unobservable": ratio > config["f_unobservable_ratio"],
+             "t_unobservable": not model.translation, "d_from_prior": plans[0] is None, "b_from_prior": True}
+    if model.translation:   # t's spread on the sphere against the prior's (the length's part taken out)
+        u, (u_prior, su_prior) = values[6:9] / prior["b"][0], _prior_direction(prior)
+        post = (np.trace(cov[6:9, 6:9]) - prior["b"][1] ** 2 * float(u @ u)) / prior["b"][0] ** 2
+        tangent_prior = float((su_prior ** 2).sum() - (u_prior ** 2 * su_prior ** 2).sum())
+        flags["t_unobservable"] = math.sqrt(max(post, 0.0) / tangent_prior) > config["t_unobservable_ratio"]
+    if flags["f_unobservable"]:
+        _replace(values, cov, idx["fx"], *prior["fx"])
+        _replace(values, cov, idx["fy"], *(prior["fx"] if config["shared_focal"] else prior["fy"]))
+        if config["shared_focal"]:
+            cov[idx["fy"], idx["fx"]] = cov[idx["fx"], idx["fy"]] = prior["fx"][1] ** 2
+    d_all, sd_all = [], []
+    for i, plan in enumerate(plans):
+        if plan is None:
+            d, var = prior["d"]
+            var = var ** 2
+        elif i == 0:
+            d, var = float(values[idx["d"]]), float(cov[idx["d"], idx["d"]])
+        else:
+            d, var = _other_disparity(fit, plan, config)
+        if "d" in given and plan is not None:   # the network's d is independent of the triangulation
+            d, var = _fuse(d, var, *prior["d"])
+        d_all.append(d)
+        sd_all.append(math.sqrt(var))
+    if plans[0] is not None and "d" in given:
+        scale = sd_all[0] / max(math.sqrt(cov[idx["d"], idx["d"]]), 1e-300)
+        cov[idx["d"], :] *= scale
+        cov[:, idx["d"]] *= scale
+        values[idx["d"]] = d_all[0]
+    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    e2 = _squared_errors(fit, fit["data"]["x1"][0].numpy(), fit["data"]["x2"][0].numpy())
+    inside = e2 < (3.0 * noise) ** 2
+    R = fit["state"]["R"][0].numpy()
+    T = fit["state"]["T"][0].numpy() if model.translation else _prior_pose(prior)[1]
+    T = prior["b"][0] * T / np.linalg.norm(T) if model.translation else \
+        -R @ np.array(camera.FLU_TO_OPTICAL) @ values[6:9]
+    return SolveResult(
+        params={n: float(values[idx[n]]) for n in PARAMS}, sigma={n: float(sigma[idx[n]]) for n in PARAMS},
+        yaw=float(values[idx["yaw"]]), roll=float(values[idx["roll"]]), sigma_yaw=float(sigma[idx["yaw"]]),
+        sigma_roll=float(sigma[idx["roll"]]), model="general" if model.translation else "rotation",
+        sources=_sources(model, flags), inliers=int(inside.sum()),
+        sampson_rms_px=float(np.sqrt(e2[inside].mean())) if inside.any() else float("nan"), flags=flags,
+        covariance=cov, covariance_names=COVARIANCE_NAMES, R=R, T=T, d_all=d_all, sigma_d_all=sd_all,
+        noise_px=noise, gric=scores, seconds=time.perf_counter() - started)
+
+
+def _other_disparity(fit: dict, plan: dict, config: dict) -> tuple[float, float]:
+    """(d, variance) at a further reference pixel: the fit's posterior pushed through its d, plus the plane fit's."""
+    model, state, data = fit["model"], fit["state"], fit["data"]
+    d_of = lambda z: _disparity(_apply(state, z.unsqueeze(0), model), data, plan)[0]
+    zero = torch.zeros(len(model.names), dtype=DTYPE)
+    J = jacfwd(d_of)(zero)
+    local = _covariance(state, data, model, config)[0]
+    return float(d_of(zero)), float(J @ local @ J) + plan["variance"]
+
+
+def prior_result(prior: dict, width: int, height: int, reason: dict | None = None, refs: int = 1) -> SolveResult:
+    """The prior itself as a result (model "prior"): what is returned when there is nothing to fit."""
+    prior = merge_prior(prior, width, height) if set(prior) != set(PRIOR_NAMES) else prior
+    flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
+             "b_from_prior": True, **(reason or {})}
+    R, T = _prior_pose(prior)
+    t = np.array([prior[k][0] for k in ("tx", "ty", "tz")])
+    return SolveResult(
+        params={n: prior[n][0] for n in PARAMS}, sigma={n: prior[n][1] for n in PARAMS}, yaw=prior["yaw"][0],
+        roll=prior["roll"][0], sigma_yaw=prior["yaw"][1], sigma_roll=prior["roll"][1], model="prior",
+        sources={n: "prior" for n in COVARIANCE_NAMES}, inliers=0, sampson_rms_px=float("nan"), flags=flags,
+        covariance=np.diag([prior[n][1] ** 2 for n in COVARIANCE_NAMES]), covariance_names=COVARIANCE_NAMES,
+        R=R, T=-R @ np.array(camera.FLU_TO_OPTICAL) @ t, d_all=[prior["d"][0]] * refs,
+        sigma_d_all=[prior["d"][1]] * refs)
+
+
+def _reference_pixels(reference_pixels, width: int, height: int) -> np.ndarray:
+    if reference_pixels is None:
+        return np.array([(fu * (width - 1), fv * (height - 1)) for fu, fv in DEFAULT_REFERENCE])
+    refs = np.asarray(reference_pixels, np.float64).reshape(-1, 2)
+    if len(refs) == 0 or not np.all(np.isfinite(refs)):
+        raise ValueError(f"reference_pixels must be finite (R,2) pixels of the right image, got {refs.tolist()}")
+    return refs
+
+
+@contextmanager
+def _one_thread():
+    """Run torch on one thread: the solver's tensors are tiny (a few thousand numbers), and intra-op threads cost
+    more to wake than they save (a 3x3 inverse took 40x longer on two busy cores)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def solve(matches, prior: dict | None = None, reference_pixels=None, config: dict | None = None) -> SolveResult:
+    """MAP calibration of a stereo pair from its matches (pipeline/matching.Matches or anything with x1, x2,
+    inliers_f, inliers_h, F, H and size), a prior {name: (mu, sigma)} (a network's, in the matches' pixels; the
+    weak generic_prior fills what it lacks) and the reference pixels of d (right image; default: the ingest's
+    targets). Returns a SolveResult; with fewer than min_inliers F inliers, the prior flagged few_matches."""
+    with _one_thread():
+        return _solve(matches, prior, reference_pixels, config)
+
+
+def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -> SolveResult:
+    started = time.perf_counter()
+    config = make_config(config)
+    width, height = (int(v) for v in matches.size)
+    given = set(prior or {})
+    prior = merge_prior(prior, width, height)
+    refs = _reference_pixels(reference_pixels, width, height)
+    x1, x2 = np.asarray(matches.x1, np.float64).reshape(-1, 2), np.asarray(matches.x2, np.float64).reshape(-1, 2)
+    inliers_f = np.asarray(matches.inliers_f, bool)
+    if inliers_f.sum() < config["min_inliers"]:
+        return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": int(inliers_f.sum())}, len(refs))
+    pp = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    F = matches.F
+    e_all = camera.sampson_distance(_t64(F).unsqueeze(0), _t64(x1).unsqueeze(0), _t64(x2).unsqueeze(0))[0].numpy()
+    noise = _noise(e_all, config)
+    whitening = noise * config["noise_inflation"]
+    general = _fit_general(x1[inliers_f], x2[inliers_f], F, prior, pp, whitening, config)
+    inliers_h = np.asarray(matches.inliers_h, bool)
+    rot_set = inliers_h if inliers_h.sum() >= config["min_inliers"] else inliers_f
+    state = general["state"]
+    rotation = _fit_rotation(x1[rot_set], x2[rot_set], matches.H, prior, pp, whitening, width, config,
+                             (float(torch.exp(state["log_f"][0])), state["R"][0].numpy(), None))
+    scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
+              "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
+    chosen = general if scores["general"] <= scores["rotation"] else rotation
+    return _result(chosen, prior, given, refs, whitening, scores, config, started)

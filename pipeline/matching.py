@@ -1,0 +1,139 @@
+"""Correspondences between the two images of a stereo pair, and their robust two-view models (OpenCV).
+
+Images in, matches out: SIFT keypoints, Lowe's ratio test and a mutual nearest-neighbour check, then MAGSAC++
+(cv2.USAC_MAGSAC) for a fundamental matrix (the general two-view model) and a homography (a pure rotation, or a
+plane). The calibration solver (model/solver.py) takes these matches and their inlier masks; it never sees pixels.
+This lives in pipeline/ beside the other image processing (pipeline/transforms.py's block matching) because it
+works on images with OpenCV, while model/ holds the torch geometry and the solver that consume matches.
+
+Pixels are those of the given images (pixel centres at integer coordinates, as OpenCV's keypoints).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from model.config import check_keys
+
+# Settings of the matcher; one comment per key.
+DEFAULTS = {
+    "max_features": 4000,          # SIFT keypoints kept per image (the strongest; cv2.SIFT_create nfeatures)
+    "contrast_threshold": 0.02,    # SIFT's contrast threshold (OpenCV's default 0.04 finds too few on flat renders)
+    "ratio": 0.8,                  # Lowe's ratio test: best distance < ratio x second best
+    "mutual": True,                # keep a match only if each keypoint is the other's nearest neighbour
+    "f_threshold_px": 1.0,         # MAGSAC++ threshold for the fundamental matrix, px (Sampson)
+    "h_threshold_px": 2.0,         # MAGSAC++ threshold for the homography, px (transfer error)
+    "confidence": 0.9999,          # RANSAC confidence of both robust fits
+    "max_iters": 10000,            # RANSAC iteration cap of both robust fits
+    "seed": 0,                     # cv2.setRNGSeed before the robust fits, so a pair always gives the same inliers
+}
+MIN_MODEL_MATCHES = 8              # below this many matches neither robust fit is attempted
+
+
+@dataclass
+class Matches:
+    """Tentative correspondences of one pair and what the two robust models make of them.
+
+    x1, x2: (N,2) float64 pixels of the left and right image (x1[i] <-> x2[i]);
+    inliers_f, inliers_h: (N,) bool, MAGSAC++ inliers of F and of H (all False where no model was fitted);
+    F, H: (3,3) with x2^T F x1 = 0 and x2 ~ H x1, or None; size: (width, height) of both images;
+    keypoints: (left, right) SIFT keypoint counts.
+    """
+    x1: np.ndarray
+    x2: np.ndarray
+    inliers_f: np.ndarray
+    inliers_h: np.ndarray
+    F: np.ndarray | None
+    H: np.ndarray | None
+    size: tuple[int, int]
+    keypoints: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.x1)
+
+
+def make_config(overrides: dict | None = None) -> dict:
+    """DEFAULTS updated by `overrides`; an unknown key is a ValueError naming it."""
+    check_keys(overrides or {}, DEFAULTS, "matching")
+    return {**DEFAULTS, **(overrides or {})}
+
+
+def to_gray(image: np.ndarray, name: str) -> np.ndarray:
+    """8-bit single-channel view of an (H,W) or (H,W,3|4) BGR image; ValueError naming `name` otherwise."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+        raise ValueError(f"{name}: expected an image array (H,W) or (H,W,C), got "
+                         f"{getattr(image, 'shape', type(image).__name__)}")
+    if image.ndim == 3 and image.shape[2] not in (1, 3, 4):
+        raise ValueError(f"{name}: expected 1, 3 or 4 channels, got {image.shape[2]}")
+    if image.dtype != np.uint8:   # 16-bit or float images: scale their range to 8 bits (SIFT runs on 8 bits)
+        image = image.astype(np.float64)
+        lo, hi = np.nanmin(image), np.nanmax(image)
+        image = np.zeros(image.shape, np.uint8) if hi <= lo else ((image - lo) * (255.0 / (hi - lo))).astype(np.uint8)
+    if image.ndim == 3:
+        image = image[..., 0] if image.shape[2] == 1 else cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY if image.shape[2] == 4
+                                                                         else cv2.COLOR_BGR2GRAY)
+    return np.ascontiguousarray(image)
+
+
+def sift_features(gray: np.ndarray, config: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(K,2) float64 keypoint pixels and (K,128) float32 SIFT descriptors of an 8-bit image."""
+    sift = cv2.SIFT_create(nfeatures=config["max_features"], contrastThreshold=config["contrast_threshold"])
+    keypoints, descriptors = sift.detectAndCompute(gray, None)
+    if descriptors is None:
+        return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    return np.array([k.pt for k in keypoints], np.float64), descriptors
+
+
+def match_descriptors(d1: np.ndarray, d2: np.ndarray, ratio: float, mutual: bool) -> np.ndarray:
+    """(M,2) index pairs (i into d1, j into d2) passing the ratio test (and the mutual check)."""
+    if len(d1) < 2 or len(d2) < 2:
+        return np.zeros((0, 2), np.int64)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    forward = matcher.knnMatch(d1, d2, k=2)
+    pairs = [(m.queryIdx, m.trainIdx) for m, n in (p for p in forward if len(p) == 2) if m.distance < ratio * n.distance]
+    if not pairs:
+        return np.zeros((0, 2), np.int64)
+    pairs = np.array(pairs, np.int64)
+    if mutual:   # the nearest left descriptor of each matched right one must be the one that chose it
+        backward = np.array([m[0].trainIdx for m in matcher.knnMatch(d2, d1, k=1)], np.int64)
+        pairs = pairs[backward[pairs[:, 1]] == pairs[:, 0]]
+    return pairs
+
+
+def robust_models(x1: np.ndarray, x2: np.ndarray, config: dict) -> tuple:
+    """MAGSAC++ fundamental matrix and homography with their inlier masks; (None, no inliers) where the fit fails."""
+    n = len(x1)
+    none = np.zeros(n, bool)
+    if n < MIN_MODEL_MATCHES:
+        return None, none, None, none
+    cv2.setRNGSeed(config["seed"])
+    F, mask_f = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, config["f_threshold_px"], config["confidence"],
+                                       config["max_iters"])
+    if F is None or F.shape != (3, 3):   # no model, or several stacked (7-point solutions)
+        F, mask_f = None, None
+    cv2.setRNGSeed(config["seed"])
+    H, mask_h = cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, config["h_threshold_px"], maxIters=config["max_iters"],
+                                   confidence=config["confidence"])
+    inliers = lambda mask: none if mask is None else mask.ravel().astype(bool)
+    return F, inliers(mask_f), H, inliers(mask_h)
+
+
+def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None) -> Matches:
+    """Matches between a left and a right image of the same size (BGR or grey, uint8 or wider).
+
+    A blank or featureless image gives few or no matches (the solver flags it); images of different sizes or
+    that are not images raise ValueError naming what is wrong.
+    """
+    config = make_config(config)
+    g1, g2 = to_gray(left, "left image"), to_gray(right, "right image")
+    if g1.shape != g2.shape:
+        raise ValueError(f"the images differ in size: left {g1.shape[1]}x{g1.shape[0]}, right "
+                         f"{g2.shape[1]}x{g2.shape[0]} (a stereo pair shares one image size)")
+    (k1, d1), (k2, d2) = sift_features(g1, config), sift_features(g2, config)
+    pairs = match_descriptors(d1, d2, config["ratio"], config["mutual"])
+    x1, x2 = k1[pairs[:, 0]], k2[pairs[:, 1]]
+    F, inliers_f, H, inliers_h = robust_models(x1, x2, config)
+    return Matches(x1, x2, inliers_f, inliers_h, F, H, (g1.shape[1], g1.shape[0]), (len(k1), len(k2)))

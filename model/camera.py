@@ -60,6 +60,7 @@ __all__ = [
     "sampson_distance",
     "homography_transfer",
     "triangulate_points",
+    "midpoint_depths",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -649,3 +650,29 @@ def triangulate_points(P1: Tensor, P2: Tensor, x1: Tensor, x2: Tensor) -> Tensor
     system = torch.cat([rows(P1, x1), rows(P2, x2)], -2)                  # (B,N,4,4)
     homog = torch.linalg.svd(system).Vh[..., -1, :]
     return homog[..., :3] / homog[..., 3:]
+
+
+def midpoint_depths(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor, x1: Tensor, x2: Tensor) -> tuple[Tensor, Tensor]:
+    """Depths of matched pixels along both cameras' optical axes by the midpoint method (closed form, cheap).
+
+    Convention: x_2_opt = R x_1_opt + T (OpenCV's stereo extrinsics). The rays r1 = K1^-1 x1 (depth 1 in camera 1)
+    and r2 = K2^-1 x2 (depth 1 in camera 2, R^T r2 in camera 1's frame from its centre c = -R^T T) come closest
+    at r1 z1 and c + R^T r2 z2: the 2x2 normal equations of min |r1 z1 - c - R^T r2 z2|^2. A negative depth puts
+    the point behind that camera (cheirality); parallel rays give non-finite depths.
+
+    Args:
+        K1, K2, R: (B,3,3); T: (B,3); x1, x2: (B,N,2) pixels.
+    Returns:
+        z1, z2: (B,N) depths along camera 1's and camera 2's optical axes, in T's unit.
+    """
+    _require(K1.dim() == 3 and K1.shape[-2:] == (3, 3) and K2.shape == R.shape == K1.shape
+             and T.shape == (K1.shape[0], 3) and x1.dim() == 3 and x1.shape == x2.shape
+             and x1.shape[0] == K1.shape[0] and x1.shape[-1] == 2,
+             f"K1, K2, R must be (B,3,3), T (B,3) and x1, x2 (B,N,2); x1 {tuple(x1.shape)}", K1)
+    r1 = _homogeneous(x1) @ torch.linalg.inv(K1).transpose(-1, -2)
+    r2 = _homogeneous(x2) @ torch.linalg.inv(K2).transpose(-1, -2) @ R            # (R^T r2) as rows
+    c = -(R.transpose(-1, -2) @ T.unsqueeze(-1)).squeeze(-1).unsqueeze(1)          # (B,1,3)
+    a, b, e = (r1 * r1).sum(-1), -(r1 * r2).sum(-1), (r2 * r2).sum(-1)
+    g1, g2 = (r1 * c).sum(-1), -(r2 * c).sum(-1)
+    det = a * e - b * b
+    return (e * g1 - b * g2) / det, (a * g2 - b * g1) / det

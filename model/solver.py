@@ -39,15 +39,18 @@ __all__ = ["DEFAULTS", "PRIOR_NAMES", "SolveResult", "make_config", "generic_pri
 # Settings of the solver; one comment per key.
 DEFAULTS = {
     "min_inliers": 15,             # fewer F inliers than this: no fit, the prior is returned (flag few_matches)
+    "fit_all_matches": False,      # fit every tentative match (robust loss, cheirality) rather than F's inliers
     "loss": "cauchy",              # robust loss on the whitened Sampson residual: cauchy or huber
     "loss_scale": 2.0,             # the robust loss's scale, in units of the matching noise
     "noise_px": None,              # matching noise (px) per match; None: robust estimate (MAD) from the inliers
-    "noise_floor_px": 0.25,        # least noise the estimate may give (renders can match to a tenth of a pixel)
+    "noise_floor_px": 0.1,         # least noise the estimate may give (renders match to about 0.15 px)
     "noise_inflation": 1.0,        # sigma multiplier for what the independent-noise model misses (correlated matches)
     "fit_principal_point": False,  # also fit px, py (otherwise fixed at the image centre, sigma from the prior)
     "shared_focal": True,          # fx = fy (otherwise log(fy / fx) is fitted too, with its prior)
     "max_iterations": 60,          # Levenberg-Marquardt iterations per start
+    "tolerance": 1e-2,             # converged when a step lowers the cost (chi^2 units) by less: moves ~0.1 sigma
     "poselib_threshold_px": 1.0,   # PoseLib's epipolar threshold (px) for the shared-focal start
+    "focal_starts": (0.5, 0.7, 1.4),  # further starts: the essential matrix at these multiples of the prior's f
     "f_unobservable_ratio": 0.9,   # f is "prior" when the posterior sigma of log f exceeds this x the prior's
     "t_unobservable_ratio": 0.9,   # t direction is "prior" when its posterior sigma exceeds this x the prior's
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
@@ -253,11 +256,33 @@ def _robust(s: torch.Tensor, config: dict) -> tuple[torch.Tensor, torch.Tensor]:
             torch.where(inside, torch.ones_like(s), config["loss_scale"] / root.clamp_min(1e-12)))
 
 
+def _behind(state: dict, data: dict, model: _Model) -> torch.Tensor:
+    """(B,N) matches that triangulate clearly behind either camera (rays apart by more than 3 noise / f).
+
+    Sampson's error cannot see the side of the cameras on which a match lands; a wrong (R, t) that fits the
+    inliers of a mostly planar scene plus a few mismatches puts some of them behind, the true one none. Rays
+    closer than the noise (points near infinity, or near the epipole) can land on either side: they are not judged.
+    """
+    if not model.translation:
+        return torch.zeros(data["x1"].shape[:2], dtype=torch.bool).expand(state["R"].shape[0], -1)
+    with torch.no_grad():
+        z1, z2 = _midpoint_depths(state, data["x1"], data["x2"])
+        K_inv = torch.linalg.inv(_intrinsics(state))
+        r1 = camera._homogeneous(data["x1"]) @ K_inv.transpose(-1, -2)
+        r2 = camera._homogeneous(data["x2"]) @ K_inv.transpose(-1, -2) @ state["R"]    # right rays, left frame
+        cos = (r1 * r2).sum(-1) / (r1.norm(dim=-1) * r2.norm(dim=-1))
+        apart = torch.acos(cos.clamp(-1.0, 1.0)) > 3.0 * data["noise"] / torch.exp(state["log_f"]).unsqueeze(-1)
+        return ((z1 <= 0) | (z2 <= 0)) & apart
+
+
 def _cost(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
-    """(B,) robust cost: sum of rho over matches plus the squared prior rows."""
+    """(B,) robust cost: sum of rho over matches (a match behind a camera costs what one 5 sigma off does) plus
+    the squared prior rows."""
     zero = torch.zeros(state["R"].shape[0], len(model.names), dtype=DTYPE)
     rows, prior = _residuals(state, zero, data, model)
-    return _robust((rows ** 2).sum(-1), config)[0].sum(-1) + (prior ** 2).sum(-1)
+    rho = _robust((rows ** 2).sum(-1), config)[0]
+    cap = _robust(torch.tensor(25.0 * config["loss_scale"] ** 2, dtype=DTYPE), config)[0]
+    return torch.where(_behind(state, data, model), cap, rho).sum(-1) + (prior ** 2).sum(-1)
 
 
 def _jacobian(state: dict, data: dict, model: _Model) -> tuple:
@@ -281,7 +306,8 @@ def _normal_equations(state: dict, data: dict, model: _Model, config: dict) -> t
     """Gauss-Newton Hessian (B,p,p) and gradient (B,p) of the IRLS-weighted whitened residuals at the state."""
     B, p = state["R"].shape[0], len(model.names)
     rows, prior, j_rows, j_prior = _jacobian(state, data, model)
-    root_w = torch.sqrt(_robust((rows ** 2).sum(-1), config)[1])[..., None]
+    weight = torch.where(_behind(state, data, model), 0.0, _robust((rows ** 2).sum(-1), config)[1])
+    root_w = torch.sqrt(weight)[..., None]
     J = torch.cat([(root_w[..., None] * j_rows).reshape(B, -1, p), j_prior], 1)
     r = torch.cat([(root_w * rows).reshape(B, -1), prior], 1)
     return J.transpose(-1, -2) @ J, (J.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
@@ -305,7 +331,8 @@ def levenberg_marquardt(state: dict, data: dict, model: _Model, config: dict) ->
     lam = torch.full((B,), 1e-3, dtype=DTYPE)
     cost = _cost(state, data, model, config)
     done = torch.zeros(B, dtype=torch.bool)
-    for _ in range(config["max_iterations"]):
+    snapshot = cost
+    for iteration in range(config["max_iterations"]):
         H, g = _normal_equations(state, data, model, config)
         diag = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12)
         step = -torch.linalg.solve(H + lam.view(-1, 1, 1) * torch.diag_embed(diag), g.unsqueeze(-1)).squeeze(-1)
@@ -319,7 +346,14 @@ def levenberg_marquardt(state: dict, data: dict, model: _Model, config: dict) ->
         state = _select(accept, trial, state)
         cost = torch.where(accept, new_cost, cost)
         lam = torch.where(accept, lam / 10.0, lam * 10.0).clamp(1e-10, 1e10)
-        done |= (accept & (decrease <= 1e-10 * cost.clamp_min(1e-12))) | (lam >= 1e10) | (step.abs().amax(-1) < 1e-12)
+        # converged: a step gains (or the quadratic model promises) less than `tolerance` of the cost, or no step
+        # is kept even with heavy damping (the cheirality test makes the cost jump where a point changes side)
+        promised = -2.0 * (g * step).sum(-1) - (step.unsqueeze(-2) @ H @ step.unsqueeze(-1))[:, 0, 0]
+        small = config["tolerance"]
+        done |= (accept & (decrease <= small)) | (promised.abs() <= small) | (lam >= 1e6)
+        if iteration % 5 == 4:   # IRLS crawls along flat valleys: stop where five steps gained < 10 x tolerance;
+            done |= (snapshot - cost < 10.0 * small) | (cost > 2.0 * cost.min())   # a start at 2x the best won't win
+            snapshot = cost
         if bool(done.all()):
             break
     return state, cost
@@ -371,6 +405,24 @@ def _poselib_start(x1: np.ndarray, x2: np.ndarray, pp: np.ndarray, config: dict)
     if not (math.isfinite(f) and f > 0 and np.linalg.norm(t) > 0 and info.get("num_inliers", 0) >= 7):
         return None
     return f, np.asarray(pair.pose.R, np.float64), t / np.linalg.norm(t)
+
+
+def _essential_starts(x1: np.ndarray, x2: np.ndarray, focals, pp: np.ndarray, config: dict) -> list:
+    """(f, R, T) for each trial f: MAGSAC++ essential matrix (5-point) with K(f), decomposed by cv2.recoverPose.
+
+    A dominant plane leaves (f, R, t) a one-parameter family that a few mismatches can pin down anywhere; starts
+    spread over f let the cheirality-aware cost choose the basin rather than the first closed-form answer.
+    """
+    starts = []
+    for f in focals:
+        K = np.array([[f, 0, pp[0]], [0, f, pp[1]], [0, 0, 1.0]])
+        cv2.setRNGSeed(0)
+        E, mask = cv2.findEssentialMat(x1, x2, K, cv2.USAC_MAGSAC, 0.999, config["poselib_threshold_px"])
+        if E is None or E.shape != (3, 3):
+            continue
+        _, R, T, _ = cv2.recoverPose(E, x1, x2, K, mask=mask)
+        starts.append((float(f), R, T.ravel() / max(np.linalg.norm(T), 1e-12)))
+    return starts
 
 
 def _essential_start(F: np.ndarray | None, x1: np.ndarray, x2: np.ndarray, f: float, pp: np.ndarray) -> tuple | None:
@@ -430,9 +482,15 @@ def _depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tens
     return X[..., 2], right
 
 
+def _midpoint_depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    K = _intrinsics(state)
+    B = K.shape[0]
+    return camera.midpoint_depths(K, K, state["R"], state["T"], x1.expand(B, -1, -1), x2.expand(B, -1, -1))
+
+
 def _in_front(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
     """(B,) fraction of matches triangulated in front of both cameras (the sign of T that the data choose)."""
-    z1, z2 = _depths(state, x1, x2)
+    z1, z2 = _midpoint_depths(state, x1, x2)
     return ((z1 > 0) & (z2 > 0)).to(DTYPE).mean(-1)
 
 
@@ -478,27 +536,41 @@ def _best(state: dict, cost: torch.Tensor, usable: torch.Tensor) -> tuple[dict, 
     return {k: v[b:b + 1] for k, v in state.items()}, float(cost[b])
 
 
-def _fit_general(x1: np.ndarray, x2: np.ndarray, F: np.ndarray | None, prior: dict, pp: np.ndarray, noise: float,
-                 config: dict) -> dict:
-    """MAP fit of the general model (f, R, t direction) from the prior's, PoseLib's and the essential starts."""
+def _facing(state: dict, data: dict) -> dict:
+    """Sampson's error cannot tell T from -T: take the sign that puts most matches in front of both cameras."""
+    flip = _in_front(state, data["x1"], data["x2"]) < 0.5
+    out = dict(state)
+    out["T"] = torch.where(flip.unsqueeze(-1), -state["T"], state["T"])
+    out["basis"] = _tangent_basis(out["T"])
+    return out
+
+
+def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndarray | None, prior: dict,
+                 pp: np.ndarray, noise: float, config: dict) -> dict:
+    """MAP fit of the general model (f, R, t direction) to the matches x1 <-> x2 from the prior's, PoseLib's and
+    the essential matrix's starts (the latter two from the F inliers)."""
     model = _Model(True, config["fit_principal_point"], not config["shared_focal"])
     f0 = prior["fx"][0]
     R0, T0 = _prior_pose(prior)
-    starts = [(f0, R0, T0)] + [s for s in (_poselib_start(x1, x2, pp, config), _essential_start(F, x1, x2, f0, pp))
-                               if s is not None]
+    closed_form = (_poselib_start(x1[inliers], x2[inliers], pp, config),
+                   _essential_start(F, x1[inliers], x2[inliers], f0, pp))
+    starts = [(f0, R0, T0)] + [s for s in closed_form if s is not None]
+    starts += _essential_starts(x1[inliers], x2[inliers], [f0 * k for k in config["focal_starts"]], pp, config)
     data = _data(x1, x2, noise, prior, model)
     state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
+    state = _facing(state, data)
     state, cost = levenberg_marquardt(state, data, model, config)
-    # Sampson's error cannot tell T from -T: the side on which the points triangulate can
-    behind = _in_front(state, data["x1"], data["x2"]) < 0.5
-    if bool(behind.any()):
-        state["T"] = torch.where(behind.unsqueeze(-1), -state["T"], state["T"])
-        state["basis"] = _tangent_basis(state["T"])
-        state, cost = levenberg_marquardt(state, data, model, config)
     front = _in_front(state, data["x1"], data["x2"])
     best, best_cost = _best(state, cost, front >= 0.5)
     return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts),
             "in_front": float(front.max())}
+
+
+def _refit(fit: dict, noise: float, config: dict) -> dict:
+    """The fit continued from where it ended with the data whitened by a new noise level."""
+    data = {**fit["data"], "noise": float(noise)}
+    state, cost = levenberg_marquardt(fit["state"], data, fit["model"], config)
+    return {**fit, "state": state, "cost": float(cost[0]), "data": data}
 
 
 def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: dict, pp: np.ndarray, noise: float,
@@ -774,13 +846,17 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     pp = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     F = matches.F
     e_all = camera.sampson_distance(_t64(F).unsqueeze(0), _t64(x1).unsqueeze(0), _t64(x2).unsqueeze(0))[0].numpy()
-    noise = _noise(e_all, config)
+    # Both models are fitted to every tentative match (the robust loss and the cheirality test do the rejecting):
+    # where MAGSAC's F is a near-degenerate one (a dominant plane), its inlier set would lock the fit onto it.
+    if not config["fit_all_matches"]:
+        x1, x2, inliers_f = x1[inliers_f], x2[inliers_f], inliers_f[inliers_f]
+    general = _fit_general(x1, x2, inliers_f, F, prior, pp, _noise(e_all, config) * config["noise_inflation"],
+                           config)
+    noise = _noise(np.sqrt(_squared_errors(general, x1, x2)), config)   # the fitted model's, not MAGSAC's
     whitening = noise * config["noise_inflation"]
-    general = _fit_general(x1[inliers_f], x2[inliers_f], F, prior, pp, whitening, config)
-    inliers_h = np.asarray(matches.inliers_h, bool)
-    rot_set = inliers_h if inliers_h.sum() >= config["min_inliers"] else inliers_f
+    general = _refit(general, whitening, config)
     state = general["state"]
-    rotation = _fit_rotation(x1[rot_set], x2[rot_set], matches.H, prior, pp, whitening, width, config,
+    rotation = _fit_rotation(x1, x2, matches.H, prior, pp, whitening, width, config,
                              (float(torch.exp(state["log_f"][0])), state["R"][0].numpy(), None))
     scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}

@@ -177,3 +177,15 @@ def test_twoview_formulas_keep_dtype_and_batch():
     F = cam.fundamental_from_pose(K.float(), K.float(), R, T)
     assert F.dtype == torch.float32 and F.shape == (2, 3, 3)
     assert math.isfinite(cam.sampson_distance(F, torch.zeros(2, 1, 2), torch.ones(2, 1, 2)).sum().item())
+
+
+def test_midpoint_depths_are_the_true_depths_and_their_signs():
+    K, angles, t = random_rigs(3, seed=8)
+    R, T = cam.rig_to_stereo_extrinsics(*angles, t)
+    X, x1, x2 = points_seen_by_both(K, angles, t, 25)
+    left_opt = X @ torch.tensor(cam.FLU_TO_OPTICAL, dtype=D).T
+    z1, z2 = cam.midpoint_depths(K, K, R, T, x1, x2)
+    assert torch.allclose(z1, left_opt[..., 2], rtol=1e-9)
+    assert torch.allclose(z2, (left_opt @ R.transpose(-1, -2) + T.unsqueeze(1))[..., 2], rtol=1e-9)
+    flipped = cam.midpoint_depths(K, K, R, -T, x1, x2)                               # the mirrored rig: behind
+    assert (flipped[0] < 0).all() and (flipped[1] < 0).all()

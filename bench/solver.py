@@ -75,6 +75,7 @@ def errors_of(result: solver.SolveResult, truth: dict) -> dict:
            "answered": all(math.isfinite(v) and v > 0 for v in s.values()), "seconds": result.seconds}
     for name in ("fx", "pitch", "b", "d", "tx", "ty", "tz"):
         out[f"in_sigma_{name}"] = abs(p[name] - truth[name]) <= s[name]
+        out[f"z_{name}"] = abs(p[name] - truth[name]) / s[name]
     return out
 
 
@@ -96,7 +97,8 @@ def summarise(rows: list) -> dict:
             "seconds_per_pair": float(col("seconds").mean())}
 
 
-def run(root: Path, episodes: int, size: int, seed: int, modes: list, workers: int) -> dict:
+def run(root: Path, episodes: int, size: int, seed: int, modes: list, workers: int, config: dict | None = None,
+        rows_out: Path | None = None) -> dict:
     folders = sorted(root.glob("*/episode_*"))
     if len(folders) < episodes:
         synth_cvgl(root, episodes, 1, size, seed, workers=workers, progress=False)
@@ -112,9 +114,11 @@ def run(root: Path, episodes: int, size: int, seed: int, modes: list, workers: i
         episode = int(folder.name.split("_")[-1])
         for mode in modes:
             prior = simulated_prior(truth, np.random.default_rng([seed, episode, 99])) if mode == "prior" else None
-            result = solver.solve(matches, prior, reference_pixels=[truth["ref"]])
+            result = solver.solve(matches, prior, reference_pixels=[truth["ref"]], config=config)
             result.seconds += match_seconds
-            rows[mode].append(errors_of(result, truth))
+            rows[mode].append({"episode": episode, **errors_of(result, truth)})
+    if rows_out is not None:
+        rows_out.write_text(json.dumps(rows, indent=0))
     return {"seed": seed, "size": size, "episodes": len(folders), "root": str(root),
             **{mode: summarise(r) for mode, r in rows.items()}}
 
@@ -127,10 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=("geometry", "prior", "both"), default="both")
     parser.add_argument("--root", type=Path, default=None, help="render here (reused when present)")
     parser.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
+    parser.add_argument("--config", type=json.loads, default=None, help="solver settings as JSON (model/solver.py)")
+    parser.add_argument("--rows", type=Path, default=None, help="also write every pair's errors here (JSON)")
     args = parser.parse_args(argv)
     modes = ["geometry", "prior"] if args.mode == "both" else [args.mode]
     root = args.root or Path(tempfile.gettempdir()) / f"stereocal-bench-solver-s{args.seed}-{args.size}"
-    print(json.dumps(run(root, args.episodes, args.size, args.seed, modes, args.workers), indent=1))
+    print(json.dumps(run(root, args.episodes, args.size, args.seed, modes, args.workers, args.config, args.rows),
+                     indent=1))
     return 0
 
 

@@ -1,0 +1,226 @@
+"""model/solver.py and pipeline/matching.py: known rigs recovered, degenerate rigs flagged, bad input reported."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from model import camera, solver
+from model.parameters import PARAMS
+from pipeline import matching
+from pipeline.sources import cvgl as cvgl_source
+from pipeline.synth import cvgl
+
+D = torch.float64
+SIZE = (320, 240)
+
+
+def t64(*values):
+    return torch.tensor(values, dtype=D)
+
+
+def rig_projections(f, roll, pitch, yaw, t, size=SIZE):
+    """K and the left and right P of a rig: the left camera is W, the right one rotated by the angles, at t."""
+    w, h = size
+    K = camera.intrinsics_matrix(t64(f), t64(f), t64((w - 1) / 2), t64((h - 1) / 2))
+    left = camera.camera_projection_matrix(K, t64(0.0), torch.zeros(1, 3, dtype=D))
+    right_rot = camera.world_to_optical_rotation(camera.euler_to_rotation(t64(roll), t64(pitch), t64(yaw)))
+    return K, left, camera.projection_matrix(K, right_rot, torch.tensor([t], dtype=D))
+
+
+def visible(P_left, P_right, X, size=SIZE):
+    """Pixels (N,2) in both images of the world points X (1,N,3) that both cameras see."""
+    x1, z1 = camera.project_points(P_left, X)
+    x2, z2 = camera.project_points(P_right, X)
+    w, h = size
+    inside = lambda x: (x[..., 0] >= 0) & (x[..., 0] <= w - 1) & (x[..., 1] >= 0) & (x[..., 1] <= h - 1)
+    keep = (z1 > 0) & (z2 > 0) & inside(x1) & inside(x2)
+    return x1[keep].numpy(), x2[keep].numpy(), keep[0].numpy()
+
+
+def synthetic_matches(f=220.0, pitch=0.2, t=(0.3, -0.5, 0.1), roll=0.0, yaw=0.0, n=300, noise=0.5, outliers=0.2,
+                      seed=0, size=SIZE):
+    """Matches of a scene of points 4-40 m ahead seen by the rig, 0.5 px noise and 20 % random outliers."""
+    rng = np.random.default_rng(seed)
+    K, P_left, P_right = rig_projections(f, roll, pitch, yaw, t, size)
+    uv = torch.tensor(rng.uniform(0, size, (1, 4 * n, 2)), dtype=D)
+    depth = torch.tensor(rng.uniform(4.0, 40.0, (1, 4 * n)), dtype=D)
+    X = camera.disparity_to_points(uv, f / depth, K, t64(1.0), t64(0.0), torch.zeros(1, 3, dtype=D))
+    x1, x2, _ = visible(P_left, P_right, X, size)
+    x1, x2 = x1[:n] + rng.normal(0, noise, (min(n, len(x1)), 2)), x2[:n] + rng.normal(0, noise, (min(n, len(x2)), 2))
+    bad = rng.random(len(x1)) < outliers
+    x2[bad] = rng.uniform(0, size, (int(bad.sum()), 2))
+    return make_matches(x1, x2, size)
+
+
+def make_matches(x1, x2, size=SIZE):
+    config = matching.make_config()
+    F, inliers_f, H, inliers_h = matching.robust_models(x1, x2, config)
+    return matching.Matches(x1, x2, inliers_f, inliers_h, F, H, size, (len(x1), len(x2)))
+
+
+def direction_error_deg(result, t):
+    est = np.array([result.params[k] for k in ("tx", "ty", "tz")])
+    true = np.asarray(t, float)
+    return math.degrees(math.acos(np.clip(est @ true / np.linalg.norm(est) / np.linalg.norm(true), -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def general():
+    return solver.solve(synthetic_matches())
+
+
+def test_general_rig_recovers_f_pitch_and_t_direction(general):
+    r = general
+    assert r.model == "general" and not any(r.flags[k] for k in ("few_matches", "f_unobservable", "t_unobservable"))
+    assert r.flags["b_from_prior"] and r.sources["b"] == "prior" and r.sources["fx"] == "geometry"
+    # measured: 0.3 % in f, 0.03 deg in pitch, 0.5 deg in t; sigma about 0.7 % and 0.08 deg
+    assert abs(r.params["fx"] / 220.0 - 1) < 0.015 and r.params["fy"] == r.params["fx"]
+    assert abs(math.degrees(r.params["pitch"] - 0.2)) < 0.2 and abs(math.degrees(r.yaw)) < 0.2
+    assert abs(math.degrees(r.roll)) < 0.2
+    assert direction_error_deg(r, (0.3, -0.5, 0.1)) < 1.5
+    assert abs(r.params["fx"] - 220.0) < 4 * r.sigma["fx"] and abs(r.params["pitch"] - 0.2) < 4 * r.sigma["pitch"]
+    assert 0.3 < r.sampson_rms_px < 0.8 and r.inliers > 200        # 0.5 px noise per coordinate
+    assert set(r.params) == set(r.sigma) == set(PARAMS) and all(s > 0 for s in r.sigma.values())
+
+
+def test_result_is_consistent_with_opencv_extrinsics_and_covariance(general):
+    r = general
+    angles = (t64(r.roll), t64(r.params["pitch"]), t64(r.yaw))
+    R, T = camera.rig_to_stereo_extrinsics(*angles, torch.tensor([[r.params[k] for k in ("tx", "ty", "tz")]], dtype=D))
+    np.testing.assert_allclose(r.R, R[0].numpy(), atol=1e-9)
+    np.testing.assert_allclose(r.T, T[0].numpy(), atol=1e-9)
+    assert abs(np.linalg.norm(r.T) - r.params["b"]) < 1e-9                       # |t| = b, metric from the prior
+    names = list(r.covariance_names)
+    assert r.covariance.shape == (len(names), len(names)) and np.allclose(r.covariance, r.covariance.T)
+    assert np.all(np.linalg.eigvalsh(r.covariance) > -1e-9)
+    for name in PARAMS:
+        assert r.sigma[name] == pytest.approx(math.sqrt(r.covariance[names.index(name), names.index(name)]))
+
+
+def test_yaw_and_roll_are_recovered():
+    r = solver.solve(synthetic_matches(f=260.0, pitch=-0.15, roll=0.05, yaw=-0.08, t=(0.2, -0.6, 0.05), seed=3))
+    assert r.model == "general" and abs(r.params["fx"] / 260.0 - 1) < 0.02
+    for value, truth in ((r.params["pitch"], -0.15), (r.roll, 0.05), (r.yaw, -0.08)):
+        assert abs(math.degrees(value - truth)) < 0.3
+
+
+def test_rectified_rig_reports_f_from_the_prior():
+    """R = I, t along x: F = [t]x does not depend on f; the result says so and carries the prior's f and sigma."""
+    matches = synthetic_matches(pitch=0.0, t=(0.0, -0.5, 0.0), seed=1)
+    r = solver.solve(matches, prior={"fx": (250.0, 25.0)})
+    assert r.model == "general" and r.flags["f_unobservable"] and r.sources["fx"] == "prior"
+    assert r.params["fx"] == 250.0 and r.sigma["fx"] == 25.0 and r.params["fy"] == 250.0
+    # with f free, t's forward part trades off against f (R = I): looser than the general rig, inside its sigma
+    assert abs(math.degrees(r.params["pitch"])) < 0.1 and direction_error_deg(r, (0, -1, 0)) < 2.5
+    assert abs(r.params["tx"]) < 3 * r.sigma["tx"] and abs(r.params["tz"]) < 3 * r.sigma["tz"]
+    generic = solver.solve(matches)                                               # no network: the weak prior's f
+    assert generic.flags["f_unobservable"] and generic.params["fx"] == solver.generic_prior(*SIZE)["fx"][0]
+
+
+def test_pure_rotation_is_flagged_and_gives_f_and_rotation():
+    r = solver.solve(synthetic_matches(f=240.0, pitch=0.25, yaw=0.1, t=(0.0, -1e-5, 0.0), seed=2))
+    assert r.model == "rotation" and r.flags["t_unobservable"] and r.flags["d_from_prior"]
+    assert abs(r.params["fx"] / 240.0 - 1) < 0.02 and not r.flags["f_unobservable"]
+    assert abs(math.degrees(r.params["pitch"] - 0.25)) < 0.2 and abs(math.degrees(r.yaw - 0.1)) < 0.2
+    prior = solver.generic_prior(*SIZE)
+    assert direction_error_deg(r, [prior[k][0] for k in ("tx", "ty", "tz")]) < 1e-6   # t: the prior's
+    assert r.gric["rotation"] < r.gric["general"]
+
+
+def test_too_few_matches_return_the_prior_flagged():
+    matches = synthetic_matches(n=12, outliers=0.0)
+    r = solver.solve(matches, prior={"fx": (300.0, 30.0), "pitch": (0.1, 0.05)})
+    assert r.model == "prior" and r.flags["few_matches"] and r.inliers == 0
+    assert r.params["fx"] == 300.0 and r.sigma["fx"] == 30.0 and r.params["pitch"] == 0.1
+    assert all(math.isfinite(s) and s > 0 for s in r.sigma.values())
+
+
+def test_prior_is_fused_where_f_is_weak_and_ignored_where_it_is_strong():
+    weak = synthetic_matches(pitch=0.02, t=(0.1, -0.5, 0.05), seed=4)          # nearly rectified: f poorly seen
+    strong = synthetic_matches(pitch=0.3, t=(0.3, -0.5, 0.2), seed=5)
+    for matches, moves in ((weak, True), (strong, False)):
+        low, high = (solver.solve(matches, prior={"fx": (mu, 22.0)}) for mu in (198.0, 242.0))
+        shift = abs(high.params["fx"] - low.params["fx"])
+        assert (shift > 10.0) if moves else (shift < 3.0), shift
+        assert low.sigma["fx"] <= 22.0 + 1e-9
+
+
+def test_d_of_a_road_pixel_from_triangulated_road_points():
+    f, pitch, t = 230.0, 0.12, (0.4, -0.5, 0.2)
+    rng = np.random.default_rng(6)
+    K, P_left, P_right = rig_projections(f, 0.0, pitch, 0.0, t)
+    road = np.column_stack([rng.uniform(3, 30, 1500), rng.uniform(-8, 8, 1500), np.full(1500, -1.5)])
+    walls = np.column_stack([rng.uniform(5, 60, 400), rng.choice([-7.0, 7.0], 400), rng.uniform(-1.5, 8, 400)])
+    X = torch.tensor(np.concatenate([road, walls])[None], dtype=D)
+    x1, x2, keep = visible(P_left, P_right, X)
+    x1, x2 = x1 + rng.normal(0, 0.3, x1.shape), x2 + rng.normal(0, 0.3, x2.shape)
+    target = torch.tensor([[[9.0, -1.0, -1.5]]], dtype=D)                          # a road point 9 m ahead
+    ref, depth = camera.project_points(P_right, target)
+    d_true = f * np.linalg.norm(t) / float(depth)
+    r = solver.solve(make_matches(x1, x2), reference_pixels=ref[0].numpy())
+    assert r.model == "general" and not r.flags["d_from_prior"] and r.sources["d"] == "triangulation"
+    assert abs(r.params["d"] / d_true - 1) < 0.03 and r.d_all[0] == r.params["d"]
+    assert abs(r.params["d"] - d_true) < 4 * r.sigma["d"]
+
+
+def test_focal_from_rotation_homography_is_exact():
+    K = camera.intrinsics_matrix(t64(180.0), t64(180.0), t64(159.5), t64(119.5))
+    R = camera.axis_angle_to_rotation(torch.tensor([[0.15, -0.2, 0.05]], dtype=D))
+    f, R_est = solver.focal_from_rotation_homography(camera.rotation_homography(K, R)[0].numpy() * 3.0,
+                                                     np.array([159.5, 119.5]), 320)
+    assert abs(f / 180.0 - 1) < 0.002 and np.allclose(R_est, R[0].numpy(), atol=2e-3)
+
+
+def test_gric_prefers_the_simpler_model_when_both_fit():
+    rng = np.random.default_rng(0)
+    e2_f, e2_h = rng.chisquare(1, 200), rng.chisquare(2, 200)                    # both fit: noise only
+    assert solver.gric(e2_h, 1.0, 2, 4) < solver.gric(e2_f, 1.0, 3, 6)
+    assert solver.gric(e2_h + 50.0, 1.0, 2, 4) > solver.gric(e2_f, 1.0, 3, 6)     # parallax the H cannot fit
+
+
+def test_bad_settings_and_priors_are_named():
+    matches = synthetic_matches(n=40)
+    with pytest.raises(ValueError, match=r"unknown solver key\(s\) 'los' \(did you mean 'loss'\?\)"):
+        solver.solve(matches, config={"los": "huber"})
+    with pytest.raises(ValueError, match="unknown solver loss 'l1'"):
+        solver.solve(matches, config={"loss": "l1"})
+    with pytest.raises(ValueError, match=r"unknown prior key\(s\) 'focal'"):
+        solver.solve(matches, prior={"focal": (200.0, 20.0)})
+    with pytest.raises(ValueError, match="prior 'fx': need a finite mu and a sigma > 0"):
+        solver.solve(matches, prior={"fx": (200.0, 0.0)})
+    with pytest.raises(ValueError, match="reference_pixels must be finite"):
+        solver.solve(matches, reference_pixels=[[np.nan, 3.0]])
+    with pytest.raises(ValueError, match=r"unknown matching key\(s\) 'ratio_test'"):
+        matching.make_config({"ratio_test": 0.7})
+
+
+def test_bad_images_give_clear_errors_or_flagged_results():
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.integers(0, 255, (240, 320), dtype=np.uint8), (0, 0), 1.5)
+    with pytest.raises(ValueError, match="the images differ in size: left 320x240, right 160x240"):
+        matching.match_pair(texture, texture[:, :160])
+    with pytest.raises(ValueError, match="left image: expected an image array"):
+        matching.match_pair(np.zeros(5), texture)
+    blank = solver.solve(matching.match_pair(np.zeros((240, 320), np.uint8), texture))
+    assert blank.model == "prior" and blank.flags["few_matches"]
+    same = solver.solve(matching.match_pair(texture, texture.copy()))             # no parallax, no rotation
+    assert same.model == "rotation" and same.flags["t_unobservable"] and same.flags["f_unobservable"]
+    assert abs(same.params["pitch"]) < 1e-3 and same.params["fx"] == solver.generic_prior(320, 240)["fx"][0]
+
+
+def test_rendered_pair_end_to_end(tmp_path):
+    """A rendered CVGL rig (240 px) through SIFT matching and the solver, against its params.txt."""
+    folder = cvgl.write_episode(tmp_path, "Town01", 0, 1, 240, seed=5, overrides={"right_pitch_deg": -12.0})
+    left, right = (cv2.imread(str(folder / f"{side}RGB_000000.png")) for side in ("Left", "Right"))
+    p = cvgl_source.parse_params(folder / "params.txt")
+    t_true, pitch_true = camera.carla_to_world(torch.tensor([[p["x"], p["y"], p["z"]]], dtype=D), t64(p["pitch"]))
+    f_true = float(camera.horizontal_fov_to_focal(t64(math.radians(p["fov"])), t64(240.0)))
+    matches = matching.match_pair(left, right)
+    r = solver.solve(matches)
+    assert len(matches) > 60 and r.model == "general"
+    assert abs(r.params["fx"] / f_true - 1) < 0.03
+    assert abs(math.degrees(r.params["pitch"] - float(pitch_true))) < 0.3
+    assert direction_error_deg(r, t_true[0].numpy()) < 3.0

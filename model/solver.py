@@ -44,7 +44,8 @@ DEFAULTS = {
     "loss_scale": 2.0,             # the robust loss's scale, in units of the matching noise
     "noise_px": None,              # matching noise (px) per match; None: robust estimate (MAD) from the inliers
     "noise_floor_px": 0.1,         # least noise the estimate may give (renders match to about 0.15 px)
-    "noise_inflation": 1.0,        # sigma multiplier for what the independent-noise model misses (correlated matches)
+    "noise_inflation": 1.6,        # noise multiplier for what independent errors miss (so that 68 % intervals hold
+                                   # 68 % of the errors on held-out renders; set on seed 7, not the reported seed)
     "fit_principal_point": False,  # also fit px, py (otherwise fixed at the image centre, sigma from the prior)
     "shared_focal": True,          # fx = fy (otherwise log(fy / fx) is fitted too, with its prior)
     "max_iterations": 60,          # Levenberg-Marquardt iterations per start
@@ -55,6 +56,7 @@ DEFAULTS = {
     "t_unobservable_ratio": 0.9,   # t direction is "prior" when its posterior sigma exceeds this x the prior's
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
+    "d_extrapolation": 17.0,       # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
 }
 # The names a prior may give (mu, sigma) for: the ten parameters plus the two other angles of the rotation.
 PRIOR_NAMES = PARAMS + ("yaw", "roll")
@@ -563,7 +565,7 @@ def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndar
     front = _in_front(state, data["x1"], data["x2"])
     best, best_cost = _best(state, cost, front >= 0.5)
     return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts),
-            "in_front": float(front.max())}
+            "in_front": float(front.max()), "width": 2.0 * pp[0] + 1.0}
 
 
 def _refit(fit: dict, noise: float, config: dict) -> dict:
@@ -636,7 +638,12 @@ def _disparity_plans(fit: dict, refs: np.ndarray, config: dict) -> list:
             plans.append(None)
             continue
         coeffs, variance = _plane_coefficients(x2[order], d[order], ref)
-        plans.append({"index": torch.as_tensor(order), "coeffs": _t64(coeffs), "variance": variance})
+        # the plane is a guess that grows worse with the distance to the matches that carry it: where SIFT found
+        # nothing near the pixel (a smooth road close by) the fit extrapolates from other surfaces
+        gap = float(np.linalg.norm(x2[order[min(2, len(order) - 1)]] - ref)) / fit["width"]
+        extrapolation = config["d_extrapolation"] * float(coeffs @ d[order]) * gap ** 2
+        plans.append({"index": torch.as_tensor(order), "coeffs": _t64(coeffs),
+                      "variance": variance + extrapolation ** 2})
     return plans
 
 
@@ -845,6 +852,8 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
         return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": int(inliers_f.sum())}, len(refs))
     pp = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
     F = matches.F
+    if F is None or np.shape(F) != (3, 3) or not np.all(np.isfinite(F)):
+        return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": 0}, len(refs))
     e_all = camera.sampson_distance(_t64(F).unsqueeze(0), _t64(x1).unsqueeze(0), _t64(x2).unsqueeze(0))[0].numpy()
     # Both models are fitted to every tentative match (the robust loss and the cheirality test do the rejecting):
     # where MAGSAC's F is a near-degenerate one (a dominant plane), its inlier set would lock the fit onto it.

@@ -39,7 +39,7 @@ __all__ = ["DEFAULTS", "PRIOR_NAMES", "SolveResult", "make_config", "generic_pri
 # Settings of the solver; one comment per key.
 DEFAULTS = {
     "min_inliers": 15,             # fewer F inliers than this: no fit, the prior is returned (flag few_matches)
-    "fit_all_matches": False,      # fit every tentative match (robust loss, cheirality) rather than F's inliers
+    "fit_set": "f_inliers",        # matches fitted: f_inliers (MAGSAC's F), union (with PoseLib's inliers) or all
     "loss": "cauchy",              # robust loss on the whitened Sampson residual: cauchy or huber
     "loss_scale": 2.0,             # the robust loss's scale, in units of the matching noise
     "noise_px": None,              # matching noise (px) per match; None: robust estimate (MAD) from the inliers
@@ -61,6 +61,7 @@ DEFAULTS = {
 # The names a prior may give (mu, sigma) for: the ten parameters plus the two other angles of the rotation.
 PRIOR_NAMES = PARAMS + ("yaw", "roll")
 LOSSES = ("cauchy", "huber")
+FIT_SETS = ("f_inliers", "union", "all")
 DTYPE = torch.float64
 
 
@@ -107,6 +108,8 @@ def make_config(overrides: dict | None = None) -> dict:
     config = {**DEFAULTS, **(overrides or {})}
     if config["loss"] not in LOSSES:
         raise ValueError(f"unknown solver loss {config['loss']!r}; choose from {LOSSES}")
+    if config["fit_set"] not in FIT_SETS:
+        raise ValueError(f"unknown solver fit_set {config['fit_set']!r}; choose from {FIT_SETS}")
     return config
 
 
@@ -394,19 +397,21 @@ def _prior_pose(prior: dict) -> tuple[np.ndarray, np.ndarray]:
     return R[0].numpy(), (T[0] / T[0].norm()).numpy()
 
 
-def _poselib_start(x1: np.ndarray, x2: np.ndarray, pp: np.ndarray, config: dict) -> tuple | None:
-    """PoseLib's shared-focal relative pose (6-point LO-RANSAC + refinement): (f, R, unit T), or None."""
+def _poselib_start(x1: np.ndarray, x2: np.ndarray, pp: np.ndarray, config: dict) -> tuple:
+    """PoseLib's shared-focal relative pose (6-point LO-RANSAC + refinement) on all matches: ((f, R, unit T) or
+    None, its inlier mask). Its model has our six degrees of freedom, so its consensus is not MAGSAC's F's."""
+    none = np.zeros(len(x1), bool)
     if len(x1) < 7:
-        return None
+        return None, none
     try:
         pair, info = poselib.estimate_shared_focal_relative_pose(
             x1, x2, pp, {"max_epipolar_error": config["poselib_threshold_px"], "seed": 0}, {})
     except RuntimeError:
-        return None
+        return None, none
     f, t = pair.camera1.focal(), np.asarray(pair.pose.t, np.float64)
     if not (math.isfinite(f) and f > 0 and np.linalg.norm(t) > 0 and info.get("num_inliers", 0) >= 7):
-        return None
-    return f, np.asarray(pair.pose.R, np.float64), t / np.linalg.norm(t)
+        return None, none
+    return (f, np.asarray(pair.pose.R, np.float64), t / np.linalg.norm(t)), np.asarray(info["inliers"], bool)
 
 
 def _essential_starts(x1: np.ndarray, x2: np.ndarray, focals, pp: np.ndarray, config: dict) -> list:
@@ -548,14 +553,13 @@ def _facing(state: dict, data: dict) -> dict:
 
 
 def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndarray | None, prior: dict,
-                 pp: np.ndarray, noise: float, config: dict) -> dict:
-    """MAP fit of the general model (f, R, t direction) to the matches x1 <-> x2 from the prior's, PoseLib's and
-    the essential matrix's starts (the latter two from the F inliers)."""
+                 pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None) -> dict:
+    """MAP fit of the general model (f, R, t direction) to the matches x1 <-> x2 from the prior's, PoseLib's
+    (extra_start) and the essential matrix's starts (from the F inliers)."""
     model = _Model(True, config["fit_principal_point"], not config["shared_focal"])
     f0 = prior["fx"][0]
     R0, T0 = _prior_pose(prior)
-    closed_form = (_poselib_start(x1[inliers], x2[inliers], pp, config),
-                   _essential_start(F, x1[inliers], x2[inliers], f0, pp))
+    closed_form = (extra_start, _essential_start(F, x1[inliers], x2[inliers], f0, pp))
     starts = [(f0, R0, T0)] + [s for s in closed_form if s is not None]
     starts += _essential_starts(x1[inliers], x2[inliers], [f0 * k for k in config["focal_starts"]], pp, config)
     data = _data(x1, x2, noise, prior, model)
@@ -855,18 +859,18 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     if F is None or np.shape(F) != (3, 3) or not np.all(np.isfinite(F)):
         return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": 0}, len(refs))
     e_all = camera.sampson_distance(_t64(F).unsqueeze(0), _t64(x1).unsqueeze(0), _t64(x2).unsqueeze(0))[0].numpy()
-    # Both models are fitted to every tentative match (the robust loss and the cheirality test do the rejecting):
-    # where MAGSAC's F is a near-degenerate one (a dominant plane), its inlier set would lock the fit onto it.
-    if not config["fit_all_matches"]:
-        x1, x2, inliers_f = x1[inliers_f], x2[inliers_f], inliers_f[inliers_f]
-    general = _fit_general(x1, x2, inliers_f, F, prior, pp, _noise(e_all, config) * config["noise_inflation"],
-                           config)
-    noise = _noise(np.sqrt(_squared_errors(general, x1, x2)), config)   # the fitted model's, not MAGSAC's
+    shared_focal, inliers_p = _poselib_start(x1, x2, pp, config)
+    used = {"f_inliers": inliers_f, "union": inliers_f | inliers_p, "all": np.ones(len(x1), bool)}[config["fit_set"]]
+    general = _fit_general(x1[used], x2[used], inliers_f[used], F, prior, pp,
+                           _noise(e_all, config) * config["noise_inflation"], config, shared_focal)
+    noise = _noise(np.sqrt(_squared_errors(general, x1[used], x2[used])), config)   # the fitted model's, not F's
     whitening = noise * config["noise_inflation"]
     general = _refit(general, whitening, config)
     state = general["state"]
-    rotation = _fit_rotation(x1, x2, matches.H, prior, pp, whitening, width, config,
+    rotation_set = used | np.asarray(matches.inliers_h, bool)
+    rotation = _fit_rotation(x1[rotation_set], x2[rotation_set], matches.H, prior, pp, whitening, width, config,
                              (float(torch.exp(state["log_f"][0])), state["R"][0].numpy(), None))
+    # GRIC judges both models on every tentative match (an outlier costs each model its cap)
     scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
     chosen = general if scores["general"] <= scores["rotation"] else rotation

@@ -138,14 +138,19 @@ def test_too_few_matches_return_the_prior_flagged():
     assert all(math.isfinite(s) and s > 0 for s in r.sigma.values())
 
 
-def test_prior_is_fused_where_f_is_weak_and_ignored_where_it_is_strong():
-    weak = synthetic_matches(pitch=0.02, t=(0.1, -0.5, 0.05), seed=4)          # nearly rectified: f poorly seen
+def test_prior_is_fused_by_precision():
+    """MAP fusion: where the data see f weakly, the prior's precision adds to theirs and pulls the value."""
+    weak = synthetic_matches(pitch=0.03, t=(0.1, -0.5, 0.05), seed=4)          # nearly rectified: f poorly seen
+    wide = solver.solve(weak, prior={"fx": (220.0, 2200.0)})
+    tight = solver.solve(weak, prior={"fx": (198.0, 22.0)})
+    assert not tight.flags["f_unobservable"] and wide.sigma["fx"] > 8.0        # the data alone: about 15 px
+    precision = 1 / wide.sigma["fx"] ** 2 + 1 / 22.0 ** 2
+    assert 1 / tight.sigma["fx"] ** 2 == pytest.approx(precision, rel=0.25)
+    fused = (wide.params["fx"] / wide.sigma["fx"] ** 2 + 198.0 / 22.0 ** 2) / precision
+    assert abs(tight.params["fx"] - fused) < 0.3 * tight.sigma["fx"]
     strong = synthetic_matches(pitch=0.3, t=(0.3, -0.5, 0.2), seed=5)
-    for matches, moves in ((weak, True), (strong, False)):
-        low, high = (solver.solve(matches, prior={"fx": (mu, 22.0)}) for mu in (198.0, 242.0))
-        shift = abs(high.params["fx"] - low.params["fx"])
-        assert (shift > 10.0) if moves else (shift < 3.0), shift
-        assert low.sigma["fx"] <= 22.0 + 1e-9
+    low, high = (solver.solve(strong, prior={"fx": (mu, 22.0)}) for mu in (198.0, 242.0))
+    assert abs(high.params["fx"] - low.params["fx"]) < 3.0 and low.sigma["fx"] < 5.0
 
 
 def test_d_of_a_road_pixel_from_triangulated_road_points():
@@ -218,9 +223,24 @@ def test_rendered_pair_end_to_end(tmp_path):
     p = cvgl_source.parse_params(folder / "params.txt")
     t_true, pitch_true = camera.carla_to_world(torch.tensor([[p["x"], p["y"], p["z"]]], dtype=D), t64(p["pitch"]))
     f_true = float(camera.horizontal_fov_to_focal(t64(math.radians(p["fov"])), t64(240.0)))
+    depth = np.load(folder / "RightDepth_000000.npy")
+    ref = (71, 203)                                                               # a road pixel of the right image
+    d_true = f_true * float(t_true.norm()) / float(depth[ref[1], ref[0]])
     matches = matching.match_pair(left, right)
-    r = solver.solve(matches)
+    r = solver.solve(matches, reference_pixels=[ref])
     assert len(matches) > 60 and r.model == "general"
+    assert abs(r.params["d"] / d_true - 1) < 0.03                                  # measured 0.6 %
     assert abs(r.params["fx"] / f_true - 1) < 0.03
     assert abs(math.degrees(r.params["pitch"] - float(pitch_true))) < 0.3
     assert direction_error_deg(r, t_true[0].numpy()) < 3.0
+
+
+def test_exact_correspondences_give_the_exact_rig():
+    """No noise, no outliers: the fit lands on the truth (a half-pixel slip anywhere would show)."""
+    r = solver.solve(synthetic_matches(f=210.0, pitch=-0.25, roll=0.02, yaw=0.04, t=(0.5, -0.4, 0.3), noise=0.0,
+                                       outliers=0.0, seed=7))
+    assert r.sampson_rms_px < 1e-3 and r.model == "general"
+    assert abs(r.params["fx"] / 210.0 - 1) < 2e-4
+    for value, truth in ((r.params["pitch"], -0.25), (r.roll, 0.02), (r.yaw, 0.04)):
+        assert abs(value - truth) < 1e-4
+    assert direction_error_deg(r, (0.5, -0.4, 0.3)) < 0.02

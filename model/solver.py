@@ -39,7 +39,7 @@ __all__ = ["DEFAULTS", "PRIOR_NAMES", "SolveResult", "make_config", "generic_pri
 # Settings of the solver; one comment per key.
 DEFAULTS = {
     "min_inliers": 15,             # fewer F inliers than this: no fit, the prior is returned (flag few_matches)
-    "fit_set": "f_inliers",        # matches fitted: f_inliers (MAGSAC's F), union (with PoseLib's inliers) or all
+    "fit_set": "union",            # matches fitted: f_inliers (MAGSAC's F), union (with PoseLib's inliers) or all
     "loss": "cauchy",              # robust loss on the whitened Sampson residual: cauchy or huber
     "loss_scale": 2.0,             # the robust loss's scale, in units of the matching noise
     "noise_px": None,              # matching noise (px) per match; None: robust estimate (MAD) from the inliers
@@ -56,7 +56,7 @@ DEFAULTS = {
     "t_unobservable_ratio": 0.9,   # t direction is "prior" when its posterior sigma exceeds this x the prior's
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
-    "d_extrapolation": 17.0,       # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
+    "d_extrapolation": 8.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
 }
 # The names a prior may give (mu, sigma) for: the ten parameters plus the two other angles of the rotation.
 PRIOR_NAMES = PARAMS + ("yaw", "roll")
@@ -74,11 +74,13 @@ class SolveResult:
     model: "general" (F), "rotation" (K R K^-1, no translation) or "prior" (no fit);
     sources: per parameter "geometry" (fitted, prior fused in), "prior" (unobservable or not fitted) or
     "triangulation" (d);
-    inliers: matches the chosen model used; sampson_rms_px: RMS first-order geometric error of those matches;
+    inliers: fitted matches within 3 noise of the chosen model; sampson_rms_px: their RMS first-order geometric
+    error (Sampson's for F, the transfer error's for a rotation);
     flags: few_matches, f_unobservable, t_unobservable, d_from_prior, b_from_prior (always: metric scale);
-    covariance: (n,n) over covariance_names (fx ... yaw, roll, d), the fit's posterior with the prior's variance
-    for what was not fitted; R, T: OpenCV's stereo extrinsics, x_right_opt = R x_left_opt + T, T in metres;
-    d_all, sigma_d_all: d at every reference pixel; noise_px: the matching noise used; gric: both models' scores.
+    covariance: (12,12) over covariance_names (the ten PARAMS, yaw, roll), the fit's posterior with the prior's
+    variance for what was not fitted; R, T: OpenCV's stereo extrinsics, x_right_opt = R x_left_opt + T, T in m;
+    d_all, sigma_d_all: d at every reference pixel; noise_px: the matching noise estimated (before
+    noise_inflation); gric: both models' GRIC scores (lower wins); seconds: the solve's wall time.
     """
     params: dict
     sigma: dict
@@ -118,14 +120,14 @@ def generic_prior(width: int, height: int) -> dict:
 
     f: log-normal around the image width, one sigma a factor 2 (fields of view 28-90 deg); principal point at the
     image centre +- 3 % of the width; the relative rotation 0 +- 10 deg per angle; t: the right camera 0.5 m to the
-    right (W: -y) +- 0.3 m per axis; d: that baseline seeing a point 10 m away.
+    right (W: -y) +- 0.3 m per axis; d: that baseline seeing a point 10 m away (f = W), +- 5x that.
     """
     w = float(width)
     deg10 = math.radians(10.0)
     prior = {"fx": (w, w * math.log(2.0)), "fy": (w, w * math.log(2.0)), "px": ((width - 1) / 2.0, 0.03 * w),
              "py": ((height - 1) / 2.0, 0.03 * w), "b": (0.5, 0.5), "tx": (0.0, 0.3), "ty": (-0.5, 0.3),
              "tz": (0.0, 0.3), "pitch": (0.0, deg10), "yaw": (0.0, deg10), "roll": (0.0, deg10),
-             "d": (0.05 * w, 0.05 * w)}
+             "d": (0.05 * w, 0.25 * w)}
     return {k: prior[k] for k in PRIOR_NAMES}
 
 
@@ -732,7 +734,7 @@ def _sources(model: _Model, flags: dict) -> dict:
     return src
 
 
-def _result(fit: dict, prior: dict, given: set, refs: np.ndarray, noise: float, scores: dict, config: dict,
+def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict, config: dict,
             started: float) -> SolveResult:
     """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
     model = fit["model"]
@@ -740,13 +742,13 @@ def _result(fit: dict, prior: dict, given: set, refs: np.ndarray, noise: float, 
     plans = _disparity_plans(fit, refs, config) if model.translation else [None] * len(refs)
     values, cov = _output_covariance(fit, plans[0], prior, config)
     ratio = math.sqrt(cov[0, 0]) / values[0] / (prior["fx"][1] / prior["fx"][0])
-    flags = {"few_matches": False, "f_unobservable": ratio > config["f_unobservable_ratio"],
+    flags = {"few_matches": False, "f_unobservable": bool(ratio > config["f_unobservable_ratio"]),
              "t_unobservable": not model.translation, "d_from_prior": plans[0] is None, "b_from_prior": True}
     if model.translation:   # t's spread on the sphere against the prior's (the length's part taken out)
         u, (u_prior, su_prior) = values[6:9] / prior["b"][0], _prior_direction(prior)
         post = (np.trace(cov[6:9, 6:9]) - prior["b"][1] ** 2 * float(u @ u)) / prior["b"][0] ** 2
         tangent_prior = float((su_prior ** 2).sum() - (u_prior ** 2 * su_prior ** 2).sum())
-        flags["t_unobservable"] = math.sqrt(max(post, 0.0) / tangent_prior) > config["t_unobservable_ratio"]
+        flags["t_unobservable"] = bool(math.sqrt(max(post, 0.0) / tangent_prior) > config["t_unobservable_ratio"])
     if flags["f_unobservable"]:
         _replace(values, cov, idx["fx"], *prior["fx"])
         _replace(values, cov, idx["fy"], *(prior["fx"] if config["shared_focal"] else prior["fy"]))
@@ -761,11 +763,11 @@ def _result(fit: dict, prior: dict, given: set, refs: np.ndarray, noise: float, 
             d, var = float(values[idx["d"]]), float(cov[idx["d"], idx["d"]])
         else:
             d, var = _other_disparity(fit, plan, config)
-        if "d" in given and plan is not None:   # the network's d is independent of the triangulation
-            d, var = _fuse(d, var, *prior["d"])
+        if plan is not None:   # the prior's d (the network's, or the weak generic one) is independent of the
+            d, var = _fuse(d, var, *prior["d"])   # triangulation; it matters only where the plane is a guess
         d_all.append(d)
         sd_all.append(math.sqrt(var))
-    if plans[0] is not None and "d" in given:
+    if plans[0] is not None:
         scale = sd_all[0] / max(math.sqrt(cov[idx["d"], idx["d"]]), 1e-300)
         cov[idx["d"], :] *= scale
         cov[:, idx["d"]] *= scale
@@ -784,7 +786,7 @@ def _result(fit: dict, prior: dict, given: set, refs: np.ndarray, noise: float, 
         sources=_sources(model, flags), inliers=int(inside.sum()),
         sampson_rms_px=float(np.sqrt(e2[inside].mean())) if inside.any() else float("nan"), flags=flags,
         covariance=cov, covariance_names=COVARIANCE_NAMES, R=R, T=T, d_all=d_all, sigma_d_all=sd_all,
-        noise_px=noise, gric=scores, seconds=time.perf_counter() - started)
+        noise_px=noise / config["noise_inflation"], gric=scores, seconds=time.perf_counter() - started)
 
 
 def _other_disparity(fit: dict, plan: dict, config: dict) -> tuple[float, float]:
@@ -847,7 +849,6 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     started = time.perf_counter()
     config = make_config(config)
     width, height = (int(v) for v in matches.size)
-    given = set(prior or {})
     prior = merge_prior(prior, width, height)
     refs = _reference_pixels(reference_pixels, width, height)
     x1, x2 = np.asarray(matches.x1, np.float64).reshape(-1, 2), np.asarray(matches.x2, np.float64).reshape(-1, 2)
@@ -874,4 +875,4 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
     chosen = general if scores["general"] <= scores["rotation"] else rotation
-    return _result(chosen, prior, given, refs, whitening, scores, config, started)
+    return _result(chosen, prior, refs, whitening, scores, config, started)

@@ -21,7 +21,7 @@ from model.config import check_keys
 # Settings of the matcher; one comment per key.
 DEFAULTS = {
     "max_features": 4000,          # SIFT keypoints kept per image (the strongest; cv2.SIFT_create nfeatures)
-    "contrast_threshold": 0.02,    # SIFT's contrast threshold (OpenCV's default 0.04 finds too few on flat renders)
+    "contrast_threshold": 0.01,    # SIFT's contrast threshold (OpenCV's 0.04 finds too few on flat or dark images)
     "ratio": 0.8,                  # Lowe's ratio test: best distance < ratio x second best
     "mutual": True,                # keep a match only if each keypoint is the other's nearest neighbour
     "f_threshold_px": 1.0,         # MAGSAC++ threshold for the fundamental matrix, px (Sampson)

@@ -44,7 +44,7 @@ DEFAULTS = {
     "loss_scale": 2.0,             # the robust loss's scale, in units of the matching noise
     "noise_px": None,              # matching noise (px) per match; None: robust estimate (MAD) from the inliers
     "noise_floor_px": 0.1,         # least noise the estimate may give (renders match to about 0.15 px)
-    "noise_inflation": 1.6,        # noise multiplier for what independent errors miss (so that 68 % intervals hold
+    "noise_inflation": 1.7,        # noise multiplier for what independent errors miss (so that 68 % intervals hold
                                    # 68 % of the errors on held-out renders; set on seed 7, not the reported seed)
     "fit_principal_point": False,  # also fit px, py (otherwise fixed at the image centre, sigma from the prior)
     "shared_focal": True,          # fx = fy (otherwise log(fy / fx) is fitted too, with its prior)
@@ -56,7 +56,7 @@ DEFAULTS = {
     "t_unobservable_ratio": 0.9,   # t direction is "prior" when its posterior sigma exceeds this x the prior's
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
-    "d_extrapolation": 8.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
+    "d_extrapolation": 4.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
 }
 # The names a prior may give (mu, sigma) for: the ten parameters plus the two other angles of the rotation.
 PRIOR_NAMES = PARAMS + ("yaw", "roll")

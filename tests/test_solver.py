@@ -21,10 +21,10 @@ def t64(*values):
     return torch.tensor(values, dtype=D)
 
 
-def rig_projections(f, roll, pitch, yaw, t, size=SIZE):
+def rig_projections(f, roll, pitch, yaw, t, size=SIZE, aspect=1.0, offset=(0.0, 0.0)):
     """K and the left and right P of a rig: the left camera is W, the right one rotated by the angles, at t."""
     w, h = size
-    K = camera.intrinsics_matrix(t64(f), t64(f), t64((w - 1) / 2), t64((h - 1) / 2))
+    K = camera.intrinsics_matrix(t64(f), t64(f * aspect), t64((w - 1) / 2 + offset[0]), t64((h - 1) / 2 + offset[1]))
     left = camera.camera_projection_matrix(K, t64(0.0), torch.zeros(1, 3, dtype=D))
     right_rot = camera.world_to_optical_rotation(camera.euler_to_rotation(t64(roll), t64(pitch), t64(yaw)))
     return K, left, camera.projection_matrix(K, right_rot, torch.tensor([t], dtype=D))
@@ -41,10 +41,10 @@ def visible(P_left, P_right, X, size=SIZE):
 
 
 def synthetic_matches(f=220.0, pitch=0.2, t=(0.3, -0.5, 0.1), roll=0.0, yaw=0.0, n=300, noise=0.5, outliers=0.2,
-                      seed=0, size=SIZE):
+                      seed=0, size=SIZE, **intrinsics):
     """Matches of a scene of points 4-40 m ahead seen by the rig, 0.5 px noise and 20 % random outliers."""
     rng = np.random.default_rng(seed)
-    K, P_left, P_right = rig_projections(f, roll, pitch, yaw, t, size)
+    K, P_left, P_right = rig_projections(f, roll, pitch, yaw, t, size, **intrinsics)
     uv = torch.tensor(rng.uniform(0, size, (1, 4 * n, 2)), dtype=D)
     depth = torch.tensor(rng.uniform(4.0, 40.0, (1, 4 * n)), dtype=D)
     X = camera.disparity_to_points(uv, f / depth, K, t64(1.0), t64(0.0), torch.zeros(1, 3, dtype=D))
@@ -105,6 +105,24 @@ def test_yaw_and_roll_are_recovered():
     assert r.model == "general" and abs(r.params["fx"] / 260.0 - 1) < 0.02
     for value, truth in ((r.params["pitch"], -0.15), (r.roll, 0.05), (r.yaw, -0.08)):
         assert abs(math.degrees(value - truth)) < 0.3
+
+
+def test_principal_point_and_aspect_when_asked():
+    """Two views see the principal point and fy / fx weakly (here sigma ~9 px, ~18 %): fitted when asked, the
+    truth inside the posterior, the fixed one carries the prior's sigma."""
+    matches = synthetic_matches(f=230.0, pitch=0.3, yaw=0.1, t=(0.4, -0.5, 0.3), noise=0.2, n=500, seed=9,
+                                aspect=1.03, offset=(6.0, -4.0))
+    fixed = solver.solve(matches)
+    assert fixed.sources["px"] == "prior" and fixed.params["px"] == (SIZE[0] - 1) / 2
+    assert fixed.sigma["px"] == solver.generic_prior(*SIZE)["px"][1]
+    free = solver.solve(matches, config={"fit_principal_point": True, "shared_focal": False})
+    assert free.sources["px"] == free.sources["fy"] == "geometry" and free.model == "general"
+    for name, truth in (("px", (SIZE[0] - 1) / 2 + 6.0), ("py", (SIZE[1] - 1) / 2 - 4.0)):
+        assert free.sigma[name] <= fixed.sigma[name] and abs(free.params[name] - truth) < 3 * free.sigma[name]
+    i, j = free.covariance_names.index("fx"), free.covariance_names.index("fy")
+    fx, fy, c = free.params["fx"], free.params["fy"], free.covariance
+    sigma_log_aspect = math.sqrt(c[i, i] / fx ** 2 + c[j, j] / fy ** 2 - 2 * c[i, j] / (fx * fy))
+    assert abs(math.log(fy / fx / 1.03)) < 3 * sigma_log_aspect and sigma_log_aspect < 0.3   # measured 0.18
 
 
 def test_rectified_rig_reports_f_from_the_prior():

@@ -27,6 +27,7 @@ import json
 import math
 import re
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -210,8 +211,11 @@ def check_pair(left: np.ndarray, right: np.ndarray, pair: Pair, config: dict) ->
 
 def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list) -> Calibration:
     flags = {k: bool(v) for k, v in result.flags.items()}
-    sources = {k: ("geometry+prior" if v == "geometry" else "geometry" if v == "triangulation" else v)
-               for k, v in result.sources.items()}
+    # the solver's words to calibration.json's SOURCES: a fitted value has the prior fused in; d is triangulated;
+    # t's direction may be fitted while its length (b) is the prior's
+    words = {"geometry": "geometry+prior", "triangulation": "geometry", "prior": "prior",
+             "direction: geometry, length: prior": "geometry+prior", "direction: prior, length: prior": "prior"}
+    sources = {k: words[v] for k, v in result.sources.items()}
     return Calibration(params=dict(result.params), sigma=dict(result.sigma), image_size=size, model=result.model,
                        yaw=result.yaw, roll=result.roll, sigma_yaw=result.sigma_yaw, sigma_roll=result.sigma_roll,
                        inliers=int(result.inliers),
@@ -232,7 +236,11 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     if network is not None:
         results["hybrid"] = solver.solve(matches, network, refs, config["solver"])
     chosen = results.get("hybrid", results["geometry"])
-    write_all(to_calibration(chosen, (width, height), refs), left, right, out)
+    with warnings.catch_warnings(record=True) as notes:   # e.g. a vertical rig: no Cityscapes / KITTI file
+        warnings.simplefilter("always")
+        write_all(to_calibration(chosen, (width, height), refs), left, right, out)
+    for note in notes:
+        print(f"pipeline calibrate: note: {note.message}", file=sys.stderr)
     rows = [_row(pair, method, r.params, r.sigma, r.model, r.flags, r.inliers, r.seconds)
             for method, r in results.items()]
     if network is not None:

@@ -1,0 +1,143 @@
+"""pipeline calibrate: finding pairs, the resize undone, one rendered pair end to end, a rectified real pair,
+bad input as rejects (never a traceback), and eval's table of the methods."""
+
+import json
+import math
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from model import camera
+from model.parameters import PARAMS
+from pipeline import calibrate, evaluate
+from pipeline.synth.cli import synth_cvgl
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "pipeline.cli", "calibrate", *args], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    root = tmp_path_factory.mktemp("calibrate_raw")
+    synth_cvgl(root, 2, 1, 240, seed=5, progress=False)
+    return root
+
+
+def test_find_pairs_by_folder_name_and_by_file_name(tmp_path):
+    for rel in ("a/left/x.png", "a/right/x.png", "b/LeftRGB_01.png", "b/RightRGB_01.png", "c/im0.png",
+                "c/im1.png", "d/s_leftImg8bit.png", "d/s_rightImg8bit.png", "e/left_only.png"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"")
+    pairs = {p.left.relative_to(tmp_path).as_posix(): p.right.relative_to(tmp_path).as_posix()
+             for p in calibrate.find_pairs([str(tmp_path)])}
+    assert pairs == {"a/left/x.png": "a/right/x.png", "b/LeftRGB_01.png": "b/RightRGB_01.png",
+                     "c/im0.png": "c/im1.png", "d/s_leftImg8bit.png": "d/s_rightImg8bit.png"}
+    with pytest.raises(calibrate.CalibrateError, match="no stereo pair"):
+        calibrate.find_pairs([str(tmp_path / "e")])
+    with pytest.raises(calibrate.CalibrateError, match="not found"):
+        calibrate.find_pairs([str(tmp_path / "nope.png"), str(tmp_path / "c/im1.png")])
+
+
+def test_stored_to_original_undoes_the_ingest_resize():
+    K = camera.intrinsics_matrix(*camera.as_float64([[700.0], [690.0], [399.5], [299.5]]))
+    sx, sy = 48 / 800, 48 / 600
+    fx, fy, px, py = (float(v[0]) for v in camera.matrix_to_intrinsics(
+        camera.rescale_intrinsics(K, *camera.as_float64([[sx], [sy]]))))
+    stored = {"fx": fx, "fy": fy, "px": px, "py": py, "d": 20.0 * sx, **{p: 0.1 for p in ("b", "tx", "ty", "tz", "pitch")}}
+    back = calibrate.stored_to_original(stored, sx, sy)
+    assert back["fx"] == pytest.approx(700.0, rel=1e-12) and back["py"] == pytest.approx(299.5, rel=1e-12)
+    assert back["d"] == pytest.approx(20.0) and back["b"] == 0.1
+    assert calibrate.stored_to_original({**stored, "fx": 1.0}, sx, sy, sigma=True)["fx"] == pytest.approx(1 / sx)
+
+
+def test_one_rendered_pair_end_to_end(rendered, tmp_path):
+    episode = sorted(rendered.glob("*/episode_*"))[0]
+    truth = json.loads((episode / "truth.json").read_text())
+    result = run_cli(str(episode / "LeftRGB_000000.png"), str(episode / "RightRGB_000000.png"), "--out",
+                     str(tmp_path), "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert "Traceback" not in result.stderr
+    for name in ("calibration.json", "calibration.yaml", "left_rect.png", "right_rect.png", "calibration.rrd",
+                 "calibration.mcap", "calibrations.parquet"):
+        assert (tmp_path / name).exists(), name
+    cal = json.loads((tmp_path / "calibration.json").read_text())
+    assert cal["model"] == "general" and not cal["flags"]["f_unobservable"]
+    assert abs(cal["parameters"]["fx"]["value"] / truth["K"][0][0] - 1) < 0.05   # the renderer's K
+    assert cal["parameters"]["b"]["source"] == "prior" and cal["flags"]["b_from_prior"]
+    assert all(cal["parameters"][p]["sigma"] > 0 for p in PARAMS)
+    rows = pd.read_parquet(tmp_path / "calibrations.parquet")
+    assert list(rows.method) == ["geometry"] and rows.pred_fx.iloc[0] == cal["parameters"]["fx"]["value"]
+
+
+def test_middlebury_rectified_pair_reports_f_unobservable(tmp_path):
+    skimage = pytest.importorskip("skimage.data")
+    left, right, _ = skimage.stereo_motorcycle()
+    for name, image in (("im0.png", left), ("im1.png", right)):
+        cv2.imwrite(str(tmp_path / name), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    result = run_cli(str(tmp_path / "im0.png"), str(tmp_path / "im1.png"), "--out", str(tmp_path / "out"), "--quiet")
+    assert result.returncode == 0, result.stderr
+    cal = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    p = {k: v["value"] for k, v in cal["parameters"].items()}
+    assert cal["flags"]["f_unobservable"] and cal["parameters"]["fx"]["source"] == "prior"
+    assert abs(math.degrees(p["pitch"])) < 0.1 and abs(math.degrees(cal["yaw"]["value"])) < 0.1
+    t = np.array([p["tx"], p["ty"], p["tz"]])
+    assert abs(t[1]) / np.linalg.norm(t) > 0.999   # the right camera straight to the right (W: -y)
+    assert t[1] < 0
+
+
+def test_bad_pairs_are_rejects_and_the_good_one_is_kept(rendered, tmp_path):
+    good = sorted(rendered.glob("*/episode_*"))[0]
+    image = cv2.imread(str(good / "LeftRGB_000000.png"))
+    cases = {"corrupt": (b"not a png", image), "sizes": (image, image[:100]), "blank": (np.zeros_like(image), image),
+             "same": (image, image)}
+    for name, (left, right) in cases.items():
+        folder = tmp_path / "in" / name
+        folder.mkdir(parents=True)
+        for side, content in (("left", left), ("right", right)):
+            path = folder / f"{side}.png"
+            path.write_bytes(content) if isinstance(content, bytes) else cv2.imwrite(str(path), content)
+    result = run_cli(str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--quiet")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    kinds = {r["pair"].split("_")[0]: r["kind"] for r in json.loads((tmp_path / "out" / "rejects.json").read_text())}
+    assert kinds == {"corrupt": "corrupt_image", "sizes": "size_mismatch", "blank": "blank_image",
+                     "same": "identical_images"}
+    for side in ("left", "right"):
+        (tmp_path / "in" / "ok").mkdir(exist_ok=True)
+        (tmp_path / "in" / "ok" / f"{side}.png").write_bytes((good / f"{side.capitalize()}RGB_000000.png").read_bytes())
+    result = run_cli(str(tmp_path / "in"), "--out", str(tmp_path / "out2"), "--quiet")
+    assert result.returncode == 1 and "1 of 5 pairs calibrated" in result.stdout, result.stdout + result.stderr
+
+
+def test_unknown_setting_and_no_input_are_clear_errors(tmp_path):
+    config = tmp_path / "c.toml"
+    config.write_text("min_contrst = 3\n")
+    result = run_cli(str(tmp_path), "--out", str(tmp_path / "o"), "--config", str(config))
+    assert result.returncode == 2 and "min_contrast" in result.stderr and "Traceback" not in result.stderr
+    result = run_cli("--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "LEFT RIGHT" in result.stderr
+
+
+def test_eval_scores_every_method_on_the_same_pairs(tmp_path):
+    rows = []
+    for i in range(4):
+        gt = {"fx": 500.0, "fy": 500.0, "px": 99.5, "py": 99.5, "b": 0.5, "d": 10.0, "tx": 0.0, "ty": -0.5,
+              "tz": 0.0, "pitch": 0.1}
+        for method, rel in (("geometry", 0.01), ("network", 0.1)):
+            if method == "geometry" and i == 3:
+                continue   # geometry missed a pair: the table compares the 3 both answered
+            pred = {**gt, "fx": 500.0 * (1 + rel), "pitch": 0.1 + math.radians(rel)}
+            rows.append({"key": f"k{i}", "method": method, "model": "general", **{f"gt_{p}": gt[p] for p in PARAMS},
+                         **{f"pred_{p}": pred[p] for p in PARAMS}, **{f"sigma_{p}": 1.0 for p in PARAMS}})
+    path = tmp_path / "calibrations.parquet"
+    pd.DataFrame(rows).to_parquet(path)
+    table = evaluate.calibration_scores(pd.read_parquet(path)).set_index("method")
+    assert list(table.N) == [3, 3]
+    assert table.loc["geometry", "fx rel. error median %"] == pytest.approx(1.0)
+    assert table.loc["network", "θp MAE deg"] == pytest.approx(0.1)
+    assert table.loc["geometry", "t-direction median deg"] == pytest.approx(0.0, abs=1e-6)
+    assert "| geometry | 3 |" in evaluate.score_calibrations(path)

@@ -74,16 +74,21 @@ class Pair:
 
 # --- finding the pairs ------------------------------------------------------------------------------------------
 
-_SIDES = ((re.compile("left", re.I), "right"), (re.compile(r"(?<![0-9])im0(?![0-9])"), "im1"))
+_LEFT, _IM0 = re.compile("left", re.I), re.compile(r"(?<![0-9])im0(?![0-9])")
 
 
-def _partner(name: str) -> str | None:
-    """The right image's file name of a left image's, or None: left -> right (case kept), im0 -> im1."""
-    for pattern, other in _SIDES:
-        if pattern.search(name):
-            return pattern.sub(lambda m: other.upper() if m.group().isupper() else
-                               other.capitalize() if m.group()[0].isupper() else other, name)
-    return None
+def _to_right(match: re.Match) -> str:
+    word = match.group()
+    return "RIGHT" if word.isupper() else "Right" if word[0].isupper() else "right"
+
+
+def partner(rel: Path) -> Path | None:
+    """The right image's relative path of a left image's, or None: "left" -> "right" in every part (case kept:
+    left/x.png, LeftRGB_01.png, leftImg8bit/.../x_leftImg8bit.png), else im0 -> im1 in the file name (Middlebury)."""
+    parts = [_LEFT.sub(_to_right, part) for part in rel.parts]
+    if parts == list(rel.parts):
+        parts[-1] = _IM0.sub("im1", parts[-1])
+    return Path(*parts) if parts != list(rel.parts) else None
 
 
 def _safe(text: str) -> str:
@@ -103,17 +108,9 @@ def find_pairs(inputs: list[str]) -> list[Pair]:
     images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     pairs = []
     for left in images:
-        rel = left.relative_to(root)
-        parts = list(rel.parts)
-        sides = [i for i, part in enumerate(parts[:-1]) if part.lower() == "left"]
-        if sides:   # LEFT/ and RIGHT/ folders with the same names
-            parts[sides[-1]] = _partner(parts[sides[-1]])
-            right = root.joinpath(*parts)
-        else:
-            other = _partner(rel.name)
-            right = left.with_name(other) if other else None
-        if right is not None and right != left and right.is_file():
-            pairs.append(Pair(_safe(str(rel.with_suffix(""))), left, right))
+        other = partner(left.relative_to(root))
+        if other is not None and (root / other).is_file():
+            pairs.append(Pair(_safe(str(left.relative_to(root).with_suffix(""))), left, root / other))
     if not pairs:
         raise CalibrateError(f"{root}: no stereo pair found (left/ and right/ folders, or names with left/right or "
                              "im0/im1)")

@@ -30,13 +30,15 @@ def rendered(tmp_path_factory):
 
 def test_find_pairs_by_folder_name_and_by_file_name(tmp_path):
     for rel in ("a/left/x.png", "a/right/x.png", "b/LeftRGB_01.png", "b/RightRGB_01.png", "c/im0.png",
-                "c/im1.png", "d/s_leftImg8bit.png", "d/s_rightImg8bit.png", "e/left_only.png"):
+                "c/im1.png", "d/s_leftImg8bit.png", "d/s_rightImg8bit.png", "e/left_only.png",
+                "f/leftImg8bit/test/c/s_leftImg8bit.png", "f/rightImg8bit/test/c/s_rightImg8bit.png"):
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(b"")
     pairs = {p.left.relative_to(tmp_path).as_posix(): p.right.relative_to(tmp_path).as_posix()
              for p in calibrate.find_pairs([str(tmp_path)])}
     assert pairs == {"a/left/x.png": "a/right/x.png", "b/LeftRGB_01.png": "b/RightRGB_01.png",
-                     "c/im0.png": "c/im1.png", "d/s_leftImg8bit.png": "d/s_rightImg8bit.png"}
+                     "c/im0.png": "c/im1.png", "d/s_leftImg8bit.png": "d/s_rightImg8bit.png",
+                     "f/leftImg8bit/test/c/s_leftImg8bit.png": "f/rightImg8bit/test/c/s_rightImg8bit.png"}
     with pytest.raises(calibrate.CalibrateError, match="no stereo pair"):
         calibrate.find_pairs([str(tmp_path / "e")])
     with pytest.raises(calibrate.CalibrateError, match="not found"):

@@ -143,3 +143,16 @@ def test_eval_scores_every_method_on_the_same_pairs(tmp_path):
     assert table.loc["network", "θp MAE deg"] == pytest.approx(0.1)
     assert table.loc["geometry", "t-direction median deg"] == pytest.approx(0.0, abs=1e-6)
     assert "| geometry | 3 |" in evaluate.score_calibrations(path)
+
+
+def test_rendered_daimler_rig_is_rectified_f_from_the_prior(tmp_path):
+    from pipeline.synth.daimler import write_daimler
+    write_daimler(tmp_path / "raw", 1, seed=4, width=480, height=240)
+    result = run_cli(str(tmp_path / "raw"), "--out", str(tmp_path / "out"), "--quiet")
+    assert result.returncode == 0, result.stderr
+    cal = json.loads((tmp_path / "out" / "calibration.json").read_text())   # one pair: OUT itself
+    p = {k: v["value"] for k, v in cal["parameters"].items()}
+    assert cal["flags"]["f_unobservable"] and cal["parameters"]["fx"]["sigma"] > 0.3 * p["fx"]
+    assert abs(math.degrees(p["pitch"])) < 0.1
+    t = np.array([p["tx"], p["ty"], p["tz"]])
+    assert -t[1] / np.linalg.norm(t) > 0.999

@@ -4,10 +4,10 @@ Unknowns (the left camera is the reference, W its FLU frame): a shared focal len
 `shared_focal` is off), the right camera's rotation relative to the left (three angles, updated on SO(3)), the
 direction of its centre t (two degrees of freedom on the sphere) and, when asked, the principal point. The
 residuals are a robust (Cauchy or Huber) Sampson distance of the inlier matches, whitened by the matching noise,
-plus one row (theta - mu) / sigma per prior. Levenberg-Marquardt runs batched over several starts (the prior,
-PoseLib's shared-focal relative pose, OpenCV's essential matrix with the prior's f) with autograd Jacobians
-(torch.func.jacfwd); the rotation-only model (x2 ~ K R K^-1 x1, no t) is fitted alike and GRIC chooses between
-the two. The posterior covariance is the inverse Gauss-Newton Hessian of the whitened residuals (prior rows
+plus one row (theta - mu) / sigma per prior; a match that triangulates behind a camera counts as an outlier.
+Levenberg-Marquardt runs batched over several starts (the prior, PoseLib's shared-focal relative pose, OpenCV's
+essential matrix at the prior's f and at multiples of it) with forward-mode autograd Jacobians (torch.func);
+the rotation-only model (x2 ~ K R K^-1 x1, no t) is fitted alike and GRIC chooses between the two. The posterior covariance is the inverse Gauss-Newton Hessian of the whitened residuals (prior rows
 included). What two views cannot give (b = |t|, metric scale; f of a pair without relative rotation; t of a pure
 rotation) is the prior's, with its sigma, and flagged. d = fx b / depth of the reference pixel(s) along the right
 camera's optical axis comes from the triangulated inliers around it (scale-free: depth / |t| is observable).
@@ -776,9 +776,11 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict
     e2 = _squared_errors(fit, fit["data"]["x1"][0].numpy(), fit["data"]["x2"][0].numpy())
     inside = e2 < (3.0 * noise) ** 2
     R = fit["state"]["R"][0].numpy()
-    T = fit["state"]["T"][0].numpy() if model.translation else _prior_pose(prior)[1]
-    T = prior["b"][0] * T / np.linalg.norm(T) if model.translation else \
-        -R @ np.array(camera.FLU_TO_OPTICAL) @ values[6:9]
+    if model.translation:   # OpenCV's T is the fitted unit T at the prior's length
+        unit = fit["state"]["T"][0].numpy()
+        T = prior["b"][0] * unit / np.linalg.norm(unit)
+    else:                   # t is the prior's direction at the prior's length: T = -R A t
+        T = -R @ np.array(camera.FLU_TO_OPTICAL) @ values[6:9]
     return SolveResult(
         params={n: float(values[idx[n]]) for n in PARAMS}, sigma={n: float(sigma[idx[n]]) for n in PARAMS},
         yaw=float(values[idx["yaw"]]), roll=float(values[idx["roll"]]), sigma_yaw=float(sigma[idx["yaw"]]),

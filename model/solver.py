@@ -275,8 +275,9 @@ def _behind(state: dict, data: dict, model: _Model) -> torch.Tensor:
     with torch.no_grad():
         z1, z2 = _midpoint_depths(state, data["x1"], data["x2"])
         K_inv = torch.linalg.inv(_intrinsics(state))
-        r1 = camera._homogeneous(data["x1"]) @ K_inv.transpose(-1, -2)
-        r2 = camera._homogeneous(data["x2"]) @ K_inv.transpose(-1, -2) @ state["R"]    # right rays, left frame
+        ones = torch.ones_like(data["x1"][..., :1])
+        r1 = torch.cat([data["x1"], ones], -1) @ K_inv.transpose(-1, -2)
+        r2 = torch.cat([data["x2"], ones], -1) @ K_inv.transpose(-1, -2) @ state["R"]   # right rays, left frame
         cos = (r1 * r2).sum(-1) / (r1.norm(dim=-1) * r2.norm(dim=-1))
         apart = torch.acos(cos.clamp(-1.0, 1.0)) > 3.0 * data["noise"] / torch.exp(state["log_f"]).unsqueeze(-1)
         return ((z1 <= 0) | (z2 <= 0)) & apart

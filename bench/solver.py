@@ -30,11 +30,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model import solver  # noqa: E402
+from model import camera, solver  # noqa: E402
 from pipeline import matching  # noqa: E402
 from pipeline.sources import cvgl as cvgl_source  # noqa: E402
 from pipeline.synth.cli import synth_cvgl  # noqa: E402
-from pipeline.transforms import cvgl_cameras, reference_pixels  # noqa: E402
+from pipeline.sources.cvgl import camera_parameters  # noqa: E402
+from pipeline.transforms import reference_pixels  # noqa: E402
 
 REF_TARGET = [(0.3, 0.85)]          # the ingest's first reference-pixel target (fractions of the right image)
 PRIOR_WIDTHS = {"fx": 0.10, "pitch": math.radians(3.0), "b": 0.10}   # simulated network: relative, rad, relative
@@ -45,12 +46,13 @@ def truth_of(folder: Path) -> dict:
     raw = cvgl_source.parse_params(folder / "params.txt")
     left = cv2.imread(str(folder / "LeftRGB_000000.png"))
     h, w = left.shape[:2]
-    cams = {k: float(v[0]) for k, v in cvgl_cameras([raw], "episodes", 1.0, "carla", np.array([[w, h]], float),
+    cams = {k: float(v[0]) for k, v in camera_parameters([raw], "episodes", 1.0, "carla", np.array([[w, h]], float),
                                                       np.ones((1, 2))).items()}
     depth = np.load(folder / "RightDepth_000000.npy").astype(np.float64)
     loaded = {"depth_right": depth, "sources": {"right": str(folder)}, "raw": raw}
     uv, z, _ = reference_pixels(REF_TARGET, loaded, (w, h), 1.0, 1.0, "depth", None)
-    cams["d"] = cams["fx"] * cams["b"] / float(z[0])
+    cams["d"] = float(camera.depth_to_disparity(camera.as_float64([float(z[0])]), camera.as_float64([cams["fx"]]),
+                                                camera.as_float64([cams["b"]]))[0])
     cams["ref"] = uv[0].tolist()
     return cams
 

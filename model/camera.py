@@ -13,13 +13,15 @@ Convention (every function below):
 - P = K [R | -R t] with R = A R_wc^T the world-to-optical rotation and t the
   camera centre in W.
 
-All functions are pure torch, batch-first, and work in float32 and float64.
+All functions are pure torch, batch-first, and work in float32 and float64 (as_float64 is the one numpy
+way in, for numpy callers).
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -81,8 +83,9 @@ def _require(ok: bool, what: str, tensor: Tensor) -> None:
 
 
 def as_float64(values) -> Tensor:
-    """Numpy arrays, lists or numbers as a float64 tensor: how numpy callers (ingest, renderer, review) come in."""
-    return torch.as_tensor(values, dtype=torch.float64)
+    """Numpy arrays, lists (of arrays) or numbers as a float64 tensor: how numpy callers (ingest, renderer,
+    review, the solver) come in."""
+    return torch.as_tensor(np.asarray(values, dtype=np.float64))
 
 
 def intrinsics_matrix(fx: Tensor, fy: Tensor, px: Tensor, py: Tensor) -> Tensor:

@@ -376,17 +376,14 @@ def _covariance(state: dict, data: dict, model: _Model, config: dict) -> torch.T
 # --- starts -----------------------------------------------------------------------------------------------------
 
 
-def _t64(values) -> torch.Tensor:
-    return torch.as_tensor(np.asarray(values, np.float64), dtype=DTYPE)
-
-
 def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> dict:
     """Batched state of starts [(f, R (3,3), T (3,) or None)]."""
     B = len(starts)
-    state = {"log_f": _t64([math.log(f) for f, _, _ in starts]), "R": _t64([R for _, R, _ in starts]),
-             "pp": _t64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE)}
+    state = {"log_f": camera.as_float64([math.log(f) for f, _, _ in starts]),
+             "R": camera.as_float64([R for _, R, _ in starts]),
+             "pp": camera.as_float64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE)}
     if model.translation:
-        T = _t64([T for _, _, T in starts])
+        T = camera.as_float64([T for _, _, T in starts])
         state["T"] = T / T.norm(dim=-1, keepdim=True)
         state["basis"] = _tangent_basis(state["T"])
     return state
@@ -394,8 +391,8 @@ def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> di
 
 def _prior_pose(prior: dict) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV (R, unit T) of the prior's angles and t direction."""
-    angle = lambda name: _t64([prior[name][0]])
-    t = _t64([[prior["tx"][0], prior["ty"][0], prior["tz"][0]]])
+    angle = lambda name: camera.as_float64([prior[name][0]])
+    t = camera.as_float64([[prior["tx"][0], prior["ty"][0], prior["tz"][0]]])
     R, T = camera.rig_to_stereo_extrinsics(angle("roll"), angle("pitch"), angle("yaw"), t)
     return R[0].numpy(), (T[0] / T[0].norm()).numpy()
 
@@ -535,8 +532,8 @@ def _noise(e: np.ndarray, config: dict) -> float:
 
 def _data(x1: np.ndarray, x2: np.ndarray, noise: float, prior: dict, model: _Model) -> dict:
     rows = _prior_rows(prior, model)
-    return {"x1": _t64(x1).unsqueeze(0), "x2": _t64(x2).unsqueeze(0), "noise": float(noise), "prior_rows": rows,
-            "prior_mu": _t64([mu for _, mu, _ in rows]), "prior_sigma": _t64([sigma for _, _, sigma in rows])}
+    return {"x1": camera.as_float64(x1).unsqueeze(0), "x2": camera.as_float64(x2).unsqueeze(0), "noise": float(noise), "prior_rows": rows,
+            "prior_mu": camera.as_float64([mu for _, mu, _ in rows]), "prior_sigma": camera.as_float64([sigma for _, _, sigma in rows])}
 
 
 def _best(state: dict, cost: torch.Tensor, usable: torch.Tensor) -> tuple[dict, float]:
@@ -600,7 +597,7 @@ def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: d
 
 def _squared_errors(fit: dict, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """(N,) squared first-order geometric errors (px^2) of matches under a fitted model."""
-    rows = _data_residuals(fit["state"], _t64(x1).unsqueeze(0), _t64(x2).unsqueeze(0), fit["model"])
+    rows = _data_residuals(fit["state"], camera.as_float64(x1).unsqueeze(0), camera.as_float64(x2).unsqueeze(0), fit["model"])
     return (rows ** 2).sum(-1)[0].numpy()
 
 
@@ -649,7 +646,7 @@ def _disparity_plans(fit: dict, refs: np.ndarray, config: dict) -> list:
         # nothing near the pixel (a smooth road close by) the fit extrapolates from other surfaces
         gap = float(np.linalg.norm(x2[order[min(2, len(order) - 1)]] - ref)) / fit["width"]
         extrapolation = config["d_extrapolation"] * float(coeffs @ d[order]) * gap ** 2
-        plans.append({"index": torch.as_tensor(order), "coeffs": _t64(coeffs),
+        plans.append({"index": torch.as_tensor(order), "coeffs": camera.as_float64(coeffs),
                       "variance": variance + extrapolation ** 2})
     return plans
 
@@ -686,12 +683,12 @@ def _output_covariance(fit: dict, plan: dict | None, prior: dict, config: dict) 
         moved = _apply(state, z[:p].unsqueeze(0), model)
         rep = {k: v[0] for k, v in _reported(moved).items()}
         b = z[p]
-        u = torch.stack([rep["ux"], rep["uy"], rep["uz"]]) if model.translation else _t64(u_prior)
-        d = _disparity(moved, data, plan)[0] if plan is not None else _t64(d_prior)
+        u = torch.stack([rep["ux"], rep["uy"], rep["uz"]]) if model.translation else camera.as_float64(u_prior)
+        d = _disparity(moved, data, plan)[0] if plan is not None else camera.as_float64(d_prior)
         return torch.stack([torch.exp(rep["log_fx"]), torch.exp(rep["log_fy"]), rep["px"], rep["py"], b, d,
                             b * u[0], b * u[1], b * u[2], rep["pitch"], rep["yaw"], rep["roll"]])
 
-    z0 = torch.cat([torch.zeros(p, dtype=DTYPE), _t64([prior["b"][0]])])
+    z0 = torch.cat([torch.zeros(p, dtype=DTYPE), camera.as_float64([prior["b"][0]])])
     G = jacfwd(outputs)(z0)
     inputs = torch.zeros(p + 1, p + 1, dtype=DTYPE)
     inputs[:p, :p] = _covariance(state, data, model, config)[0]
@@ -862,7 +859,7 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     F = matches.F
     if F is None or np.shape(F) != (3, 3) or not np.all(np.isfinite(F)):
         return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": 0}, len(refs))
-    e_all = camera.sampson_distance(_t64(F).unsqueeze(0), _t64(x1).unsqueeze(0), _t64(x2).unsqueeze(0))[0].numpy()
+    e_all = camera.sampson_distance(camera.as_float64(F).unsqueeze(0), camera.as_float64(x1).unsqueeze(0), camera.as_float64(x2).unsqueeze(0))[0].numpy()
     shared_focal, inliers_p = _poselib_start(x1, x2, pp, config)
     used = {"f_inliers": inliers_f, "union": inliers_f | inliers_p, "all": np.ones(len(x1), bool)}[config["fit_set"]]
     general = _fit_general(x1[used], x2[used], inliers_f[used], F, prior, pp,

@@ -761,6 +761,9 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict
             d, var = float(values[idx["d"]]), float(cov[idx["d"], idx["d"]])
         else:
             d, var = _other_disparity(fit, plan, config)
+        if plan is not None and not d > 0:   # behind the camera or at infinity: no disparity, the prior's instead
+            plan, d, var = None, prior["d"][0], prior["d"][1] ** 2
+            flags["d_from_prior"] = flags["d_from_prior"] or i == 0
         if plan is not None:   # the prior's d (the network's, or the weak generic one) is independent of the
             d, var = _fuse(d, var, *prior["d"])   # triangulation; it matters only where the plane is a guess
         d_all.append(d)

@@ -189,6 +189,13 @@ def test_d_of_a_road_pixel_from_triangulated_road_points():
     assert abs(r.params["d"] - d_true) < 4 * r.sigma["d"]
 
 
+def test_a_disparity_that_is_not_positive_is_the_priors(monkeypatch):
+    refs = np.array([[160.0, 200.0], [60.0, 200.0]])
+    monkeypatch.setattr(solver, "_other_disparity", lambda fit, plan, config: (-0.3, 0.01))   # "behind the camera"
+    r = solver.solve(synthetic_matches(), prior={"d": (12.0, 3.0)}, reference_pixels=refs)
+    assert r.d_all[1] == 12.0 and r.sigma_d_all[1] == 3.0 and r.d_all[0] > 0
+
+
 def test_focal_from_rotation_homography_is_exact():
     K = camera.intrinsics_matrix(t64(180.0), t64(180.0), t64(159.5), t64(119.5))
     R = camera.axis_angle_to_rotation(torch.tensor([[0.15, -0.2, 0.05]], dtype=D))

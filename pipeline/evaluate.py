@@ -294,7 +294,7 @@ def calibration_scores(frame: pd.DataFrame) -> pd.DataFrame:
                      "θp median deg": pitch.median(), "t-direction mean deg": direction.mean(),
                      "t-direction median deg": float(np.median(direction)),
                      "t-direction > 10 deg %": float((direction > 10).mean() * 100),
-                     "d nMAE %": float(((g.pred_d - g.gt_d).abs() / g.gt_d).mean() * 100),
+                     "d nMAE %": float((g.pred_d - g.gt_d).abs().mean() / g.gt_d.abs().mean() * 100),   # MAE / mean |GT|
                      "b MAE m": float((g.pred_b - g.gt_b).abs().mean()),
                      "68 % holds fx": inside["fx"], "68 % holds θp": inside["pitch"], "68 % holds b": inside["b"],
                      "no geometric fit": int((g.model == "prior").sum()) if method != "network" else 0})

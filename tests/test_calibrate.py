@@ -142,6 +142,7 @@ def test_eval_scores_every_method_on_the_same_pairs(tmp_path):
     assert table.loc["geometry", "fx rel. error median %"] == pytest.approx(1.0)
     assert table.loc["network", "θp MAE deg"] == pytest.approx(0.1)
     assert table.loc["geometry", "t-direction median deg"] == pytest.approx(0.0, abs=1e-6)
+    assert table.loc["network", "d nMAE %"] == pytest.approx(0.0) and table.loc["network", "68 % holds fx"] == 0.0
     assert "| geometry | 3 |" in evaluate.score_calibrations(path)
 
 

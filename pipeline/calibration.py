@@ -76,7 +76,7 @@ class Calibration:
     camera's other angles. image_size: (width, height) of the original images. model: MODELS. inliers: matches kept
     by the two-view model; sampson_rms_px: their Sampson RMS (None without a geometric fit). flags: e.g.
     f_unobservable, t_unobservable, b_from_prior, principal_point_fitted (default_sources reads them).
-    reference_pixels: [(u, v)] of the left image (d's pixel first).
+    reference_pixels: [(u, v)] of the right image (d's pixel first; d = fx b / depth along the right camera's axis).
     sources: per parameter (and yaw, roll), where it came from (SOURCES); missing keys follow default_sources.
     """
     params: dict

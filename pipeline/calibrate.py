@@ -27,12 +27,13 @@ import json
 import math
 import re
 import sys
+import tomllib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
+import pyarrow as pa
 import torch
 
 from model import camera, solver
@@ -42,6 +43,8 @@ from pipeline import matching
 from pipeline.calibration import Calibration, write_all
 from pipeline.cli import command_parser, report_error
 from pipeline.decode import RejectError, decode_image
+from pipeline.evaluate import EvalError, load_model
+from pipeline.loader import ShardError, resolve_shards
 from pipeline.progress import progress_bar
 from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
 from pipeline.transforms import resize_image
@@ -120,7 +123,6 @@ def find_pairs(inputs: list[str]) -> list[Pair]:
 def shard_pairs(spec: str, split: str) -> list[Pair]:
     """The raw pairs a split of ingested shards points to (index source_left / source_right under the ingest's
     root), each with its ground truth in the raw images' pixels."""
-    from pipeline.loader import ShardError, resolve_shards
     try:
         shards = resolve_shards(spec)
         rows = shards.index(split)
@@ -161,7 +163,6 @@ class NetworkPrior:
     """A trained run's predictions, with sigma, as a prior {name: (mu, sigma)} in the original image's pixels."""
 
     def __init__(self, run: Path, ckpt: str = "best"):
-        from pipeline.evaluate import EvalError, load_model
         try:
             self.model, state = load_model(run, ckpt)
         except EvalError as err:
@@ -279,15 +280,13 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
         for pair in pairs:
             try:
                 rows += calibrate_pair(pair, prior, config, out if len(pairs) == 1 else out / pair.name)
-            except RejectError as err:
+            except (RejectError, ValueError) as err:   # ValueError: the matcher's or the writers' word on an input
+                kind, reason = (err.kind, err.reason) if isinstance(err, RejectError) else \
+                    ("unusable_input", f"{pair.left}: {err}")
                 rejects.append({"pair": pair.name, "left": str(pair.left), "right": str(pair.right),
-                                "kind": err.kind, "reason": err.reason})
-            except ValueError as err:   # the matcher's or the writers' word on an input they cannot use
-                rejects.append({"pair": pair.name, "left": str(pair.left), "right": str(pair.right),
-                                "kind": "unusable_input", "reason": f"{pair.left}: {err}"})
+                                "kind": kind, "reason": reason})
             bar.update(1)
     if rows:
-        import pyarrow as pa
         write_parquet_atomic(out / "calibrations.parquet", pa.Table.from_pylist(rows))
     write_json_atomic(out / "rejects.json", rejects)
     return {"rows": len(rows), "calibrated": len({r["key"] for r in rows}), "rejects": rejects}
@@ -308,7 +307,6 @@ def build_parser():
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        import tomllib
         overrides = tomllib.loads(args.config.read_text()) if args.config else {}
         config = make_config(overrides)
         if bool(args.shards) == bool(args.inputs):

@@ -271,8 +271,9 @@ def score(predictions: Path, out: Path | None = None, check_checkpoint: bool = T
 
 # --- pipeline calibrate's results (calibrations.parquet): network, geometry and hybrid on the same pairs -------
 
-def _direction_error_deg(frame: pd.DataFrame, who: str) -> np.ndarray:
-    t = frame[[f"{who}_{c}" for c in ("tx", "ty", "tz")]].to_numpy(np.float64)
+def _direction_error_deg(frame: pd.DataFrame) -> np.ndarray:
+    """Angle (deg) between the predicted and the true t of each row."""
+    t = frame[[f"pred_{c}" for c in ("tx", "ty", "tz")]].to_numpy(np.float64)
     g = frame[[f"gt_{c}" for c in ("tx", "ty", "tz")]].to_numpy(np.float64)
     cos = (t * g).sum(1) / (np.linalg.norm(t, axis=1) * np.linalg.norm(g, axis=1))
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
@@ -286,7 +287,7 @@ def calibration_scores(frame: pd.DataFrame) -> pd.DataFrame:
     for method, g in frame[frame.key.isin(common)].groupby("method", sort=False):
         fx_rel = (g.pred_fx - g.gt_fx).abs() / g.gt_fx * 100
         pitch = to_display("pitch", (g.pred_pitch - g.gt_pitch).abs())
-        direction = _direction_error_deg(g, "pred")
+        direction = _direction_error_deg(g)
         inside = {p: float(((g[f"pred_{p}"] - g[f"gt_{p}"]).abs() <= g[f"sigma_{p}"]).mean())
                   for p in ("fx", "pitch", "b")}
         rows.append({"method": method, "N": len(g), "fx rel. error mean %": fx_rel.mean(),

@@ -13,7 +13,7 @@ import pytest
 
 from model import camera
 from model.parameters import PARAMS
-from pipeline import calibrate, evaluate
+from pipeline import calibrate, evaluate, ingest, train
 from pipeline.synth.cli import synth_cvgl
 
 
@@ -54,7 +54,9 @@ def test_stored_to_original_undoes_the_ingest_resize():
     back = calibrate.stored_to_original(stored, sx, sy)
     assert back["fx"] == pytest.approx(700.0, rel=1e-12) and back["py"] == pytest.approx(299.5, rel=1e-12)
     assert back["d"] == pytest.approx(20.0) and back["b"] == 0.1
-    assert calibrate.stored_to_original({**stored, "fx": 1.0}, sx, sy, sigma=True)["fx"] == pytest.approx(1 / sx)
+    sigma = calibrate.stored_to_original({**stored, "fx": 1.0}, sx, sy, sigma=True)
+    assert sigma["fx"] == pytest.approx(1 / sx) and sigma["py"] == pytest.approx(stored["py"] / sy)
+    assert sigma["d"] == pytest.approx(20.0)    # d scales with fx (d = fx b / depth), by sx
 
 
 def test_one_rendered_pair_end_to_end(rendered, tmp_path):
@@ -157,3 +159,37 @@ def test_rendered_daimler_rig_is_rectified_f_from_the_prior(tmp_path):
     assert abs(math.degrees(p["pitch"])) < 0.1
     t = np.array([p["tx"], p["ty"], p["tz"]])
     assert -t[1] / np.linalg.norm(t) > 0.999
+
+
+@pytest.fixture(scope="module")
+def trained(rendered, tmp_path_factory):
+    """The two rendered rigs ingested at 48 px (one train, one test) and a model trained for one batch."""
+    root = tmp_path_factory.mktemp("calibrate_run")
+    ingest.ingest("cvgl", rendered, root / "shards",
+                  ingest.make_config({"size": 48, "split": {"train": 0.5, "test": 0.5}}), progress=False)
+    train.train(train.make_config({"shards": str(root / "shards"), "out": str(root / "run"), "epochs": 1,
+                                   "max_batches": 1, "workers": 0, "val_split": ""}), progress=False)
+    return root
+
+
+def test_shards_and_network_prior_in_original_pixels(trained, rendered, tmp_path):
+    result = run_cli("--shards", str(trained / "shards"), "--split", "test", "--run", str(trained / "run"),
+                     "--out", str(tmp_path), "--quiet")
+    assert result.returncode == 0, result.stderr
+    rows = pd.read_parquet(tmp_path / "calibrations.parquet").set_index("method")
+    assert set(rows.index) == {"network", "geometry", "hybrid"}
+    # the ground truth, back in the raw pixels: the renderer's own K
+    test_key = rows.key.iloc[0]
+    town, ep = test_key.split("-")[:2]
+    truth = json.loads(next(rendered.glob(f"{town}/episode_{int(ep[2:]):04d}/truth.json")).read_text())
+    assert rows.loc["hybrid", "gt_fx"] == pytest.approx(truth["K"][0][0], rel=1e-9)
+    assert rows.loc["hybrid", "gt_py"] == pytest.approx(truth["K"][1][2], rel=1e-9)
+    # the network's prior is what pipeline eval predicts on the stored 48 px images, scaled back to 240 px
+    predictions = evaluate.predict(trained / "run", str(trained / "shards"), tmp_path / "eval", ckpt="last",
+                                   split="test", progress=False)
+    pred = pd.read_parquet(predictions).iloc[0]
+    scale = 48 / 240
+    assert rows.loc["network", "pred_fx"] == pytest.approx(pred.pred_fx / scale, rel=1e-5)
+    assert rows.loc["network", "pred_px"] == pytest.approx((pred.pred_px + 0.5) / scale - 0.5, rel=1e-5)
+    assert rows.loc["network", "sigma_d"] == pytest.approx(pred.sigma_d / scale, rel=1e-5)
+    assert rows.loc["network", "pred_pitch"] == pytest.approx(pred.pred_pitch, rel=1e-5, abs=1e-7)

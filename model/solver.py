@@ -54,6 +54,9 @@ DEFAULTS = {
     "focal_starts": (0.5, 0.7, 1.4),  # further starts: the essential matrix at these multiples of the prior's f
     "f_unobservable_ratio": 0.9,   # f is "prior" when the posterior sigma of log f exceeds this x the prior's
     "t_unobservable_ratio": 0.9,   # t direction is "prior" when its posterior sigma exceeds this x the prior's
+    "plane_share": 0.85,           # flag plane_dominant when this share of F's inliers also fit one homography: a
+                                   # (nearly) planar scene leaves f, R, t a one-parameter family the prior decides
+                                   # (set on seed 8 renders: 13 % of pairs flagged, 5 of the 8 t errors > 10 deg)
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
     "d_extrapolation": 4.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
@@ -76,7 +79,8 @@ class SolveResult:
     "triangulation" (d);
     inliers: fitted matches within 3 noise of the chosen model; sampson_rms_px: their RMS first-order geometric
     error (Sampson's for F, the transfer error's for a rotation);
-    flags: few_matches, f_unobservable, t_unobservable, d_from_prior, b_from_prior (always: metric scale);
+    flags: few_matches, f_unobservable, t_unobservable, d_from_prior, b_from_prior (always: metric scale),
+    plane_dominant (most matches on one plane: f and the t direction may be off by more than sigma says);
     covariance: (12,12) over covariance_names (the ten PARAMS, yaw, roll), the fit's posterior with the prior's
     variance for what was not fitted; R, T: OpenCV's stereo extrinsics, x_right_opt = R x_left_opt + T, T in m;
     d_all, sigma_d_all: d at every reference pixel; noise_px: the matching noise estimated (before
@@ -733,7 +737,7 @@ def _sources(model: _Model, flags: dict) -> dict:
 
 
 def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict, config: dict,
-            started: float) -> SolveResult:
+            started: float, plane_share: float = 0.0) -> SolveResult:
     """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
     model = fit["model"]
     idx = {name: i for i, name in enumerate(COVARIANCE_NAMES)}
@@ -741,7 +745,8 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict
     values, cov = _output_covariance(fit, plans[0], prior, config)
     ratio = math.sqrt(cov[0, 0]) / values[0] / (prior["fx"][1] / prior["fx"][0])
     flags = {"few_matches": False, "f_unobservable": bool(ratio > config["f_unobservable_ratio"]),
-             "t_unobservable": not model.translation, "d_from_prior": plans[0] is None, "b_from_prior": True}
+             "t_unobservable": not model.translation, "d_from_prior": plans[0] is None, "b_from_prior": True,
+             "plane_dominant": bool(plane_share >= config["plane_share"])}
     if model.translation:   # t's spread on the sphere against the prior's (the length's part taken out)
         u, (u_prior, su_prior) = values[6:9] / prior["b"][0], _prior_direction(prior)
         post = (np.trace(cov[6:9, 6:9]) - prior["b"][1] ** 2 * float(u @ u)) / prior["b"][0] ** 2
@@ -806,7 +811,7 @@ def prior_result(prior: dict, width: int, height: int, reason: dict | None = Non
     """The prior itself as a result (model "prior"): what is returned when there is nothing to fit."""
     prior = merge_prior(prior, width, height) if set(prior) != set(PRIOR_NAMES) else prior
     flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
-             "b_from_prior": True, **(reason or {})}
+             "b_from_prior": True, "plane_dominant": False, **(reason or {})}
     R, T = _prior_pose(prior)
     t = np.array([prior[k][0] for k in ("tx", "ty", "tz")])
     return SolveResult(
@@ -878,4 +883,5 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
     chosen = general if scores["general"] <= scores["rotation"] else rotation
-    return _result(chosen, prior, refs, whitening, scores, config, started)
+    on_plane = float((inliers_f & np.asarray(matches.inliers_h, bool)).sum() / inliers_f.sum())
+    return _result(chosen, prior, refs, whitening, scores, config, started, on_plane)

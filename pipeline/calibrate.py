@@ -207,6 +207,10 @@ def check_pair(left: np.ndarray, right: np.ndarray, pair: Pair, config: dict) ->
         raise RejectError("identical_images", f"{pair.left} and {pair.right} are the same image: no stereo")
 
 
+PLANE_NOTE = ("most matches lie on one plane: f and the direction of t may be off by more than their sigma; "
+              "a pair with more depth in view (near and far objects) constrains them")
+
+
 def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list) -> Calibration:
     flags = {k: bool(v) for k, v in result.flags.items()}
     # the solver's words to calibration.json's SOURCES: a fitted value has the prior fused in; d is triangulated;
@@ -214,12 +218,14 @@ def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list
     words = {"geometry": "geometry+prior", "triangulation": "geometry", "prior": "prior",
              "direction: geometry, length: prior": "geometry+prior", "direction: prior, length: prior": "prior"}
     sources = {k: words[v] for k, v in result.sources.items()}
+    notes = [PLANE_NOTE] if flags.get("plane_dominant") else []
     return Calibration(params=dict(result.params), sigma=dict(result.sigma), image_size=size, model=result.model,
                        yaw=result.yaw, roll=result.roll, sigma_yaw=result.sigma_yaw, sigma_roll=result.sigma_roll,
                        inliers=int(result.inliers),
                        sampson_rms_px=None if result.model == "prior" or not math.isfinite(result.sampson_rms_px)
                        else float(result.sampson_rms_px),
-                       flags=flags, reference_pixels=[tuple(map(float, r)) for r in refs], sources=sources)
+                       flags=flags, reference_pixels=[tuple(map(float, r)) for r in refs], sources=sources,
+                       notes=notes)
 
 
 def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Path) -> list[dict]:
@@ -237,8 +243,8 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     with warnings.catch_warnings(record=True) as notes:   # e.g. a vertical rig: no Cityscapes / KITTI file
         warnings.simplefilter("always")
         write_all(to_calibration(chosen, (width, height), refs), left, right, out)
-    for note in notes:
-        print(f"pipeline calibrate: note: {note.message}", file=sys.stderr)
+    for note in [str(n.message) for n in notes] + ([PLANE_NOTE] if chosen.flags.get("plane_dominant") else []):
+        print(f"pipeline calibrate: note: {pair.name}: {note}", file=sys.stderr)
     rows = [_row(pair, method, r.params, r.sigma, r.model, r.flags, r.inliers, r.seconds)
             for method, r in results.items()]
     if network is not None:

@@ -283,11 +283,15 @@ def calibration_scores(frame: pd.DataFrame) -> pd.DataFrame:
     """One row per method over the pairs every method answered (same N): raw errors in physical units, the
     fraction of errors inside the 1-sigma (68 %) interval, and the pairs without a geometric fit."""
     common = set.intersection(*(set(g.key) for _, g in frame.groupby("method")))
+    fitted = frame[frame.method != "network"]   # the flag is the pair's (its matches'), whichever method solved it
+    plane = (fitted.groupby("key").flag_plane_dominant.any() if "flag_plane_dominant" in fitted
+             else pd.Series(dtype=bool))
     rows = []
     for method, g in frame[frame.key.isin(common)].groupby("method", sort=False):
         fx_rel = (g.pred_fx - g.gt_fx).abs() / g.gt_fx * 100
         pitch = to_display("pitch", (g.pred_pitch - g.gt_pitch).abs())
         direction = _direction_error_deg(g)
+        on_plane = g.key.map(plane).fillna(False).astype(bool).to_numpy()
         inside = {p: float(((g[f"pred_{p}"] - g[f"gt_{p}"]).abs() <= g[f"sigma_{p}"]).mean())
                   for p in ("fx", "pitch", "b")}
         rows.append({"method": method, "N": len(g), "fx rel. error mean %": fx_rel.mean(),
@@ -295,6 +299,9 @@ def calibration_scores(frame: pd.DataFrame) -> pd.DataFrame:
                      "θp median deg": pitch.median(), "t-direction mean deg": direction.mean(),
                      "t-direction median deg": float(np.median(direction)),
                      "t-direction > 10 deg %": float((direction > 10).mean() * 100),
+                     "plane-dominant pairs %": float(on_plane.mean() * 100),
+                     "t-direction > 10 deg % of the others": float((direction[~on_plane] > 10).mean() * 100)
+                     if (~on_plane).any() else float("nan"),
                      "d nMAE %": float((g.pred_d - g.gt_d).abs().mean() / g.gt_d.abs().mean() * 100),   # MAE / mean |GT|
                      "b MAE m": float((g.pred_b - g.gt_b).abs().mean()),
                      "68 % holds fx": inside["fx"], "68 % holds θp": inside["pitch"], "68 % holds b": inside["b"],

@@ -135,8 +135,11 @@ def test_eval_scores_every_method_on_the_same_pairs(tmp_path):
             if method == "geometry" and i == 3:
                 continue   # geometry missed a pair: the table compares the 3 both answered
             pred = {**gt, "fx": 500.0 * (1 + rel), "pitch": 0.1 + math.radians(rel)}
+            if i == 0:   # a plane-dominant pair (the geometry row's flag), its t direction 20 deg off
+                pred.update(tx=0.5 * math.sin(math.radians(20)), ty=-0.5 * math.cos(math.radians(20)))
+            flags = {"flag_plane_dominant": i == 0} if method == "geometry" else {}
             rows.append({"key": f"k{i}", "method": method, "model": "general", **{f"gt_{p}": gt[p] for p in PARAMS},
-                         **{f"pred_{p}": pred[p] for p in PARAMS}, **{f"sigma_{p}": 1.0 for p in PARAMS}})
+                         **{f"pred_{p}": pred[p] for p in PARAMS}, **{f"sigma_{p}": 1.0 for p in PARAMS}, **flags})
     path = tmp_path / "calibrations.parquet"
     pd.DataFrame(rows).to_parquet(path)
     table = evaluate.calibration_scores(pd.read_parquet(path)).set_index("method")
@@ -144,6 +147,10 @@ def test_eval_scores_every_method_on_the_same_pairs(tmp_path):
     assert table.loc["geometry", "fx rel. error median %"] == pytest.approx(1.0)
     assert table.loc["network", "θp MAE deg"] == pytest.approx(0.1)
     assert table.loc["geometry", "t-direction median deg"] == pytest.approx(0.0, abs=1e-6)
+    for method in ("geometry", "network"):   # 1 of 3 beyond 10 deg, and it is the plane-dominant pair
+        assert table.loc[method, "t-direction > 10 deg %"] == pytest.approx(100 / 3)
+        assert table.loc[method, "plane-dominant pairs %"] == pytest.approx(100 / 3)
+        assert table.loc[method, "t-direction > 10 deg % of the others"] == 0.0
     assert table.loc["network", "d nMAE %"] == pytest.approx(0.0) and table.loc["network", "68 % holds fx"] == 0.0
     assert "| geometry | 3 |" in evaluate.score_calibrations(path)
 
@@ -193,3 +200,12 @@ def test_shards_and_network_prior_in_original_pixels(trained, rendered, tmp_path
     assert rows.loc["network", "pred_px"] == pytest.approx((pred.pred_px + 0.5) / scale - 0.5, rel=1e-5)
     assert rows.loc["network", "sigma_d"] == pytest.approx(pred.sigma_d / scale, rel=1e-5)
     assert rows.loc["network", "pred_pitch"] == pytest.approx(pred.pred_pitch, rel=1e-5, abs=1e-7)
+
+
+def test_a_plane_dominant_pair_gets_a_note_in_calibration_json():
+    from model import solver
+    result = solver.prior_result(solver.generic_prior(320, 240), 320, 240)
+    for flagged in (False, True):
+        result.flags["plane_dominant"] = flagged
+        saved = json.loads(calibrate.to_calibration(result, (320, 240), [(100.0, 200.0)]).to_json())
+        assert (calibrate.PLANE_NOTE in saved["notes"]) is flagged and saved["flags"]["plane_dominant"] is flagged

@@ -189,6 +189,22 @@ def test_d_of_a_road_pixel_from_triangulated_road_points():
     assert abs(r.params["d"] - d_true) < 4 * r.sigma["d"]
 
 
+def test_a_scene_that_is_mostly_one_plane_is_flagged():
+    """Road points only: f, R and t are a one-parameter family there (the flag); road and walls: no flag."""
+    f, pitch, t = 230.0, 0.12, (0.4, -0.5, 0.2)
+    rng = np.random.default_rng(6)
+    _, P_left, P_right = rig_projections(f, 0.0, pitch, 0.0, t)
+    road = np.column_stack([rng.uniform(3, 30, 1500), rng.uniform(-8, 8, 1500), np.full(1500, -1.5)])
+    walls = np.column_stack([rng.uniform(5, 60, 600), rng.choice([-7.0, 7.0], 600), rng.uniform(-1.5, 8, 600)])
+    flagged = {}
+    for name, points in (("road", road), ("road and walls", np.concatenate([road[:300], walls]))):
+        x1, x2, _ = visible(P_left, P_right, torch.tensor(points[None], dtype=D))
+        x1, x2 = x1 + rng.normal(0, 0.3, x1.shape), x2 + rng.normal(0, 0.3, x2.shape)
+        flagged[name] = solver.solve(make_matches(x1, x2)).flags["plane_dominant"]
+    assert flagged == {"road": True, "road and walls": False}
+    assert solver.prior_result(solver.generic_prior(*SIZE), *SIZE).flags["plane_dominant"] is False
+
+
 def test_a_disparity_that_is_not_positive_is_the_priors(monkeypatch):
     refs = np.array([[160.0, 200.0], [60.0, 200.0]])
     monkeypatch.setattr(solver, "_other_disparity", lambda fit, plan, config: (-0.3, 0.01))   # "behind the camera"

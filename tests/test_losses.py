@@ -61,31 +61,48 @@ def grad_of(value, pred):
     return [torch.zeros_like(t) if x is None else x for x, t in zip(g, [pred["params"], pred["rotation"]])]
 
 
-def test_each_disentangled_term_reaches_only_its_parameter():
+GROUPS = (("3d", PARAMS), ("vp", VP_PARAMS), ("wc", WC_PARAMS))   # the disentangled terms: group, parameters
+
+
+def test_each_disentangled_term_moves_with_its_own_parameter_only():
+    """d(term k) / d(pred j) is zero for j != k and not for j == k, on the per-term values CalibrationLoss.forward
+    reports (metrics "3d/k", "vp/k", "wc/k"): moving one predicted parameter changes its own terms, bit for bit
+    no other (term k reads the ground truth of every other parameter)."""
     b = batch(pitch=0.1)
     loss = make("ugcl-vp-wc-r")
-    for group, names in (("3d", PARAMS), ("vp", VP_PARAMS), ("wc", WC_PARAMS)):
-        for k, name in enumerate(names):
-            pred = prediction(b)
-            loss_k = _term(loss, pred, b, group, name)
-            g_params, _ = grad_of(loss_k, pred)
-            col = PARAMS.index(name)
-            assert g_params[:, col].abs().sum() > 0, (group, name)
-            others = torch.cat([g_params[:, :col], g_params[:, col + 1:]], 1)
-            assert others.abs().max() == 0, (group, name)
+    pred = prediction(b, requires_grad=False)
+    _, base = loss(pred, b)
+    for j, name in enumerate(PARAMS):
+        moved = pred["params"].clone()
+        moved[:, j] += 0.1
+        _, metrics = loss({**pred, "params": moved}, b)
+        for group, names in GROUPS:
+            for k in names:
+                changed = (metrics[f"{group}/{k}"] != base[f"{group}/{k}"]).any().item()
+                assert changed == (k == name), (group, k, "moved", name)
 
 
-def _term(loss, pred, b, group, name):
-    """One disentangled term with its graph, from the same functions the loss uses."""
-    from model import losses as L
-    gt = b["params"]
-    phys = loss.scaler.physical(pred["params"])
-    mixed = L.disentangled(phys, gt, [name])
-    if group == "3d":
-        return ((L.reference_points(mixed, b["uv"]) - L.reference_points(gt, b["uv"])) / loss.proxy_scale).abs().mean(-1)
-    V_k, W_k = L.projection_proxies(mixed)
-    V, W = L.projection_proxies(gt)
-    return (V_k - V).abs().mean((-1, -2)) if group == "vp" else (W_k - W).abs().mean(-1)
+@pytest.mark.parametrize("group", ["3d", "vp", "wc", "3d_dense"])
+def test_disentangled_groups_are_sums_of_one_parameter_terms(group):
+    """Autograd through CalibrationLoss.forward: each group loss (the mean of its terms) has a gradient on every
+    parameter of the group and on no other, and its Hessian in the predicted parameters is diagonal: the
+    gradient reaching parameter k does not depend on any other predicted parameter j, per sample and across
+    samples. Were the terms to take prediction and ground truth the wrong way round, each would couple the
+    predictions it reads and the Hessian would not be diagonal."""
+    names = {**dict(GROUPS), "3d_dense": DENSE_PARAMS}[group]
+    b = batch(pitch=0.1, dense=group == "3d_dense")
+    loss = make("ugcl-vp-wc-r", dense=16 if group == "3d_dense" else 0)
+    pred = prediction(b, requires_grad=False)
+    n = b["params"].numel()
+    value = lambda params: loss({**pred, "params": params}, b)[0][group].sum()
+    params = pred["params"].clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(value(params), params)
+    for k, name in enumerate(PARAMS):
+        assert (grad[:, k].abs() > 0).all() == (name in names), (group, name, grad[:, k])
+    hessian = torch.autograd.functional.hessian(value, pred["params"].clone()).reshape(n, n)
+    off_diagonal = hessian - torch.diag(torch.diagonal(hessian))
+    assert off_diagonal.abs().max() == 0, (group, off_diagonal.abs().max())
+    assert torch.diagonal(hessian).abs().max() > 0, group    # the check sees curvature where there is one
 
 
 def test_projection_terms_exclude_what_they_do_not_depend_on():

@@ -21,7 +21,7 @@ from pipeline.decode import decode_sample
 from pipeline.shards.schema import decode_disparity as disparity_from_png
 from pipeline.synth import daimler as synth_daimler
 from pipeline.synth import render
-from pipeline.transforms import warp_left_to_right
+from pipeline.transforms import fit_geometry, fit_image, warp_left_to_right
 
 A = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], np.float64)
 W, H = 512, 256
@@ -84,10 +84,12 @@ def back_project(disparity: np.ndarray, fx, fy, px, py, b, pitch, t) -> np.ndarr
     return pts[0].numpy()
 
 
-def median_rel_error(pred: np.ndarray, truth: np.ndarray, depth: np.ndarray) -> tuple[float, int]:
+def point_errors(pred: np.ndarray, truth: np.ndarray, depth: np.ndarray) -> tuple[float, np.ndarray, int]:
+    """Median |pred - truth| / depth, the per-axis median of (pred - truth) / depth (a systematic offset: x
+    along the optical axis, y sideways, z up), and the number of points compared."""
     ok = np.isfinite(pred).all(-1) & np.isfinite(truth).all(-1)
-    err = np.linalg.norm(pred - truth, axis=-1)[ok] / depth[ok]
-    return float(np.median(err)), int(ok.sum())
+    rel = (pred - truth)[ok] / depth[ok][:, None]
+    return float(np.median(np.linalg.norm(rel, axis=-1))), np.median(rel, 0), int(ok.sum())
 
 
 def _truth(root: Path, stem: str) -> dict:
@@ -97,19 +99,43 @@ def _truth(root: Path, stem: str) -> dict:
     return truth
 
 
+def stored_intrinsics(intrinsic: dict, width0: int, height0: int, fit) -> np.ndarray:
+    """K of the stored image, measured on the ingest's own resize rather than taken from a formula: coordinate
+    ramps (raw u, raw v) go through fit_image like the images do, each stored pixel then holds the raw
+    coordinate its content comes from, and a line through the interior pixels (away from the box filter's
+    clipped border and the padding) gives the scale and the principal point. Agrees with the exact mapping
+    u' = (u + 0.5) s - 0.5 + o to 3e-5 px; the naive u' = u s is 0.2-0.5 px off."""
+    K = np.eye(3)
+    for axis, (n, f, c) in enumerate(((width0, intrinsic["fx"], intrinsic["u0"]),
+                                      (height0, intrinsic["fy"], intrinsic["v0"]))):
+        ramp = np.arange(n, dtype=np.float32) + 1000.0          # > 0: the padding (0) stays apart
+        image = np.tile(ramp[None], (height0, 1)) if axis == 0 else np.tile(ramp[:, None], (1, width0))
+        stored = fit_image(image, fit).astype(np.float64)
+        line = stored[stored.shape[0] // 2] if axis == 0 else stored[:, stored.shape[1] // 2]
+        inside = np.nonzero(line > 0)[0][2:-2]
+        slope, intercept = np.polyfit(inside, line[inside] - 1000.0, 1)    # raw = slope * stored + intercept
+        K[axis, axis], K[axis, 2] = f / slope, (c - intercept) / slope
+    return K
+
+
 # --- labels and geometry on rendered data ------------------------------------------
 
 def test_labels_equal_the_camera_json_after_rescaling(rendered, shards):
     rows = pd.read_parquet(shards / "daimler-test.parquet")
     assert len(rows) == 3 and set(rows.split) == {"test"} and set(rows.right_source) == {"captured"}
-    sx, sy = 150 / W, 150 / H
     for row in rows.itertuples():
         cam = json.loads(Path(_truth(rendered, row.key)["camera_path"]).read_text())
         i, e = cam["intrinsic"], cam["extrinsic"]
-        assert row.fx == pytest.approx(i["fx"] * sx) and row.fy == pytest.approx(i["fy"] * sy)
-        assert row.px == pytest.approx((i["u0"] + 0.5) * sx - 0.5) and row.py == pytest.approx((i["v0"] + 0.5) * sy - 0.5)
+        # the documented mapping (docs/conventions.md), to float64 rounding ...
+        sx, sy = 150 / W, 150 / H
+        assert (row.fx, row.fy) == pytest.approx((i["fx"] * sx, i["fy"] * sy), rel=1e-12)
+        assert (row.px, row.py) == pytest.approx(((i["u0"] + 0.5) * sx - 0.5, (i["v0"] + 0.5) * sy - 0.5), abs=1e-9)
+        # ... which is the stored image's: measured on the resize, fx, fy agree to 7e-6, px, py to 3e-5 px
+        K = stored_intrinsics(i, W, H, fit_geometry(W, H, 150))
+        assert (row.fx, row.fy) == pytest.approx((K[0, 0], K[1, 1]), rel=1e-4)
+        assert (row.px, row.py) == pytest.approx((K[0, 2], K[1, 2]), abs=1e-3)
         assert (row.b, row.tx, row.ty, row.tz, row.pitch) == pytest.approx(
-            (e["baseline"], e["x"], e["y"], e["z"], e["pitch"]))
+            (e["baseline"], e["x"], e["y"], e["z"], e["pitch"]), rel=1e-12)
         assert row.Z == pytest.approx(0.0, abs=0.02)   # the default reference pixel is on the road
     manifest = json.loads((shards / "manifest.json").read_text())
     assert manifest["labelled_camera"] == "left" and "vehicle frame" in manifest["extrinsic_semantics"]
@@ -127,23 +153,34 @@ def test_dense_back_projection_full_size_matches_the_renderer(rendered):
         pred = back_project(disparity_from_png(raw), i["fx"], i["fy"], i["u0"], i["v0"], e["baseline"], e["pitch"],
                             [e["x"], e["y"], e["z"]])
         points, depth = true_points(truth, np.array(truth["K"]), W, H)
-        err, n = median_rel_error(pred, points, depth)
-        assert n > 0.5 * W * H and err <= 0.01, (err, n)
+        err, bias, n = point_errors(pred, points, depth)
+        print(f"\n{stem} at full size: median error {err:.1e} of the depth, median offset {bias}")
+        # measured: median 1.2e-4 (the PNG's 1/256 px steps of d), offsets < 2e-6
+        assert n > 0.5 * W * H and err <= 1e-3 and np.abs(bias).max() <= 2e-5, (err, bias, n)
 
 
 @pytest.mark.parametrize("keep_aspect", [False, True])
 def test_dense_back_projection_after_resize_matches_the_renderer(rendered, tmp_path, keep_aspect):
+    """The stored map back-projected with the stored labels against the renderer's points at the stored pixels,
+    the renderer looking through the K the resize gives (stored_intrinsics, not the labels): a label K that
+    does not describe the stored image moves every point sideways or up and down by the same fraction."""
     out = tmp_path / "s"
     ingest_daimler(rendered, out, keep_aspect=keep_aspect)
+    fit = fit_geometry(W, H, 150, keep_aspect)
     for key, s in samples(out).items():
         p = s["calib"]["params"]
         disp = s["disp"]
         assert disp.shape == (150, 150)
         pred = back_project(disp, p["fx"], p["fy"], p["px"], p["py"], p["b"], p["pitch"], [p["tx"], p["ty"], p["tz"]])
-        K = np.array([[p["fx"], 0, p["px"]], [0, p["fy"], p["py"]], [0, 0, 1.0]])
-        points, depth = true_points(_truth(rendered, key), K, 150, 150)
-        err, n = median_rel_error(pred, points, depth)
-        assert n > 0.3 * 150 * 150 and err <= 0.01, (key, err, n)
+        truth = _truth(rendered, key)
+        intrinsic = json.loads(Path(truth["camera_path"]).read_text())["intrinsic"]
+        points, depth = true_points(truth, stored_intrinsics(intrinsic, W, H, fit), 150, 150)
+        err, bias, n = point_errors(pred, points, depth)
+        print(f"\n{key} resized (keep_aspect {keep_aspect}): median error {err:.1e}, median offset {bias}")
+        # measured: median 5e-4 to 8e-4 (resized maps average surfaces), lateral and vertical offsets <= 8e-6,
+        # along the axis 1.3e-4 (the averaging again); a principal point 0.35 px off shifts y by 2e-3
+        assert n > 0.3 * 150 * 150 and err <= 2e-3, (key, err, n)
+        assert np.abs(bias[1:]).max() <= 5e-5 and abs(bias[0]) <= 1e-3, (key, bias)
         if keep_aspect:
             oy = s["calib"]["offset"][1]
             assert oy > 0 and not np.isfinite(disp[:oy]).any() and (s["left"][:oy] == 0).all()
@@ -196,17 +233,79 @@ def test_warp_handles_occlusion_and_marks_holes():
 
 # --- real data: the Middlebury Motorcycle pair -------------------------------------
 
+# Middlebury 2014 Motorcycle at the size scikit-image ships (MiddEval3 quarter size, calib.txt): written here,
+# not read from pipeline.convert, so that a wrong constant there fails the tests
+PUBLISHED = {"f": 994.978, "u0": 311.193, "v0": 254.877, "doffs": 31.086, "baseline": 0.193001}
+QUANTUM = 0.5 / 256   # px: the 16-bit disparity PNG stores d in steps of 1/256, rounded
+
+
+def published_points() -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's 3D points (H,W,3, its optical frame: x right, y down, z forward; metres) of the published
+    disparity with the published calibration, cv2.reprojectImageTo3D with stereoRectify's Q (left camera
+    principal point cx1, right cx2 = cx1 + doffs, Tx = -baseline), and that disparity (NaN invalid)."""
+    p = PUBLISHED
+    cx1, cx2, tx = p["u0"], p["u0"] + p["doffs"], -p["baseline"]
+    Q = np.array([[1, 0, 0, -cx1], [0, 1, 0, -p["v0"]], [0, 0, 0, p["f"]], [0, 0, -1 / tx, (cx1 - cx2) / tx]])
+    _, _, published = motorcycle()
+    points = cv2.reprojectImageTo3D(np.nan_to_num(published, nan=-1e6).astype(np.float32), Q)
+    ok = np.isfinite(published)
+    return np.where(ok[..., None], points, np.nan), published
+
+
+def depth_bound(published: np.ndarray) -> np.ndarray:
+    """Largest relative depth error the PNG's rounding allows: half a step of d against d + doffs, plus the
+    float32 of reprojectImageTo3D."""
+    return QUANTUM / (published + PUBLISHED["doffs"]) + 1e-6
+
+
 def test_middlebury_depth_through_the_camera_model(tmp_path):
+    """The converted files (16-bit disparity, camera JSON with dx) back-projected by the camera model, against
+    OpenCV's points from the published disparity and calibration: within the PNG's rounding at every pixel."""
     paths = write_motorcycle(tmp_path / "mb")
     cam = json.loads(paths["camera"].read_text())
     d_map = disparity_from_png(cv2.imread(str(paths["disparity"]), cv2.IMREAD_UNCHANGED))
     i, e = cam["intrinsic"], cam["extrinsic"]
     pts = back_project(d_map + i["dx"], i["fx"], i["fy"], i["u0"], i["v0"], e["baseline"], 0.0, [0.0, 0.0, 0.0])
-    _, _, published = motorcycle()
-    z_expected = MOTORCYCLE["fx"] * MOTORCYCLE["baseline"] / (published + MOTORCYCLE["dx"])
+    ref, published = published_points()
     ok = np.isfinite(published)
-    rel = np.abs(pts[..., 0][ok] - z_expected[ok]) / z_expected[ok]
-    assert ok.mean() > 0.8 and rel.max() <= 0.001
+    depth = ref[..., 2][ok]
+    # W is x forward, y left, z up: OpenCV's (z, -x, -y)
+    ours = np.stack([pts[..., 0], -pts[..., 1], -pts[..., 2]], -1)[ok]
+    rel = np.abs(ours - np.stack([depth, ref[..., 0][ok], ref[..., 1][ok]], -1)) / depth[:, None]
+    excess = rel / depth_bound(published[ok])[:, None]
+    print(f"\nMiddlebury through the camera model: largest relative error {rel.max():.1e}, "
+          f"{excess.max():.2f} of the rounding bound")
+    assert ok.mean() > 0.8 and excess.max() <= 1.0, (rel.max(), excess.max())
+
+
+def test_middlebury_ingests_with_and_without_right(tmp_path):
+    """Stored at the raw size (keep_aspect pads, no resampling) with d read at the reference pixel itself, the
+    labels equal the published geometry: d = published disparity + doffs, the point (X, Y, Z) = OpenCV's from
+    the published disparity and Q, within the PNG's rounding."""
+    write_motorcycle(tmp_path / "mb")
+    write_motorcycle(tmp_path / "mb_noright", with_right=False)
+    ref, published = published_points()
+    height0, width0 = published.shape
+    for name, source in (("mb", "captured"), ("mb_noright", "warped")):
+        out = tmp_path / f"{name}_out"
+        manifest = ingest_daimler(tmp_path / name, out, size=width0, keep_aspect=True, disparity_window=1)
+        rows = pd.read_parquet(out / "daimler-test.parquet")
+        assert manifest["counts"]["written"] == 1 and rows.right_source[0] == source
+        row = rows.iloc[0]
+        assert (row.scale_x, row.scale_y, row.offset_x) == (1.0, 1.0, 0) and row.offset_y > 0
+        assert (row.fx, row.px, row.py - row.offset_y, row.b) == pytest.approx(
+            (PUBLISHED["f"], PUBLISHED["u0"], PUBLISHED["v0"], PUBLISHED["baseline"]), rel=1e-12)
+        for u, v, d, X, Y, Z in zip(row.ref_u, row.ref_v, row.ref_d, row.ref_X, row.ref_Y, row.ref_Z):
+            u0, v0 = int(u), int(v) - int(row.offset_y)            # the raw pixel
+            assert (u0, v0 + row.offset_y) == (u, v) and np.isfinite(published[v0, u0])
+            x_cv, y_cv, depth = ref[v0, u0]
+            rel = np.abs(np.array([X, -Y, -Z]) - (depth, x_cv, y_cv)) / depth
+            d_err = d - published[v0, u0] - PUBLISHED["doffs"]
+            print(f"\n{name}, reference pixel ({u:.0f}, {v:.0f}): d off by {d_err:+.1e} px, the point by "
+                  f"{rel.max():.1e} of its depth ({rel.max() / depth_bound(published[v0, u0]):.2f} of the bound)")
+            assert abs(d_err) <= QUANTUM + 1e-5, (d, published[v0, u0])
+            assert rel.max() <= depth_bound(published[v0, u0]), (name, rel, (X, Y, Z), ref[v0, u0])
+            assert 1.5 < X < 4.0
 
 
 def test_middlebury_warp_beats_left_minus_disparity(tmp_path, record_property):
@@ -220,20 +319,6 @@ def test_middlebury_warp_beats_left_minus_disparity(tmp_path, record_property):
     print(f"\nMiddlebury Motorcycle, right view on {valid.mean():.1%} of pixels: warp MAE {mae:.2f}, "
           f"left-minus-disparity MAE {fake_mae:.2f} (8-bit levels)")
     assert valid.mean() > 0.7 and mae < fake_mae / 4
-
-
-def test_middlebury_ingests_with_and_without_right(tmp_path):
-    write_motorcycle(tmp_path / "mb")
-    write_motorcycle(tmp_path / "mb_noright", with_right=False)
-    for name, source in (("mb", "captured"), ("mb_noright", "warped")):
-        out = tmp_path / f"{name}_out"
-        manifest = ingest_daimler(tmp_path / name, out)
-        rows = pd.read_parquet(out / "daimler-test.parquet")
-        assert manifest["counts"]["written"] == 1 and rows.right_source[0] == source
-        row = rows.iloc[0]
-        # d is fx b / depth at the stored size: depth = fx_stored b / d equals the published depth there
-        assert row.fx * row.b / row.d == pytest.approx(row.X, rel=1e-9)
-        assert 1.5 < row.X < 4.0
 
 
 # --- bad input, resume ----------------------------------------------------------------

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from model import camera
+from model.losses import build_loss
 from model.network import PARAMS, build_model
 from model.parallax import ParallaxBranch, block_match, grey
 from pipeline.synth import cvgl
@@ -104,3 +105,77 @@ def test_parallax_model_routes_translation_through_the_branch():
         build_model({"fusion": "early"}, stats)
     with pytest.raises(ValueError, match="two-tower"):
         build_model({"model": "deephomo", "fusion": "parallax"}, stats)
+
+
+def planes_seen_by_a_rectified_rig(n: int, rng: np.random.Generator, size: int = 32) -> dict:
+    """n pairs of a textured fronto-parallel plane at a fixed depth, seen by a rectified rig whose baseline b
+    varies (0.2 to 0.8 m): the right view is the left shifted by the disparity d = 4 b px (fx b / depth), so
+    b is in the parallax only; every other label is constant."""
+    b = rng.uniform(0.2, 0.8, n)
+    left, right = np.empty((2, n, size, size, 3), np.float32)
+    for i in range(n):
+        texture = cv2.GaussianBlur(rng.uniform(0, 1, (size + 16, size + 16, 3)).astype(np.float32), (0, 0), 1.0)
+        left[i] = texture[8:8 + size, 8:8 + size]
+        shift = np.float32([[1, 0, 8 + 4.0 * b[i]], [0, 1, 8]])          # right(u, v) = left(u + d, v)
+        right[i] = cv2.warpAffine(texture, shift, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    params = np.tile([40.0, 40.0, (size - 1) / 2, (size - 1) / 2, 0.0, 10.0, 0.0, 0.0, 0.0, 0.0], (n, 1))
+    params[:, PARAMS.index("b")] = b
+    params[:, PARAMS.index("ty")] = -b                                    # the right camera b to the right
+    images = lambda a: torch.from_numpy(a).permute(0, 3, 1, 2).contiguous()
+    return {"left": images(left), "right": images(right), "params": torch.from_numpy(params).float()}
+
+
+def refresh_batch_norm(model, data: dict, batch: int = 64) -> None:
+    """Running BatchNorm statistics recomputed on the training images: after 32 steps at momentum 0.1 they lag
+    behind the weights (held-out b error 0.054 m with them, 0.027 m refreshed), as they would not in a longer run."""
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None                                                 # a plain mean over the passes
+    model.train()
+    with torch.no_grad():
+        for s in range(0, len(data["params"]), batch):
+            model({k: v[s:s + batch] for k, v in data.items()})
+    for m in norms:
+        m.momentum = 0.1
+    model.eval()
+
+
+def test_parallax_model_learns_b_on_a_small_set():
+    """CI-sized (the slow test of tests/test_train.py does it at the demo's budget): the parallax model, trained
+    with the baseline loss for 32 steps on 256 pairs, predicts the held-out b with well under half the error of
+    the constant predictor (the training mean). Measured: 0.16 to 0.20 of it over seeds 0-3; with b dropped
+    from the loss or the parallax input zeroed, 1.01."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)                  # tiny tensors: a second thread only waits on a busy machine
+    try:
+        torch.manual_seed(0)
+        rng = np.random.default_rng(0)
+        train, held_out = planes_seen_by_a_rectified_rig(256, rng), planes_seen_by_a_rectified_rig(64, rng)
+        stats = {p: {"mean": float(train["params"][:, i].mean()), "std": float(train["params"][:, i].std())}
+                 for i, p in enumerate(PARAMS)}
+        model = build_model({"fusion": "parallax", "derotate": False}, stats)   # rectified: nothing to derotate
+        loss = build_loss({"loss": "baseline"}, model.scaler, stats)
+        steps, batch = 32, 32
+        optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+        schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lambda k: 1 - k / steps)
+        model.train()
+        for step in range(steps):
+            if step % (256 // batch) == 0:
+                order = torch.randperm(256)
+            pick = order[step % (256 // batch) * batch:][:batch]
+            optimiser.zero_grad()
+            losses, _ = loss(model({k: v[pick] for k, v in train.items()}), {"params": train["params"][pick]})
+            losses["total"].mean().backward()
+            optimiser.step()
+            schedule.step()
+        refresh_batch_norm(model, train)
+        with torch.no_grad():
+            b_pred = model.scaler.physical(model(held_out)["params"])[:, PARAMS.index("b")]
+    finally:
+        torch.set_num_threads(threads)
+    b_true = held_out["params"][:, PARAMS.index("b")]
+    error = (b_pred - b_true).abs().mean().item()
+    constant = (b_true - stats["b"]["mean"]).abs().mean().item()
+    print(f"\nheld-out b MAE {error:.4f} m, the constant predictor's {constant:.4f} m ({error / constant:.2f})")
+    assert error < 0.4 * constant, (error, constant)

@@ -44,13 +44,13 @@ MUTATIONS = {
         "the labels' principal point px is 0.5 px off (both readers' camera_parameters)",
         [("pipeline/sources/cvgl.py", INTRINSICS, INTRINSICS + "    px = px + 0.5\n"),
          ("pipeline/sources/daimler.py", INTRINSICS, INTRINSICS + "    px = px + 0.5\n")],
-        ["tests/test_labels.py", "tests/test_daimler.py"]),
+        ["tests/test_labels.py", "tests/test_daimler.py", "tests/test_cvgl_disparity.py"]),
     "naive-resize-px-times-s": (
         "camera.rescale_intrinsics moves the principal point by px' = px s instead of (px + 0.5) s - 0.5",
         [("model/camera.py", PRINCIPAL,
           "    principal = torch.stack([px * scale_x + (0.0 if offset_x is None else offset_x),\n"
           "                             py * scale_y + (0.0 if offset_y is None else offset_y)], -1)\n")],
-        ["tests/test_daimler.py", "tests/test_labels.py", "tests/test_camera.py"]),
+        ["tests/test_daimler.py", "tests/test_labels.py", "tests/test_camera.py", "tests/test_cvgl_disparity.py"]),
     "disparity-decode-off-by-one": (
         "the 16-bit disparity decodes as p / 256 instead of (p - 1) / 256",
         [("pipeline/shards/schema.py", "    d -= 1.0\n", "    d -= 0.0\n")],

@@ -37,9 +37,11 @@ def truth_of(raw: Path, calib: dict) -> tuple[dict, dict]:
 def true_right_points(truth: dict, pose: dict, size: int) -> tuple[np.ndarray, np.ndarray]:
     """The renderer's 3D points (W: the left camera's FLU frame) at the pixel centres of the stored right image,
     from its exact depth (rasterised at the stored K) and the true poses of truth.json: (H,W,3), depth (H,W)."""
-    f = lambda v: torch.tensor([v], dtype=torch.float64)
-    K0 = torch.tensor(truth["K"], dtype=torch.float64)[None]
-    K = camera.rescale_intrinsics(K0, f(size / truth["size"]), f(size / truth["size"]))[0].numpy()
+    # the resize's pixel mapping u' = (u + 0.5) s - 0.5, written out (not the labels' code; tests/test_camera.py
+    # checks it against cv2.resize)
+    s = size / truth["size"]
+    K = np.array(truth["K"]) * [[s, 1, s], [1, s, s], [1, 1, 1]] + [[0, 0, 0.5 * s - 0.5], [0, 0, 0.5 * s - 0.5],
+                                                                    [0, 0, 0]]
     (ids, inv_z), = render.rasterize(cvgl.scene_of(truth), K, pose["right_rot"], pose["right_centre"], size, size)
     depth = np.where(ids >= 0, 1.0 / np.where(ids >= 0, inv_z, 1.0), np.nan)
     v, u = np.mgrid[0:size, 0:size]
@@ -82,20 +84,27 @@ def test_gt_cloud_is_the_renderers_geometry(raw_cvgl, shards_cvgl, shards_75, st
     """The review's ground-truth cloud (disp.png back-projected with the stored labels) against the true 3D
     points of the right camera's pixels; halved, every stored pixel averages 2x2 raw pixels of one surface."""
     out, size = (shards_cvgl, 150) if stored == "raw size" else (shards_75, 75)
-    errors, worst = [], []
+    errors, worst, offsets = [], [], []
     for key, s in samples(out).items():
         pixels = review.choose_pixels(s["disp"], review.DEFAULT_BUDGET, key)
         assert len(pixels[0]) == s["calib"]["disparity_valid_pixels"] >= 0.25 * size * size
         points = review.cloud(s["disp"], s["calib"]["params"], pixels)
         truth, depth = true_right_points(*truth_of(raw_cvgl, s["calib"]), size)
-        err = np.linalg.norm(points - truth[pixels], axis=-1) / depth[pixels]
+        rel = (points - truth[pixels]) / depth[pixels][:, None]
+        err = np.linalg.norm(rel, axis=-1)
         assert np.isfinite(err).all()                                            # no valid pixel on the sky
         errors.append(float(np.median(err)))
         worst.append(float(np.percentile(err, 99)))
+        offsets.append(np.abs(np.median(rel, 0)))
     record_property("gt_cloud_median_rel_error", max(errors))
-    print(f"\nGT cloud vs renderer ({stored}): worst median {max(errors):.2e}, worst 99th pct {max(worst):.2e}")
-    assert max(errors) <= 0.01
-    assert max(worst) <= 0.05      # no pixel mixes two surfaces: even the tail stays on the surface
+    offset = np.max(offsets, 0)
+    print(f"\nGT cloud vs renderer ({stored}): worst median {max(errors):.2e}, worst 99th pct {max(worst):.2e}, "
+          f"largest median offset (x, y, z) {offset}")
+    # measured: medians <= 3.1e-4, 99th percentiles <= 8.3e-3, offsets <= 3.2e-5 (a principal point 0.25 px off,
+    # the naive resize at half size, moves the cloud sideways by about 5e-3)
+    assert max(errors) <= 2e-3
+    assert max(worst) <= 0.02      # no pixel mixes two surfaces: even the tail stays on the surface
+    assert offset.max() <= 2e-4, offset
 
 
 # --- block matching on the rectified pair -------------------------------------------------------------------

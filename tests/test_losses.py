@@ -64,7 +64,7 @@ def grad_of(value, pred):
 GROUPS = (("3d", PARAMS), ("vp", VP_PARAMS), ("wc", WC_PARAMS))   # the disentangled terms: group, parameters
 
 
-def test_each_disentangled_term_moves_with_its_own_parameter_only():
+def test_each_disentangled_term_moves_with_its_own_parameter_only(one_thread):
     """d(term k) / d(pred j) is zero for j != k and not for j == k, on the per-term values CalibrationLoss.forward
     reports (metrics "3d/k", "vp/k", "wc/k"): moving one predicted parameter changes its own terms, bit for bit
     no other (term k reads the ground truth of every other parameter)."""
@@ -83,7 +83,7 @@ def test_each_disentangled_term_moves_with_its_own_parameter_only():
 
 
 @pytest.mark.parametrize("group", ["3d", "vp", "wc", "3d_dense"])
-def test_disentangled_groups_are_sums_of_one_parameter_terms(group):
+def test_disentangled_groups_are_sums_of_one_parameter_terms(group, one_thread):
     """Autograd through CalibrationLoss.forward: each group loss (the mean of its terms) has a gradient on every
     parameter of the group and on no other, and its Hessian in the predicted parameters is diagonal: the
     gradient reaching parameter k does not depend on any other predicted parameter j, per sample and across
@@ -144,7 +144,7 @@ def test_rotation_terms_constrain_the_rotation_head_and_the_published_ones_do_no
     assert all(t.abs().max() < 1e-12 for t in terms.values())
 
 
-def test_sigmoid_weights_collapse_and_uncertainty_does_not():
+def test_sigmoid_weights_collapse_and_uncertainty_does_not(one_thread):
     b = batch()
     history = {}
     for weighting in ("sigmoid", "uncertainty"):

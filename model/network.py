@@ -176,6 +176,9 @@ class CalibrationModel(nn.Module):
         self.net = net
         self.scaler = scaler
         self.architecture = architecture
+        # per-parameter factor on the σ heads' output, fitted after training on the selection split (pipeline/
+        # train.calibrate_sigma): heads fitted to training errors are too sure of held-out ones. 1 until then
+        self.register_buffer("sigma_scale", torch.ones(len(PARAMS)))
 
     def forward(self, batch):
         return self.net(batch)
@@ -185,7 +188,7 @@ class CalibrationModel(nn.Module):
         one's predicted Laplace (√2 · scale · the label std; model/uncertainty.py)."""
         out = self.net(batch)
         return {"params": self.scaler.physical(out["params"]),
-                "sigma": STD_PER_SCALE * torch.exp(out["log_scale"]) * self.scaler.std}
+                "sigma": STD_PER_SCALE * torch.exp(out["log_scale"]) * self.scaler.std * self.sigma_scale}
 
 
 class CheckpointError(ValueError):
@@ -195,6 +198,9 @@ class CheckpointError(ValueError):
 def load_weights(model: CalibrationModel, state: dict, source) -> None:
     """load_state_dict, with a clear error for a checkpoint made before the σ heads existed."""
     missing = [k for k in model.state_dict() if k not in state]
+    if missing == ["sigma_scale"]:   # trained before σ was calibrated after training: its heads' σ as they are
+        state = {**state, "sigma_scale": torch.ones(len(PARAMS))}
+        missing = []
     if missing and all(".log_scale." in k for k in missing):
         raise CheckpointError(f"{source}: a checkpoint without σ heads (made before per-parameter uncertainty; "
                               f"no {missing[0]!r}): train it again")

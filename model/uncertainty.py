@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 STD_PER_SCALE = math.sqrt(2.0)   # the standard deviation of a Laplace of scale s is √2 s
@@ -40,3 +41,12 @@ def half_width(sigma, level: float):
     """Half-width of the central interval holding `level` of a Laplace of standard deviation sigma (tensor,
     array or float)."""
     return sigma / STD_PER_SCALE * math.log(1.0 / (1.0 - level))
+
+
+def interval_scale(err, sigma, level: float = LEVELS[0]):
+    """The factor c that makes the central `level` interval of the Laplaces of standard deviation c · sigma hold
+    exactly `level` of the errors err (arrays (N, P) or (N,), one factor per column): the `level` quantile of
+    |err| / half_width(sigma, level). Fitted on a split the model did not train on, it corrects σ heads that
+    learnt the training errors (smaller than held-out ones) while keeping each sample's relative σ."""
+    ratio = np.abs(np.asarray(err, np.float64)) / half_width(np.asarray(sigma, np.float64), level)
+    return np.quantile(ratio, level, axis=0)

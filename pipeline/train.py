@@ -10,6 +10,7 @@ from last.pt with the optimiser, scheduler and RNG states.
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import io
 import json
@@ -31,6 +32,8 @@ from model.backbones import BACKBONES
 from model.config import check_keys
 from model.losses import LOSS_DEFAULTS, LOSSES, WEIGHTINGS, build_loss
 from model.network import FUSIONS, MODEL_DEFAULTS, MODELS, CheckpointError, build_model, load_weights
+from model.parameters import PARAMS
+from model.uncertainty import LEVELS, interval_scale
 from pipeline.cli import command_parser, report_error
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.progress import progress_bar
@@ -490,6 +493,50 @@ def end_epoch(run: Run, row: dict) -> bool:
     return stop
 
 
+SIGMA_MIN_SAMPLES = 20   # fewer selection samples than this: σ is left as the heads give it (too few for a quantile)
+
+
+def selection_errors(model, selection: Selection, config: dict, device) -> tuple[np.ndarray, np.ndarray]:
+    """(N,10) errors and σ (physical units, σ as the heads give it: sigma_scale 1) on the selection split."""
+    model.eval()
+    model.sigma_scale.fill_(1.0)
+    loader, _ = make_loader(selection.urls, 0, config["batch_size"], config["workers"], 0, config["seed"],
+                            train=False, dense_points=0, keys=selection.keys)
+    errors, sigmas = [], []
+    with torch.no_grad():
+        for batch in loader:
+            if batch["keys"]:
+                b = to_device(batch, device, False)
+                out = model.predict_with_sigma(b)
+                errors.append((out["params"] - b["params"]).double().cpu().numpy())
+                sigmas.append(out["sigma"].double().cpu().numpy())
+    model.train()
+    return (np.concatenate(errors), np.concatenate(sigmas)) if errors else (np.zeros((0, 10)), np.zeros((0, 10)))
+
+
+def calibrate_sigma(run: Run) -> dict | None:
+    """Rescale each checkpoint's σ so that its 68 % intervals hold 68 % of the selection split's errors (one
+    factor per parameter, model.sigma_scale; the values are untouched). The selection split is the one that
+    chose the checkpoint, never test; without one σ stays as the heads give it."""
+    if not run.selection.split:
+        return None
+    record = None
+    for name in ("last.pt", "best.pt"):
+        path = run.out / name
+        ckpt = load_checkpoint(path)
+        model = copy.deepcopy(run.model)
+        load_weights(model, ckpt["model"], path)
+        errors, sigmas = selection_errors(model, run.selection, run.config, run.device)
+        if len(errors) < SIGMA_MIN_SAMPLES:
+            return None
+        factors = interval_scale(errors, sigmas)
+        model.sigma_scale.copy_(torch.as_tensor(factors, dtype=model.sigma_scale.dtype))
+        record = {"split": run.selection.split, "samples": len(errors), "level": LEVELS[0],
+                  "factors": {p: float(f) for p, f in zip(PARAMS, factors)}}
+        save_checkpoint(path, {**ckpt, "model": model.state_dict(), "sigma_calibration": record})
+    return record
+
+
 def record_keys(run: Run) -> None:
     gathered = [run.seen_keys]
     if run.world > 1:
@@ -521,12 +568,14 @@ def train(config: dict, progress: bool = True) -> dict:
     for epoch in range(run.start, run.config["epochs"]):
         if end_epoch(run, train_one_epoch(run, epoch, progress)):
             break
+    sigma_calibration = calibrate_sigma(run) if rank == 0 else None
     if run.config["record_keys"]:
         record_keys(run)
     if world > 1:
         dist.barrier()
         dist.destroy_process_group()
-    return {"out": str(run.out), "epochs": len(run.rows), "best": run.best, "rank": rank, "world": world}
+    return {"out": str(run.out), "epochs": len(run.rows), "best": run.best, "rank": rank, "world": world,
+            "sigma_calibration": sigma_calibration}
 
 
 # --- command line ---------------------------------------------------------------------------
@@ -595,6 +644,11 @@ def main(argv: list[str] | None = None) -> int:
         chosen = (f"best validation total {summary['best']:.4f} (σ NLL excluded)" if math.isfinite(summary["best"])
                   else "no selection split: best.pt is the last epoch")
         print(f"{summary['out']}: {summary['epochs']} epochs, {chosen} (metrics.csv, best.pt, last.pt)")
+        if summary["sigma_calibration"]:
+            cal = summary["sigma_calibration"]
+            factors = ", ".join(f"{p} {f:.2f}" for p, f in cal["factors"].items())
+            print(f"σ rescaled on the {cal['split']} split ({cal['samples']} samples) so that 68 % intervals hold "
+                  f"68 %: {factors}")
     return 0
 
 

@@ -318,3 +318,23 @@ def test_derotation_follows_the_manifests_semantics(shards, tmp_path):
     (other / "manifest.json").write_text(json.dumps({**manifest, "labelled_camera": "left"}))
     run_ = train.set_up({**config, "shards": str(other)}, 0, 1, torch.device("cpu"))
     assert run_.model.architecture["derotate"] is False and run_.shards.dataset == "cvgl"
+
+
+def test_sigma_is_rescaled_on_the_selection_split(shards, tmp_path, monkeypatch):
+    """After training each checkpoint's σ is scaled per parameter so that its 68 % intervals hold 68 % of the
+    selection split's errors (eval's own predictions and coverage measure it), the values untouched."""
+    from model.parameters import PARAMS
+    from pipeline import evaluate
+    from pipeline.sigma_eval import coverage
+    summary, _ = run(shards, tmp_path / "run", epochs=1, max_batches=2, loss="baseline")
+    cal = summary["sigma_calibration"]
+    best = train.load_checkpoint(tmp_path / "run" / "best.pt")
+    assert cal["split"] == "val" and best["sigma_calibration"] == cal and cal["samples"] >= train.SIGMA_MIN_SAMPLES
+    assert best["model"]["sigma_scale"].tolist() == pytest.approx([cal["factors"][p] for p in PARAMS], rel=1e-6)
+    monkeypatch.setattr(evaluate, "check_scorable", lambda *args: None)   # eval refuses val: it chose best.pt
+    frame = pd.read_parquet(evaluate.predict(tmp_path / "run", str(shards), tmp_path / "pred", split="val",
+                                             progress=False))
+    assert len(frame) == cal["samples"]
+    for p in PARAMS:
+        held = coverage((frame[f"pred_{p}"] - frame[f"gt_{p}"]).to_numpy(), frame[f"sigma_{p}"].to_numpy(), 0.68)
+        assert abs(held - 0.68) <= 1.5 / len(frame), (p, held)

@@ -10,6 +10,10 @@ units, and `CalibrationModel.predict_with_sigma` gives values and σ (std) in th
 
 from __future__ import annotations
 
+import pickle
+import re
+from pathlib import Path
+
 import torch
 from torch import nn
 
@@ -189,16 +193,54 @@ class CalibrationModel(nn.Module):
 
 
 class CheckpointError(ValueError):
-    """Weights that do not fit the model built for them."""
+    """A checkpoint file that cannot be read, or weights that do not fit the model built for them; the message
+    names the file."""
+
+
+def read_checkpoint(path: Path, required: tuple = ()) -> dict:
+    """The dict a stereocal checkpoint file holds, read with torch's weights_only unpickler (a pickle naming any
+    other global is refused), with `required` keys present; CheckpointError naming the file otherwise."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no checkpoint")
+    if not path.is_file():
+        raise CheckpointError(f"{path}: not a checkpoint file (a {'folder' if path.is_dir() else 'special file'})")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty file, not a checkpoint")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:   # torch raises RuntimeError, EOFError, IndexError, pickle errors for a damaged file
+        refused = re.search(r"WeightsUnpickler error: (.*?)(?: was not an allowed|$)", str(err), re.M)
+        if isinstance(err, pickle.UnpicklingError) and refused:   # the globals a malicious pickle needs
+            raise CheckpointError(f"{path}: refused: its pickle holds more than tensors and plain containers "
+                                  f"(torch weights_only: {refused.group(1)})") from None
+        reason = re.split(r"\.\s", str(err), maxsplit=1)[0]
+        raise CheckpointError(f"{path}: not a readable checkpoint: truncated, damaged or not a torch file "
+                              f"({type(err).__name__}: {reason})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: not a stereocal checkpoint (holds a {type(state).__name__}, not a dict)")
+    missing = [k for k in required if k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not a stereocal checkpoint of this version: no field(s) {missing}")
+    if "model" in required and not isinstance(state["model"], dict):
+        raise CheckpointError(f"{path}: field 'model' is a {type(state['model']).__name__}, not a state dict")
+    return state
 
 
 def load_weights(model: CalibrationModel, state: dict, source) -> None:
-    """load_state_dict, with a clear error for a checkpoint made before the σ heads existed."""
+    """load_state_dict, with a clear error naming `source` for weights that do not fit (a checkpoint made before
+    the σ heads existed, another architecture, tensors of other shapes)."""
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{source}: field 'model' is a {type(state).__name__}, not a state dict")
     missing = [k for k in model.state_dict() if k not in state]
     if missing and all(".log_scale." in k for k in missing):
         raise CheckpointError(f"{source}: a checkpoint without σ heads (made before per-parameter uncertainty; "
                               f"no {missing[0]!r}): train it again")
-    model.load_state_dict(state)
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, TypeError, ValueError, AttributeError) as err:
+        raise CheckpointError(f"{source}: field 'model': weights that do not fit this model "
+                              f"({str(err).splitlines()[0]}...)") from err
 
 
 def model_config(overrides: dict) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
 
@@ -15,6 +16,7 @@ COMMANDS = {
     "convert": ("pipeline.convert", "write real stereo data with published calibration in a raw layout (middlebury)"),
     "ingest": ("pipeline.ingest", "convert a raw dataset (cvgl, daimler) into webdataset shards + parquet index + manifest"),
     "train": ("pipeline.train", "train a calibration network by streaming shards (torchrun for DDP)"),
+    "verify": ("pipeline.verify", "check shards against their manifest: sizes, sha256, sample counts"),
     "eval": ("pipeline.evaluate", "predict a split to predictions.parquet, then score it (per-parameter tables)"),
     "experiment": ("pipeline.experiment", "train and evaluate the paper's methods and ablation over seeds"),
     "review": ("pipeline.review", "log predictions and reprojected point clouds to rerun (.rrd) and MCAP"),
@@ -42,6 +44,26 @@ def report_error(command: str, err: object) -> int:
     sys.stderr.write(f"pipeline {command}: error: {err}\n")
     sys.stderr.flush()
     return 2
+
+
+def _bounded(kind, low, inclusive: bool, words: str):
+    """An argparse type: `kind` values >= low (inclusive) or > low; a clear error naming the option otherwise."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {words}") from None
+        if not math.isfinite(value) or not (value >= low if inclusive else value > low):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {words}")
+        return value
+    parse.__name__ = words   # argparse names the type in its message
+    return parse
+
+
+positive_int = _bounded(int, 1, True, "an integer >= 1")
+non_negative_int = _bounded(int, 0, True, "an integer >= 0")
+positive_float = _bounded(float, 0.0, False, "a number > 0")
+non_negative_float = _bounded(float, 0.0, True, "a number >= 0")
 
 
 def usage() -> str:

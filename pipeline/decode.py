@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import math
 
 import cv2
 import numpy as np
 
+from model.parameters import PARAMS
 from pipeline.shards import schema
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -55,19 +57,112 @@ def encode_png(bgr: np.ndarray, compression: int) -> bytes:
     return buf.tobytes()
 
 
+class SampleError(ValueError):
+    """A stored shard sample that cannot be used; the message names the sample key and the member or field."""
+
+    def __init__(self, key: str, field: str, reason: str):
+        super().__init__(f"{key}: {field}: {reason}")
+        self.key, self.field, self.reason = key, field, reason
+
+
+# What a stored label may be (calib.json "params", SI units, pixels of the stored image): open intervals, wide
+# enough for any real camera, narrow enough that no label outside them is anything but a broken file. The
+# ingest's plausibility ranges (per dataset, configurable) are tighter; these are the reader's last line.
+LABEL_LIMITS = {
+    "fx": (0.0, 1e6), "fy": (0.0, 1e6),          # px, positive
+    "px": (-1e6, 1e6), "py": (-1e6, 1e6),        # px
+    "b": (0.0, 1e3),                             # m, positive
+    "d": (0.0, 1e6),                             # px, positive: a reference point in front of the camera
+    "tx": (-1e3, 1e3), "ty": (-1e3, 1e3), "tz": (-1e3, 1e3),   # m
+    "pitch": (-math.pi / 2, math.pi / 2),        # rad: |θp| < 90°
+}
+PIXEL_LIMIT = 1e6       # |u|, |v| of a reference pixel, px
+SIZE_LIMIT = 100_000    # image_size entries: integers in [1, SIZE_LIMIT]
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_calib(calib, key: str) -> dict:
+    """calib.json of one sample, checked where the readers use it: an object whose "params" has the ten labels
+    finite and inside LABEL_LIMITS, "ref_pixels" a non-empty list of {u, v} (finite, |.| < PIXEL_LIMIT) and
+    "image_size" two integers in [1, SIZE_LIMIT]; "key", when given, the sample's. SampleError otherwise."""
+    if not isinstance(calib, dict):
+        raise SampleError(key, schema.CALIB, f"a JSON {type(calib).__name__}, not an object")
+    if "key" in calib and calib["key"] != key:
+        raise SampleError(key, f"{schema.CALIB} field 'key'", f"is {str(calib['key'])[:40]!r}, not the sample's")
+    params = calib.get("params")
+    if not isinstance(params, dict):
+        raise SampleError(key, f"{schema.CALIB} field 'params'", "missing or not an object")
+    for name in PARAMS:
+        value, (low, high) = params.get(name), LABEL_LIMITS[name]
+        if not _number(value):
+            raise SampleError(key, f"{schema.CALIB} field 'params.{name}'", f"{str(value)[:40]!r} is not a finite number")
+        if not low < value < high:
+            raise SampleError(key, f"{schema.CALIB} field 'params.{name}'", f"{value!r} outside ({low:g}, {high:g})")
+    refs = calib.get("ref_pixels")
+    if not isinstance(refs, list) or not refs:
+        raise SampleError(key, f"{schema.CALIB} field 'ref_pixels'", "missing or empty")
+    for i, ref in enumerate(refs):
+        for c in ("u", "v"):
+            value = ref.get(c) if isinstance(ref, dict) else None
+            if not (_number(value) and abs(value) < PIXEL_LIMIT):
+                raise SampleError(key, f"{schema.CALIB} field 'ref_pixels[{i}].{c}'",
+                                  f"{str(value)[:40]!r} is not a finite pixel coordinate")
+    size = calib.get("image_size")
+    if not (isinstance(size, list) and len(size) == 2
+            and all(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= SIZE_LIMIT for n in size)):
+        raise SampleError(key, f"{schema.CALIB} field 'image_size'", f"{str(size)[:40]!r} is not [width, height]")
+    return calib
+
+
+def read_calib(sample: dict) -> dict:
+    """The checked calib.json of a shard sample (check_calib); SampleError naming the key and the field."""
+    key = sample.get("__key__")
+    if not isinstance(key, str):
+        raise SampleError("?", "__key__", "the sample has no key")
+    data = sample.get(schema.CALIB)
+    if not isinstance(data, (bytes, str)):
+        raise SampleError(key, schema.CALIB, "member missing")
+    try:
+        calib = json.loads(data)
+    except (UnicodeDecodeError, ValueError, RecursionError) as err:   # JSONDecodeError is a ValueError
+        raise SampleError(key, schema.CALIB, f"not valid JSON ({type(err).__name__}: {str(err)[:80]})") from None
+    return check_calib(calib, key)
+
+
+def decode_member_image(sample: dict, member: str, size: list) -> np.ndarray:
+    """A stored image member to RGB uint8 (H,W,3) of the calib's [width, height]; SampleError otherwise."""
+    key = sample["__key__"]
+    data = sample.get(member)
+    if not isinstance(data, bytes):
+        raise SampleError(key, member, "member missing")
+    try:
+        bgr = decode_image(data, f"{key}.{member}")
+    except RejectError as err:
+        raise SampleError(key, member, err.reason) from None
+    if [bgr.shape[1], bgr.shape[0]] != list(size):
+        raise SampleError(key, member, f"{bgr.shape[1]}x{bgr.shape[0]}, calib.json's image_size is {size}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def decode_sample(sample: dict, images: bool = True, disparity: bool = True) -> dict:
     """A shard sample (webdataset dict of bytes) to arrays: left/right RGB uint8 (H,W,3), calib dict, disp (H,W) float32.
 
     Disparity follows the Cityscapes encoding d = (p - 1) / 256, p = 0 invalid (NaN here). images / disparity:
-    False skips decoding those members.
+    False skips decoding those members. SampleError (naming the key and the member or field) when calib.json
+    fails check_calib or a member does not decode to the stored size.
     """
-    out = {"__key__": sample["__key__"], "calib": json.loads(sample[schema.CALIB])}
+    calib = read_calib(sample)
+    out = {"__key__": sample["__key__"], "calib": calib}
     for name, member in schema.IMAGE.items() if images else ():
-        bgr = cv2.imdecode(np.frombuffer(sample[member], np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"{sample['__key__']}: {member} does not decode")
-        out[name] = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        out[name] = decode_member_image(sample, member, calib["image_size"])
     if disparity and schema.DISP in sample:
-        out["disp"] = schema.decode_disparity(cv2.imdecode(np.frombuffer(sample[schema.DISP], np.uint8),
-                                                           cv2.IMREAD_UNCHANGED))
+        data = sample[schema.DISP]
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if isinstance(data, bytes) \
+            and data else None
+        if raw is None or raw.ndim != 2 or [raw.shape[1], raw.shape[0]] != list(calib["image_size"]):
+            raise SampleError(sample["__key__"], schema.DISP, "not a single-channel PNG of the stored size")
+        out["disp"] = schema.decode_disparity(raw)
     return out

@@ -30,15 +30,17 @@ import pyarrow.parquet as pq
 import torch
 
 from model.losses import projection_proxies, reference_points
-from model.network import ARCHITECTURE_KEYS, CheckpointError, build_model, load_weights
+from model.network import ARCHITECTURE_KEYS, CheckpointError, build_model, load_weights, read_checkpoint
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
-from pipeline.cli import command_parser, report_error
+from pipeline.cli import command_parser, non_negative_int, positive_int, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards
+from pipeline.processes import exit_on_sigterm
 from pipeline.progress import progress_bar
 from pipeline.shards.schema import DERIVED
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
 from pipeline.sigma_eval import format_sigma_tables, sigma_scores
 from pipeline.train import TrainError, to_device
+from pipeline.verify import check_shards
 from viz.plots import plot_sparsification
 
 META_KEY = b"stereocal"
@@ -79,22 +81,34 @@ def checkpoint_path(run: Path, ckpt: str) -> Path:
     return Path(ckpt) if ckpt not in ("best", "last") else run / f"{ckpt}.pt"
 
 
+# what eval, review and calibrate read of a checkpoint (train.Run.checkpoint writes them)
+CHECKPOINT_FIELDS = ("model", "config", "architecture", "epoch", "dataset", "manifest_sha256")
+
+
 def load_model(run: Path, ckpt: str = "best") -> tuple:
     """(model in eval mode, checkpoint state) of a run's checkpoint; EvalError naming the file when unusable."""
     path = checkpoint_path(run, ckpt)
-    if not path.exists():
-        raise EvalError(f"{path}: no checkpoint")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:   # torch raises several types for a damaged or foreign file
-        raise EvalError(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})") from err
+        state = read_checkpoint(path)
+    except CheckpointError as err:
+        raise EvalError(str(err)) from err
     if "trained_on" not in state or "selection" not in state:
         raise EvalError(f"{path}: checkpoint without 'trained_on' / 'selection' records (made by an older "
                         "stereocal); train it again")
+    missing = [k for k in CHECKPOINT_FIELDS if k not in state]
+    if missing:
+        raise EvalError(f"{path}: not a stereocal checkpoint of this version: no field(s) {missing}")
+    for name, inner in (("config", None), ("trained_on", "image_size"), ("selection", "split")):
+        if not isinstance(state[name], dict) or (inner and inner not in state[name]):
+            raise EvalError(f"{path}: field {name!r} of the checkpoint is damaged (" +
+                            (f"no {inner!r})" if isinstance(state[name], dict) else "not a dict)"))
     config = state["config"]
     # the checkpoint holds every weight: the pretrained file it may have started from is not needed
-    model = build_model({**{k: config[k] for k in ARCHITECTURE_KEYS if k in config},
-                         "weights": ""}, {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
+    try:
+        model = build_model({**{k: config[k] for k in ARCHITECTURE_KEYS if k in config},
+                             "weights": ""}, {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
+    except (ValueError, TypeError, KeyError) as err:
+        raise EvalError(f"{path}: field 'config' does not build a model ({err})") from err
     if model.architecture != state["architecture"]:
         raise EvalError(f"{path}: architecture {state['architecture']} does not rebuild ({model.architecture})")
     try:
@@ -106,8 +120,9 @@ def load_model(run: Path, ckpt: str = "best") -> tuple:
 
 @torch.no_grad()
 def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: str = "test", batch_size: int = 64,
-            workers: int = 0, progress: bool = True) -> Path:
-    """Write out/predictions.parquet for one split; returns its path."""
+            workers: int = 0, progress: bool = True, verify: bool = False) -> Path:
+    """Write out/predictions.parquet for one split; returns its path. The split's shards are checked against the
+    manifest first (pipeline/verify.py; verify: their full sha256 too)."""
     model, state = load_model(run, ckpt)
     path, config = checkpoint_path(run, ckpt), state["config"]
     try:
@@ -118,6 +133,10 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
     if not urls:
         raise EvalError(f"{shards.manifest_path}: no {split!r} split (splits: {sorted(shards.splits)})")
     check_scorable(state, shards, split, path)
+    try:
+        check_shards(shards, [split], full=verify)
+    except ShardError as err:
+        raise EvalError(str(err)) from err
     caveat = ""
     if state["dataset"] != shards.dataset:
         caveat = (f"the model was trained on {state['dataset']!r} shards and is scored on {shards.dataset!r}: the "
@@ -125,34 +144,31 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
                   "); intrinsics and d are comparable, extrinsic errors are not")
         print(f"pipeline eval: caveat: {caveat}", file=sys.stderr)
     if shards.manifest.get("label_stats_split") == "train":
-        constant_source, train_stats = "train mean", shards.manifest["label_stats"]
+        try:
+            constant_source, train_stats = "train mean", shards.label_stats
+        except ShardError as err:
+            raise EvalError(str(err)) from err
     else:   # shards without a train split (e.g. a Daimler test set): the labels the model was trained on
         constant_source = f"mean of the model's {state['dataset']} training labels"
         train_stats = {p: {"mean": float(model.scaler.mean[i])} for i, p in enumerate(PARAMS)}
     loader, _ = make_loader(urls, total, batch_size, workers, 0, 0, train=False)
-    rows, skipped = [], 0
+    rows, skipped, errors = [], 0, []
     bar = progress_bar(total=total, desc=f"eval {split}", unit="sample", enabled=progress)
-    for batch in loader:
-        bar.update(len(batch["keys"]) + batch["skipped"])
-        skipped += batch["skipped"]
-        if not batch["keys"]:
-            continue
-        b = to_device(batch, torch.device("cpu"), False)
-        predicted = model.predict_with_sigma(b)
-        pred, sigma = predicted["params"].double(), predicted["sigma"].double()
-        gt = batch["params"].double()
-        proxy_pred, proxy_gt = _proxies(pred, batch["uv"].double()), _proxies(gt, batch["uv"].double())
-        for i, key in enumerate(batch["keys"]):
-            row = {"key": key, "split": split}
-            row.update({f"gt_{p}": float(gt[i, j]) for j, p in enumerate(PARAMS)})
-            row.update({f"pred_{p}": float(pred[i, j]) for j, p in enumerate(PARAMS)})
-            row.update({f"sigma_{p}": float(sigma[i, j]) for j, p in enumerate(PARAMS)})
-            row.update({f"gt_{c}": float(proxy_gt[i, j]) for j, c in enumerate(DERIVED)})
-            row.update({f"pred_{c}": float(proxy_pred[i, j]) for j, c in enumerate(DERIVED)})
-            rows.append(row)
+    with loader:   # the workers are joined on the way out, whatever ends the pass
+        for batch in loader:
+            bar.update(len(batch["keys"]) + batch["skipped"])
+            skipped += batch["skipped"]
+            errors += batch["errors"][:1]
+            if batch["keys"]:
+                rows += prediction_rows(model, batch, split)
     bar.close()
     if not rows:
-        raise EvalError(f"{shards.manifest_path}: the {split!r} split gave no decodable sample")
+        first = f"; the first: {errors[0]}" if errors else ""
+        raise EvalError(f"{shards.manifest_path}: the {split!r} split gave no decodable sample ({skipped} corrupt "
+                        f"and skipped{first})")
+    if skipped:
+        print(f"pipeline eval: {skipped} corrupt sample(s) of the {split!r} split skipped (named above; counted in "
+              "the predictions' metadata)", file=sys.stderr)
     meta = {"checkpoint": str(path.resolve()), "checkpoint_sha256": sha256_file(path), "epoch": state["epoch"],
             "selection": state["selection"], "trained_image_size": state["trained_on"]["image_size"],
             "run": str(run.resolve()), "run_config": config, "architecture": state["architecture"],
@@ -161,6 +177,25 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
             "constant_source": constant_source,
             "split": split, "skipped": skipped, "caveat": caveat}
     return write_predictions(out / "predictions.parquet", rows, meta)
+
+
+def prediction_rows(model, batch: dict, split: str) -> list[dict]:
+    """One predictions row per sample of a batch: ground truth, prediction, sigma and proxies of both."""
+    b = to_device(batch, torch.device("cpu"), False)
+    predicted = model.predict_with_sigma(b)
+    pred, sigma = predicted["params"].double(), predicted["sigma"].double()
+    gt = batch["params"].double()
+    proxy_pred, proxy_gt = _proxies(pred, batch["uv"].double()), _proxies(gt, batch["uv"].double())
+    rows = []
+    for i, key in enumerate(batch["keys"]):
+        row = {"key": key, "split": split}
+        row.update({f"gt_{p}": float(gt[i, j]) for j, p in enumerate(PARAMS)})
+        row.update({f"pred_{p}": float(pred[i, j]) for j, p in enumerate(PARAMS)})
+        row.update({f"sigma_{p}": float(sigma[i, j]) for j, p in enumerate(PARAMS)})
+        row.update({f"gt_{c}": float(proxy_gt[i, j]) for j, c in enumerate(DERIVED)})
+        row.update({f"pred_{c}": float(proxy_pred[i, j]) for j, c in enumerate(DERIVED)})
+        rows.append(row)
+    return rows
 
 
 def write_predictions(path: Path, rows: list[dict], meta: dict) -> Path:
@@ -177,14 +212,39 @@ def write_predictions(path: Path, rows: list[dict], meta: dict) -> Path:
     return path
 
 
+# what score and review read of a predictions file's metadata (predict writes them)
+META_FIELDS = ("checkpoint", "checkpoint_sha256", "epoch", "selection", "run_config", "architecture", "trained_on",
+               "dataset", "manifest_sha256", "label_stats_train", "split", "caveat")
+
+
 def read_predictions(path: Path) -> tuple[pd.DataFrame, dict]:
+    """(rows, metadata) of a predictions file; EvalError naming the file when it is not one (missing, a folder,
+    truncated, not parquet, without stereocal's metadata or columns)."""
     if not path.exists():
         raise EvalError(f"{path}: no predictions file")
-    table = pq.read_table(path)
+    if not path.is_file():
+        raise EvalError(f"{path}: not a predictions file (a folder)")
+    try:
+        table = pq.read_table(path)
+    except (OSError, ValueError) as err:   # pyarrow: ArrowInvalid (a ValueError) for a truncated or foreign file
+        raise EvalError(f"{path}: not a readable parquet file, truncated or of another kind "
+                        f"({type(err).__name__}: {str(err).splitlines()[0][:200]})") from None
     meta = (table.schema.metadata or {}).get(META_KEY)
     if meta is None:
         raise EvalError(f"{path}: not a stereocal predictions file (no metadata)")
-    return table.to_pandas(), json.loads(meta)
+    try:
+        meta = json.loads(meta)
+    except (UnicodeDecodeError, ValueError) as err:
+        raise EvalError(f"{path}: its stereocal metadata is not valid JSON ({err})") from None
+    missing = [k for k in META_FIELDS if not isinstance(meta, dict) or k not in meta]
+    columns = [f"{w}_{p}" for p in PARAMS for w in ("gt", "pred")] + ["key"]
+    missing += [f"column {c}" for c in columns if c not in table.column_names]
+    if missing:
+        raise EvalError(f"{path}: not a predictions file of this stereocal: no {missing[:5]}")
+    stats = meta["label_stats_train"]
+    if not (isinstance(stats, dict) and all(isinstance(stats.get(p), dict) and "mean" in stats[p] for p in PARAMS)):
+        raise EvalError(f"{path}: metadata field 'label_stats_train' lacks the mean of some of {list(PARAMS)}")
+    return table.to_pandas(), meta
 
 
 def score_frame(frame: pd.DataFrame, train_means: dict) -> dict:
@@ -328,13 +388,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--score", type=Path, metavar="PREDICTIONS", help="only score this predictions file")
     parser.add_argument("--calibrations", type=Path, metavar="CALIBRATIONS",
                         help="score pipeline calibrate's calibrations.parquet (network, geometry, hybrid rows)")
-    parser.add_argument("--batch-size", type=int, default=64, help="samples per forward pass (default 64)")
-    parser.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0)")
+    parser.add_argument("--batch-size", type=positive_int, default=64, help="samples per forward pass (default 64)")
+    parser.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader workers (default 0)")
+    parser.add_argument("--verify", action="store_true",
+                        help="check the full sha256 of the split's shards against the manifest before predicting "
+                             "(sizes, first samples and counts are always checked)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    exit_on_sigterm("eval")   # SIGTERM unwinds through the loader's cleanup: no worker outlives the command
     try:
         if args.calibrations is not None:
             print(score_calibrations(args.calibrations))
@@ -343,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
             if not (args.run and args.shards and args.out):
                 raise EvalError("--run, --shards and --out are needed to predict (or --score PREDICTIONS)")
             predictions = predict(args.run, args.shards, args.out, args.ckpt, args.split, args.batch_size,
-                                  args.workers, progress=not args.quiet)
+                                  args.workers, progress=not args.quiet, verify=args.verify)
         else:
             predictions = args.score
         result = score(predictions, args.out)

@@ -14,6 +14,7 @@ import glob
 import hashlib
 import itertools
 import json
+import math
 import multiprocessing
 import random
 import sys
@@ -28,7 +29,8 @@ from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from model.parameters import PARAMS
-from pipeline.decode import decode_sample
+from pipeline.decode import SampleError, decode_sample
+from pipeline.processes import die_with_parent
 from pipeline.shards import schema
 
 
@@ -58,19 +60,75 @@ class ShardSet:
             raise ShardError(f"{self.manifest_path}: field 'config.size' (the stored image size) is missing")
         return [size, size]
 
+    @property
+    def label_stats(self) -> dict:
+        """The manifest's label statistics (normalisation, the constant predictor): a finite mean and std for
+        each of the ten parameters, else ShardError naming the manifest and the field."""
+        stats = self.manifest.get("label_stats")
+        if not isinstance(stats, dict):
+            raise ShardError(f"{self.manifest_path}: field 'label_stats' (per-label mean and std) is missing; "
+                             "ingest again")
+        bad = [p for p in PARAMS if not (isinstance(stats.get(p), dict)
+                                         and all(_finite(stats[p].get(k)) for k in ("mean", "std")))]
+        if bad:
+            raise ShardError(f"{self.manifest_path}: field 'label_stats' has no finite mean and std for {bad}")
+        return stats
+
     def trained_on(self) -> dict:
         """What a model trained on these shards expects of the shards it is later given."""
         return {"dataset": self.dataset, "image_size": self.image_size,
                 "extrinsic_semantics": self.manifest.get("extrinsic_semantics", ""),
                 "labelled_camera": self.manifest.get("labelled_camera", "")}
 
+    def index_path(self, split: str) -> Path:
+        return self.manifest_path.parent / self.manifest["splits"][split]["index"]
+
     def index(self, split: str, columns: list[str] | None = None) -> pd.DataFrame:
-        """The split's parquet index (schema.INDEX_COLUMNS), or those columns of it."""
-        return pd.read_parquet(self.manifest_path.parent / self.manifest["splits"][split]["index"], columns=columns)
+        """The split's parquet index (schema.INDEX_COLUMNS), or those columns of it; ShardError naming the file
+        when it cannot be read."""
+        path = self.index_path(split)
+        try:
+            return pd.read_parquet(path, columns=columns)
+        except (OSError, ValueError, KeyError) as err:   # pyarrow's ArrowInvalid is a ValueError
+            raise ShardError(f"{path}: unreadable {split} index ({type(err).__name__}: {err})") from err
 
     def urls(self, split: str) -> tuple[list[str], int]:
         shards = self.splits.get(split, [])
         return [u for u, _ in shards], sum(n for _, n in shards)
+
+
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _read_manifest(path: Path) -> dict:
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ShardError(f"{path}: not a readable manifest ({err})") from err
+    if not isinstance(manifest, dict):
+        raise ShardError(f"{path}: not a manifest (a JSON {type(manifest).__name__}, not an object)")
+    if manifest.get("format") != schema.FORMAT:
+        raise ShardError(f"{path}: field 'format' is {manifest.get('format')!r}, this stereocal reads "
+                         f"{schema.FORMAT!r} (ingest again)")
+    if not isinstance(manifest.get("dataset"), str):
+        raise ShardError(f"{path}: field 'dataset' is missing")
+    splits = manifest.get("splits")
+    if not isinstance(splits, dict):
+        raise ShardError(f"{path}: field 'splits' is missing")
+    for split, info in splits.items():
+        where = f"splits.{split}"
+        if not isinstance(info, dict) or not isinstance(info.get("shards"), list) \
+                or not isinstance(info.get("index"), str):
+            raise ShardError(f"{path}: field '{where}' needs a list 'shards' and an 'index'")
+        for i, shard in enumerate(info["shards"]):
+            ok = (isinstance(shard, dict) and isinstance(shard.get("path"), str)
+                  and all(isinstance(shard.get(k), int) and not isinstance(shard.get(k), bool) and shard[k] >= 0
+                          for k in ("samples", "bytes")))
+            if not ok:
+                raise ShardError(f"{path}: field '{where}.shards[{i}]' needs a path and non-negative integer "
+                                 "samples and bytes")
+    return manifest
 
 
 def resolve_shards(spec: str) -> ShardSet:
@@ -87,15 +145,9 @@ def resolve_shards(spec: str) -> ShardSet:
         manifest_path, chosen = Path(files[0]).parent / schema.MANIFEST, {Path(f).resolve() for f in files}
     if not manifest_path.exists():
         raise ShardError(f"{manifest_path}: no {schema.MANIFEST} (run pipeline ingest first)")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except json.JSONDecodeError as err:
-        raise ShardError(f"{manifest_path}: not a readable manifest ({err})") from err
-    if manifest.get("format") != schema.FORMAT:
-        raise ShardError(f"{manifest_path}: field 'format' is {manifest.get('format')!r}, this stereocal reads "
-                         f"{schema.FORMAT!r} (ingest again)")
+    manifest = _read_manifest(manifest_path)
     splits = {}
-    for split, info in manifest.get("splits", {}).items():
+    for split, info in manifest["splits"].items():
         shards = [(str(manifest_path.parent / s["path"]), s["samples"]) for s in info["shards"]]
         if chosen is not None:
             shards = [(u, n) for u, n in shards if Path(u).resolve() in chosen]
@@ -113,8 +165,9 @@ def _log_and_continue(exn) -> bool:
 
 def decode_training_sample(sample: dict, dense_points: int = 0) -> dict:
     """A shard sample to tensors: images uint8 (3,H,W), params (10,) physical, reference pixel uv (2,),
-    optionally `dense_points` valid pixels (u, v, d) of disp.png. A sample that does not decode becomes
-    {"__corrupt__": key, "error": ...} (skipped and counted by collate)."""
+    optionally `dense_points` valid pixels (u, v, d) of disp.png. A sample that does not decode, or whose
+    calib.json fails decode.check_calib, becomes {"__corrupt__": key, "shard": url, "error": ...} (skipped and
+    counted by collate)."""
     key = sample.get("__key__", "?")
     try:
         s = decode_sample(sample, disparity=bool(dense_points))
@@ -138,15 +191,19 @@ def decode_training_sample(sample: dict, dense_points: int = 0) -> dict:
             out["dense"], out["dense_mask"] = dense, mask
         return out
     except Exception as err:  # a corrupt sample is skipped and counted, never fatal
-        return {"__corrupt__": key, "error": f"{type(err).__name__}: {err}"}
+        reason = f"{err.field}: {err.reason}" if isinstance(err, SampleError) else f"{type(err).__name__}: {err}"
+        return {"__corrupt__": key, "shard": sample.get("__url__", "?"), "error": reason}
 
 
 def collate(samples: list[dict]) -> dict:
+    """A batch of the good samples; "skipped": how many were corrupt, "errors": one line on each (the caller
+    decides what an all-corrupt pass means)."""
     good = [s for s in samples if "__corrupt__" not in s]
     bad = [s for s in samples if "__corrupt__" in s]
-    for s in bad:
-        print(f"stereocal loader: skipping corrupt sample {s['__corrupt__']}: {s['error']}", file=sys.stderr)
-    batch = {"keys": [s["key"] for s in good], "skipped": len(bad)}
+    errors = [f"{s['shard']}: sample {s['__corrupt__']}: {s['error']}" for s in bad]
+    for line in errors:
+        print(f"stereocal loader: skipping corrupt sample: {line}", file=sys.stderr)
+    batch = {"keys": [s["key"] for s in good], "skipped": len(bad), "errors": errors}
     if good:
         for name in good[0]:
             if name != "key":
@@ -213,23 +270,52 @@ class ShardStream(IterableDataset):
 
 def worker_context():
     """Workers start from a fork server: forking the training process itself, which has threads (torch,
-    pyarrow, a finished multiprocessing pool), can deadlock the child on a lock held at fork time."""
+    pyarrow, a finished multiprocessing pool), can deadlock the child on a lock held at fork time. The fork
+    server dies with this process (pipeline/_forkserver.py), the workers with the fork server (_init_worker)."""
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["pipeline.loader"])
+    ctx.set_forkserver_preload(["pipeline._forkserver", "pipeline.loader"])
     return ctx
 
 
 def _init_worker(_: int) -> None:
+    die_with_parent()   # the fork server: a killed command leaves no worker behind
     # one thread each: the training process's own threads need the cores
     import cv2
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
 
 
+class Batches:
+    """The batches of one pass over a loader. close() (or leaving a `with` block) stops the DataLoader's workers
+    and joins them now, on an error or SystemExit too, instead of whenever the iterator is garbage collected."""
+
+    def __init__(self, loader: DataLoader, n_batches: int | None = None):
+        self._iterator = iter(loader)
+        self._batches = self._iterator if n_batches is None else itertools.islice(self._iterator, n_batches)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        return next(self._batches)
+
+    def close(self) -> None:
+        shutdown = getattr(self._iterator, "_shutdown_workers", None)   # workers > 0: torch's own shutdown
+        if shutdown is not None:
+            shutdown()
+
+    def __enter__(self) -> "Batches":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def make_loader(urls: list[str], total: int, batch_size: int, workers: int, epoch: int, seed: int, rank: int = 0,
                 world: int = 1, shuffle_buffer: int = 0, train: bool = True, dense_points: int = 0,
                 max_batches: int = 0, keys: KeyFilter | None = None):
-    """(iterator over batches, number of batches). Training: every rank gets the same number of batches.
+    """(Batches, number of batches; None when not training). Training: every rank gets the same number of
+    batches. Close the Batches (or use it in a `with`) when done: that joins the worker processes.
 
     total: the samples the stream yields over all ranks (after `keys`); shards are split by rank, or by
     sample when there are fewer shards than ranks.
@@ -245,8 +331,8 @@ def make_loader(urls: list[str], total: int, batch_size: int, workers: int, epoc
                         worker_init_fn=_init_worker if workers else None,
                         multiprocessing_context=worker_context() if workers else None)
     if not train:
-        return iter(loader), None
+        return Batches(loader), None
     n_batches = max(1, total // (world * batch_size))
     if max_batches:
         n_batches = min(n_batches, max_batches)
-    return itertools.islice(iter(loader), n_batches), n_batches
+    return Batches(loader, n_batches), n_batches

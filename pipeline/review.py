@@ -12,13 +12,13 @@ row. A sample whose map has no valid pixel (or shards without disp.png) keeps ev
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import sys
 import time
 import uuid
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pandas as pd
 import torch
@@ -26,13 +26,15 @@ import webdataset as wds
 
 from model import camera
 from model.parameters import PARAMS, to_display
-from pipeline.cli import command_parser, report_error
-from pipeline.decode import decode_sample
+from pipeline.cli import command_parser, non_negative_int, report_error
+from pipeline.decode import SampleError, decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
+from pipeline.processes import exit_on_sigterm
 from pipeline.progress import progress_bar
 from pipeline.shards import schema
 from pipeline.shards.writer import write_json_atomic
+from pipeline.verify import check_shards
 
 DEFAULT_BUDGET = 0   # points per cloud per sample; 0: every valid pixel of the disparity map
 CAMERAS = ("left_gt", "left_pred", "right_gt", "right_pred")
@@ -85,11 +87,10 @@ def choose_pixels(disparity: np.ndarray, budget: int, key: str) -> tuple[np.ndar
     return vs, us
 
 
-def pixel_colors(png: bytes, pixels: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """(N,3) uint8 RGB of the chosen pixels (vs, us) of a stored image (the labelled camera's)."""
-    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+def pixel_colors(rgb: np.ndarray, pixels: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """(N,3) uint8 RGB of the chosen pixels (vs, us) of a decoded stored image (the labelled camera's)."""
     vs, us = pixels
-    return np.ascontiguousarray(bgr[vs, us, ::-1])
+    return np.ascontiguousarray(rgb[vs, us])
 
 
 def select_rows(frame: pd.DataFrame, keys=None, worst: int = 0, by: str = "", limit: int = 0) -> pd.DataFrame:
@@ -108,8 +109,11 @@ def select_rows(frame: pd.DataFrame, keys=None, worst: int = 0, by: str = "", li
 
 
 def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 0, by: str = "", limit: int = 0,
-                   budget: int = DEFAULT_BUDGET):
-    """(meta, selected rows, generator of per-sample review dicts in the order of the rows)."""
+                   budget: int = DEFAULT_BUDGET, verify: bool = False):
+    """(meta, selected rows, generator of per-sample review dicts in the order of the rows). The shards holding
+    the rows are checked against the manifest first (pipeline/verify.py; verify: their sha256 too). A sample that
+    cannot be read (not in its shard, a calib.json or an image that does not decode) comes as {"key", "skipped":
+    reason} in its place, and the others go on."""
     if budget < 0:
         raise ReviewError(f"--budget must be >= 0 (0: every valid pixel), got {budget}")
     frame, meta = read_predictions(predictions)
@@ -126,24 +130,36 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
         raise ReviewError(f"{predictions} was made from other shards: manifest {meta['manifest_sha256'][:12]}, "
                           f"{shards.manifest_path} is {shards.manifest_sha256[:12]}")
     rows = select_rows(frame, keys, worst, by, limit)
-    index = pd.concat([shards.index(split, ["key", "shard"]) for split in shards.manifest["splits"]],
-                      ignore_index=True)
-    where = dict(zip(index.key, index.shard))
+    try:
+        index = pd.concat([shards.index(split, ["key", "shard"]).assign(split=split)
+                           for split in shards.manifest["splits"]], ignore_index=True)
+    except ShardError as err:
+        raise ReviewError(str(err)) from err
+    where = {k: (str(shards.manifest_path.parent / shard), split)
+             for k, shard, split in zip(index.key, index.shard, index.split)}
     missing = sorted(set(rows.key) - set(where))
     if missing:
         raise ReviewError(f"{predictions}: key(s) {missing[:5]} are not in the shards {shards.manifest_path}")
+    urls = sorted({where[k][0] for k in rows.key})
+    try:
+        check_shards(shards, sorted({where[k][1] for k in rows.key}), full=verify, only=urls)
+    except ShardError as err:
+        raise ReviewError(str(err)) from err
     labelled = shards.manifest.get("labelled_camera", "right")
 
     def generate():
-        wanted = set(rows.key)
-        urls = sorted({str(shards.manifest_path.parent / where[k]) for k in wanted})
-        found = {}
-        for s in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
-            if s["__key__"] in wanted:
-                found[s["__key__"]] = s
+        found, unreadable = read_wanted(urls, set(rows.key))
         for i, row in enumerate(rows.to_dict("records")):
+            if row["key"] not in found:
+                yield {"key": row["key"], "skipped": f"{where[row['key']][0]}: sample {row['key']} not read "
+                                                     f"({unreadable or 'not in the shard'})"}
+                continue
             s = found[row["key"]]
-            decoded = decode_sample(s, images=False)   # the images are logged as stored
+            try:
+                decoded = decode_sample(s)   # the images too: a PNG that does not decode is never logged
+            except SampleError as err:
+                yield {"key": row["key"], "skipped": f"{where[row['key']][0]}: {err}"}
+                continue
             gt = {p: row[f"gt_{p}"] for p in PARAMS}
             pred = {p: row[f"pred_{p}"] for p in PARAMS}
             out = {"index": i, "key": row["key"], "row": row, "left_png": s[schema.LEFT], "right_png": s[schema.RIGHT],
@@ -161,10 +177,24 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
                 if len(pixels[0]):
                     out["points_gt"] = cloud(decoded["disp"], gt, pixels)
                     out["points_pred"] = cloud(decoded["disp"], pred, pixels)
-                    out["colors"] = pixel_colors(s[schema.IMAGE[labelled]], pixels)
+                    out["colors"] = pixel_colors(decoded[labelled], pixels)
             yield out
 
     return meta, rows, generate()
+
+
+def read_wanted(urls: list[str], wanted: set) -> tuple[dict, str]:
+    """({key: raw sample} of the wanted keys found in the shards, the first read error or "")."""
+    errors = []
+
+    def note(exn) -> bool:   # a damaged tar: keep what was read, say why the rest is missing
+        errors.append(f"{type(exn).__name__}: {exn}")
+        return True
+    found = {}
+    for s in wds.WebDataset(urls, shardshuffle=False, empty_check=False, handler=note):
+        if s.get("__key__") in wanted:
+            found[s["__key__"]] = s
+    return found, errors[0] if errors else ""
 
 
 def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mcap: bool = True, progress: bool = True,
@@ -178,24 +208,31 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
     meta, rows, samples = review_samples(predictions, shards_spec, **select)
     if rows.empty:
         raise ReviewError(f"{predictions}: no sample selected")
-    out.mkdir(parents=True, exist_ok=True)
     writers, recording_id = [], str(uuid.uuid4())
-    if rrd:
-        writers.append(RerunReview(out / "review.rrd", meta, recording_id))
-    if mcap:
-        writers.append(McapReview(out / "review.mcap", meta, recording_id))
     start = time.perf_counter()
-    n, without_cloud = 0, 0
-    with progress_bar(total=len(rows), desc="review", unit="sample", enabled=progress) as bar:
+    n, without_cloud, skipped = 0, 0, []
+    with progress_bar(total=len(rows), desc="review", unit="sample", enabled=progress) as bar, \
+            contextlib.ExitStack() as closing:   # the writers are closed whatever ends the loop
+        closing.callback(lambda: [w.close() for w in writers])
         for sample in samples:
+            bar.update(1)
+            if "skipped" in sample:   # reported, and the others go on
+                print(f"pipeline review: skipping {sample['skipped']}", file=sys.stderr)
+                skipped.append({"key": sample["key"], "reason": sample["skipped"]})
+                continue
+            if not writers:   # opened at the first readable sample: nothing written when none is
+                out.mkdir(parents=True, exist_ok=True)
+                writers = ([RerunReview(out / "review.rrd", meta, recording_id)] if rrd else []) + \
+                          ([McapReview(out / "review.mcap", meta, recording_id)] if mcap else [])
             for w in writers:
                 w.write(sample)
             n += 1
             without_cloud += sample["points_gt"] is None
-            bar.update(1)
-    for w in writers:
-        w.close()
-    summary = {"samples": n, "samples_without_cloud": without_cloud, "seconds": round(time.perf_counter() - start, 3),
+    if not n:
+        raise ReviewError(f"{predictions}: none of the {len(rows)} selected samples could be read; the first: "
+                          f"{skipped[0]['reason']}")
+    summary = {"samples": n, "samples_without_cloud": without_cloud, "skipped": skipped,
+               "seconds": round(time.perf_counter() - start, 3),
                "files": {w.path.name: w.path.stat().st_size for w in writers},
                "predictions": str(predictions), "checkpoint_sha256": meta["checkpoint_sha256"],
                "recording_id": recording_id}
@@ -210,27 +247,32 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--rrd", action="store_true", help="write review.rrd (default: both formats)")
     parser.add_argument("--mcap", action="store_true", help="write review.mcap (default: both formats)")
-    parser.add_argument("--limit", type=int, default=200,
+    parser.add_argument("--limit", type=non_negative_int, default=200,
                         help="at most this many samples (default 200; 0 = all: the selected samples' encoded images "
                              "are held in memory while the files are written)")
-    parser.add_argument("--worst", type=int, default=0, help="the N samples with the largest error of --by")
+    parser.add_argument("--worst", type=non_negative_int, default=0, help="the N samples with the largest error of --by")
     parser.add_argument("--by", default="", help="parameter for --worst (fx fy px py b d tx ty tz pitch)")
     parser.add_argument("--keys", nargs="+", help="only these sample keys")
-    parser.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
+    parser.add_argument("--budget", type=non_negative_int, default=DEFAULT_BUDGET,
                         help="at most this many points per cloud (default 0: every valid disparity pixel)")
+    parser.add_argument("--verify", action="store_true",
+                        help="check the full sha256 of the shards read against the manifest first (sizes, first "
+                             "samples and counts are always checked)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    exit_on_sigterm("review")
     both = not (args.rrd or args.mcap)
     try:
         summary = review(args.predictions, args.shards, args.out, rrd=args.rrd or both, mcap=args.mcap or both,
                          progress=not args.quiet, keys=args.keys, worst=args.worst, by=args.by, limit=args.limit,
-                         budget=args.budget)
+                         budget=args.budget, verify=args.verify)
     except (ReviewError, EvalError) as err:
         return report_error("review", err)
-    print(f"{summary['samples']} samples ({summary['samples_without_cloud']} without a point cloud) in "
+    print(f"{summary['samples']} samples ({summary['samples_without_cloud']} without a point cloud"
+          + (f", {len(summary['skipped'])} skipped: review.json" if summary["skipped"] else "") + ") in "
           f"{summary['seconds']} s: " + ", ".join(f"{args.out / k} ({v} bytes)" for k, v in summary["files"].items()))
     if "review.rrd" in summary["files"]:
         print(f"  open: rerun {args.out / 'review.rrd'}")

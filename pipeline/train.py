@@ -30,12 +30,16 @@ import torch.distributed as dist
 from model.backbones import BACKBONES
 from model.config import check_keys
 from model.losses import LOSS_DEFAULTS, LOSSES, WEIGHTINGS, build_loss
-from model.network import FUSIONS, MODEL_DEFAULTS, MODELS, CheckpointError, build_model, load_weights
-from pipeline.cli import command_parser, report_error
+from model.network import (FUSIONS, MODEL_DEFAULTS, MODELS, CheckpointError, build_model, load_weights,
+                           read_checkpoint)
+from pipeline.cli import (command_parser, non_negative_float, non_negative_int, positive_float, positive_int,
+                          report_error)
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
+from pipeline.processes import exit_on_sigterm
 from pipeline.progress import progress_bar
 from pipeline.shards.writer import write_atomic, write_json_atomic
 from pipeline.sources import hold_out
+from pipeline.verify import check_shards
 from viz.plots import plot_training_curves
 
 # Training settings; one comment per key (model and loss keys: MODEL_DEFAULTS, LOSS_DEFAULTS). Unknown keys
@@ -62,7 +66,15 @@ TRAIN_DEFAULTS = {
     "threads": 0,             # torch CPU threads per rank (0: torch's default)
     "record_keys": False,     # write the sample keys each rank trained on (keys.json; for checks)
     "resume": False,          # continue from out/last.pt
+    "verify": False,          # full sha256 of every shard read before starting (the cheap size / first-key /
+                              # count check against the manifest always runs: pipeline/verify.py)
 }
+# numeric settings and their lower bounds: (bound, inclusive); everything else of these keys is an error
+BOUNDS = {"epochs": (1, True), "batch_size": (1, True), "lr": (0.0, False), "weight_decay": (0.0, True),
+          "seed": (0, True), "workers": (0, True), "shuffle_buffer": (0, True), "early_stopping": (0, True),
+          "max_batches": (0, True), "threads": (0, True), "dense_points": (0, True), "sigma_weight": (0.0, True)}
+INTEGERS = ("epochs", "batch_size", "seed", "workers", "shuffle_buffer", "early_stopping", "max_batches", "threads",
+            "dense_points")
 
 
 SELECTIONS = ("auto", "val", "carve", "")
@@ -93,7 +105,20 @@ def make_config(overrides: dict) -> dict:
         raise TrainError(f"val_split must be one of {SELECTIONS}, got {config['val_split']!r}")
     if not 0 < config["val_fraction"] < 1:
         raise TrainError(f"val_fraction must be in (0, 1), got {config['val_fraction']!r}")
+    check_bounds(config)
     return config
+
+
+def check_bounds(config: dict) -> None:
+    """Each numeric setting a number (an integer where INTEGERS says so) at or above its bound in BOUNDS."""
+    for key, (low, inclusive) in BOUNDS.items():
+        value = config[key]
+        number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if not number or (key in INTEGERS and not isinstance(value, int)) \
+                or not (value >= low if inclusive else value > low):
+            kind = "an integer" if key in INTEGERS else "a number"
+            raise TrainError(f"training config key {key!r} must be {kind} {'>=' if inclusive else '>'} {low}, "
+                             f"got {value!r}")
 
 
 def _subset(config: dict, defaults: dict) -> dict:
@@ -208,10 +233,19 @@ def share_file(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
-def load_checkpoint(path: Path) -> dict:
+# what --resume reads of last.pt (Run.checkpoint writes them)
+RESUME_FIELDS = ("model", "loss", "optimizer", "scheduler", "rng", "epoch", "best", "bad_epochs", "architecture",
+                 "dataset", "selection")
+
+
+def load_checkpoint(path: Path, required: tuple = ()) -> dict:
+    """A checkpoint's dict with the `required` fields; TrainError naming the file when it is unusable."""
     if not path.exists():
         raise TrainError(f"{path}: no checkpoint to resume from")
-    return torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        return read_checkpoint(path, required)
+    except CheckpointError as err:
+        raise TrainError(str(err)) from err
 
 
 def check_compatible(ckpt: dict, architecture: dict, dataset: str, path: Path) -> None:
@@ -249,15 +283,27 @@ def validation_loss(module: TrainModule, selection: Selection, config: dict, dev
     module.eval()
     loader, _ = make_loader(selection.urls, 0, config["batch_size"], config["workers"], 0, config["seed"],
                             train=False, dense_points=config["dense_points"], keys=selection.keys)
-    sums, count, skipped = defaultdict(float), 0, 0
-    for batch in loader:
-        skipped += batch["skipped"]
-        if not batch["keys"]:
-            continue
-        losses, metrics = module(to_device(batch, device, channels_last), amp)
-        count += accumulate(sums, losses, metrics)
+    sums, count, skipped, errors = defaultdict(float), 0, 0, []
+    with loader:
+        for batch in loader:
+            skipped += batch["skipped"]
+            errors += batch["errors"][:1]
+            if not batch["keys"]:
+                continue
+            losses, metrics = module(to_device(batch, device, channels_last), amp)
+            count += accumulate(sums, losses, metrics)
     module.train()
+    if count == 0:
+        raise TrainError(nothing_decoded(f"the selection samples ({selection.split} split)", selection.urls,
+                                         skipped, errors))
     return {"sums": sums, "count": count, "skipped": skipped}
+
+
+def nothing_decoded(what: str, urls: list, skipped: int, errors: list) -> str:
+    """The error of a pass that gave no usable sample: every one of them corrupt (or none there)."""
+    where = f"{Path(urls[0]).parent}/{{{', '.join(Path(u).name for u in urls[:4])}{', ...' if len(urls) > 4 else ''}}}"
+    first = f"; the first: {errors[0]}" if errors else ""
+    return f"{where}: no sample of {what} could be used ({skipped} corrupt and skipped{first})"
 
 
 # --- what selects the checkpoint ---------------------------------------------------------------
@@ -367,12 +413,13 @@ def set_up(config: dict, rank: int, world: int, device) -> Run:
     if not train_urls:
         raise TrainError(f"{shards.manifest_path}: no train split among {sorted(shards.splits)}")
     selection = select_split(shards, config)
+    check_shards(shards, ["train"] + (["val"] if selection.split == "val" else []), full=config["verify"])
+    stats = shards.label_stats
     if rank == 0:
         print(f"pipeline train: {selection.describe()}", file=sys.stderr)
     torch.manual_seed(config["seed"])
     random.seed(config["seed"])
     np.random.seed(config["seed"])
-    stats = shards.manifest["label_stats"]
     if config["derotate"] == "auto":
         # from the manifest's semantics: labels of the right camera relative to the left (CVGL) carry a relative
         # pitch that rotates one view against the other; labels of the left camera's pose (Daimler) come with a
@@ -394,7 +441,7 @@ def set_up(config: dict, rank: int, world: int, device) -> Run:
 def resume(run: Run) -> None:
     """Continue from out/last.pt: weights, optimiser, scheduler, RNG states, epoch, selection state and rows."""
     path = run.out / "last.pt"
-    ckpt = load_checkpoint(path)
+    ckpt = load_checkpoint(path, RESUME_FIELDS)
     check_compatible(ckpt, run.model.architecture, run.shards.dataset, path)
     if ckpt.get("selection") != run.selection.record():
         raise TrainError(f"{path}: selected on {ckpt.get('selection')}, this run would select on "
@@ -403,11 +450,15 @@ def resume(run: Run) -> None:
         load_weights(run.model, ckpt["model"], path)
     except CheckpointError as err:
         raise TrainError(str(err)) from err
-    run.loss.load_state_dict(ckpt["loss"])
-    run.optimizer.load_state_dict(ckpt["optimizer"])
-    run.scheduler.load_state_dict(ckpt["scheduler"])
-    set_rng_state(ckpt["rng"])
-    run.start, run.best, run.bad_epochs = ckpt["epoch"], ckpt["best"], ckpt["bad_epochs"]
+    for name, load in (("loss", run.loss.load_state_dict), ("optimizer", run.optimizer.load_state_dict),
+                       ("scheduler", run.scheduler.load_state_dict), ("rng", set_rng_state)):
+        try:
+            load(ckpt[name])
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError) as err:
+            raise TrainError(f"{path}: field {name!r} does not restore ({type(err).__name__}: {err})") from err
+    if not all(isinstance(ckpt[k], (int, float)) for k in ("epoch", "best", "bad_epochs")):
+        raise TrainError(f"{path}: fields 'epoch', 'best', 'bad_epochs' must be numbers")
+    run.start, run.best, run.bad_epochs = int(ckpt["epoch"]), float(ckpt["best"]), int(ckpt["bad_epochs"])
     run.rows = [r for r in read_metrics(run.out) if r["epoch"] <= run.start]
 
 
@@ -431,28 +482,33 @@ def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
                                     config["workers"], epoch, config["seed"], run.rank, world,
                                     config["shuffle_buffer"], train=True, dense_points=config["dense_points"],
                                     max_batches=config["max_batches"], keys=run.selection.train_keys)
-    sums, count, skipped, wait = defaultdict(float), 0, 0, 0.0
+    sums, count, skipped, wait, errors = defaultdict(float), 0, 0, 0.0, []
     bar = progress_bar(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
                        enabled=progress and run.rank == 0)
     t_data = time.perf_counter()
-    for batch in loader:
-        wait += time.perf_counter() - t_data
-        skipped += batch["skipped"]
-        if batch["keys"]:
-            if config["record_keys"]:
-                run.seen_keys.extend(batch["keys"])
-            losses, metrics = run.ddp(to_device(batch, run.device, run.amp), run.amp)
-            run.optimizer.zero_grad(set_to_none=True)
-            losses["total"].mean().backward()
-            run.optimizer.step()
-            count += accumulate(sums, losses, metrics)
-        bar.update(1)
-        bar.set_postfix_str(f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f} samples/s")
-        t_data = time.perf_counter()
+    with loader:   # the workers are joined on the way out, whatever ends the pass
+        for batch in loader:
+            wait += time.perf_counter() - t_data
+            skipped += batch["skipped"]
+            errors += batch["errors"][:1]
+            if batch["keys"]:
+                if config["record_keys"]:
+                    run.seen_keys.extend(batch["keys"])
+                losses, metrics = run.ddp(to_device(batch, run.device, run.amp), run.amp)
+                run.optimizer.zero_grad(set_to_none=True)
+                losses["total"].mean().backward()
+                run.optimizer.step()
+                count += accumulate(sums, losses, metrics)
+            bar.update(1)
+            bar.set_postfix_str(f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f} samples/s")
+            t_data = time.perf_counter()
     bar.close()
-    run.scheduler.step()
     elapsed = time.perf_counter() - t0
     totals = all_sum({**sums, "__count": count, "__skipped": skipped, "__wait": wait}, run.device, world)
+    if totals["__count"] == 0:   # every rank sees the same total: all raise together
+        raise TrainError(nothing_decoded(f"the train split in epoch {epoch + 1}", run.train_urls,
+                                         int(totals["__skipped"]), errors))
+    run.scheduler.step()
     row = {"epoch": epoch + 1, "lr": run.optimizer.param_groups[0]["lr"], "time_s": round(elapsed, 3),
            "train_samples": int(totals["__count"]), "skipped": int(totals["__skipped"]),
            "samples_per_s": totals["__count"] / max(elapsed, 1e-9),
@@ -549,19 +605,22 @@ def build_parser() -> argparse.ArgumentParser:
                              "default auto: val if the shards have it, else carve. Never test")
     parser.add_argument("--loss", choices=LOSSES, help=f"default {LOSS_DEFAULTS['loss']}")
     parser.add_argument("--weighting", choices=WEIGHTINGS, help=f"default {LOSS_DEFAULTS['weighting']}")
-    parser.add_argument("--dense-points", type=int, help="dense CPL over this many disparity pixels (default 0)")
-    parser.add_argument("--sigma-weight", type=float,
+    parser.add_argument("--dense-points", type=non_negative_int, help="dense CPL over this many disparity pixels (default 0)")
+    parser.add_argument("--sigma-weight", type=non_negative_float,
                         help="weight of the σ heads' Laplace NLL in the total (default 1.0; 0: σ untrained)")
-    parser.add_argument("--epochs", type=int, help="default 10")
-    parser.add_argument("--batch-size", type=int, help="default 32")
-    parser.add_argument("--lr", type=float, help="default 1e-3")
-    parser.add_argument("--seed", type=int, help="default 0")
-    parser.add_argument("--workers", type=int, help="DataLoader workers per rank (default 2)")
-    parser.add_argument("--early-stopping", type=int, help="patience in epochs (default 0: off)")
-    parser.add_argument("--max-batches", type=int, help="cap on batches per epoch (default 0: all)")
+    parser.add_argument("--epochs", type=positive_int, help="default 10")
+    parser.add_argument("--batch-size", type=positive_int, help="default 32")
+    parser.add_argument("--lr", type=positive_float, help="default 1e-3")
+    parser.add_argument("--seed", type=non_negative_int, help="default 0")
+    parser.add_argument("--workers", type=non_negative_int, help="DataLoader workers per rank (default 2)")
+    parser.add_argument("--early-stopping", type=non_negative_int, help="patience in epochs (default 0: off)")
+    parser.add_argument("--max-batches", type=non_negative_int, help="cap on batches per epoch (default 0: all)")
     parser.add_argument("--dataset", help="dataset the model expects (default: any)")
     parser.add_argument("--record-keys", action="store_true", default=None, help="write keys.json")
     parser.add_argument("--resume", action="store_true", default=None, help="continue from OUT/last.pt")
+    parser.add_argument("--verify", action="store_true", default=None,
+                        help="check the full sha256 of every shard read against the manifest before starting "
+                             "(sizes, first samples and counts are always checked)")
     return parser
 
 
@@ -575,6 +634,7 @@ def read_recipe(path: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    exit_on_sigterm("train")   # SIGTERM unwinds through the loaders' cleanup: no worker outlives the run
     try:
         overrides = read_recipe(args.config) if args.config else {}
         for key, value in vars(args).items():

@@ -408,6 +408,17 @@ def test_cvgl_review_draws_coloured_gt_and_pred_clouds_of_every_valid_pixel(tmp_
     assert len(images) == summary["samples"]
 
 
+def padded_png(png: bytes, length: int) -> bytes:
+    """The same image in `length` bytes: a tEXt chunk of padding before IEND (readers skip it)."""
+    import struct
+    import zlib
+    text = b"pad\0" + b"x" * (length - len(png) - 12 - 4)
+    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
+    out = png[:-12] + chunk + png[-12:]
+    assert len(out) == length
+    return out
+
+
 def test_bad_input(daimler, tmp_path):
     frame, meta = evaluate.read_predictions(daimler / "predictions.parquet")
     rows = frame.to_dict("records")
@@ -427,12 +438,12 @@ def test_bad_input(daimler, tmp_path):
     with tarfile.open(tar_path) as tar:
         members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
     victim = members[0][0].name.split(".")[0]
-    zeros = cv2.imencode(".png", np.zeros((SIZE, SIZE), np.uint16))[1].tobytes()
-    with tarfile.open(tar_path, "w", format=tarfile.USTAR_FORMAT) as tar:
+    old = dict((m.name, data) for m, data in members)[f"{victim}.disp.png"]
+    zeros = padded_png(cv2.imencode(".png", np.zeros((SIZE, SIZE), np.uint16))[1].tobytes(), len(old))
+    with tarfile.open(tar_path, "w", format=tarfile.USTAR_FORMAT) as tar:   # the shard keeps the manifest's size
         for m, data in members:
             if m.name == f"{victim}.disp.png":
                 data = zeros
-                m.size = len(data)
             tar.addfile(m, io.BytesIO(data))
     summary = review.review(daimler / "predictions.parquet", str(shards), tmp_path / "c")
     assert summary["samples_without_cloud"] == 1 and summary["samples"] == 3

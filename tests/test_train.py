@@ -1,6 +1,5 @@
 """pipeline train: learning (not plumbing), DDP on uneven shards, kill-and-resume, bad input."""
 
-import io
 import json
 import signal
 import subprocess
@@ -258,21 +257,19 @@ def test_killed_after_epoch_one_resumes_to_the_same_weights(shards, tmp_path):
 
 
 def test_corrupt_sample_is_skipped_and_counted(shards, tmp_path):
+    """A sample damaged inside a shard of the manifest's size (what the start-up check cannot see without
+    --verify): skipped and counted, the others trained on."""
     work = tmp_path / "shards"
     import shutil
     shutil.copytree(shards, work)
     victim = work / "cvgl-train-000000.tar"
-    members = []
     with tarfile.open(victim) as tar:
-        for m in tar.getmembers():
-            members.append((m, tar.extractfile(m).read()))
-    bad_key = members[0][0].name.split(".")[0]
-    with tarfile.open(victim, "w", format=tarfile.USTAR_FORMAT) as tar:
-        for m, data in members:
-            if m.name == f"{bad_key}.left.png":
-                data = b"\x89PNG\r\n\x1a\nbroken"
-                m.size = len(data)
-            tar.addfile(m, io.BytesIO(data))
+        first = tar.next()
+        bad_key = first.name.split(".")[0]
+        info = tar.getmember(f"{bad_key}.left.png")
+    with open(victim, "r+b") as f:   # in place: the shard keeps its size
+        f.seek(info.offset_data + 8)
+        f.write(b"broken" * ((info.size - 8) // 6))
     _, rows = run(work, tmp_path / "run", loss="baseline", epochs=1, val_split="")
     assert rows[0]["skipped"] >= 1
     assert rows[0]["train_samples"] + rows[0]["skipped"] == train_count(shards) // 32 * 32

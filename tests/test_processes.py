@@ -1,0 +1,88 @@
+"""No process outlives the command that started it: `pipeline train --workers 2` run to the end, killed with
+SIGKILL, or stopped with SIGTERM leaves none of its processes (DataLoader workers, their fork server, the
+resource tracker) behind. A command's processes are found by a tag in their environment, which every
+descendant inherits."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+
+from runtime_helpers import build_tiny, process_name, tagged_pids
+
+TAG = "STEREOCAL_TEST_TAG"
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    return build_tiny(tmp_path_factory.mktemp("processes"), run=False)["shards"]
+
+
+def start_training(shards, out, epochs: int, stderr) -> tuple[subprocess.Popen, str]:
+    """The command, tagged; stderr to a file (a pipe would stay open for as long as any child lives)."""
+    tag = uuid.uuid4().hex
+    cmd = [sys.executable, "-m", "pipeline.cli", "train", "--shards", str(shards), "--out", str(out), "--epochs",
+           str(epochs), "--batch-size", "2", "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=stderr, env={**os.environ, TAG: tag})
+    return proc, tag
+
+
+def left_after(tag: str, seconds: float) -> list[int]:
+    """The tagged processes still alive `seconds` after the command ended (polled: the first empty look wins)."""
+    deadline = time.time() + seconds
+    while True:
+        pids = tagged_pids(tag, TAG)
+        if not pids or time.time() > deadline:
+            return pids
+        time.sleep(0.05)
+
+
+def kill_all(pids: list[int]) -> None:
+    """The test started them: end what a failed check found, so that the suite leaves nothing behind either."""
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+
+
+def test_a_training_with_workers_leaves_no_process_when_it_ends(shards, tmp_path):
+    with open(tmp_path / "stderr.txt", "w") as stderr:
+        proc, tag = start_training(shards, tmp_path / "run", epochs=2, stderr=stderr)
+        proc.wait(timeout=600)
+    left = left_after(tag, 2.0)
+    kill_all(left)
+    assert proc.returncode == 0, (tmp_path / "stderr.txt").read_text()[-2000:]
+    assert not left, [(pid, process_name(pid)) for pid in left]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_a_killed_training_leaves_no_process_behind(shards, tmp_path, signum):
+    stderr = open(tmp_path / "stderr.txt", "w")
+    proc, tag = start_training(shards, tmp_path / "run", epochs=10_000, stderr=stderr)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline and proc.poll() is None:   # until its loader workers run
+            if any(process_name(pid) == "pt_data_worker" for pid in tagged_pids(tag, TAG)):
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, (tmp_path / "stderr.txt").read_text()[-2000:]
+        time.sleep(0.3)
+        proc.send_signal(signum)
+        proc.wait(timeout=60)
+        left = left_after(tag, 2.0)
+    finally:
+        proc.kill()
+        kill_all(tagged_pids(tag, TAG))
+        stderr.close()
+    err = (tmp_path / "stderr.txt").read_text()
+    assert not left, [(pid, process_name(pid)) for pid in left]
+    if signum == signal.SIGTERM:   # a clean stop: the loaders joined their workers, no traceback
+        assert proc.returncode == 128 + signal.SIGTERM and "stopped by SIGTERM" in err and "Traceback" not in err, \
+            err[-2000:]

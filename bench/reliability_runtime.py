@@ -342,18 +342,19 @@ def tagged_processes(tag: str) -> list[int]:
     return found
 
 
+def _comm(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return "?"
+
+
 def _has_worker(pids: list[int]) -> bool:
-    for pid in pids:
-        try:
-            if Path(f"/proc/{pid}/comm").read_text().strip() == "pt_data_worker":
-                return True
-        except OSError:
-            continue
-    return False
+    return any(_comm(pid) == "pt_data_worker" for pid in pids)
 
 
 def run_command(case: Case, d: Path, fill: dict) -> tuple[int | str, str, list[int]]:
-    """(exit status or "timeout", stderr, pids of the command's processes alive 2 s after it ended)."""
+    """(exit status or "timeout", stderr, names of the command's processes alive 2 s after it ended)."""
     tag = uuid.uuid4().hex
     env = {**base_env(), TAG: tag}
     args = [a.format(**fill) for a in case.args]
@@ -374,13 +375,14 @@ def run_command(case: Case, d: Path, fill: dict) -> tuple[int | str, str, list[i
             status = "timeout"
         time.sleep(2.0)
         left = tagged_processes(tag)
+        names = [_comm(pid) for pid in left]
         for pid in left:   # ours: the bench started them
             try:
                 os.kill(pid, signal.SIGKILL)
             except OSError:
                 pass
         err.seek(0)
-        return status, err.read(), left
+        return status, err.read(), names
 
 
 def names_all(case: Case, stderr: str, fill: dict, d: Path) -> bool:
@@ -422,7 +424,7 @@ def run_case(case: Case, work: Path, index: int) -> dict:
     after = snapshot(d, case.inputs)
     lost = sorted(k for k, v in before.items() if after.get(k) != v)
     return {"case": case.name, "status": status, "verdict": judge(case, status, stderr, fill, d), "lost": lost,
-            "processes_left": len(left), "stderr": stderr.strip().splitlines()[-1:] if stderr.strip() else []}
+            "processes_left": len(left), "left": left, "stderr": stderr.strip().splitlines()[-1:] if stderr.strip() else []}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -453,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.verbose:
                 print(f"{r['verdict']:<15} {r['status']!s:>7} {case.name}: {' '.join(r['stderr'])[:160]}"
                       + (f" LOST {r['lost']}" if r["lost"] else "")
-                      + (f" LEFT {r['processes_left']}" if r["processes_left"] else ""), file=sys.stderr)
+                      + (f" LEFT {r['left']}" if r["processes_left"] else ""), file=sys.stderr)
         print(json.dumps({**counts, "by_case": {r["case"]: r["verdict"] for r in results}}, indent=1))
     finally:
         if args.keep is None:

@@ -80,6 +80,12 @@ PIXEL_LIMIT = 1e6       # |u|, |v| of a reference pixel, px
 SIZE_LIMIT = 100_000    # image_size entries: integers in [1, SIZE_LIMIT]
 
 
+def _shown(value) -> str:
+    """A value as a reason quotes it: its repr, cut short (a damaged file can hold anything)."""
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def _number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
@@ -91,14 +97,14 @@ def check_calib(calib, key: str) -> dict:
     if not isinstance(calib, dict):
         raise SampleError(key, schema.CALIB, f"a JSON {type(calib).__name__}, not an object")
     if "key" in calib and calib["key"] != key:
-        raise SampleError(key, f"{schema.CALIB} field 'key'", f"is {str(calib['key'])[:40]!r}, not the sample's")
+        raise SampleError(key, f"{schema.CALIB} field 'key'", f"is {_shown(calib['key'])}, not the sample's")
     params = calib.get("params")
     if not isinstance(params, dict):
         raise SampleError(key, f"{schema.CALIB} field 'params'", "missing or not an object")
     for name in PARAMS:
         value, (low, high) = params.get(name), LABEL_LIMITS[name]
         if not _number(value):
-            raise SampleError(key, f"{schema.CALIB} field 'params.{name}'", f"{str(value)[:40]!r} is not a finite number")
+            raise SampleError(key, f"{schema.CALIB} field 'params.{name}'", f"{_shown(value)} is not a finite number")
         if not low < value < high:
             raise SampleError(key, f"{schema.CALIB} field 'params.{name}'", f"{value!r} outside ({low:g}, {high:g})")
     refs = calib.get("ref_pixels")
@@ -109,11 +115,11 @@ def check_calib(calib, key: str) -> dict:
             value = ref.get(c) if isinstance(ref, dict) else None
             if not (_number(value) and abs(value) < PIXEL_LIMIT):
                 raise SampleError(key, f"{schema.CALIB} field 'ref_pixels[{i}].{c}'",
-                                  f"{str(value)[:40]!r} is not a finite pixel coordinate")
+                                  f"{_shown(value)} is not a finite pixel coordinate")
     size = calib.get("image_size")
     if not (isinstance(size, list) and len(size) == 2
             and all(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= SIZE_LIMIT for n in size)):
-        raise SampleError(key, f"{schema.CALIB} field 'image_size'", f"{str(size)[:40]!r} is not [width, height]")
+        raise SampleError(key, f"{schema.CALIB} field 'image_size'", f"{_shown(size)} is not [width, height]")
     return calib
 
 

@@ -160,27 +160,33 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
             except SampleError as err:
                 yield {"key": row["key"], "skipped": f"{where[row['key']][0]}: {err}"}
                 continue
-            gt = {p: row[f"gt_{p}"] for p in PARAMS}
-            pred = {p: row[f"pred_{p}"] for p in PARAMS}
-            out = {"index": i, "key": row["key"], "row": row, "left_png": s[schema.LEFT], "right_png": s[schema.RIGHT],
-                   "size": tuple(decoded["calib"]["image_size"]), "labelled": labelled, "gt": gt, "pred": pred,
-                   "cameras": {f"{eye}_{who}": cams[eye] for who, cams in (("gt", rig_cameras(gt, labelled)),
-                                                                         ("pred", rig_cameras(pred, labelled)))
-                               for eye in ("left", "right")},
-                   "ref_gt": np.array([row["gt_X"], row["gt_Y"], row["gt_Z"]]),
-                   "ref_pred": np.array([row["pred_X"], row["pred_Y"], row["pred_Z"]]),
-                   "errors": {p: to_display(p, pred[p] - gt[p]) for p in PARAMS},
-                   "points_gt": None, "points_pred": None, "colors": None, "valid_pixels": 0}
-            if "disp" in decoded:   # the labelled camera's map: its pixels, its pose (rig_cameras)
-                pixels = choose_pixels(decoded["disp"], budget, row["key"])
-                out["valid_pixels"] = int(np.isfinite(decoded["disp"]).sum())
-                if len(pixels[0]):
-                    out["points_gt"] = cloud(decoded["disp"], gt, pixels)
-                    out["points_pred"] = cloud(decoded["disp"], pred, pixels)
-                    out["colors"] = pixel_colors(decoded[labelled], pixels)
-            yield out
+            yield sample_view(i, row, s, decoded, labelled, budget)
 
     return meta, rows, generate()
+
+
+def sample_view(i: int, row: dict, s: dict, decoded: dict, labelled: str, budget: int) -> dict:
+    """What the writers log of one sample: its images as stored (decoded once already, so known to be good),
+    both rigs, the reference point, the errors and the two clouds of its disparity map."""
+    gt = {p: row[f"gt_{p}"] for p in PARAMS}
+    pred = {p: row[f"pred_{p}"] for p in PARAMS}
+    out = {"index": i, "key": row["key"], "row": row, "left_png": s[schema.LEFT], "right_png": s[schema.RIGHT],
+           "size": tuple(decoded["calib"]["image_size"]), "labelled": labelled, "gt": gt, "pred": pred,
+           "cameras": {f"{eye}_{who}": cams[eye] for who, cams in (("gt", rig_cameras(gt, labelled)),
+                                                                 ("pred", rig_cameras(pred, labelled)))
+                       for eye in ("left", "right")},
+           "ref_gt": np.array([row["gt_X"], row["gt_Y"], row["gt_Z"]]),
+           "ref_pred": np.array([row["pred_X"], row["pred_Y"], row["pred_Z"]]),
+           "errors": {p: to_display(p, pred[p] - gt[p]) for p in PARAMS},
+           "points_gt": None, "points_pred": None, "colors": None, "valid_pixels": 0}
+    if "disp" in decoded:   # the labelled camera's map: its pixels, its pose (rig_cameras)
+        pixels = choose_pixels(decoded["disp"], budget, row["key"])
+        out["valid_pixels"] = int(np.isfinite(decoded["disp"]).sum())
+        if len(pixels[0]):
+            out["points_gt"] = cloud(decoded["disp"], gt, pixels)
+            out["points_pred"] = cloud(decoded["disp"], pred, pixels)
+            out["colors"] = pixel_colors(decoded[labelled], pixels)
+    return out
 
 
 def read_wanted(urls: list[str], wanted: set) -> tuple[dict, str]:

@@ -87,3 +87,22 @@ def process_name(pid: int) -> str:
         return Path(f"/proc/{pid}/comm").read_text().strip()
     except OSError:
         return ""
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live process below `pid` (by the parent pids in /proc/<pid>/stat)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            parents[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])   # the name may hold spaces
+    found, todo = [], [pid]
+    while todo:
+        below = todo.pop()
+        children = [p for p, parent in parents.items() if parent == below]
+        found += children
+        todo += children
+    return found

@@ -14,7 +14,8 @@ import uuid
 
 import pytest
 
-from runtime_helpers import build_tiny, process_name, tagged_pids
+from pipeline import train
+from runtime_helpers import build_tiny, copy, descendants, garbage, keys_of, overwrite_member, process_name, tagged_pids
 
 TAG = "STEREOCAL_TEST_TAG"
 
@@ -86,3 +87,19 @@ def test_a_killed_training_leaves_no_process_behind(shards, tmp_path, signum):
     if signum == signal.SIGTERM:   # a clean stop: the loaders joined their workers, no traceback
         assert proc.returncode == 128 + signal.SIGTERM and "stopped by SIGTERM" in err and "Traceback" not in err, \
             err[-2000:]
+
+
+def test_a_pass_that_fails_joins_its_workers_before_the_error_is_raised(shards, tmp_path):
+    """In-process, the error's traceback keeps the failed pass's frames alive (as pytest or a caller holding it
+    does): the workers must be gone already, not whenever the iterator is collected."""
+    work = copy(shards, tmp_path / "shards")
+    for tar in sorted(work.glob("cvgl-train-*.tar")):
+        for key in keys_of(tar):
+            overwrite_member(tar, key, "calib.json", garbage)
+    config = train.make_config({"shards": str(work), "out": str(tmp_path / "run"), "epochs": 1, "batch_size": 2,
+                                "workers": 2})
+    with pytest.raises(train.TrainError, match="no sample of the train split") as failure:
+        train.train(config, progress=False)
+    workers = [pid for pid in descendants(os.getpid()) if process_name(pid) == "pt_data_worker"]
+    kill_all(workers)
+    assert failure.value and not workers, workers

@@ -3,7 +3,7 @@
     .venv/bin/python bench/reliability_runtime.py [--keep DIR] [--only SUBSTRING] [--verbose]
 
 Builds a tiny synthetic CVGL set (24 rigs, 48 px, shards of 4 samples), trains one epoch and predicts the test
-split, all in a temporary folder, then runs every case of CASES against the real command in a subprocess
+split, all in a temporary folder, then runs every case of build_cases() against the real command in a subprocess
 (`python -m pipeline.cli ...`: the code on PYTHONPATH, or this checkout's when unset) and counts:
 
   cases           how many

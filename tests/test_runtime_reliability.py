@@ -148,7 +148,8 @@ def test_a_manifest_count_inconsistent_with_the_index_is_refused(tiny, tmp_path,
         m["splits"]["train"]["shards"][0]["samples"] = 1_000_000_000
         m["splits"]["train"]["samples"] += 1_000_000_000 - 4
     manifest_edit(shards, edit)
-    status, err = run_main(*_train(shards, tmp_path / "run"), capsys)
+    # --max-batches: a reader that believed the count would plan 125 million batches; here it ends quickly instead
+    status, err = run_main(*_train(shards, tmp_path / "run", "--max-batches", "2"), capsys)
     assert status == 2 and "samples'" in err and "1000000000" in err and "index rows" in err, err
 
 

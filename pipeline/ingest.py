@@ -12,13 +12,15 @@ uninterrupted one. Inputs that cannot be used are listed in rejects.parquet with
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import hashlib
 import json
 import multiprocessing as mp
+import os
 import platform
 import sys
 import tomllib
-from collections import Counter
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -28,12 +30,13 @@ from model import camera
 from model.config import check_keys
 from model.parameters import PARAMS, UNITS
 from pipeline import __version__
+from pipeline.children import pool_initializer
 from pipeline.cli import add_quiet, command_parser, report_error
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import progress_bar
 from pipeline.shards import schema
 from pipeline.shards.schema import DERIVED, REF_FIELDS, VECTOR_LABELS
-from pipeline.shards.writer import (TMP_SUFFIX, sha256_bytes, sha256_file, write_json_atomic,
+from pipeline.shards.writer import (own_temp_target, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
 from pipeline.sources import cvgl, daimler, hold_out
 from pipeline.transforms import derived_labels
@@ -66,10 +69,17 @@ def make_config(overrides: dict, dataset: str = "cvgl") -> dict:
     reader = DATASETS[dataset]
     config = json.loads(json.dumps({**INGEST_DEFAULTS, **reader.DEFAULTS}))
     check_keys(overrides, config, f"{dataset} ingest config", IngestError)
+    for key, value in overrides.items():
+        if not _same_type(value, config[key]):
+            raise IngestError(f"{key} must be of the type of its default {config[key]!r}, got {value!r}")
     config.update(overrides)
     for key, choices in reader.CHOICES.items():
         if config[key] not in choices:
             raise IngestError(f"{key} must be one of {list(choices)}, got {config[key]!r}")
+    try:
+        reader.check_config(config)
+    except ValueError as err:
+        raise IngestError(str(err)) from err
     bad = sorted(set(config["split"]) - set(SPLITS))
     if bad or not config["split"] or any(v < 0 for v in config["split"].values()):
         raise IngestError(f"split must map {SPLITS} to fractions >= 0, got {config['split']}")
@@ -78,6 +88,14 @@ def make_config(overrides: dict, dataset: str = "cvgl") -> dict:
     if config["shard_size"] < 1 or config["size"] < 8 or config["workers"] < 1:
         raise IngestError("shard_size and workers must be >= 1 and size >= 8")
     return config
+
+
+def _same_type(value, default) -> bool:
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(value, bool) and isinstance(default, bool)
+    if isinstance(default, (int, float)):
+        return isinstance(value, (int, float)) and (isinstance(default, float) or isinstance(value, int))
+    return isinstance(value, type(default))
 
 
 # --- one sample -----------------------------------------------------------------
@@ -95,9 +113,13 @@ def label_batch(prepared: list[dict], reader, config: dict, layout: str) -> tupl
     disparity = np.where(np.isnan(given), from_depth, given)
     good = np.all(np.isfinite(disparity) & (disparity > 0), axis=1)
     rejects = [[p["item"].key, p["item"].source, "bad_disparity",
-                f"{p['item'].source}: reference disparity {disparity[i].tolist()} is not finite and positive"]
+                f"{p['d_file']}: reference disparity {disparity[i].tolist()} is not finite and positive"]
                for i, p in enumerate(prepared) if not good[i]]
-    keep = np.flatnonzero(good)
+    finite = np.all([np.isfinite(cams[k]) for k in cams], axis=0)   # the readers' range checks should make this moot
+    rejects += [[p["item"].key, p["item"].source, "bad_label",
+                 f"{p['label_file']}: label(s) {[k for k in cams if not np.isfinite(cams[k][i])]} not finite"]
+                for i, p in enumerate(prepared) if good[i] and not finite[i]]
+    keep = np.flatnonzero(good & finite)
     if len(keep) == 0:
         return [], rejects
     params = {k: v[keep] for k, v in cams.items()}
@@ -152,6 +174,7 @@ def make_samples(dataset: str, root: Path, items: list, config: dict, layout: st
 # --- one shard ------------------------------------------------------------------
 
 def _init_worker() -> None:
+    """A pool worker's setup (after pipeline.children.pool_initializer made it die with its parent)."""
     import cv2
     import torch
     torch.set_num_threads(1)
@@ -169,10 +192,13 @@ def build_shard(task: dict) -> dict:
             rows.append({**row, "shard": name, "split": task["split"]})
             yield sample
 
-    count, nbytes, sha = write_tar_atomic(out / name, samples())
-    part = {"plan": task["plan"], "shard": name, "split": task["split"], "samples": count, "bytes": nbytes,
-            "sha256": sha, "rows": rows, "rejects": rejects}
-    write_json_atomic(out / PARTS / f"{name}.json", part, indent=None)
+    part = {"plan": task["plan"], "shard": name, "split": task["split"], "rows": rows, "rejects": rejects}
+
+    def sidecar(count: int, nbytes: int, sha: str) -> None:   # before the shard's rename: a shard always has one
+        part.update(samples=count, bytes=nbytes, sha256=sha)
+        write_json_atomic(out / PARTS / f"{name}.json", part, indent=None)
+
+    write_tar_atomic(out / name, samples(), before_commit=sidecar)
     return part
 
 
@@ -240,7 +266,10 @@ def carve_val(items: list, config: dict) -> set[str]:
 
 
 def _file_stamp(root: Path, rel: str) -> list:
-    st = (root / rel).stat()
+    try:
+        st = (root / rel).stat()
+    except OSError as err:   # gone since discovery: the read will reject it
+        return [rel, None, err.errno]
     return [rel, st.st_size, st.st_mtime_ns]
 
 
@@ -281,21 +310,21 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
     """Run an ingest; returns the manifest."""
     try:
         found = DATASETS[dataset].discover(root, config)
-    except (FileNotFoundError, NotADirectoryError, ValueError) as err:
+    except (OSError, ValueError) as err:
         raise IngestError(str(err)) from err
-    out.mkdir(parents=True, exist_ok=True)
-    (out / PARTS).mkdir(exist_ok=True)
-    for stale in list(out.glob(f"*{TMP_SUFFIX}")) + list((out / PARTS).glob(f"*{TMP_SUFFIX}")):
-        stale.unlink()   # left by a killed run; never complete
+    prepare_out(out)
+    try:
+        return _ingest(dataset, root, out, config, found, progress)
+    except OSError as err:   # writing the output: a full disk, a folder made read-only meanwhile, ...
+        raise IngestError(f"{err.filename or out}: {err.strerror or err}") from err
 
-    rejects = [list(r) for r in found.rejects]
-    seen, items = set(), []
-    for item in found.items:
-        if item.key in seen:
-            rejects.append([item.key, item.source, "duplicate_key", f"{item.source}: key {item.key} already used"])
-            continue
-        seen.add(item.key)
-        items.append(item)
+
+def _ingest(dataset: str, root: Path, out: Path, config: dict, found, progress: bool) -> dict:
+    # the old manifest would describe shards about to change: a folder without one is an ingest not finished
+    (out / schema.MANIFEST).unlink(missing_ok=True)
+    remove_own_temps(out, dataset)
+    items, rejects = unique_items(found.items)
+    rejects = [list(r) for r in found.rejects] + rejects
     if all(i.split in SPLITS for i in items):   # the dataset's own splits (Cityscapes layout), val carved if absent
         carved = carve_val(items, config)
         split_of = {i.key: "val" if i.split == "train" and i.group in carved else i.split for i in items}
@@ -320,23 +349,101 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
     resumed = sum(1 for p in parts.values() if p is not None)
     with progress_bar(total=len(items), desc=f"ingest {dataset}", unit="pair", enabled=progress) as bar:
         bar.update(sum(len(p["rows"]) + len(p["rejects"]) for p in parts.values() if p is not None))
-        if config["workers"] > 1 and len(tasks) > 1:
-            with mp.get_context("spawn").Pool(min(config["workers"], len(tasks)), initializer=_init_worker) as pool:
-                for part in pool.imap_unordered(build_shard, tasks):
-                    parts[part["shard"]] = part
-                    bar.update(len(part["rows"]) + len(part["rejects"]))
-        else:
-            for task in tasks:
-                part = build_shard(task)
-                parts[part["shard"]] = part
-                bar.update(len(part["rows"]) + len(part["rejects"]))
-    # shards of an earlier, larger plan are not part of this dataset any more
-    for old in out.glob(schema.shard_glob(dataset)):
-        if old.name not in parts:
-            old.unlink()
-            (out / PARTS / f"{old.name}.json").unlink(missing_ok=True)
+        for part in build_shards(tasks, config["workers"]):
+            parts[part["shard"]] = part
+            bar.update(len(part["rows"]) + len(part["rejects"]))
+    remove_stale_shards(out, dataset, set(parts))
     seen = len(found.items) + len(found.rejects)
     return finish(dataset, root, out, config, found.layout, seen, parts, rejects, resumed)
+
+
+def build_shards(tasks: list[dict], workers: int):
+    """Yield the sidecar of each task's shard as it is written: in this process, or in a pool of workers that die
+    with this process (pipeline/children.py), so that a killed ingest leaves no worker writing behind it."""
+    if workers > 1 and len(tasks) > 1:
+        with mp.get_context("spawn").Pool(min(workers, len(tasks)), initializer=pool_initializer,
+                                          initargs=(os.getpid(), "pipeline.ingest:_init_worker")) as pool:
+            yield from pool.imap_unordered(build_shard, tasks)
+    else:
+        for task in tasks:
+            yield build_shard(task)
+
+
+def prepare_out(out: Path) -> None:
+    """Create --out and its _parts/; a path that is a file, lies under a file or cannot be written is an
+    IngestError naming it."""
+    if out.exists() and not out.is_dir():
+        raise IngestError(f"--out {out}: exists and is not a folder")
+    try:
+        (out / PARTS).mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise IngestError(f"--out {out}: cannot create the folder ({err.strerror}: {err.filename})") from err
+    for folder in (out, out / PARTS):
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise IngestError(f"--out {out}: {folder} is not writable")
+
+
+def _own_output(name: str, dataset: str) -> bool:
+    """True for a name the ingest of `dataset` writes in --out or _parts/."""
+    shards = schema.shard_glob(dataset)
+    return any(fnmatch.fnmatchcase(name, pattern) for pattern in (
+        shards, f"{shards}.json", schema.index_name(dataset, "*"), schema.MANIFEST, schema.REJECTS))
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_own_temps(out: Path, dataset: str) -> None:
+    """Delete the temporary files of an earlier, killed ingest (writer.temp_path's pattern, for a file the ingest
+    writes, its writer gone): never complete. Any other file, a user's *.tmp included, stays."""
+    for folder in (out, out / PARTS):
+        for path in folder.iterdir():
+            own = own_temp_target(path.name)
+            if own is not None and _own_output(own[0], dataset) and not _running(own[1]):
+                path.unlink(missing_ok=True)
+
+
+def remove_stale_shards(out: Path, dataset: str, planned: set) -> None:
+    """Shards of an earlier, larger plan are not part of this dataset any more: remove those this ingest wrote
+    (their sidecar holds their checksum) with their sidecars; another file with a shard's name stays."""
+    for old in sorted(out.glob(schema.shard_glob(dataset))):
+        sidecar = out / PARTS / f"{old.name}.json"
+        if old.name in planned or not old.is_file():
+            continue
+        try:
+            part = json.loads(sidecar.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(part, dict) and part.get("sha256") == sha256_file(old):
+            old.unlink()
+            sidecar.unlink()
+
+
+def unique_items(found_items: list) -> tuple[list, list]:
+    """(items whose key no other item has, a duplicate_key reject for each item that shares its key). Keys are
+    made of [A-Za-z0-9_-] and frame numbers lose their leading zeros, so `a b` and `a_b`, or `1` and `000001`,
+    can meet: keeping one would be an arbitrary choice and writing both would overwrite one, so both are
+    rejected, each reason naming the other files."""
+    by_key = defaultdict(list)
+    for item in found_items:
+        by_key[item.key].append(item)
+    items, rejects = [], []
+    for key, group in by_key.items():
+        if len(group) == 1:
+            items.append(group[0])
+            continue
+        for item in group:
+            others = ", ".join(o.source for o in group if o is not item)
+            rejects.append([key, item.source, "duplicate_key",
+                            f"{item.source}: key {key} is also the key of {others}; rename one of them"])
+    return items, rejects
 
 
 def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) -> dict:
@@ -451,7 +558,7 @@ def config_from_args(args) -> dict:
     if args.config is not None:
         try:
             overrides.update(tomllib.loads(args.config.read_text()))
-        except (OSError, tomllib.TOMLDecodeError) as err:
+        except (OSError, ValueError) as err:   # ValueError: not UTF-8, not TOML
             raise IngestError(f"{args.config}: {err}") from err
     for key in (*INGEST_DEFAULTS, *DATASETS[args.dataset].DEFAULTS):
         value = getattr(args, key, None)

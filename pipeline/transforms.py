@@ -329,7 +329,8 @@ def resolve_d_source(d_mode: str, loaded: dict) -> str:
         return "depth" if loaded["depth_right"] is not None else ("released" if "disparity" in loaded["raw"]
                                                                   else "sgbm")
     if d_mode == "depth" and loaded["depth_right"] is None:
-        raise RejectError("missing_file", f"{loaded['sources']['right']}: no RightDepth_ array for d")
+        raise RejectError("missing_file", f"{loaded.get('depth_file', loaded['sources']['right'])}: no RightDepth_ "
+                                          "array for d")
     if d_mode not in ("depth", "sgbm", "released"):
         raise ValueError(f"unknown d source {d_mode!r}")
     return d_mode
@@ -361,8 +362,9 @@ def reference_pixels(targets: list, loaded: dict, size: tuple[int, int], sx: flo
             hit = nearest_valid_pixel(lambda rows, cols: smooth_depth_region(depth, rows, cols), depth.shape,
                                       (fu * (w0 - 1), fv * (h0 - 1)))
             if hit is None:
-                raise RejectError("no_reference_pixel", f"{loaded['sources']['right']}: no pixel of finite depth "
-                                                        "on a smooth surface for the reference pixel")
+                raise RejectError("no_reference_pixel", f"{loaded.get('depth_file', loaded['sources']['right'])}: "
+                                                        "no pixel of finite depth on a smooth surface for the "
+                                                        "reference pixel")
             raw.append(hit)
             depths.append(float(depth[hit[1], hit[0]]))
             ds.append(np.nan)

@@ -274,10 +274,14 @@ def test_rerun_is_byte_identical_and_repairs_damage(raw_cvgl, shards_cvgl, tmp_p
     shards = sorted(work.glob("cvgl-train-*.tar"))
     shards[0].unlink()
     shards[1].write_bytes(shards[1].read_bytes()[:100])
-    (work / "junk.tar.tmp").write_bytes(b"partial")
+    dead = subprocess.Popen([sys.executable, "-c", ""])
+    dead.wait()   # a writer that is gone: its temporary file is a killed run's, never complete
+    (work / f"cvgl-train-000000.tar.stereocal-partial-{dead.pid}-0123abcd.tmp").write_bytes(b"partial")
+    (work / "_parts" / f"cvgl-train-000000.tar.json.stereocal-partial-{dead.pid}-0123abcd.tmp").write_bytes(b"{")
+    (work / "junk.tar.tmp").write_bytes(b"the user's")   # not the ingest's pattern: stays
     manifest = ingest.ingest("cvgl", raw_cvgl, work, ingest.make_config({"shard_size": 4}), progress=False)
     assert manifest["_resumed_shards"] == len(list(work.glob("cvgl-*.tar"))) - 2
-    assert tree_bytes(work) == before
+    assert tree_bytes(work) == {**before, "junk.tar.tmp": b"the user's"}
 
 
 def test_killed_ingest_resumes_to_identical_output(raw_cvgl, shards_cvgl, tmp_path):

@@ -1,4 +1,9 @@
-"""Writing files so that they appear only when complete, with reproducible bytes."""
+"""Writing files so that they appear only when complete, with reproducible bytes.
+
+A file is written under a temporary name of its own, `<name>.stereocal-partial-<pid>-<8 hex>.tmp`, and renamed
+when complete. The pattern is ours alone: a cleanup may remove such files (own_temp_target) and nothing else, so
+a user's `*.tmp` is never touched, and two writers never share a temporary file.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +11,10 @@ import hashlib
 import io
 import json
 import os
+import re
+import secrets
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -15,6 +22,8 @@ import webdataset as wds
 
 TAR_MTIME = 1_700_000_000  # fixed member mtime: the same input and config give byte-identical shards
 TMP_SUFFIX = ".tmp"
+TMP_TAG = ".stereocal-partial-"
+_TMP_NAME = re.compile(rf"^(?P<final>.+){re.escape(TMP_TAG)}(?P<pid>\d+)-[0-9a-f]{{8}}{re.escape(TMP_SUFFIX)}$")
 
 
 def sha256_bytes(data: bytes) -> str:
@@ -29,14 +38,18 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write to a temporary name beside `path`, fsync, rename: readers never see a partial file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+def temp_path(path: Path) -> Path:
+    """A temporary name beside `path`, unique to this process and call."""
+    return path.with_name(f"{path.name}{TMP_TAG}{os.getpid()}-{secrets.token_hex(4)}{TMP_SUFFIX}")
+
+
+def own_temp_target(name: str) -> tuple[str, int] | None:
+    """(final name, writer's pid) when `name` is a temporary file of ours (temp_path), else None."""
+    m = _TMP_NAME.match(name)
+    return (m["final"], int(m["pid"])) if m else None
+
+
+def _commit(tmp: Path, path: Path) -> None:
     os.replace(tmp, path)
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
@@ -45,25 +58,48 @@ def write_atomic(path: Path, data: bytes) -> None:
         os.close(dir_fd)
 
 
-def write_tar_atomic(path: Path, samples: Iterable[dict]) -> tuple[int, int, str]:
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write to a temporary name beside `path`, fsync, rename: readers never see a partial file."""
+    path = Path(path)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        _commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)   # after an error; gone already after the rename
+
+
+def write_tar_atomic(path: Path, samples: Iterable[dict],
+                     before_commit: Callable[[int, int, str], None] | None = None) -> tuple[int, int, str]:
     """Stream samples ({"__key__": key, "<name>.<ext>": bytes}) into a webdataset tar with fixed metadata.
 
-    Written under a temporary name, fsynced and renamed. Returns (samples, bytes, sha256).
+    Written under a temporary name, fsynced and renamed; before_commit(samples, bytes, sha256), when given, runs
+    just before the rename (the ingest writes the shard's sidecar there, so that a complete shard always has
+    one). Returns (samples, bytes, sha256).
     """
     path = Path(path)
-    tmp = path.with_name(path.name + TMP_SUFFIX)
+    tmp = temp_path(path)
     count = 0
-    with open(tmp, "wb") as f:
-        with wds.TarWriter(f, encoder=False, mtime=TAR_MTIME) as writer:
-            for sample in samples:
-                if "." in sample["__key__"]:
-                    raise ValueError(f"sample key {sample['__key__']!r} has a dot: webdataset would split it")
-                writer.write(sample)
-                count += 1
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return count, path.stat().st_size, sha256_file(path)
+    try:
+        with open(tmp, "wb") as f:
+            with wds.TarWriter(f, encoder=False, mtime=TAR_MTIME) as writer:
+                for sample in samples:
+                    if "." in sample["__key__"]:
+                        raise ValueError(f"sample key {sample['__key__']!r} has a dot: webdataset would split it")
+                    writer.write(sample)
+                    count += 1
+            f.flush()
+            os.fsync(f.fileno())
+        result = count, tmp.stat().st_size, sha256_file(tmp)
+        if before_commit is not None:
+            before_commit(*result)
+        _commit(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return result
 
 
 def write_json_atomic(path: Path, obj, indent: int | None = 1) -> None:

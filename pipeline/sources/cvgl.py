@@ -11,6 +11,7 @@ rejects outright; load() reads one input in full, in a worker.
 from __future__ import annotations
 
 import math
+import os
 import re
 from pathlib import Path
 
@@ -19,9 +20,10 @@ import numpy as np
 import torch
 
 from model import camera
-from pipeline.decode import RejectError, decode_image
+from pipeline.decode import RejectError
 from pipeline.shards import schema
-from pipeline.sources import Discovery, Item, sanitize
+from pipeline.sources import (Discovery, Item, check_interval_setting, check_range, file_problem, focal_range,
+                              folder_problem, printable, read_image, sanitize)
 from pipeline.transforms import (Fit, dense_disparity, fit_geometry, fit_image,
                                  rectified_block_matching_depth, reference_pixels, resolve_d_source)
 
@@ -30,6 +32,15 @@ DEFAULTS = {
     "units": "m",                  # params.txt positions: m (CARLA 0.9, updated CVGL) or cm (CARLA 0.8)
     "npy_convention": "carla",     # array release extrinsics: carla (y right, pitch deg nose-up) or world
     "d_source": "auto",            # auto: depth when present, released in the .npy release, else sgbm
+    # Plausible label ranges: an input outside them is a reject (params_out_of_range, array_out_of_range), not
+    # a label. |pitch| < 90 deg is not a setting: beyond it the camera looks backwards.
+    "fov_range_deg": [10.0, 170.0],   # horizontal FoV, deg (inside the open (0, 180)); CVGL's rigs: 50-110 deg.
+                                      # The array release's fx, fy must give a FoV in this range over its width,
+                                      # height
+    "baseline_range_m": [0.01, 5.0],  # b = |(x, y, z)| of params.txt (after --units) or the release's baseline, m;
+                                      # CVGL's rigs: 0.2-1.2 m
+    "max_yaw_roll_deg": 0.0,          # largest |yaw|, |roll| of params.txt, deg: the labels have pitch only, so
+                                      # any yaw or roll would make them describe another camera
 }
 CHOICES = {"units": ("m", "cm"), "npy_convention": ("carla", "world"), "d_source": ("auto", "depth", "sgbm", "released")}
 EXTRINSICS = ("W is the left camera's FLU frame (x forward, y left, z up); (tx, ty, tz, pitch) is the right camera's "
@@ -46,8 +57,9 @@ DISPARITY_NOTES = {  # calib.json's word on disp.png, by its source
             "unmatched pixels are invalid (0)",
 }
 UNIT_SCALE = {"m": 1.0, "cm": 0.01}  # params.txt positions: metres (CARLA 0.9) or centimetres (CARLA 0.8)
-_FRAME = re.compile(r"^LeftRGB_(.+)\.png$")
+_FRAME = re.compile(r"^(Left|Right)RGB_(.*)\.png$")   # the frame may be empty: LeftRGB_.png is frame ""
 _NUMBER = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+_FIELD = re.compile(rf"(?<![A-Za-z_])({'|'.join(PARAM_FIELDS)})\s*[:=]\s*(\S*)")
 
 
 def detect_layout(root: Path) -> str:
@@ -63,76 +75,186 @@ def detect_layout(root: Path) -> str:
                      "(see docs/raw-layouts.md)")
 
 
-def parse_params(path: Path) -> dict:
-    """params.txt -> {field: float}; raises RejectError naming the file and the field."""
+def parse_params(source: Path | bytes, rel: str | None = None, config: dict | None = None) -> dict:
+    """params.txt (its path or its bytes) -> {field: float}, range-checked (check_params); raises RejectError
+    naming the file and the field. A '#' starts a comment; a field given twice is ambiguous, so rejected."""
+    rel = rel or str(source)
+    if isinstance(source, Path):
+        problem = file_problem(source, rel)
+        if problem is not None:
+            raise problem
+        try:
+            source = source.read_bytes()
+        except OSError as err:
+            raise RejectError("missing_file", f"{rel}: cannot read params.txt ({err.strerror})") from err
     try:
-        text = path.read_text()
-    except OSError as err:
-        raise RejectError("missing_file", f"{path}: cannot read params.txt ({err.strerror})") from err
+        text = source.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise RejectError("params_unreadable", f"{rel}: not UTF-8 text (byte {err.start}: "
+                                               f"{source[err.start:err.start + 1]!r})") from err
+    found: dict[str, list] = {}
+    for number, line in enumerate(text.splitlines(), 1):
+        for m in _FIELD.finditer(line.split("#", 1)[0]):
+            found.setdefault(m.group(1), []).append((number, m.group(2).rstrip(",;")))
     values = {}
     for name in PARAM_FIELDS:
-        m = re.search(rf"(?<![A-Za-z_]){name}\s*[:=]\s*(\S*)", text)
-        if m is None:
-            raise RejectError("params_missing_field", f"{path}: field '{name}' is missing")
-        raw = m.group(1).rstrip(",;")
+        hits = found.get(name, [])
+        if not hits:
+            raise RejectError("params_missing_field", f"{rel}: field '{name}' is missing")
+        if len(hits) > 1:
+            raise RejectError("params_duplicate_field", f"{rel}: field '{name}' is given {len(hits)} times (lines "
+                                                        f"{', '.join(str(n) for n, _ in hits)}): ambiguous")
+        raw = hits[0][1]
         if not re.fullmatch(_NUMBER, raw) or not math.isfinite(float(raw)):
-            raise RejectError("params_non_numeric", f"{path}: field '{name}' is not a finite number: {raw!r}")
+            raise RejectError("params_non_numeric", f"{rel}: field '{name}' is not a finite number: {raw!r}")
         values[name] = float(raw)
+    check_params(values, rel, config or DEFAULTS)
     return values
 
 
+def check_params(values: dict, rel: str, config: dict) -> None:
+    """The plausible ranges of params.txt's values (DEFAULTS); raises RejectError naming the file and the field."""
+    check_range("params_out_of_range", rel, "fov", values["fov"], *config["fov_range_deg"], "deg", "fov_range_deg")
+    if not abs(values["pitch"]) < 90.0:
+        raise RejectError("params_out_of_range", f"{rel}: field 'pitch' = {values['pitch']:g} deg: |pitch| must be "
+                                                 "below 90 deg")
+    for name in ("yaw", "roll"):
+        if abs(values[name]) > config["max_yaw_roll_deg"]:
+            raise RejectError("params_unsupported", f"{rel}: field '{name}' = {values[name]:g} deg: the labels have "
+                                                    f"pitch only, so |{name}| must be at most "
+                                                    f"{config['max_yaw_roll_deg']:g} deg (setting max_yaw_roll_deg)")
+    b = math.hypot(values["x"], values["y"], values["z"]) * UNIT_SCALE[config["units"]]
+    check_range("params_out_of_range", rel, "b = |(x, y, z)|", b, *config["baseline_range_m"], "m",
+                "baseline_range_m")
+
+
+def check_config(config: dict) -> None:
+    check_interval_setting(config, "fov_range_deg", 0.0, 180.0)
+    check_interval_setting(config, "baseline_range_m", 0.0, math.inf)
+    if not isinstance(config["max_yaw_roll_deg"], (int, float)) or not 0 <= config["max_yaw_roll_deg"] < 90:
+        raise ValueError(f"max_yaw_roll_deg must be a number in [0, 90), got {config['max_yaw_roll_deg']!r}")
+
+
+def _is_number(text: str) -> bool:
+    return text.isascii() and text.isdigit()
+
+
 def _frame_key(frame: str) -> tuple:
-    return (0, int(frame), "") if frame.isdigit() else (1, 0, frame)
+    return (0, int(frame), "") if _is_number(frame) else (1, 0, frame)
 
 
-def discover_episodes(root: Path) -> Discovery:
+def _listdir(path: Path, rel: str, found: Discovery) -> list[Path]:
+    try:
+        return sorted(p for p in path.iterdir() if not p.name.startswith("."))
+    except OSError as err:
+        found.rejects.append(("", printable(rel), "missing_file", f"{printable(rel)}: cannot list ({err.strerror})"))
+        return []
+
+
+def episode_folders(root: Path, found: Discovery) -> list[Path]:
+    """The <town>/episode_<n>/ folders, sorted. A town or episode that cannot be walked (a link loop, a dangling
+    link, a name that is not UTF-8) is a reject with its reason, never silently skipped."""
+    folders = []
+    for town in _listdir(root, ".", found):
+        if not _walkable(town, town.name, found):
+            continue
+        for ep in _listdir(town, town.name, found):
+            if ep.name.startswith("episode_") and _walkable(ep, f"{town.name}/{ep.name}", found):
+                folders.append(ep)
+    return folders
+
+
+def _walkable(path: Path, rel: str, found: Discovery) -> bool:
+    """True for a folder to walk; False (and a reject when it is broken) otherwise."""
+    problem = folder_problem(path, rel)
+    if problem is None and not path.is_dir():
+        return False
+    if problem is not None:
+        found.rejects.append(("", printable(rel), problem.kind, problem.reason))
+    return problem is None
+
+
+def _frames(ep_dir: Path, rel: Path, found: Discovery) -> tuple[dict, dict]:
+    """{frame: file name} of the LeftRGB_ and of the RightRGB_ PNGs; a name that is not UTF-8 is a reject."""
+    sides: dict = {"Left": {}, "Right": {}}
+    for p in _listdir(ep_dir, str(rel), found):
+        m = _FRAME.match(p.name)
+        if m is None:
+            continue
+        if printable(p.name) != p.name:
+            source = printable(str(rel / p.name))
+            found.rejects.append((_key(ep_dir, printable(m.group(2))), source, "bad_file_name",
+                                  f"{source}: the file name is not UTF-8"))
+            continue
+        sides[m.group(1)][m.group(2)] = p.name
+    return sides["Left"], sides["Right"]
+
+
+def _key(ep_dir: Path, frame: str) -> str:
+    town, episode = sanitize(printable(ep_dir.parent.name)), ep_dir.name
+    ep_num = episode[len("episode_"):]
+    ep_part = f"ep{int(ep_num):04d}" if _is_number(ep_num) else sanitize(episode)
+    return f"{town}-{ep_part}-f{int(frame):05d}" if _is_number(frame) else f"{town}-{ep_part}-f{sanitize(frame)}"
+
+
+def discover_episodes(root: Path, config: dict | None = None) -> Discovery:
     found = Discovery("episodes", [])
-    for ep_dir in sorted(p for p in root.glob("*/episode_*") if p.is_dir()):
+    for ep_dir in episode_folders(root, found):
         town, episode = ep_dir.parent.name, ep_dir.name
         rel = ep_dir.relative_to(root)
-        group = f"{town}/{episode}"
-        lefts = {m.group(1): p.name for p in ep_dir.iterdir() if (m := _FRAME.match(p.name))}
-        rights = {p.name[len("RightRGB_"):-4]: p.name for p in ep_dir.glob("RightRGB_*.png")}
+        lefts, rights = _frames(ep_dir, rel, found)
         frames = sorted(set(lefts) | set(rights), key=_frame_key)
-        ep_num = episode[len("episode_"):]
-        ep_part = f"ep{int(ep_num):04d}" if ep_num.isdigit() else sanitize(episode)
-        keys = {f: f"{sanitize(town)}-{ep_part}-f{int(f):05d}" if f.isdigit() else
-                f"{sanitize(town)}-{ep_part}-f{sanitize(f)}" for f in frames}
+        keys = {f: _key(ep_dir, f) for f in frames}
         if not frames:
             found.rejects.append(("", str(rel), "empty_episode", f"{rel}: episode has no LeftRGB_/RightRGB_ frames"))
             continue
         try:
-            params = parse_params(ep_dir / "params.txt")
+            params = parse_params(ep_dir / "params.txt", str(rel / "params.txt"), config)
         except RejectError as err:
             found.rejects += [(keys[f], str(rel / lefts.get(f, rights.get(f, ""))), err.kind, err.reason)
                               for f in frames]
             continue
         for f in frames:
-            if f not in lefts or f not in rights:
-                missing = "LeftRGB" if f not in lefts else "RightRGB"
-                have = rights.get(f) or lefts.get(f)
-                found.rejects.append((keys[f], str(rel / have), "missing_file",
-                                      f"{rel / have}: no matching {missing}_{f}.png"))
+            try:
+                files = _frame_files(root, rel, f, lefts, rights)
+            except RejectError as err:
+                found.rejects.append((keys[f], str(rel / lefts.get(f, rights.get(f, ""))), err.kind, err.reason))
                 continue
-            files = [("left", str(rel / lefts[f])), ("right", str(rel / rights[f])), ("params", str(rel / "params.txt"))]
-            for side in ("Left", "Right"):
-                depth = ep_dir / f"{side}Depth_{f}.npy"
-                if depth.exists():
-                    files.append((f"depth_{side.lower()}", str(rel / depth.name)))
-            found.items.append(Item(keys[f], group, town, episode, f, tuple(files), tuple(params.items())))
+            found.items.append(Item(keys[f], f"{town}/{episode}", town, episode, f, files, tuple(params.items())))
     return found
 
 
-def discover_npy(root: Path) -> Discovery:
+def _frame_files(root: Path, rel: Path, f: str, lefts: dict, rights: dict) -> tuple:
+    """((role, relative path), ...) of one frame; raises RejectError for a missing partner or an unreadable file."""
+    if f not in lefts or f not in rights:
+        missing = "LeftRGB" if f not in lefts else "RightRGB"
+        have = rights.get(f) or lefts.get(f)
+        raise RejectError("missing_file", f"{rel / have}: no matching {missing}_{f}.png")
+    files = [("left", str(rel / lefts[f])), ("right", str(rel / rights[f])), ("params", str(rel / "params.txt"))]
+    for side in ("Left", "Right"):
+        depth = rel / f"{side}Depth_{f}.npy"
+        if os.path.lexists(root / depth):      # a dangling link is a broken depth file, not a frame without depth
+            files.append((f"depth_{side.lower()}", str(depth)))
+    for role, path in files:
+        problem = file_problem(root / path, path) if role != "params" else None   # params.txt: read already
+        if problem is not None:
+            raise problem
+    return tuple(files)
+
+
+def discover_npy(root: Path, config: dict | None = None) -> Discovery:
     found = Discovery("npy", [])
-    lengths = {}
+    lengths, arrays = {}, {}
     for name in NPY_IMAGES + NPY_LABELS:
         path = root / f"{name}.npy"
         if not path.exists():
             raise FileNotFoundError(f"{path}: array '{name}' of the CVGL array release is missing")
-        lengths[name] = np.load(path, mmap_mode="r").shape[0]
+        try:
+            arrays[name] = np.load(path, mmap_mode="r")
+            lengths[name] = arrays[name].shape[0]
+        except Exception as err:  # a corrupt header: the whole release is unreadable, so a whole-run error
+            raise ValueError(f"{path}: not a readable .npy array ({type(err).__name__}: {err})") from err
     n_min, n_max = min(lengths.values()), max(lengths.values())
-    labels = {name: np.load(root / f"{name}.npy", mmap_mode="r") for name in NPY_LABELS}
     groups: dict[tuple, int] = {}
     for i in range(n_max):
         key = f"npy-{i:07d}"
@@ -142,32 +264,59 @@ def discover_npy(root: Path) -> Discovery:
                                   f"{root}: row {i} is missing from {', '.join(s + '.npy' for s in short)} "
                                   f"(arrays of different lengths: {min(lengths.values())}..{n_max} rows)"))
             continue
+        try:
+            check_npy_row(arrays, i, config or DEFAULTS)
+        except RejectError as err:
+            found.rejects.append((key, f"{root.name}/[{i}]", err.kind, err.reason))
+            continue
         # the release has no episode ids; a rig (same calibration) is an episode
-        rig = tuple(round(float(labels[n][i]), 5) for n in ("fx", "fy", "baseline", "x", "y", "z", "pitch"))
+        rig = tuple(round(float(arrays[n][i]), 5) for n in ("fx", "fy", "baseline", "x", "y", "z", "pitch"))
         group = groups.setdefault(rig, len(groups))
         found.items.append(Item(key, f"rig{group:05d}", "", f"rig{group:05d}", str(i), index=i))
     return found
 
 
+def check_npy_row(arrays: dict, i: int, config: dict) -> None:
+    """Row i of the array release: finite labels in their plausible ranges (DEFAULTS); raises RejectError naming
+    the array, the row and the field."""
+    images = arrays["left_img"]
+    if images.ndim != 4 or images.shape[1] < 1 or images.shape[2] < 1:
+        raise RejectError("corrupt_image", f"left_img.npy: expected (N, H, W, 3) images, got {images.shape}")
+    height, width = images.shape[1:3]
+    value = {name: float(arrays[name][i]) for name in NPY_LABELS}
+    for name, v in value.items():
+        if not math.isfinite(v):
+            raise RejectError("array_non_numeric", f"{name}.npy[{i}]: field '{name}' is not a finite number: {v}")
+    kind, fov = "array_out_of_range", config["fov_range_deg"]
+    check_range(kind, f"fx.npy[{i}]", "fx", value["fx"], *focal_range(width, fov), "px", "fov_range_deg")
+    check_range(kind, f"fy.npy[{i}]", "fy", value["fy"], *focal_range(height, fov), "px", "fov_range_deg")
+    check_range(kind, f"U0.npy[{i}]", "U0", value["U0"], 0.0, width - 1.0, "px")
+    check_range(kind, f"V0.npy[{i}]", "V0", value["V0"], 0.0, height - 1.0, "px")
+    check_range(kind, f"baseline.npy[{i}]", "baseline", value["baseline"], *config["baseline_range_m"], "m",
+                "baseline_range_m")
+    limit, unit = (90.0, "deg") if config["npy_convention"] == "carla" else (math.pi / 2, "rad")
+    if not abs(value["pitch"]) < limit:
+        raise RejectError(kind, f"pitch.npy[{i}]: field 'pitch' = {value['pitch']:g} {unit}: |pitch| must be below "
+                                f"{limit:g} {unit}")
+
+
 def discover(root: Path, config: dict | None = None) -> Discovery:
     layout = detect_layout(root)
-    return discover_episodes(root) if layout == "episodes" else discover_npy(root)
-
-
-def _read(root: Path, rel: str) -> bytes:
-    try:
-        return (root / rel).read_bytes()
-    except OSError as err:
-        raise RejectError("missing_file", f"{rel}: cannot read ({err.strerror})") from err
+    return discover_episodes(root, config) if layout == "episodes" else discover_npy(root, config)
 
 
 def _load_depth(root: Path, rel: str | None, shape: tuple) -> np.ndarray | None:
     if rel is None:
         return None
+    problem = file_problem(root / rel, rel)
+    if problem is not None:
+        raise problem
     try:
         depth = np.load(root / rel)
-    except (OSError, ValueError) as err:
-        raise RejectError("corrupt_depth", f"{rel}: unreadable depth array ({err})") from err
+    except Exception as err:  # numpy raises OSError, ValueError, EOFError, ... for a damaged file
+        raise RejectError("corrupt_depth", f"{rel}: unreadable depth array ({type(err).__name__}: {err})") from err
+    if not isinstance(depth, np.ndarray) or depth.dtype.kind not in "fiu":
+        raise RejectError("corrupt_depth", f"{rel}: depth must be a real-valued array, got {getattr(depth, 'dtype', type(depth))}")
     if depth.shape != shape:
         raise RejectError("size_mismatch", f"{rel}: depth is {depth.shape}, image is {shape}")
     return depth.astype(np.float64)
@@ -195,12 +344,11 @@ def load(root: Path, item: Item) -> dict:
         out = {"left": left, "right": right, "left_bytes": None, "right_bytes": None, "depth_right": None,
                "raw": raw, "sources": {"left": f"left_img.npy[{item.index}]", "right": f"right_img.npy[{item.index}]"}}
     else:
-        left_bytes, right_bytes = _read(root, item.file("left")), _read(root, item.file("right"))
-        left = decode_image(left_bytes, item.file("left"))
-        right = decode_image(right_bytes, item.file("right"))
+        (left_bytes, left), (right_bytes, right) = read_image(root, item.file("left")), read_image(root, item.file("right"))
         _check_same_size(left, right, item.file("left"), item.file("right"))
+        depth_file = item.file("depth_right") or str(Path(item.file("left")).parent / f"RightDepth_{item.frame}.npy")
         out = {"left": left, "right": right, "left_bytes": left_bytes, "right_bytes": right_bytes,
-               "depth_right": _load_depth(root, item.file("depth_right"), right.shape[:2]),
+               "depth_right": _load_depth(root, item.file("depth_right"), right.shape[:2]), "depth_file": depth_file,
                "raw": dict(item.params), "sources": {"left": item.file("left"), "right": item.file("right"),
                                                      "params": item.file("params")}}
     _check_same_size(out["left"], out["right"], out["sources"]["left"], out["sources"]["right"])
@@ -256,7 +404,10 @@ def prepare(root: Path, item: Item, config: dict) -> dict:
     passthrough = (width0, height0) == (size, size)
     members = {schema.DISP: cv2.imencode(".png", schema.encode_disparity(disparity),
                                         [cv2.IMWRITE_PNG_COMPRESSION, config["png_compression"]])[1].tobytes()}
+    d_file = {"depth": loaded.get("depth_file"), "sgbm": loaded["sources"]["right"],
+              "released": f"disparity.npy[{item.index}]"}[d_source]
     return {"item": item, "sources": loaded["sources"], "raw": loaded["raw"], "left": left, "right": right,
+            "d_file": d_file, "label_file": item.file("params") or f"*.npy[{item.index}]",
             "left_bytes": loaded["left_bytes"] if passthrough else None,
             "right_bytes": loaded["right_bytes"] if passthrough else None,
             "size0": (width0, height0), "scale": (fit.sx, fit.sy), "offset": (0, 0), "uv": uv, "depth": depth,

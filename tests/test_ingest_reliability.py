@@ -266,13 +266,14 @@ def test_only_the_ingests_own_files_are_removed(good_tree, tmp_path):
     config = lambda n: ingest.make_config({"size": SIZE, "shard_size": n})
     ingest.ingest("cvgl", good_tree, out, config(1), progress=False)
     ours = sorted(p.name for p in out.glob("cvgl-*-*.tar"))
+    replaced = [s for s in ours if not s.endswith("-000000.tar")][0]   # ours, then the user's: it has a sidecar
     users = {"notes.tmp": b"1", "_parts/mine.tmp": b"2", "cvgl-mine-1.tar": b"3", "cvgl-train-000099.tar": b"4",
-             "cvgl-train-000000.tar.tmp": b"5", "manifest.json.tmp": b"6"}
+             "cvgl-train-000000.tar.tmp": b"5", "manifest.json.tmp": b"6", replaced: b"7"}
     for rel, data in users.items():
         (out / rel).write_bytes(data)
     ingest.ingest("cvgl", good_tree, out, config(100), progress=False)   # fewer, larger shards: the old ones go
     left = {p.name for p in out.glob("cvgl-*-*.tar")}
-    assert left == {"cvgl-mine-1.tar", "cvgl-train-000099.tar"} | {s for s in ours if s.endswith("-000000.tar")}
+    assert left == {"cvgl-mine-1.tar", "cvgl-train-000099.tar", replaced} | {s for s in ours if s.endswith("-000000.tar")}
     assert all((out / rel).read_bytes() == data for rel, data in users.items())
     assert not [p for p in (out / "_parts").glob("*.json") if p.name[:-5] not in left]
 

@@ -3,6 +3,8 @@ Run by hand, not as a test (each case is one ingest in a subprocess, a few secon
 
     .venv/bin/python bench/reliability_ingest.py [--code DIR] [--jobs 2] [--only NAME,...] [--verbose]
 
+or, from Python, `run(code, jobs, only, verbose)` -> the same counts as a dict.
+
 --code: the checkout whose `pipeline` runs (PYTHONPATH of the subprocesses; default this one), so the same cases
 measure an older commit. Counts:
 - cases; tracebacks: stderr holds 'Traceback';
@@ -13,7 +15,7 @@ measure an older commit. Counts:
   image), labels that are not the input's (a comment or a duplicate line read as the value), or a manifest
   left beside shards that no longer match it;
 - data_lost: a good input missing from the output, or a file of the user's in --out gone or changed;
-- processes_left: a process of a killed ingest still alive seconds later;
+- processes_left: a process of a killed ingest still alive seconds later; hangs: an ingest that never ends;
 - ok: cases handled as expected (clean reject, clean error or correct accept, and nothing lost).
 
 CASES is a list of Case records: add one to extend the table.
@@ -48,6 +50,7 @@ EP0 = "Town01/episode_0000"      # the episode most cases damage
 K0, K1 = "Town01-ep0000-f00000", "Town01-ep0000-f00001"
 DAIMLER_STEM = "town01_000000_000000"
 DK = DAIMLER_STEM
+CASE_SECONDS = 180               # an ingest still running after this is a hang
 
 
 @dataclass
@@ -367,6 +370,10 @@ CASES = [
     Case("duplicate_fov", "consistency", "cvgl", params_edit(lambda t: t + "fov: 60\n"), bad_keys=(K0, K1),
          file="params.txt", field="fov"),
     # the file system: links and names
+    Case("fifo_pair", "hang", "cvgl",
+         both(lambda raw, out: os.mkfifo(raw / EP0 / "LeftRGB_000009.png"),
+              lambda raw, out: os.mkfifo(raw / EP0 / "RightRGB_000009.png")),
+         bad_keys=("Town01-ep0000-f00009",), file="LeftRGB_000009.png"),
     Case("dangling_symlink_pair", "traceback", "cvgl",
          both(symlink(f"{EP0}/LeftRGB_000009.png", "nowhere.png"), symlink(f"{EP0}/RightRGB_000009.png", "gone.png")),
          bad_keys=("Town01-ep0000-f00009",), file="LeftRGB_000009.png"),
@@ -538,8 +545,12 @@ def run_case(case: Case, bases: dict, code: Path, tmp: Path) -> dict:
         target = case.out_arg_path
     else:
         target = out
-    proc = subprocess.run(ingest_cmd(case, raw, target), env=env(code), cwd=work, capture_output=True, text=True,
-                          errors="replace", timeout=600)
+    try:
+        proc = subprocess.run(ingest_cmd(case, raw, target), env=env(code), cwd=work, capture_output=True, text=True,
+                              errors="replace", timeout=CASE_SECONDS)
+    except subprocess.TimeoutExpired:   # a read that blocks (a FIFO): the ingest never ends
+        return {"name": case.name, "finding": case.finding, "traceback": False, "clean": False, "wrong_label": False,
+                "data_lost": True, "processes_left": False, "hang": True, "detail": f"no end after {CASE_SECONDS} s"}
     res = judge(case, work, proc, bases[case.dataset + "_keys"], user)
     return {"name": case.name, "finding": case.finding, **res}
 
@@ -565,7 +576,23 @@ def summarise(results: list[dict]) -> dict:
     return {"cases": len(results), "tracebacks": sum(r["traceback"] for r in results),
             "clean_rejects": sum(r["clean"] for r in results if r["expect"] in ("reject", "error")),
             "wrong_labels": sum(r["wrong_label"] for r in results), "data_lost": sum(r["data_lost"] for r in results),
-            "processes_left": sum(r["processes_left"] for r in results), "ok": sum(r["clean"] for r in results)}
+            "processes_left": sum(r["processes_left"] for r in results), "hangs": sum(r.get("hang", False) for r in results),
+            "ok": sum(r["clean"] for r in results)}
+
+
+def run(code: Path = ROOT, jobs: int = 2, only=(), verbose: bool = False) -> dict:
+    """Run the cases (all, or those named in `only`) against the checkout `code`; returns the counts (and each
+    case's result with verbose)."""
+    chosen = [c for c in CASES if not only or c.name in only]
+    with tempfile.TemporaryDirectory(prefix="stereocal-reliability-") as tmp:
+        bases = make_bases(Path(tmp), Path(code).resolve())
+        with ThreadPoolExecutor(jobs) as pool:
+            results = list(pool.map(lambda c: {**run_case(c, bases, Path(code).resolve(), Path(tmp)),
+                                               "expect": c.expect}, chosen))
+    summary = summarise(results)
+    if verbose:
+        summary["results"] = results
+    return summary
 
 
 def main(argv=None) -> int:
@@ -575,16 +602,8 @@ def main(argv=None) -> int:
     parser.add_argument("--only", default="", help="comma-separated case names (default: all)")
     parser.add_argument("--verbose", action="store_true", help="print every case's result too")
     args = parser.parse_args(argv)
-    chosen = [c for c in CASES if not args.only or c.name in args.only.split(",")]
-    with tempfile.TemporaryDirectory(prefix="stereocal-reliability-") as tmp:
-        bases = make_bases(Path(tmp), args.code.resolve())
-        with ThreadPoolExecutor(args.jobs) as pool:
-            results = list(pool.map(lambda c: {**run_case(c, bases, args.code.resolve(), Path(tmp)),
-                                               "expect": c.expect}, chosen))
-    summary = summarise(results)
-    if args.verbose:
-        summary["results"] = results
-    print(json.dumps(summary, indent=1))
+    only = [n for n in args.only.split(",") if n]
+    print(json.dumps(run(args.code, args.jobs, only, args.verbose), indent=1))
     return 0
 
 

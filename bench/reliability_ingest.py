@@ -319,7 +319,8 @@ CASES = [
     Case("params_binary", "read error", "cvgl", write_bytes(f"{EP0}/params.txt", garbage),
          bad_keys=(K0, K1), file="params.txt"),
     Case("params_unreadable_dir", "read error", "cvgl",
-         both(lambda raw, out: (raw / EP0 / "params.txt").unlink(), lambda raw, out: (raw / EP0 / "params.txt").mkdir()),
+         both(lambda raw, out: (raw / EP0 / "params.txt").unlink(),
+              lambda raw, out: (raw / EP0 / "params.txt").mkdir()),
          bad_keys=(K0, K1), file="params.txt"),
     Case("left_png_garbage", "decode error", "cvgl", write_bytes(f"{EP0}/LeftRGB_000000.png", garbage),
          bad_keys=(K0,), file="LeftRGB_000000.png"),
@@ -576,7 +577,8 @@ def summarise(results: list[dict]) -> dict:
     return {"cases": len(results), "tracebacks": sum(r["traceback"] for r in results),
             "clean_rejects": sum(r["clean"] for r in results if r["expect"] in ("reject", "error")),
             "wrong_labels": sum(r["wrong_label"] for r in results), "data_lost": sum(r["data_lost"] for r in results),
-            "processes_left": sum(r["processes_left"] for r in results), "hangs": sum(r.get("hang", False) for r in results),
+            "processes_left": sum(r["processes_left"] for r in results),
+            "hangs": sum(r.get("hang", False) for r in results),
             "ok": sum(r["clean"] for r in results)}
 
 

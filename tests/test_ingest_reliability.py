@@ -273,7 +273,8 @@ def test_only_the_ingests_own_files_are_removed(good_tree, tmp_path):
         (out / rel).write_bytes(data)
     ingest.ingest("cvgl", good_tree, out, config(100), progress=False)   # fewer, larger shards: the old ones go
     left = {p.name for p in out.glob("cvgl-*-*.tar")}
-    assert left == {"cvgl-mine-1.tar", "cvgl-train-000099.tar", replaced} | {s for s in ours if s.endswith("-000000.tar")}
+    kept = {s for s in ours if s.endswith("-000000.tar")}   # the new plan's shards
+    assert left == {"cvgl-mine-1.tar", "cvgl-train-000099.tar", replaced} | kept
     assert all((out / rel).read_bytes() == data for rel, data in users.items())
     assert not [p for p in (out / "_parts").glob("*.json") if p.name[:-5] not in left]
 

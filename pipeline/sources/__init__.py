@@ -84,7 +84,8 @@ def file_problem(path: Path, rel: str) -> RejectError | None:
         if err.errno == errno.ELOOP:
             return RejectError("broken_link", f"{rel}: a loop of symbolic links")
         if path.is_symlink():
-            return RejectError("broken_link", f"{rel}: a symbolic link to {os.readlink(path)}, which does not exist")
+            return RejectError("broken_link", f"{rel}: a symbolic link to {printable(os.readlink(path))}, which "
+                                              "does not exist")
         return RejectError("missing_file", f"{rel}: cannot read ({err.strerror})")
     if not stat.S_ISREG(mode):
         return RejectError("missing_file", f"{rel}: not a regular file")

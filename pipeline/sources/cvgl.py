@@ -34,9 +34,9 @@ DEFAULTS = {
     "d_source": "auto",            # auto: depth when present, released in the .npy release, else sgbm
     # Plausible label ranges: an input outside them is a reject (params_out_of_range, array_out_of_range), not
     # a label. |pitch| < 90 deg is not a setting: beyond it the camera looks backwards.
-    "fov_range_deg": [10.0, 170.0],   # horizontal FoV, deg (inside the open (0, 180)); CVGL's rigs: 50-110 deg.
-                                      # The array release's fx, fy must give a FoV in this range over its width,
-                                      # height
+    "fov_range_deg": [10.0, 170.0],   # horizontal FoV, deg (inside the open (0, 180)); CVGL's rigs: 50-110
+                                      # deg. The array release's fx, fy must give a FoV in this range over its
+                                      # width, height
     "baseline_range_m": [0.01, 5.0],  # b = |(x, y, z)| of params.txt (after --units) or the release's baseline, m;
                                       # CVGL's rigs: 0.2-1.2 m
     "max_yaw_roll_deg": 0.0,          # largest |yaw|, |roll| of params.txt, deg: the labels have pitch only, so
@@ -256,6 +256,7 @@ def discover_npy(root: Path, config: dict | None = None) -> Discovery:
             raise ValueError(f"{path}: not a readable .npy array ({type(err).__name__}: {err})") from err
     n_min, n_max = min(lengths.values()), max(lengths.values())
     groups: dict[tuple, int] = {}
+    problems = npy_row_problems(arrays, n_min, config or DEFAULTS)
     for i in range(n_max):
         key = f"npy-{i:07d}"
         if i >= n_min:
@@ -264,10 +265,8 @@ def discover_npy(root: Path, config: dict | None = None) -> Discovery:
                                   f"{root}: row {i} is missing from {', '.join(s + '.npy' for s in short)} "
                                   f"(arrays of different lengths: {min(lengths.values())}..{n_max} rows)"))
             continue
-        try:
-            check_npy_row(arrays, i, config or DEFAULTS)
-        except RejectError as err:
-            found.rejects.append((key, f"{root.name}/[{i}]", err.kind, err.reason))
+        if i in problems:
+            found.rejects.append((key, f"{root.name}/[{i}]", problems[i].kind, problems[i].reason))
             continue
         # the release has no episode ids; a rig (same calibration) is an episode
         rig = tuple(round(float(arrays[n][i]), 5) for n in ("fx", "fy", "baseline", "x", "y", "z", "pitch"))
@@ -276,28 +275,37 @@ def discover_npy(root: Path, config: dict | None = None) -> Discovery:
     return found
 
 
-def check_npy_row(arrays: dict, i: int, config: dict) -> None:
-    """Row i of the array release: finite labels in their plausible ranges (DEFAULTS); raises RejectError naming
-    the array, the row and the field."""
+def npy_row_problems(arrays: dict, n: int, config: dict) -> dict[int, RejectError]:
+    """The rows (< n) of the array release whose labels are not finite or leave their plausible ranges
+    (DEFAULTS), each with a RejectError naming the array, the row and the field (the first problem of the row)."""
     images = arrays["left_img"]
-    if images.ndim != 4 or images.shape[1] < 1 or images.shape[2] < 1:
-        raise RejectError("corrupt_image", f"left_img.npy: expected (N, H, W, 3) images, got {images.shape}")
+    if images.ndim != 4 or min(images.shape[1:3]) < 1:
+        raise ValueError(f"left_img.npy: expected (N, H, W, 3) images, got {images.shape}")
     height, width = images.shape[1:3]
-    value = {name: float(arrays[name][i]) for name in NPY_LABELS}
-    for name, v in value.items():
-        if not math.isfinite(v):
-            raise RejectError("array_non_numeric", f"{name}.npy[{i}]: field '{name}' is not a finite number: {v}")
-    kind, fov = "array_out_of_range", config["fov_range_deg"]
-    check_range(kind, f"fx.npy[{i}]", "fx", value["fx"], *focal_range(width, fov), "px", "fov_range_deg")
-    check_range(kind, f"fy.npy[{i}]", "fy", value["fy"], *focal_range(height, fov), "px", "fov_range_deg")
-    check_range(kind, f"U0.npy[{i}]", "U0", value["U0"], 0.0, width - 1.0, "px")
-    check_range(kind, f"V0.npy[{i}]", "V0", value["V0"], 0.0, height - 1.0, "px")
-    check_range(kind, f"baseline.npy[{i}]", "baseline", value["baseline"], *config["baseline_range_m"], "m",
-                "baseline_range_m")
-    limit, unit = (90.0, "deg") if config["npy_convention"] == "carla" else (math.pi / 2, "rad")
-    if not abs(value["pitch"]) < limit:
-        raise RejectError(kind, f"pitch.npy[{i}]: field 'pitch' = {value['pitch']:g} {unit}: |pitch| must be below "
-                                f"{limit:g} {unit}")
+    fov, pitch_limit = config["fov_range_deg"], 90.0 if config["npy_convention"] == "carla" else math.pi / 2
+    checks = [("fx", *focal_range(width, fov), "px", "fov_range_deg"),
+              ("fy", *focal_range(height, fov), "px", "fov_range_deg"),
+              ("U0", 0.0, width - 1.0, "px", ""), ("V0", 0.0, height - 1.0, "px", ""),
+              ("baseline", *config["baseline_range_m"], "m", "baseline_range_m")]
+    columns = {name: np.asarray(arrays[name][:n], np.float64) for name in NPY_LABELS}
+    problems: dict[int, RejectError] = {}
+    for name, v in columns.items():
+        for i in np.flatnonzero(~np.isfinite(v)).tolist():
+            problems.setdefault(i, RejectError("array_non_numeric", f"{name}.npy[{i}]: field '{name}' is not a "
+                                                                    f"finite number: {v[i]}"))
+    for name, low, high, unit, setting in checks:
+        v = columns[name]
+        for i in np.flatnonzero(~((v >= low) & (v <= high))).tolist():
+            try:
+                check_range("array_out_of_range", f"{name}.npy[{i}]", name, float(v[i]), low, high, unit, setting)
+            except RejectError as err:
+                problems.setdefault(i, err)
+    unit = "deg" if config["npy_convention"] == "carla" else "rad"
+    for i in np.flatnonzero(~(np.abs(columns["pitch"]) < pitch_limit)).tolist():
+        problems.setdefault(i, RejectError("array_out_of_range", f"pitch.npy[{i}]: field 'pitch' = "
+                                                                 f"{columns['pitch'][i]:g} {unit}: |pitch| must be "
+                                                                 f"below {pitch_limit:g} {unit}"))
+    return problems
 
 
 def discover(root: Path, config: dict | None = None) -> Discovery:
@@ -315,8 +323,9 @@ def _load_depth(root: Path, rel: str | None, shape: tuple) -> np.ndarray | None:
         depth = np.load(root / rel)
     except Exception as err:  # numpy raises OSError, ValueError, EOFError, ... for a damaged file
         raise RejectError("corrupt_depth", f"{rel}: unreadable depth array ({type(err).__name__}: {err})") from err
-    if not isinstance(depth, np.ndarray) or depth.dtype.kind not in "fiu":
-        raise RejectError("corrupt_depth", f"{rel}: depth must be a real-valued array, got {getattr(depth, 'dtype', type(depth))}")
+    if not isinstance(depth, np.ndarray) or depth.dtype.kind not in "fiu":   # an .npz, complex or object values
+        raise RejectError("corrupt_depth", f"{rel}: depth must be a real-valued array, got "
+                                           f"{getattr(depth, 'dtype', type(depth).__name__)}")
     if depth.shape != shape:
         raise RejectError("size_mismatch", f"{rel}: depth is {depth.shape}, image is {shape}")
     return depth.astype(np.float64)
@@ -344,7 +353,8 @@ def load(root: Path, item: Item) -> dict:
         out = {"left": left, "right": right, "left_bytes": None, "right_bytes": None, "depth_right": None,
                "raw": raw, "sources": {"left": f"left_img.npy[{item.index}]", "right": f"right_img.npy[{item.index}]"}}
     else:
-        (left_bytes, left), (right_bytes, right) = read_image(root, item.file("left")), read_image(root, item.file("right"))
+        left_bytes, left = read_image(root, item.file("left"))
+        right_bytes, right = read_image(root, item.file("right"))
         _check_same_size(left, right, item.file("left"), item.file("right"))
         depth_file = item.file("depth_right") or str(Path(item.file("left")).parent / f"RightDepth_{item.frame}.npy")
         out = {"left": left, "right": right, "left_bytes": left_bytes, "right_bytes": right_bytes,

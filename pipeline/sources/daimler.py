@@ -105,7 +105,7 @@ def _left_images(root: Path, split: str, found: Discovery) -> list[Path]:
     """leftImg8bit/<split>/<city>/*_leftImg8bit.png, sorted; a city folder or an image that cannot be read (a link
     loop, a dangling link, a name that is not UTF-8) is a reject with its reason, never silently skipped."""
     lefts = []
-    for city in sorted((root / "leftImg8bit" / split).iterdir()):
+    for city in sorted(p for p in (root / "leftImg8bit" / split).iterdir() if not p.name.startswith(".")):
         rel = f"leftImg8bit/{split}/{city.name}"
         problem = folder_problem(city, rel)
         if problem is None and city.is_dir():

@@ -30,7 +30,7 @@ from model import camera
 from model.config import check_keys
 from model.parameters import PARAMS, UNITS
 from pipeline import __version__
-from pipeline.children import pool_initializer
+from pipeline.processes import pool_initializer
 from pipeline.cli import add_quiet, command_parser, report_error
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import progress_bar
@@ -174,7 +174,7 @@ def make_samples(dataset: str, root: Path, items: list, config: dict, layout: st
 # --- one shard ------------------------------------------------------------------
 
 def _init_worker() -> None:
-    """A pool worker's setup (after pipeline.children.pool_initializer made it die with its parent)."""
+    """A pool worker's setup (after pipeline.processes.pool_initializer made it die with its parent)."""
     import cv2
     import torch
     torch.set_num_threads(1)
@@ -359,7 +359,7 @@ def _ingest(dataset: str, root: Path, out: Path, config: dict, found, progress: 
 
 def build_shards(tasks: list[dict], workers: int):
     """Yield the sidecar of each task's shard as it is written: in this process, or in a pool of workers that die
-    with this process (pipeline/children.py), so that a killed ingest leaves no worker writing behind it."""
+    with this process (pipeline/processes.py), so that a killed ingest leaves no worker writing behind it."""
     if workers > 1 and len(tasks) > 1:
         with mp.get_context("spawn").Pool(min(workers, len(tasks)), initializer=pool_initializer,
                                           initargs=(os.getpid(), "pipeline.ingest:_init_worker")) as pool:

@@ -1,6 +1,8 @@
 """Child processes die with the command that started them.
 
-Three pieces, all used by the streaming loader (pipeline/loader.py) and the commands that run it:
+The ingest's pool workers (pipeline/ingest.py, `pool_initializer`) and the streaming loader's workers
+(pipeline/loader.py) use it. This module imports only the standard library, so that a spawned worker reaches
+its initializer before it imports anything heavy. The pieces:
 - `die_with_parent()`: the kernel sends this process SIGKILL when its parent dies (Linux prctl
   PR_SET_PDEATHSIG), even when the parent was killed with SIGKILL and could clean nothing up.
 - The DataLoader's workers start from a multiprocessing fork server. The fork server runs
@@ -15,28 +17,53 @@ Three pieces, all used by the streaming loader (pipeline/loader.py) and the comm
 from __future__ import annotations
 
 import ctypes
+import importlib
 import os
 import signal
 import sys
+import threading
+import time
 
 PR_SET_PDEATHSIG = 1   # linux/prctl.h
+POLL_SECONDS = 0.5     # where there is no prctl: how often a thread checks that the parent is still there
 
 
-def die_with_parent() -> bool:
-    """Ask the kernel for SIGKILL when the parent dies; exit at once if it died already. False where the
-    platform has no prctl (not Linux): there the loader's own watchdog (a few seconds) is all there is."""
+def die_with_parent(parent_pid: int | None = None) -> bool:
+    """Ask the kernel for SIGKILL when the parent (`parent_pid`, default the current one) dies; exit at once if
+    it died already. Where the platform has no prctl (not Linux) a daemon thread polls os.getppid() instead and
+    this returns False."""
+    parent = os.getppid() if parent_pid is None else parent_pid
+    armed = _parent_death_signal(signal.SIGKILL)
+    if not armed:
+        threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="watch-parent").start()
+    if os.getppid() != parent:   # the parent went before the signal was set: nobody would send it
+        os._exit(1)
+    return armed
+
+
+def pool_initializer(parent_pid: int, setup: str = "") -> None:
+    """A multiprocessing.Pool initializer: die_with_parent(parent_pid), then call `setup` ("module:function",
+    optional), which may import heavy modules (it runs after the parent-death signal is set)."""
+    die_with_parent(parent_pid)
+    if setup:
+        module, name = setup.split(":")
+        getattr(importlib.import_module(module), name)()
+
+
+def _parent_death_signal(sig: int) -> bool:
     if not sys.platform.startswith("linux"):
         return False
-    parent = os.getppid()
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
-            return False
+        return libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
-    if os.getppid() != parent:   # the parent went between fork and prctl: nobody would send the signal
-        os._exit(1)
-    return True
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(POLL_SECONDS)
+    os._exit(1)
 
 
 def exit_on_sigterm(command: str) -> None:

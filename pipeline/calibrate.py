@@ -240,10 +240,11 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     if network is not None:
         results["hybrid"] = solver.solve(matches, network, refs, config["solver"])
     chosen = results.get("hybrid", results["geometry"])
+    calibration = to_calibration(chosen, (width, height), refs)
     with warnings.catch_warnings(record=True) as notes:   # e.g. a vertical rig: no Cityscapes / KITTI file
         warnings.simplefilter("always")
-        write_all(to_calibration(chosen, (width, height), refs), left, right, out)
-    for note in [str(n.message) for n in notes] + ([PLANE_NOTE] if chosen.flags.get("plane_dominant") else []):
+        write_all(calibration, left, right, out)
+    for note in [str(n.message) for n in notes] + calibration.notes:
         print(f"pipeline calibrate: note: {pair.name}: {note}", file=sys.stderr)
     rows = [_row(pair, method, r.params, r.sigma, r.model, r.flags, r.inliers, r.seconds)
             for method, r in results.items()]

@@ -567,7 +567,8 @@ def selection_errors(model, selection: Selection, config: dict, device) -> tuple
                 errors.append((out["params"] - b["params"]).double().cpu().numpy())
                 sigmas.append(out["sigma"].double().cpu().numpy())
     model.train()
-    return (np.concatenate(errors), np.concatenate(sigmas)) if errors else (np.zeros((0, 10)), np.zeros((0, 10)))
+    empty = np.zeros((0, len(PARAMS)))
+    return (np.concatenate(errors), np.concatenate(sigmas)) if errors else (empty, empty)
 
 
 def calibrate_sigma(run: Run) -> dict | None:
@@ -576,19 +577,20 @@ def calibrate_sigma(run: Run) -> dict | None:
     chose the checkpoint, never test; without one σ stays as the heads give it."""
     if not run.selection.split:
         return None
-    record = None
+    records = {}   # epoch -> record: best.pt is often last.pt's epoch, whose σ is then fitted once
     for name in ("last.pt", "best.pt"):
         path = run.out / name
         ckpt = load_checkpoint(path)
         model = copy.deepcopy(run.model)
         load_weights(model, ckpt["model"], path)
-        errors, sigmas = selection_errors(model, run.selection, run.config, run.device)
-        if len(errors) < SIGMA_MIN_SAMPLES:
-            return None
-        factors = interval_scale(errors, sigmas)
-        model.sigma_scale.copy_(torch.as_tensor(factors, dtype=model.sigma_scale.dtype))
-        record = {"split": run.selection.split, "samples": len(errors), "level": LEVELS[0],
-                  "factors": {p: float(f) for p, f in zip(PARAMS, factors)}}
+        if ckpt["epoch"] not in records:
+            errors, sigmas = selection_errors(model, run.selection, run.config, run.device)
+            if len(errors) < SIGMA_MIN_SAMPLES:
+                return None
+            records[ckpt["epoch"]] = {"split": run.selection.split, "samples": len(errors), "level": LEVELS[0],
+                                      "factors": dict(zip(PARAMS, map(float, interval_scale(errors, sigmas))))}
+        record = records[ckpt["epoch"]]
+        model.sigma_scale.copy_(torch.tensor([record["factors"][p] for p in PARAMS]))
         save_checkpoint(path, {**ckpt, "model": model.state_dict(), "sigma_calibration": record})
     return record
 

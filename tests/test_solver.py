@@ -171,15 +171,25 @@ def test_prior_is_fused_by_precision():
     assert abs(high.params["fx"] - low.params["fx"]) < 3.0 and low.sigma["fx"] < 5.0
 
 
+def street_points(rng, walls: int) -> tuple[np.ndarray, np.ndarray]:
+    """W points of a street: 1500 on the road 1.5 m below the left camera, 3-30 m ahead, and `walls` on two
+    facades 7 m to either side."""
+    road = np.column_stack([rng.uniform(3, 30, 1500), rng.uniform(-8, 8, 1500), np.full(1500, -1.5)])
+    return road, np.column_stack([rng.uniform(5, 60, walls), rng.choice([-7.0, 7.0], walls),
+                                  rng.uniform(-1.5, 8, walls)])
+
+
+def seen_pixels(P_left, P_right, points: np.ndarray, rng, noise: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of the W points (N,3) both cameras see, with `noise` px of Gaussian noise."""
+    x1, x2, _ = visible(P_left, P_right, torch.tensor(points[None], dtype=D))
+    return x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape)
+
+
 def test_d_of_a_road_pixel_from_triangulated_road_points():
     f, pitch, t = 230.0, 0.12, (0.4, -0.5, 0.2)
     rng = np.random.default_rng(6)
     K, P_left, P_right = rig_projections(f, 0.0, pitch, 0.0, t)
-    road = np.column_stack([rng.uniform(3, 30, 1500), rng.uniform(-8, 8, 1500), np.full(1500, -1.5)])
-    walls = np.column_stack([rng.uniform(5, 60, 400), rng.choice([-7.0, 7.0], 400), rng.uniform(-1.5, 8, 400)])
-    X = torch.tensor(np.concatenate([road, walls])[None], dtype=D)
-    x1, x2, keep = visible(P_left, P_right, X)
-    x1, x2 = x1 + rng.normal(0, 0.3, x1.shape), x2 + rng.normal(0, 0.3, x2.shape)
+    x1, x2 = seen_pixels(P_left, P_right, np.concatenate(street_points(rng, 400)), rng)
     target = torch.tensor([[[9.0, -1.0, -1.5]]], dtype=D)                          # a road point 9 m ahead
     ref, depth = camera.project_points(P_right, target)
     d_true = f * np.linalg.norm(t) / float(depth)
@@ -194,12 +204,10 @@ def test_a_scene_that_is_mostly_one_plane_is_flagged():
     f, pitch, t = 230.0, 0.12, (0.4, -0.5, 0.2)
     rng = np.random.default_rng(6)
     _, P_left, P_right = rig_projections(f, 0.0, pitch, 0.0, t)
-    road = np.column_stack([rng.uniform(3, 30, 1500), rng.uniform(-8, 8, 1500), np.full(1500, -1.5)])
-    walls = np.column_stack([rng.uniform(5, 60, 600), rng.choice([-7.0, 7.0], 600), rng.uniform(-1.5, 8, 600)])
+    road, walls = street_points(rng, 600)
     flagged = {}
     for name, points in (("road", road), ("road and walls", np.concatenate([road[:300], walls]))):
-        x1, x2, _ = visible(P_left, P_right, torch.tensor(points[None], dtype=D))
-        x1, x2 = x1 + rng.normal(0, 0.3, x1.shape), x2 + rng.normal(0, 0.3, x2.shape)
+        x1, x2 = seen_pixels(P_left, P_right, points, rng)
         flagged[name] = solver.solve(make_matches(x1, x2)).flags["plane_dominant"]
     assert flagged == {"road": True, "road and walls": False}
     assert solver.prior_result(solver.generic_prior(*SIZE), *SIZE).flags["plane_dominant"] is False

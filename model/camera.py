@@ -529,6 +529,32 @@ def rotation_homography(K: Tensor, R: Tensor) -> Tensor:
     return K @ R @ torch.linalg.inv(K)
 
 
+def homography_grid(homography: Tensor, height: int, width: int) -> tuple[Tensor, Tensor]:
+    """grid_sample's sampling grid of a homography: where each output pixel x reads the input, G x.
+
+    Args:
+        homography: (B,3,3) from output pixels to input pixels (pixel centres at integers); height, width: of
+        both images.
+    Returns:
+        grid: (B,H,W,2) in grid_sample's normalised coordinates (align_corners=False), -2 (outside) where G x
+        falls behind the camera; valid: (B,1,H,W) 1 where G x falls inside the input image.
+    """
+    G = homography
+    _require(G.dim() == 3 and G.shape[-2:] == (3, 3), "homography must be (B,3,3)", G)
+    v, u = torch.meshgrid(torch.arange(height, dtype=G.dtype, device=G.device),
+                          torch.arange(width, dtype=G.dtype, device=G.device), indexing="ij")
+    pixels = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, -1, 3)
+    mapped = pixels @ G.transpose(-1, -2)
+    z = mapped[..., 2:]
+    front = z > 1e-9
+    uv = mapped[..., :2] / torch.where(front, z, torch.ones_like(z))
+    # grid_sample's normalised coordinates with align_corners=False: pixel centre i at (2i + 1) / n - 1
+    grid = torch.stack([(2 * uv[..., 0] + 1) / width - 1, (2 * uv[..., 1] + 1) / height - 1], -1)
+    grid = torch.where(front, grid, torch.full_like(grid, -2.0)).reshape(-1, height, width, 2)
+    valid = (grid.abs() <= 1).all(-1, keepdim=True).permute(0, 3, 1, 2)
+    return grid, valid
+
+
 def warp_by_homography(image: Tensor, homography: Tensor) -> tuple[Tensor, Tensor]:
     """Resample `image` at G x for every pixel x of the output (bilinear), G the homography, e.g. to undo a
     rotation between views.
@@ -541,20 +567,10 @@ def warp_by_homography(image: Tensor, homography: Tensor) -> tuple[Tensor, Tenso
     """
     G = homography
     _require(image.dim() == 4 and G.shape == (image.shape[0], 3, 3), "image must be (B,C,H,W), homography (B,3,3)", G)
-    b, _, h, w = image.shape
-    v, u = torch.meshgrid(torch.arange(h, dtype=G.dtype, device=G.device),
-                          torch.arange(w, dtype=G.dtype, device=G.device), indexing="ij")
-    pixels = torch.stack([u, v, torch.ones_like(u)], -1).reshape(1, -1, 3)
-    mapped = pixels @ G.transpose(-1, -2)
-    z = mapped[..., 2:]
-    front = z > 1e-9
-    uv = mapped[..., :2] / torch.where(front, z, torch.ones_like(z))
-    # grid_sample's normalised coordinates with align_corners=False: pixel centre i at (2i + 1) / n - 1
-    grid = torch.stack([(2 * uv[..., 0] + 1) / w - 1, (2 * uv[..., 1] + 1) / h - 1], -1)
-    grid = torch.where(front, grid, torch.full_like(grid, -2.0)).reshape(b, h, w, 2).to(image.dtype)
-    warped = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    valid = (grid.abs() <= 1).all(-1, keepdim=True).permute(0, 3, 1, 2).to(image.dtype)
-    return warped, valid
+    grid, valid = homography_grid(G, *image.shape[-2:])
+    warped = torch.nn.functional.grid_sample(image, grid.to(image.dtype), mode="bilinear", padding_mode="zeros",
+                                             align_corners=False)
+    return warped, valid.to(image.dtype)
 
 
 # --- two-view geometry (the calibration solver, model/solver.py) -----------------------------------------------

@@ -22,6 +22,7 @@ from model.backbones import BACKBONES, build_backbone, conv_bn
 from model.config import check_keys
 from model.parallax import ParallaxBranch, grey
 from model.parameters import PARAMS
+from model.sweep import RotationSweep
 from model.uncertainty import STD_PER_SCALE, floor_log_scale
 
 
@@ -35,8 +36,15 @@ MODEL_DEFAULTS = {
     "fusion": "auto",        # late: the paper (pooled tower features concatenated); parallax: adds model/parallax.py,
                              # which learns b and t where late fusion cannot; auto: parallax for ugcl, late for the peers
     "derotate": "auto",      # parallax: undo the predicted pitch first; auto = the dataset's pitch is relative (cvgl)
+    "sweep": "auto",         # ugcl: model/sweep.py's score volume over (fy, pitch) hypotheses feeds the heads of K
+                             # and the pitch; auto = on where the pitch is relative (derotate true)
+    "square_pixels": True,   # fx = fy * sx / sy: the original pixels are square (CARLA; real cameras to ~0.1 %), so
+                             # the stored fx follows from fy and the ingest's stretch (sx, sy); false: two free heads
 }
-ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate")
+ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate", "sweep",
+                     "square_pixels")
+# what a checkpoint of an earlier stereocal, whose config lacks a key, was built with
+LEGACY_ARCHITECTURE = {"sweep": False, "square_pixels": False}
 FUSIONS = ("late", "parallax")
 # with fusion "parallax": what the towers predict (and the derotation uses), and what sees the parallax too
 FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
@@ -102,18 +110,22 @@ class StereoNet(nn.Module):
 
     fusion "parallax" (beyond the paper): the towers' heads predict K and the pitch, which derotate the
     right image for model/parallax.py; the heads of b and t see the towers' and the parallax features.
+    sweep (beyond the paper): model/sweep.py's features of the pair's rotation join the towers' features in
+    the heads of K and the pitch (with late fusion: in every head).
     """
 
     def __init__(self, backbone: str, shared: bool, weights: str, hidden, fusion: str = "late",
-                 scaler: ParamScaler | None = None, derotate: bool = True):
+                 scaler: ParamScaler | None = None, derotate: bool = True, sweep: bool = False):
         super().__init__()
         self.left = build_backbone(backbone, weights or None)
         self.right = self.left if shared else build_backbone(backbone, weights or None)
         towers = 2 * self.left.features
+        self.sweep = RotationSweep() if sweep else None
+        first = towers + (self.sweep.features if sweep else 0)
         if fusion == "late":
-            self.heads, self.parallax = ParamHeads(towers, hidden), None
+            self.heads, self.parallax = ParamHeads(first, hidden), None
         else:
-            self.heads = ParamHeads(towers, hidden, FROM_TOWERS)
+            self.heads = ParamHeads(first, hidden, FROM_TOWERS)
             self.scaler, self.parallax = scaler, ParallaxBranch(derotate)
             self.parallax_heads = ParamHeads(towers + self.parallax.features, hidden, FROM_PARALLAX)
             self.register_buffer("order", torch.tensor([(FROM_TOWERS + FROM_PARALLAX).index(p) for p in PARAMS]),
@@ -121,7 +133,7 @@ class StereoNet(nn.Module):
 
     def forward(self, batch):
         f = torch.cat([self.left(batch["left"]), self.right(batch["right"])], -1)
-        out = self.heads(f)
+        out = self.heads(f if self.sweep is None else torch.cat([f, self.sweep(batch["left"], batch["right"])], -1))
         if self.parallax is None:
             return out
         # the derotation uses the towers' K and pitch, detached (the zero slots, b and t, are not read)
@@ -172,6 +184,22 @@ class DeepHomo(nn.Module):
         return self.heads(self.body(torch.cat([grey(batch["left"]), grey(batch["right"])], 1) * 2 - 1))
 
 
+def tie_focal_lengths(out: dict, ratio: torch.Tensor, scaler: ParamScaler) -> dict:
+    """The network's output with fx = fy * ratio (and fx's Laplace scale fy's times ratio), in its normalised space.
+
+    Args:
+        out: {"params": (B,10), "log_scale": (B,10), ...} normalised by `scaler`; ratio: (B,) sx / sy, the stored
+        fx / fy of square original pixels stretched by (sx, sy) (a batch without "scale": 1).
+    """
+    i, j = PARAMS.index("fx"), PARAMS.index("fy")
+    mean, std = scaler.mean.to(ratio.dtype), scaler.std.to(ratio.dtype)
+    fy = out["params"][:, j] * std[j] + mean[j]
+    params, log_scale = out["params"].clone(), out["log_scale"].clone()
+    params[:, i] = (fy * ratio - mean[i]) / std[i]
+    log_scale[:, i] = out["log_scale"][:, j] + torch.log(ratio * std[j] / std[i])
+    return {**out, "params": params, "log_scale": log_scale}
+
+
 class CalibrationModel(nn.Module):
     """A network plus the label scaler it predicts in; `architecture` identifies it for checkpoints."""
 
@@ -180,17 +208,24 @@ class CalibrationModel(nn.Module):
         self.net = net
         self.scaler = scaler
         self.architecture = architecture
+        self.square_pixels = bool(architecture.get("square_pixels"))
         # per-parameter factor on the σ heads' output, fitted after training on the selection split (pipeline/
         # train.calibrate_sigma): heads fitted to training errors are too sure of held-out ones. 1 until then
         self.register_buffer("sigma_scale", torch.ones(len(PARAMS)))
 
     def forward(self, batch):
-        return self.net(batch)
+        out = self.net(batch)
+        if self.square_pixels:
+            scale = batch.get("scale")
+            ratio = torch.ones(len(out["params"]), device=out["params"].device) if scale is None else \
+                scale[:, 0] / scale[:, 1]
+            out = tie_focal_lengths(out, ratio.to(out["params"].dtype), self.scaler)
+        return out
 
     def predict_with_sigma(self, batch) -> dict:
         """{"params": (B,10), "sigma": (B,10)} in physical units: the values and the standard deviation of each
         one's predicted Laplace (√2 · scale · the label std; model/uncertainty.py)."""
-        out = self.net(batch)
+        out = self.forward(batch)
         return {"params": self.scaler.physical(out["params"]),
                 "sigma": STD_PER_SCALE * torch.exp(out["log_scale"]) * self.scaler.std * self.sigma_scale}
 
@@ -261,6 +296,12 @@ def model_config(overrides: dict) -> dict:
         raise ValueError(f"fusion {config['fusion']!r} is for the two-tower ugcl model, not {config['model']!r}")
     if config["derotate"] not in ("auto", True, False):
         raise ValueError(f"derotate must be auto, true or false, got {config['derotate']!r}")
+    if config["sweep"] not in ("auto", True, False):
+        raise ValueError(f"sweep must be auto, true or false, got {config['sweep']!r}")
+    if config["sweep"] == "auto":
+        config["sweep"] = config["model"] == "ugcl" and config["derotate"] is True
+    if config["sweep"] and config["model"] != "ugcl":
+        raise ValueError(f"sweep is for the two-tower ugcl model, not {config['model']!r}")
     if config["backbone"] not in BACKBONES:
         raise ValueError(f"unknown backbone {config['backbone']!r}; choose from {BACKBONES}")
     return config
@@ -273,7 +314,7 @@ def build_model(config: dict, stats: dict) -> CalibrationModel:
     scaler = ParamScaler(stats)
     if config["model"] == "ugcl":
         net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden, config["fusion"],
-                        scaler, config["derotate"] is not False)
+                        scaler, config["derotate"] is not False, config["sweep"])
     elif config["model"] == "deepfocal":
         net = DeepFocal(hidden)
     else:

@@ -177,10 +177,11 @@ class NetworkPrior:
         batch = {name: torch.from_numpy(np.ascontiguousarray(resize_image(image, w, h)[:, :, ::-1]
                                                                 .transpose(2, 0, 1))).float()[None] / 255.0
                  for name, image in (("left", left), ("right", right))}
+        sx, sy = w / width0, h / height0
+        batch["scale"] = torch.tensor([[sx, sy]])
         out = self.model.predict_with_sigma(batch)
         mu = {p: float(v) for p, v in zip(PARAMS, out["params"][0].double())}
         sd = {p: float(v) for p, v in zip(PARAMS, out["sigma"][0].double())}
-        sx, sy = w / width0, h / height0
         mu, sd = stored_to_original(mu, sx, sy), stored_to_original(sd, sx, sy, sigma=True)
         names = PARAMS if self.relative else ("fx", "fy", "px", "py", "b", "d")   # an absolute pose says nothing of
         return {p: (mu[p], max(sd[p], 1e-9)) for p in names}                       # the right camera's relative one

@@ -93,7 +93,8 @@ def _number(value) -> bool:
 def check_calib(calib, key: str) -> dict:
     """calib.json of one sample, checked where the readers use it: an object whose "params" has the ten labels
     finite and inside LABEL_LIMITS, "ref_pixels" a non-empty list of {u, v} (finite, |.| < PIXEL_LIMIT) and
-    "image_size" two integers in [1, SIZE_LIMIT]; "key", when given, the sample's. SampleError otherwise."""
+    "image_size" two integers in [1, SIZE_LIMIT], "scale" two numbers in (0, SIZE_LIMIT] (the ingest's resize
+    factors: the network ties fx to fy with them); "key", when given, the sample's. SampleError otherwise."""
     if not isinstance(calib, dict):
         raise SampleError(key, schema.CALIB, f"a JSON {type(calib).__name__}, not an object")
     if "key" in calib and calib["key"] != key:
@@ -120,6 +121,9 @@ def check_calib(calib, key: str) -> dict:
     if not (isinstance(size, list) and len(size) == 2
             and all(isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= SIZE_LIMIT for n in size)):
         raise SampleError(key, f"{schema.CALIB} field 'image_size'", f"{_shown(size)} is not [width, height]")
+    scale = calib.get("scale")
+    if not (isinstance(scale, list) and len(scale) == 2 and all(_number(x) and 0 < x <= SIZE_LIMIT for x in scale)):
+        raise SampleError(key, f"{schema.CALIB} field 'scale'", f"{_shown(scale)} is not [sx, sy], both positive")
     return calib
 
 

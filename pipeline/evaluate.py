@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 import torch
 
 from model.losses import projection_proxies, reference_points
-from model.network import ARCHITECTURE_KEYS, CheckpointError, build_model, load_weights, read_checkpoint
+from model.network import ARCHITECTURE_KEYS, LEGACY_ARCHITECTURE, CheckpointError, build_model, load_weights, read_checkpoint
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
 from pipeline.cli import command_parser, non_negative_int, positive_int, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards
@@ -105,7 +105,7 @@ def load_model(run: Path, ckpt: str = "best") -> tuple:
     config = state["config"]
     # the checkpoint holds every weight: the pretrained file it may have started from is not needed
     try:
-        model = build_model({**{k: config[k] for k in ARCHITECTURE_KEYS if k in config},
+        model = build_model({**LEGACY_ARCHITECTURE, **{k: config[k] for k in ARCHITECTURE_KEYS if k in config},
                              "weights": ""}, {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
     except (ValueError, TypeError, KeyError) as err:
         raise EvalError(f"{path}: field 'config' does not build a model ({err})") from err

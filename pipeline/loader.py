@@ -164,7 +164,8 @@ def _log_and_continue(exn) -> bool:
 
 
 def decode_training_sample(sample: dict, dense_points: int = 0) -> dict:
-    """A shard sample to tensors: images uint8 (3,H,W), params (10,) physical, reference pixel uv (2,),
+    """A shard sample to tensors: images uint8 (3,H,W), params (10,) physical, reference pixel uv (2,), the
+    ingest's resize factors scale (2,) = (sx, sy),
     optionally `dense_points` valid pixels (u, v, d) of disp.png. A sample that does not decode, or whose
     calib.json fails decode.check_calib, becomes {"__corrupt__": key, "shard": url, "error": ...} (skipped and
     counted by collate)."""
@@ -176,7 +177,8 @@ def decode_training_sample(sample: dict, dense_points: int = 0) -> dict:
                "left": torch.from_numpy(np.ascontiguousarray(s["left"].transpose(2, 0, 1))),
                "right": torch.from_numpy(np.ascontiguousarray(s["right"].transpose(2, 0, 1))),
                "params": torch.tensor([calib["params"][p] for p in PARAMS], dtype=torch.float64),
-               "uv": torch.tensor([calib["ref_pixels"][0]["u"], calib["ref_pixels"][0]["v"]], dtype=torch.float64)}
+               "uv": torch.tensor([calib["ref_pixels"][0]["u"], calib["ref_pixels"][0]["v"]], dtype=torch.float64),
+               "scale": torch.tensor(calib["scale"], dtype=torch.float64)}
         if dense_points:
             dense = torch.zeros(dense_points, 3, dtype=torch.float64)
             mask = torch.zeros(dense_points, dtype=torch.bool)

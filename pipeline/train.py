@@ -35,6 +35,7 @@ from model.network import (FUSIONS, MODEL_DEFAULTS, MODELS, CheckpointError, bui
                            read_checkpoint)
 from model.parameters import PARAMS
 from model.uncertainty import LEVELS, interval_scale
+from pipeline.augment import augment_pair
 from pipeline.cli import (command_parser, non_negative_float, non_negative_int, positive_float, positive_int,
                           report_error)
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
@@ -69,6 +70,7 @@ TRAIN_DEFAULTS = {
     "threads": 0,             # torch CPU threads per rank (0: torch's default)
     "record_keys": False,     # write the sample keys each rank trained on (keys.json; for checks)
     "resume": False,          # continue from out/last.pt
+    "augment": False,         # photometric augmentation of the training pairs (pipeline/augment.py; geometry exact)
     "verify": False,          # full sha256 of every shard read before starting (the cheap size / first-key /
                               # count check against the manifest always runs: pipeline/verify.py)
 }
@@ -497,7 +499,10 @@ def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
             if batch["keys"]:
                 if config["record_keys"]:
                     run.seen_keys.extend(batch["keys"])
-                losses, metrics = run.ddp(to_device(batch, run.device, run.amp), run.amp)
+                batch = to_device(batch, run.device, run.amp)
+                if config["augment"]:
+                    batch["left"], batch["right"] = augment_pair(batch["left"], batch["right"])
+                losses, metrics = run.ddp(batch, run.amp)
                 run.optimizer.zero_grad(set_to_none=True)
                 losses["total"].mean().backward()
                 run.optimizer.step()
@@ -638,6 +643,14 @@ def train(config: dict, progress: bool = True) -> dict:
 
 # --- command line ---------------------------------------------------------------------------
 
+def auto_bool(text: str):
+    """auto, true or false (a setting whose auto is resolved from the data) for argparse."""
+    values = {"auto": "auto", "true": True, "false": False}
+    if text not in values:
+        raise argparse.ArgumentTypeError(f"expected auto, true or false, got {text!r}")
+    return values[text]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("train", __doc__)
     parser.add_argument("--config", type=Path, help="TOML recipe (its [train] table, or the top level)")
@@ -651,6 +664,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fusion", choices=("auto", *FUSIONS),
                         help="late: the paper's; parallax: adds a derotated block-matching branch that learns b and t "
                              "(default auto: parallax for ugcl, late for the single-tower peers)")
+    parser.add_argument("--sweep", type=auto_bool, metavar="{auto,true,false}",
+                        help="the rotation sweep's features (model/sweep.py) in the heads of K and the pitch "
+                             "(default auto: on where the pitch is relative, CVGL)")
+    parser.add_argument("--augment", action="store_true", default=None,
+                        help="photometric augmentation of the training pairs (pipeline/augment.py)")
     parser.add_argument("--val-split", choices=SELECTIONS,
                         help="what selects best.pt: val, carve (rigs held out of train) or '' (the last epoch); "
                              "default auto: val if the shards have it, else carve. Never test")

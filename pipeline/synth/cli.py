@@ -11,15 +11,19 @@ from pathlib import Path
 from pipeline.cli import add_quiet, command_parser
 from pipeline.progress import progress_bar
 from pipeline.synth import cvgl, daimler
-from pipeline.synth.scene import TOWN_STYLES
+from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
 
 
-def _towns(text: str) -> list[str]:
+def _towns(text: str, known=TOWN_STYLES) -> list[str]:
     towns = [t for t in text.split(",") if t]
-    unknown = [t for t in towns if t not in TOWN_STYLES]
+    unknown = [t for t in towns if t not in known]
     if unknown or not towns:
-        raise argparse.ArgumentTypeError(f"unknown town(s) {unknown}; choose from {', '.join(TOWN_STYLES)}")
+        raise argparse.ArgumentTypeError(f"unknown town(s) {unknown}; choose from {', '.join(known)}")
     return towns
+
+
+def _cvgl_towns(text: str) -> list[str]:
+    return _towns(text, {**TOWN_STYLES, **HELDOUT_STYLES})
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,9 +37,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=10, help="frames per episode (default 10)")
     p.add_argument("--size", type=int, default=150, help="square image size in pixels (default 150)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES),
+    p.add_argument("--towns", type=_cvgl_towns, default=list(TOWN_STYLES),
                    help=f"comma-separated towns, assigned to episodes in turn (default {','.join(TOWN_STYLES)}; "
-                        + "; ".join(f"{k}={v['style']}" for k, v in TOWN_STYLES.items()) + ")")
+                        + "; ".join(f"{k}={v['style']}" for k, v in TOWN_STYLES.items()) + "). Held out, never "
+                        "in the default: " + "; ".join(f"{k}={v['style']}" for k, v in HELDOUT_STYLES.items())
+                        + " (its own ranges of layout, colour, light, camera height and sensor, drawn per episode "
+                          "whether or not --randomise is given)")
+    p.add_argument("--randomise", action="store_true",
+                   help="domain randomisation per episode: scene layout, colours, markings, sky, sun, fog, the "
+                        "left camera's height (1.2-2.0 m) and each image's exposure, gamma, colour, noise, blur, "
+                        "vignetting and JPEG; params.txt and depth stay exact (default off)")
     p.add_argument("--supersample", type=int, default=2, help="anti-aliasing factor per axis (default 2)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     add_quiet(p)
@@ -57,17 +68,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _one(episode: int, out: Path, towns: list, frames: int, size: int, seed: int, supersample: int) -> str:
-    return str(cvgl.write_episode(out, towns[episode % len(towns)], episode, frames, size, seed, supersample))
+def _one(episode: int, out: Path, towns: list, frames: int, size: int, seed: int, supersample: int,
+         randomise: bool = False) -> str:
+    return str(cvgl.write_episode(out, towns[episode % len(towns)], episode, frames, size, seed, supersample,
+                                  randomise=randomise))
 
 
 def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int = 0, towns: list | None = None,
-               supersample: int = 2, workers: int = 1, progress: bool = True) -> list[str]:
-    """Render `episodes` episodes (towns assigned in turn) into the CVGL episode layout under `out`."""
+               supersample: int = 2, workers: int = 1, progress: bool = True, randomise: bool = False) -> list[str]:
+    """Render `episodes` episodes (towns assigned in turn) into the CVGL episode layout under `out`.
+
+    randomise: domain randomisation of each episode (cvgl.write_episode); a held-out town's episodes are drawn
+    within its own ranges either way.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     job = partial(_one, out=out, towns=list(towns or TOWN_STYLES), frames=frames, size=size, seed=seed,
-                  supersample=supersample)
+                  supersample=supersample, randomise=randomise)
     folders = []
     with progress_bar(total=episodes * frames, desc="synth cvgl", unit="pair", enabled=progress) as bar:
         if workers > 1 and episodes > 1:
@@ -100,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         print("pipeline synth: --episodes and --frames must be >= 1 and --size >= 8", file=sys.stderr)
         return 2
     folders = synth_cvgl(args.out, args.episodes, args.frames, args.size, args.seed, args.towns, args.supersample,
-                         args.workers, progress=not args.quiet)
+                         args.workers, progress=not args.quiet, randomise=args.randomise)
     print(f"wrote {len(folders)} episodes x {args.frames} frames to {args.out}")
     return 0
 

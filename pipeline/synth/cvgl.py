@@ -5,6 +5,7 @@
 plus ground truth the real dataset lacks:
 <out>/<town>/episode_<n>/LeftDepth_<frame>.npy / RightDepth_<frame>.npy   float32 depth along the optical axis, m (inf: sky)
 <out>/<town>/episode_<n>/truth.json          the scene, K and every camera pose in the scene frame
+                                             (and, when randomised or held out, the drawn "appearance")
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import cv2
 import numpy as np
 
 from model import camera
+from pipeline.synth import appearance as ap
 from pipeline.synth import render
 from pipeline.synth import scene as sc
 
@@ -81,14 +83,26 @@ def intrinsics(fov_deg: float, size: int) -> np.ndarray:
 
 
 def write_episode(out: Path, town: str, episode: int, frames: int, size: int, seed: int, supersample: int = 2,
-                  overrides: dict | None = None) -> Path:
-    """Render one episode; returns its folder. Deterministic in (town, episode, seed, overrides)."""
+                  overrides: dict | None = None, randomise: bool = False) -> Path:
+    """Render one episode; returns its folder. Deterministic in (town, episode, seed, overrides, randomise).
+
+    randomise: domain randomisation of the scene layout, colours, light, fog, the
+    left camera's height and the images (appearance.draw), from its own random
+    stream, so that the rig (params.txt) is the one drawn without it. A held-out
+    town (scene.HELDOUT_STYLES) is always drawn so, within its own ranges.
+    """
     rng = np.random.default_rng([seed, episode])
     rig = sample_episode(rng, overrides)
     scene_seed = int(rng.integers(2**31))
     x_start = float(rng.uniform(0.0, 20.0))
     travel = rig["step"] * frames
-    scene = sc.build_scene(town, scene_seed, x_range=(-20.0, x_start + travel + 180.0))
+    look = None
+    if randomise or ap.is_heldout(town):
+        look = ap.draw(town, np.random.default_rng([seed, episode, 7]), frames)
+        if "left_height" not in (overrides or {}):
+            rig["left_height"] = look["left_height"]
+    scene = sc.build_scene(town, scene_seed, x_range=(-20.0, x_start + travel + 180.0),
+                           style=look["style"] if look else None)
     K = intrinsics(rig["params"]["fov"], size)
     folder = out / town / f"episode_{episode:04d}"
     folder.mkdir(parents=True, exist_ok=True)
@@ -96,8 +110,10 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
     poses = rig_poses(rig, scene, frames, x_start)
     for i, pose in enumerate(poses):
         for side in ("Left", "Right"):
+            post = {} if look is None else {"photo": look["photometric"], "gain": look["sensor_gain"][side][i],
+                                            "rng": ap.image_rng(seed, episode, i, side)}
             rgb, depth = render.render_view(scene, K, pose[f"{side.lower()}_rot"], pose[f"{side.lower()}_centre"],
-                                            size, size, supersample)
+                                            size, size, supersample, **post)
             cv2.imwrite(str(folder / frame_name(f"{side}RGB", i)), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                         [cv2.IMWRITE_PNG_COMPRESSION, 3])
             np.save(folder / frame_name(f"{side}Depth", i, "npy"), depth)
@@ -107,10 +123,14 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
         "x_range": [-20.0, x_start + travel + 180.0],
         "frames": [{k: np.asarray(v).tolist() for k, v in pose.items()} for pose in poses],
     }
+    if look is not None:
+        truth["appearance"] = look
     (folder / "truth.json").write_text(json.dumps(truth, indent=1, sort_keys=True))
     return folder
 
 
 def scene_of(truth: dict) -> sc.Scene:
     """Rebuild an episode's scene from its truth.json (for label checks)."""
-    return sc.build_scene(truth["town"], truth["scene_seed"], x_range=tuple(truth["x_range"]))
+    look = truth.get("appearance")
+    return sc.build_scene(truth["town"], truth["scene_seed"], x_range=tuple(truth["x_range"]),
+                          style=look["style"] if look else None)

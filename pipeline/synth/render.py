@@ -21,7 +21,9 @@ from pipeline.synth import scene as sc
 
 NEAR = 0.05   # m, near clipping plane
 FAR = 600.0   # m, faces wholly beyond are skipped
-SUN = np.array([0.45, 0.35, 0.82]) / np.linalg.norm([0.45, 0.35, 0.82])
+SUN = np.array([0.45, 0.35, 0.82]) / np.linalg.norm([0.45, 0.35, 0.82])   # default sun direction (scene frame)
+AMBIENT, DIFFUSE = 0.6, 0.4   # default light: ambient + diffuse * max(n . sun, 0)
+ASPHALT = (78, 78, 82)        # default road colour
 
 
 def scaled_intrinsics(K: np.ndarray, factor: float) -> np.ndarray:
@@ -189,14 +191,23 @@ def _pixel_rays(fx: float, fy: float, px: float, py: float, height: int, width: 
 
 
 def _face_table(scene: sc.Scene) -> np.ndarray:
-    """Per-face shading inputs, (12, F) float32 rows: lit colour (3), s axis (3), t axis (3), s0, t0, param0."""
+    """Per-face shading inputs, (13, F) float32 rows: lit colour (3), s axis (3), t axis (3), s0, t0, param0, and
+    the face's light relative to the default light (1 unless the scene has its own sun or ambient light: it scales
+    the painted textures, road and windows, which otherwise carry their own colour)."""
     table = getattr(scene, "_face_table", None)
     if table is None:
-        light = 0.6 + 0.4 * np.clip(scene.normal @ SUN, 0, 1)
+        st = scene.style
+        default = AMBIENT + DIFFUSE * np.clip(scene.normal @ SUN, 0, 1)
+        if st.get("sun") is None and "ambient" not in st and "diffuse" not in st:
+            light, relight = default, np.ones_like(default)
+        else:
+            sun = np.asarray(st["sun"], np.float64) if st.get("sun") is not None else SUN
+            light = st.get("ambient", AMBIENT) + st.get("diffuse", DIFFUSE) * np.clip(scene.normal @ sun, 0, 1)
+            relight = light / default
         s0 = np.einsum("fk,fk->f", scene.tex_origin, scene.tex_s)
         t0 = np.einsum("fk,fk->f", scene.tex_origin, scene.tex_t)
         table = np.concatenate([scene.color * light[:, None], scene.tex_s, scene.tex_t, s0[:, None], t0[:, None],
-                                scene.tex_param[:, :1]], 1).T.astype(np.float32).copy()
+                                scene.tex_param[:, :1], relight[:, None]], 1).T.astype(np.float32).copy()
         scene._face_table = table
     return table
 
@@ -233,7 +244,11 @@ def shade(scene: sc.Scene, ids: np.ndarray, inv_z: np.ndarray, K: np.ndarray, wo
     fine = _noise(s, t, 0.07, seed) * 0.5 + _noise(s, t, 0.35, seed + 1) * 0.5
     grain = 0.82 + 0.36 * fine
 
+    relit = bool((table[12] != 1).any())
+
     def paint(where, rgb, gain=None):
+        if relit:
+            gain = np.take(table[12], f[where]) * (1 if gain is None else gain)
         for k in range(3):
             col[k][where] = rgb[k] if gain is None else rgb[k] * gain
 
@@ -244,7 +259,7 @@ def shade(scene: sc.Scene, ids: np.ndarray, inv_z: np.ndarray, K: np.ndarray, wo
         gr = g[road]
         asphalt = 0.75 + 0.5 * (_noise(x[road], y[road], 0.05, seed + 2) * 0.6
                                 + _noise(x[road], y[road], 0.6, seed + 3) * 0.4)
-        paint(gr, _rgb((78, 78, 82)), asphalt / grain[gr])
+        paint(gr, _rgb(scene.style.get("asphalt", ASPHALT)), asphalt / grain[gr])
         for ym, w, dashed, rgb in scene.markings:
             m = road & (np.abs(y - ym) < w / 2)
             if dashed:
@@ -273,18 +288,61 @@ def shade(scene: sc.Scene, ids: np.ndarray, inv_z: np.ndarray, K: np.ndarray, wo
         grain[m] *= 0.55 + 0.9 * leaves
     out = np.stack([c * grain for c in col], -1)
     horizon, zenith = _rgb(scene.style["sky"][0]), _rgb(scene.style["sky"][1])
+    visibility = scene.style.get("fog_visibility")
+    if visibility:   # haze: blend towards the horizon colour with the distance along the ray (sky stays as is)
+        keep = np.exp(depth * (-np.sqrt(rx * rx + ry * ry + 1) / np.float32(visibility)))
+        out = out * keep[:, None] + horizon * (1 - keep)[:, None]
     elev = np.clip(dirs[2][sky] / np.sqrt(dirs[0][sky] ** 2 + dirs[1][sky] ** 2 + dirs[2][sky] ** 2) * 2.5, 0, 1)
     out[sky] = horizon * (1 - elev[:, None]) + zenith * elev[:, None]
     return np.clip(out, 0, 255).reshape(height, width, 3)
 
 
+@functools.lru_cache(maxsize=16)
+def _vignette_r2(height: int, width: int) -> np.ndarray:
+    """Squared distance from the image centre over that of the corners, (H,W,1) float32."""
+    vv, uu = np.mgrid[0:height, 0:width].astype(np.float32)
+    cu, cv = (width - 1) / 2, (height - 1) / 2
+    r2 = ((uu - cu) ** 2 + (vv - cv) ** 2) / max(cu * cu + cv * cv, 1e-9)
+    r2 = r2[..., None].astype(np.float32)
+    r2.setflags(write=False)
+    return r2
+
+
+def photometric(rgb: np.ndarray, photo: dict, gain: float, rng: np.random.Generator) -> np.ndarray:
+    """A sensor's rendition of a float RGB image (H,W,3) 0-255: uint8 (H,W,3).
+
+    In order: exposure (photo["exposure"] times this image's `gain`), vignetting
+    (1 - k r^2, r = 1 at the corners), Gaussian blur (sigma px, 0: none),
+    per-channel colour gain, gamma, Gaussian noise (sigma, 0-255 scale, drawn
+    from `rng`), quantisation, and a JPEG round trip (quality, 0: none).
+    """
+    height, width = rgb.shape[:2]
+    x = rgb * np.float32(photo["exposure"] * gain / 255.0)
+    if photo["vignetting"] > 0:
+        x = x * (1 - np.float32(photo["vignetting"]) * _vignette_r2(height, width))
+    if photo["blur_sigma"] > 0:
+        x = cv2.GaussianBlur(x, (0, 0), photo["blur_sigma"], borderType=cv2.BORDER_REFLECT)
+    x = np.clip(x * np.asarray(photo["color_gain"], np.float32), 0, 1) ** np.float32(photo["gamma"]) * 255
+    if photo["noise_sigma"] > 0:
+        x = x + rng.standard_normal(x.shape, np.float32) * np.float32(photo["noise_sigma"])
+    out = np.clip(np.round(x), 0, 255).astype(np.uint8)
+    if photo["jpeg_quality"]:
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(out, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(photo["jpeg_quality"])])
+        out = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return out
+
+
 def render_view(scene: sc.Scene, K: np.ndarray, world_from_flu: np.ndarray, centre: np.ndarray, height: int,
-                width: int, supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                width: int, supersample: int = 2, photo: dict | None = None, gain: float = 1.0,
+                rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Anti-aliased RGB uint8 (H,W,3) and exact depth along the optical axis (H,W) float32 (inf: sky).
 
     Args:
         K: (3,3) intrinsics of the output image; world_from_flu: (3,3) camera
         orientation in the scene; centre: (3,) camera centre in the scene.
+        photo, gain, rng: photometric post-processing of the image after the
+        supersampling resize (see photometric); None: the plain rendition.
     """
     scales = (supersample, 1) if supersample != 1 else (1,)
     buffers = rasterize(scene, K, world_from_flu, centre, height, width, scales)
@@ -295,4 +353,6 @@ def render_view(scene: sc.Scene, K: np.ndarray, world_from_flu: np.ndarray, cent
     ids, inv_z = buffers[-1]
     with np.errstate(divide="ignore"):
         depth = np.where(ids >= 0, 1.0 / inv_z, np.inf).astype(np.float32)
+    if photo is not None:
+        return photometric(rgb, photo, gain, rng if rng is not None else np.random.default_rng(0)), depth
     return np.clip(np.round(rgb), 0, 255).astype(np.uint8), depth

@@ -64,6 +64,45 @@ TOWN_STYLES = {
     ),
 }
 
+# Held-out styles: towns the training never sees (not in the default town list). Each value is a range
+# drawn per episode by appearance.draw (a held-out episode is always randomised within its own ranges); the
+# ranges lie outside the training randomisation (appearance.TRAIN_RANGES) where the brief asks for it (camera
+# height, lane width, floor height, facade saturation, road colour, sky, sun elevation, fog, exposure, noise).
+HELDOUT_STYLES = {
+    "Town10": dict(
+        style="industrial-dusk",
+        left_height=(2.3, 3.0),        # m, a truck or bus camera
+        lanes=4,
+        lane_width=(3.9, 4.3),         # m
+        median=0.0,
+        sidewalk=(6.0, 9.0),           # m
+        setback=(1.0, 5.0),            # m, loading yards
+        building_length=(30.0, 60.0),  # m, long low warehouses
+        building_gap=(3.0, 12.0),
+        building_height=(3.5, 6.0),
+        floor_height=4.5,
+        window_spacing=(4.0, 6.0),
+        facade_hues=(0.0, 0.03, 0.47, 0.52, 0.75, 0.8),   # deep red brick, teal, purple (HSV hue, 0-1)
+        facade_saturation=(0.65, 0.9),
+        facade_value=(0.25, 0.5),      # dark
+        palette_size=(3, 6),
+        road=(140.0, 160.0),           # light grey concrete
+        yard=(95.0, 120.0),            # grey gravel
+        sidewalk_color=(150.0, 175.0),
+        center_line=(235, 190, 30),    # yellow double centre line
+        center_double=True,
+        center_dashed=False,
+        sky_horizon=((230, 130, 60), (250, 160, 90)),   # orange
+        sky_zenith=((20, 30, 75), (40, 55, 110)),       # dark blue
+        sun_elevation_deg=(8.0, 18.0),
+        ambient=(0.78, 0.9),           # mostly skylight: the sun is low
+        fog_visibility=(120.0, 250.0), # m, always foggy
+        exposure=(0.45, 0.6),          # dark
+        noise_sigma=(6.0, 9.0),
+        parked_car_spacing=(14.0, 35.0), lane_cars=4, pole_spacing=(30.0, 40.0), tree_spacing=None,
+    ),
+}
+
 PARKING_LANE = 2.4  # m on each side of the driving lanes, where cars park
 
 CAR_COLORS = ((180, 20, 20), (20, 40, 140), (220, 220, 220), (30, 30, 30), (120, 120, 125), (200, 170, 30),
@@ -157,8 +196,8 @@ def _spaced(rng, start, stop, spacing):
         x += rng.uniform(*spacing)
 
 
-def _car(b: _Builder, rng, x, y, heading_sign=1.0):
-    color = CAR_COLORS[rng.integers(len(CAR_COLORS))]
+def _car(b: _Builder, rng, x, y, heading_sign=1.0, colors=CAR_COLORS):
+    color = colors[rng.integers(len(colors))]
     length, width = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.95)
     hx, hy = length / 2, width / 2
     b.box((x - hx + 0.3, y - hy + 0.1, 0.0), (x + hx - 0.3, y + hy - 0.1, 0.35), TIRE, (25, 25, 25))
@@ -169,11 +208,22 @@ def _car(b: _Builder, rng, x, y, heading_sign=1.0):
     b.box((x + off - cab, y - hy + 0.08, 1.0), (x + off + cab, y + hy - 0.08, rng.uniform(1.45, 1.6)), glass, color)
 
 
-def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250.0)) -> Scene:
-    """A street of the given town style along x in `x_range` (m), closed by a building row at the far end."""
-    if town not in TOWN_STYLES:
-        raise ValueError(f"unknown town {town!r}; choose from {sorted(TOWN_STYLES)}")
-    st = TOWN_STYLES[town]
+def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250.0),
+                style: dict | None = None) -> Scene:
+    """A street of the given town style along x in `x_range` (m), closed by a building row at the far end.
+
+    style: a concrete style (the keys of TOWN_STYLES, plus the optional colour and
+    lighting keys that appearance.draw adds) used instead of TOWN_STYLES[town]:
+    a randomised or held-out episode's. Without it the town must be in TOWN_STYLES.
+    """
+    if style is None:
+        if town not in TOWN_STYLES:
+            raise ValueError(f"unknown town {town!r}; choose from {sorted(TOWN_STYLES)} (a held-out town, "
+                             f"{sorted(HELDOUT_STYLES)}, needs the style that appearance.draw gives it)")
+        style = TOWN_STYLES[town]
+    st = style
+    line_color = st.get("line_color", (235, 235, 235))
+    car_colors = st.get("car_colors", CAR_COLORS)
     rng = np.random.default_rng(seed)
     b = _Builder()
     x_lo, x_hi = x_range
@@ -186,11 +236,15 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
     markings = []
     lanes_per_side = st["lanes"] // 2
     for side in (-1, 1):
-        markings.append((side * (half - PARKING_LANE), 0.15, False, (235, 235, 235)))  # edge lines
+        markings.append((side * (half - PARKING_LANE), 0.15, False, line_color))  # edge lines
         for k in range(1, lanes_per_side):
-            markings.append((side * (st["median"] / 2 + k * st["lane_width"]), 0.15, True, (235, 235, 235)))
+            markings.append((side * (st["median"] / 2 + k * st["lane_width"]), 0.15, True, line_color))
     if st["median"] == 0:
-        markings.append((0.0, 0.15, st["style"] != "downtown", st["center_line"]))
+        dashed = st.get("center_dashed", st["style"] != "downtown")
+        if st.get("center_double", False):   # two lines 0.3 m apart (centre to centre)
+            markings += [(-0.15, 0.12, dashed, st["center_line"]), (0.15, 0.12, dashed, st["center_line"])]
+        else:
+            markings.append((0.0, 0.15, dashed, st["center_line"]))
     else:
         b.box((x_lo, -st["median"] / 2, 0), (x_hi, st["median"] / 2, 0.2), SIDEWALK, (140, 140, 135),
               faces=("+y", "-y"))
@@ -199,7 +253,7 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
     for side in (-1, 1):
         inner, outer = half, half + sidewalk
         ys = sorted((side * inner, side * outer))
-        b.box((x_lo, ys[0], 0), (x_hi, ys[1], 0.15), SIDEWALK, (150, 148, 142),
+        b.box((x_lo, ys[0], 0), (x_hi, ys[1], 0.15), SIDEWALK, st.get("sidewalk_color", (150, 148, 142)),
               faces=("+z", "-y" if side > 0 else "+y"), param=(rng.uniform(0.4, 0.8), 0.0))
         # buildings
         x = x_lo
@@ -219,7 +273,7 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
             x += blen + rng.uniform(*st["building_gap"])
         # parked cars along the curb, street lights and trees on the sidewalk
         for cx in _spaced(rng, x_lo, x_hi, st["parked_car_spacing"]):
-            _car(b, rng, cx, side * (half - PARKING_LANE / 2), heading_sign=-side)
+            _car(b, rng, cx, side * (half - PARKING_LANE / 2), heading_sign=-side, colors=car_colors)
         for px in _spaced(rng, x_lo, x_hi, st["pole_spacing"]):
             py = side * (inner + 0.5)
             b.box((px - 0.1, py - 0.1, 0.15), (px + 0.1, py + 0.1, 7.0), POLE, (90, 92, 95))
@@ -244,7 +298,7 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
     lane_centres = [s * (st["median"] / 2 + (k + 0.5) * st["lane_width"]) for s in (-1, 1)
                     for k in range(lanes_per_side) if (s, k) != (-1, 0)]
     for _ in range(st["lane_cars"]):
-        _car(b, rng, rng.uniform(20, x_hi - 20), lane_centres[rng.integers(len(lane_centres))])
+        _car(b, rng, rng.uniform(20, x_hi - 20), lane_centres[rng.integers(len(lane_centres))], colors=car_colors)
     return b.build(dict(st, town=town), seed, road_half_width=half, markings=markings)
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pandas as pd
 import pytest
 
 from pipeline import ingest
@@ -232,3 +233,28 @@ def test_fog_blends_towards_the_horizon_with_distance():
     assert far.sum() > 20 and near.sum() > 20
     assert off(fog, far) < 0.6 * off(clear, far)          # far: mostly haze
     assert off(fog, near) > 0.75 * off(clear, near)       # near: mostly the scene
+
+
+def test_randomised_episodes_vary_the_aspect_and_ingest_with_the_stretch(tmp_path):
+    folders = [Path(p) for p in cli.synth_cvgl(tmp_path / "raw", 8, 1, 40, seed=4, towns=["Town01"],
+                                                 progress=False, randomise=True)]
+    sizes = set()
+    for folder in folders:
+        truth = json.loads((folder / "truth.json").read_text())
+        image = cv2.imread(str(folder / cvgl.frame_name("LeftRGB", 0)))
+        depth = np.load(folder / cvgl.frame_name("LeftDepth", 0, "npy"))
+        assert image.shape[:2] == depth.shape == (truth["height"], truth["width"]) and truth["height"] == 40
+        assert min(abs(truth["width"] - round(40 * a)) for a in cvgl.RANDOM_ASPECTS) == 0
+        K = np.array(truth["K"])
+        assert K[0, 0] == K[1, 1] and K[0, 2] == (truth["width"] - 1) / 2 and K[1, 2] == 19.5
+        fov = parse_params(folder / "params.txt")["fov"]
+        assert math.degrees(2 * math.atan(truth["width"] / 2 / K[0, 0])) == pytest.approx(fov, abs=1e-9)
+        sizes.add(truth["width"])
+    assert len(sizes) > 1
+    ingest.ingest("cvgl", tmp_path / "raw", tmp_path / "shards", ingest.make_config({"size": 32, "split": {"test": 1}}),
+                  progress=False)
+    index = pd.concat(pd.read_parquet(p) for p in (tmp_path / "shards").glob("*.parquet") if "rejects" not in p.name)
+    assert len(index) == 8 and index["orig_width"].nunique() > 1
+    # stored fx / fy is the stretch of square pixels: (32 / width) / (32 / height)
+    assert np.allclose(index["fx"] / index["fy"], index["orig_height"] / index["orig_width"], rtol=1e-9, atol=0)
+    assert np.allclose(index[["px", "py"]], 15.5, atol=1e-9)   # the centre of the stored square

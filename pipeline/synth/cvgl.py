@@ -75,11 +75,19 @@ def rig_poses(rig: dict, scene: sc.Scene, frames: int, x_start: float) -> list[d
     return poses
 
 
-def intrinsics(fov_deg: float, size: int) -> np.ndarray:
+# image width / height of randomised episodes: CARLA's 800 x 600 and common sensors; each stretched to the
+# stored square by the ingest, as real images are
+RANDOM_ASPECTS = (1.0, 4 / 3, 16 / 9)
+
+
+def intrinsics(fov_deg: float, size: int, height: int | None = None) -> np.ndarray:
+    """K of square pixels with a horizontal FoV over `size` px and the principal point at the centre of a
+    size x height image (height: size when not given)."""
+    height = size if height is None else height
     fov, width = camera.as_float64([[math.radians(fov_deg)], [float(size)]])
     f = camera.horizontal_fov_to_focal(fov, width)[0].item()
-    c = (size - 1) / 2.0
-    return camera.intrinsics_matrix(*camera.as_float64([[f], [f], [c], [c]]))[0].numpy()
+    cx, cy = (size - 1) / 2.0, (height - 1) / 2.0
+    return camera.intrinsics_matrix(*camera.as_float64([[f], [f], [cx], [cy]]))[0].numpy()
 
 
 def write_episode(out: Path, town: str, episode: int, frames: int, size: int, seed: int, supersample: int = 2,
@@ -88,7 +96,8 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
 
     randomise: domain randomisation of the scene layout, colours, light, fog, the
     left camera's height and the images (appearance.draw), from its own random
-    stream, so that the rig (params.txt) is the one drawn without it. A held-out
+    stream, so that the rig (params.txt) is the one drawn without it, and the
+    image's width / height from RANDOM_ASPECTS (its height `size`). A held-out
     town (scene.HELDOUT_STYLES) is always drawn so, within its own ranges.
     """
     rng = np.random.default_rng([seed, episode])
@@ -103,7 +112,10 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
             rig["left_height"] = look["left_height"]
     scene = sc.build_scene(town, scene_seed, x_range=(-20.0, x_start + travel + 180.0),
                            style=look["style"] if look else None)
-    K = intrinsics(rig["params"]["fov"], size)
+    width = size
+    if look is not None:
+        width = round(size * RANDOM_ASPECTS[np.random.default_rng([seed, episode, 11]).integers(len(RANDOM_ASPECTS))])
+    K = intrinsics(rig["params"]["fov"], width, size)
     folder = out / town / f"episode_{episode:04d}"
     folder.mkdir(parents=True, exist_ok=True)
     write_params(folder / "params.txt", rig["params"])
@@ -113,13 +125,13 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
             post = {} if look is None else {"photo": look["photometric"], "gain": look["sensor_gain"][side][i],
                                             "rng": ap.image_rng(seed, episode, i, side)}
             rgb, depth = render.render_view(scene, K, pose[f"{side.lower()}_rot"], pose[f"{side.lower()}_centre"],
-                                            size, size, supersample, **post)
+                                            size, width, supersample, **post)
             cv2.imwrite(str(folder / frame_name(f"{side}RGB", i)), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                         [cv2.IMWRITE_PNG_COMPRESSION, 3])
             np.save(folder / frame_name(f"{side}Depth", i, "npy"), depth)
     truth = {
         "town": town, "style": scene.style["style"], "scene_seed": scene_seed, "episode": episode, "seed": seed,
-        "size": size, "K": K.tolist(), "params": rig["params"], "rig": {k: v for k, v in rig.items() if k != "params"},
+        "size": size, "width": width, "height": size, "K": K.tolist(), "params": rig["params"], "rig": {k: v for k, v in rig.items() if k != "params"},
         "x_range": [-20.0, x_start + travel + 180.0],
         "frames": [{k: np.asarray(v).tolist() for k, v in pose.items()} for pose in poses],
     }

@@ -63,7 +63,7 @@ def render(out: Path, args) -> dict:
 
 def scores(predictions: Path) -> dict:
     frame, meta = evaluate.read_predictions(predictions)
-    s = evaluate.score_frame(frame, meta["label_stats_train"])
+    s = evaluate.score_frame(frame, {p: v["mean"] for p, v in meta["label_stats_train"].items()})
     out = {"N": s["N"]}
     for who in ("model", "constant"):
         out[who] = {p: {"MAE": s[who]["MAE"][p], "nMAE": s[who]["nMAE"][p]} for p in REPORTED}

@@ -24,6 +24,7 @@ in the renders and in CVGL; θ is the right camera's pitch relative to the left,
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -90,7 +91,9 @@ def bilinear_matrix(grid: torch.Tensor, valid: torch.Tensor, size: int) -> torch
     index = torch.stack([torch.cat(rows), torch.cat(cols)])
     matrix = torch.sparse_coo_tensor(index, torch.cat(weights).float(), (x.numel(), size * size),
                                      check_invariants=True)
-    return matrix.coalesce().to_sparse_csr()
+    with warnings.catch_warnings():   # torch calls its CSR support beta; a product with a dense matrix is all we use
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+        return matrix.coalesce().to_sparse_csr()
 
 
 def cell_indicator(size: int, cells: int) -> torch.Tensor:
@@ -118,7 +121,12 @@ class RotationSweep(nn.Module):
         cells = cell_indicator(self.size, self.cells)                                   # (S²,C)
         # built once, as they do not depend on the pair: the warps as one sparse matrix, and per hypothesis the
         # valid pixels of each cell (for the left image's moments: Σ w l = l @ inside)
-        self.register_buffer("warp", bilinear_matrix(grid, valid, self.size), persistent=False)  # (N·S², S²)
+        warp = bilinear_matrix(grid, valid, self.size)                                  # (N·S², S²)
+        # kept as its three dense CSR arrays: a sparse buffer would not survive deepcopy or DDP's broadcast
+        self.register_buffer("warp_rows", warp.crow_indices(), persistent=False)
+        self.register_buffer("warp_cols", warp.col_indices(), persistent=False)
+        self.register_buffer("warp_weights", warp.values(), persistent=False)
+        self.warp_shape = tuple(warp.shape)
         self.register_buffer("cell", cells, persistent=False)
         inside = valid.reshape(len(G), -1, 1).float() * cells                           # (N,S²,C)
         self.register_buffer("inside", inside.permute(1, 0, 2).reshape(self.size ** 2, -1), persistent=False)
@@ -145,7 +153,11 @@ class RotationSweep(nn.Module):
             b, n = len(pair), len(self.count)
             hl = high_pass(pair[:, :1]).reshape(b, -1)                                  # (B,S²)
             hr = high_pass(pair[:, 1:]).reshape(b, -1)
-            warped = (self.warp @ hr.T).T.reshape(b, n, -1)                             # (B,N,S²), 0 off valid
+            with warnings.catch_warnings():   # (built from arrays bilinear_matrix checked)
+                warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+                warp = torch.sparse_csr_tensor(self.warp_rows, self.warp_cols, self.warp_weights, self.warp_shape,
+                                               check_invariants=False)
+            warped = (warp @ hr.T).T.reshape(b, n, -1)                                  # (B,N,S²), 0 off valid
             # the five moments of each (hypothesis, cell) as matrix products: no (B,N,S²) temporaries but one
             sum_l = (hl @ self.inside).view(b, n, -1)
             sum_ll = ((hl * hl) @ self.inside).view(b, n, -1)

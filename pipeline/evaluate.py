@@ -109,7 +109,7 @@ def load_model(run: Path, ckpt: str = "best") -> tuple:
                              "weights": ""}, {p: {"mean": 0.0, "std": 1.0} for p in PARAMS})
     except (ValueError, TypeError, KeyError) as err:
         raise EvalError(f"{path}: field 'config' does not build a model ({err})") from err
-    if model.architecture != state["architecture"]:
+    if model.architecture != {**LEGACY_ARCHITECTURE, **state["architecture"]}:
         raise EvalError(f"{path}: architecture {state['architecture']} does not rebuild ({model.architecture})")
     try:
         load_weights(model, state["model"], path)

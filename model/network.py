@@ -38,13 +38,15 @@ MODEL_DEFAULTS = {
     "derotate": "auto",      # parallax: undo the predicted pitch first; auto = the dataset's pitch is relative (cvgl)
     "sweep": "auto",         # ugcl: model/sweep.py's score volume over (fy, pitch) hypotheses feeds the heads of K
                              # and the pitch; auto = on where the pitch is relative (derotate true)
+    "sweep_alone": [],       # with the sweep: parameters whose heads read the sweep's features alone, not the towers'
+                             # (e.g. fx, fy, pitch): then they cannot depend on the scene's appearance
     "square_pixels": True,   # fx = fy * sx / sy: the original pixels are square (CARLA; real cameras to ~0.1 %), so
                              # the stored fx follows from fy and the ingest's stretch (sx, sy); false: two free heads
 }
 ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate", "sweep",
-                     "square_pixels")
+                     "sweep_alone", "square_pixels")
 # what a checkpoint of an earlier stereocal, whose config lacks a key, was built with
-LEGACY_ARCHITECTURE = {"sweep": False, "square_pixels": False}
+LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "square_pixels": False}
 FUSIONS = ("late", "parallax")
 # with fusion "parallax": what the towers predict (and the derotation uses), and what sees the parallax too
 FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
@@ -111,21 +113,27 @@ class StereoNet(nn.Module):
     fusion "parallax" (beyond the paper): the towers' heads predict K and the pitch, which derotate the
     right image for model/parallax.py; the heads of b and t see the towers' and the parallax features.
     sweep (beyond the paper): model/sweep.py's features of the pair's rotation join the towers' features in
-    the heads of K and the pitch (with late fusion: in every head).
+    the heads of K and the pitch (with late fusion: in every head); the heads of `sweep_alone` read them alone.
     """
 
     def __init__(self, backbone: str, shared: bool, weights: str, hidden, fusion: str = "late",
-                 scaler: ParamScaler | None = None, derotate: bool = True, sweep: bool = False):
+                 scaler: ParamScaler | None = None, derotate: bool = True, sweep: bool = False,
+                 sweep_alone: tuple = ()):
         super().__init__()
         self.left = build_backbone(backbone, weights or None)
         self.right = self.left if shared else build_backbone(backbone, weights or None)
         towers = 2 * self.left.features
         self.sweep = RotationSweep() if sweep else None
         first = towers + (self.sweep.features if sweep else 0)
+        names = PARAMS if fusion == "late" else FROM_TOWERS
+        tower_names = tuple(p for p in names if p not in sweep_alone)
+        self.alone = ParamHeads(self.sweep.features, hidden, tuple(sweep_alone)) if sweep_alone else None
+        self.register_buffer("first_order", torch.tensor([(tower_names + tuple(sweep_alone)).index(p) for p in names]),
+                             persistent=False)
         if fusion == "late":
-            self.heads, self.parallax = ParamHeads(first, hidden), None
+            self.heads, self.parallax = ParamHeads(first, hidden, tower_names), None
         else:
-            self.heads = ParamHeads(first, hidden, FROM_TOWERS)
+            self.heads = ParamHeads(first, hidden, tower_names)
             self.scaler, self.parallax = scaler, ParallaxBranch(derotate)
             self.parallax_heads = ParamHeads(towers + self.parallax.features, hidden, FROM_PARALLAX)
             self.register_buffer("order", torch.tensor([(FROM_TOWERS + FROM_PARALLAX).index(p) for p in PARAMS]),
@@ -133,7 +141,16 @@ class StereoNet(nn.Module):
 
     def forward(self, batch):
         f = torch.cat([self.left(batch["left"]), self.right(batch["right"])], -1)
-        out = self.heads(f if self.sweep is None else torch.cat([f, self.sweep(batch["left"], batch["right"])], -1))
+        if self.sweep is None:
+            out = self.heads(f)
+        else:
+            s = self.sweep(batch["left"], batch["right"])
+            out = self.heads(torch.cat([f, s], -1))
+            if self.alone is not None:
+                alone = self.alone(s)
+                out = {"params": torch.cat([out["params"], alone["params"]], -1)[:, self.first_order],
+                       "log_scale": torch.cat([out["log_scale"], alone["log_scale"]], -1)[:, self.first_order],
+                       "rotation": out["rotation"]}
         if self.parallax is None:
             return out
         # the derotation uses the towers' K and pitch, detached (the zero slots, b and t, are not read)
@@ -302,6 +319,11 @@ def model_config(overrides: dict) -> dict:
         config["sweep"] = config["model"] == "ugcl" and config["derotate"] is True
     if config["sweep"] and config["model"] != "ugcl":
         raise ValueError(f"sweep is for the two-tower ugcl model, not {config['model']!r}")
+    alone = config["sweep_alone"]
+    if not (isinstance(alone, list) and all(p in FROM_TOWERS for p in alone) and len(set(alone)) == len(alone)):
+        raise ValueError(f"sweep_alone must be a list of distinct parameters of {FROM_TOWERS}, got {alone!r}")
+    if alone and not config["sweep"]:
+        raise ValueError(f"sweep_alone {alone} needs the sweep (sweep is {config['sweep']!r})")
     if config["backbone"] not in BACKBONES:
         raise ValueError(f"unknown backbone {config['backbone']!r}; choose from {BACKBONES}")
     return config
@@ -314,7 +336,7 @@ def build_model(config: dict, stats: dict) -> CalibrationModel:
     scaler = ParamScaler(stats)
     if config["model"] == "ugcl":
         net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden, config["fusion"],
-                        scaler, config["derotate"] is not False, config["sweep"])
+                        scaler, config["derotate"] is not False, config["sweep"], tuple(config["sweep_alone"]))
     elif config["model"] == "deepfocal":
         net = DeepFocal(hidden)
     else:

@@ -40,3 +40,20 @@ def test_a_batch_without_scale_is_a_square_stored_image():
     model = build_model({}, STATS).eval()
     out = model.predict_with_sigma(pair())
     assert torch.allclose(out["params"][:, 0], out["params"][:, 1], rtol=1e-6)
+
+
+def test_sweep_alone_heads_do_not_read_the_towers():
+    model = build_model({"derotate": True, "sweep_alone": ["fx", "fy", "pitch"]}, STATS)
+    out = model({**pair(2), "scale": torch.tensor([[0.06, 0.08]] * 2)})
+    for name, reads_towers in (("fy", False), ("pitch", False), ("fx", False), ("d", True), ("px", True)):
+        model.zero_grad()
+        out["params"][:, PARAMS.index(name)].sum().backward(retain_graph=True)
+        tower = sum(p.grad.abs().sum().item() for p in model.net.left.parameters() if p.grad is not None)
+        assert (tower > 0) == reads_towers, name
+
+
+def test_sweep_alone_is_checked():
+    with pytest.raises(ValueError, match="sweep_alone"):
+        build_model({"derotate": True, "sweep_alone": ["b"]}, STATS)
+    with pytest.raises(ValueError, match="needs the sweep"):
+        build_model({"derotate": False, "sweep_alone": ["fy"]}, STATS)

@@ -40,13 +40,15 @@ MODEL_DEFAULTS = {
                              # and the pitch; auto = on where the pitch is relative (derotate true)
     "sweep_alone": [],       # with the sweep: parameters whose heads read the sweep's features alone, not the towers'
                              # (e.g. fx, fy, pitch): then they cannot depend on the scene's appearance
+    "orientation": False,    # small backbone: two more input channels, the edges' orientation field
+                             # (backbones.edge_orientation), whatever the texture and colour
     "square_pixels": True,   # fx = fy * sx / sy: the original pixels are square (CARLA; real cameras to ~0.1 %), so
                              # the stored fx follows from fy and the ingest's stretch (sx, sy); false: two free heads
 }
 ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate", "sweep",
-                     "sweep_alone", "square_pixels")
+                     "sweep_alone", "orientation", "square_pixels")
 # what a checkpoint of an earlier stereocal, whose config lacks a key, was built with
-LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "square_pixels": False}
+LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "orientation": False, "square_pixels": False}
 FUSIONS = ("late", "parallax")
 # with fusion "parallax": what the towers predict (and the derotation uses), and what sees the parallax too
 FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
@@ -118,10 +120,10 @@ class StereoNet(nn.Module):
 
     def __init__(self, backbone: str, shared: bool, weights: str, hidden, fusion: str = "late",
                  scaler: ParamScaler | None = None, derotate: bool = True, sweep: bool = False,
-                 sweep_alone: tuple = ()):
+                 sweep_alone: tuple = (), orientation: bool = False):
         super().__init__()
-        self.left = build_backbone(backbone, weights or None)
-        self.right = self.left if shared else build_backbone(backbone, weights or None)
+        self.left = build_backbone(backbone, weights or None, orientation)
+        self.right = self.left if shared else build_backbone(backbone, weights or None, orientation)
         towers = 2 * self.left.features
         self.sweep = RotationSweep() if sweep else None
         first = towers + (self.sweep.features if sweep else 0)
@@ -319,6 +321,8 @@ def model_config(overrides: dict) -> dict:
         config["sweep"] = config["model"] == "ugcl" and config["derotate"] is True
     if config["sweep"] and config["model"] != "ugcl":
         raise ValueError(f"sweep is for the two-tower ugcl model, not {config['model']!r}")
+    if config["orientation"] and (config["model"] != "ugcl" or config["backbone"] != "small"):
+        raise ValueError("orientation channels are an input of the ugcl model's small backbone")
     alone = config["sweep_alone"]
     if not (isinstance(alone, list) and all(p in FROM_TOWERS for p in alone) and len(set(alone)) == len(alone)):
         raise ValueError(f"sweep_alone must be a list of distinct parameters of {FROM_TOWERS}, got {alone!r}")
@@ -336,7 +340,8 @@ def build_model(config: dict, stats: dict) -> CalibrationModel:
     scaler = ParamScaler(stats)
     if config["model"] == "ugcl":
         net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden, config["fusion"],
-                        scaler, config["derotate"] is not False, config["sweep"], tuple(config["sweep_alone"]))
+                        scaler, config["derotate"] is not False, config["sweep"], tuple(config["sweep_alone"]),
+                        config["orientation"])
     elif config["model"] == "deepfocal":
         net = DeepFocal(hidden)
     else:

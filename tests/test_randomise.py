@@ -43,11 +43,12 @@ def test_randomised_render_is_deterministic_and_varies(tmp_path):
     b = cvgl.write_episode(tmp_path / "b", "Town01", 0, 1, 48, seed=3, randomise=True)
     assert files_of(a) == files_of(b)
     plain = cvgl.write_episode(tmp_path / "p", "Town01", 0, 1, 48, seed=3)
-    # the rig's calibration is the one drawn without randomisation; only the camera height moves
-    assert (a / "params.txt").read_bytes() == (plain / "params.txt").read_bytes()
+    # the rig's calibration is the one drawn without randomisation but for its wider FoV; the camera height moves
+    pa, pp = parse_params(a / "params.txt"), parse_params(plain / "params.txt")
+    assert {k: v for k, v in pa.items() if k != "fov"} == {k: v for k, v in pp.items() if k != "fov"}
     ta, tp = (json.loads((f / "truth.json").read_text()) for f in (a, plain))
-    assert {k: v for k, v in ta["rig"].items() if k != "left_height"} == \
-        {k: v for k, v in tp["rig"].items() if k != "left_height"}
+    moved = ("left_height", "fov_deg")
+    assert {k: v for k, v in ta["rig"].items() if k not in moved} == {k: v for k, v in tp["rig"].items() if k not in moved}
     lo, hi = ap.TRAIN_RANGES["left_height"]
     assert ta["rig"]["left_height"] == ta["appearance"]["left_height"] and lo <= ta["rig"]["left_height"] <= hi
     assert ta["frames"][0]["left_centre"][2] == pytest.approx(ta["rig"]["left_height"])
@@ -238,7 +239,7 @@ def test_fog_blends_towards_the_horizon_with_distance():
 def test_randomised_episodes_vary_the_aspect_and_ingest_with_the_stretch(tmp_path):
     folders = [Path(p) for p in cli.synth_cvgl(tmp_path / "raw", 8, 1, 40, seed=4, towns=["Town01"],
                                                  progress=False, randomise=True)]
-    sizes = set()
+    sizes, fovs = set(), []
     for folder in folders:
         truth = json.loads((folder / "truth.json").read_text())
         image = cv2.imread(str(folder / cvgl.frame_name("LeftRGB", 0)))
@@ -249,8 +250,12 @@ def test_randomised_episodes_vary_the_aspect_and_ingest_with_the_stretch(tmp_pat
         assert K[0, 0] == K[1, 1] and K[0, 2] == (truth["width"] - 1) / 2 and K[1, 2] == 19.5
         fov = parse_params(folder / "params.txt")["fov"]
         assert math.degrees(2 * math.atan(truth["width"] / 2 / K[0, 0])) == pytest.approx(fov, abs=1e-9)
+        assert cvgl.RANDOM_FOV_DEG[0] <= fov <= cvgl.RANDOM_FOV_DEG[1]
         sizes.add(truth["width"])
+        fovs.append(fov)
     assert len(sizes) > 1
+    # wider than CVGL's range on both sides
+    assert min(fovs) < cvgl.RIG_RANGES["fov_deg"][0] or max(fovs) > cvgl.RIG_RANGES["fov_deg"][1]
     ingest.ingest("cvgl", tmp_path / "raw", tmp_path / "shards", ingest.make_config({"size": 32, "split": {"test": 1}}),
                   progress=False)
     index = pd.concat(pd.read_parquet(p) for p in (tmp_path / "shards").glob("*.parquet") if "rejects" not in p.name)

@@ -78,6 +78,9 @@ def rig_poses(rig: dict, scene: sc.Scene, frames: int, x_start: float) -> list[d
 # image width / height of randomised episodes: CARLA's 800 x 600 and common sensors; each stretched to the
 # stored square by the ingest, as real images are
 RANDOM_ASPECTS = (1.0, 4 / 3, 16 / 9)
+# horizontal FoV of randomised episodes, deg: wider than CVGL's 50-110 on both sides (real CARLA rigs reach 120,
+# many real cameras are narrower than 50)
+RANDOM_FOV_DEG = (30.0, 120.0)
 
 
 def intrinsics(fov_deg: float, size: int, height: int | None = None) -> np.ndarray:
@@ -97,10 +100,13 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
     randomise: domain randomisation of the scene layout, colours, light, fog, the
     left camera's height and the images (appearance.draw), from its own random
     stream, so that the rig (params.txt) is the one drawn without it, and the
-    image's width / height from RANDOM_ASPECTS (its height `size`). A held-out
-    town (scene.HELDOUT_STYLES) is always drawn so, within its own ranges.
+    image's width / height from RANDOM_ASPECTS (its height `size`) and the FoV from RANDOM_FOV_DEG. A held-out
+    town (scene.HELDOUT_STYLES) is always drawn so, within its own ranges, its aspect too, but keeps CVGL's FoV.
     """
     rng = np.random.default_rng([seed, episode])
+    if randomise and not ap.is_heldout(town) and "fov_deg" not in (overrides or {}):
+        overrides = {**(overrides or {}),
+                     "fov_deg": float(np.random.default_rng([seed, episode, 13]).uniform(*RANDOM_FOV_DEG))}
     rig = sample_episode(rng, overrides)
     scene_seed = int(rng.integers(2**31))
     x_start = float(rng.uniform(0.0, 20.0))

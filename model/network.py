@@ -42,13 +42,16 @@ MODEL_DEFAULTS = {
                              # (e.g. fx, fy, pitch): then they cannot depend on the scene's appearance
     "orientation": False,    # small backbone: two more input channels, the edges' orientation field
                              # (backbones.edge_orientation), whatever the texture and colour
+    "aspect_input": True,    # ugcl: the heads of K and the pitch read log(sy / sx) (the original width / height of an
+                             # image stretched to the stored square; calib.json's scale)
     "square_pixels": True,   # fx = fy * sx / sy: the original pixels are square (CARLA; real cameras to ~0.1 %), so
                              # the stored fx follows from fy and the ingest's stretch (sx, sy); false: two free heads
 }
 ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate", "sweep",
-                     "sweep_alone", "orientation", "square_pixels")
+                     "sweep_alone", "orientation", "aspect_input", "square_pixels")
 # what a checkpoint of an earlier stereocal, whose config lacks a key, was built with
-LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "orientation": False, "square_pixels": False}
+LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "orientation": False, "aspect_input": False,
+                       "square_pixels": False}
 FUSIONS = ("late", "parallax")
 # with fusion "parallax": what the towers predict (and the derotation uses), and what sees the parallax too
 FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
@@ -109,6 +112,20 @@ class ParamHeads(nn.Module):
                 "rotation": base + self.rotation(f).view(-1, 3, 3)}
 
 
+# the heads of K and the pitch read log(sy / sx), the original image's width / height when the ingest stretched it to
+# a square: a squeezed 16:9 image looks like a square one of a larger horizontal FoV, and only this tells them apart.
+# Repeated: one input among thousands would start with a negligible weight
+ASPECT_COPIES = 16
+
+
+def aspect_input(batch: dict, like: torch.Tensor, copies: int) -> torch.Tensor:
+    """(B, copies) copies of log(sy / sx) from batch["scale"] (B,2); zeros for a batch without it."""
+    scale = batch.get("scale")
+    if scale is None or copies == 0:
+        return like.new_zeros(len(like), copies)
+    return torch.log(scale[:, 1] / scale[:, 0]).to(like.dtype)[:, None].expand(-1, copies)
+
+
 class StereoNet(nn.Module):
     """The paper's network: a tower per image (shared or separate weights), features concatenated, heads.
 
@@ -120,16 +137,17 @@ class StereoNet(nn.Module):
 
     def __init__(self, backbone: str, shared: bool, weights: str, hidden, fusion: str = "late",
                  scaler: ParamScaler | None = None, derotate: bool = True, sweep: bool = False,
-                 sweep_alone: tuple = (), orientation: bool = False):
+                 sweep_alone: tuple = (), orientation: bool = False, aspect: bool = False):
         super().__init__()
         self.left = build_backbone(backbone, weights or None, orientation)
         self.right = self.left if shared else build_backbone(backbone, weights or None, orientation)
         towers = 2 * self.left.features
         self.sweep = RotationSweep() if sweep else None
-        first = towers + (self.sweep.features if sweep else 0)
+        self.aspect = ASPECT_COPIES if aspect else 0
+        first = towers + (self.sweep.features if sweep else 0) + self.aspect
         names = PARAMS if fusion == "late" else FROM_TOWERS
         tower_names = tuple(p for p in names if p not in sweep_alone)
-        self.alone = ParamHeads(self.sweep.features, hidden, tuple(sweep_alone)) if sweep_alone else None
+        self.alone = ParamHeads(self.sweep.features + self.aspect, hidden, tuple(sweep_alone)) if sweep_alone else None
         self.register_buffer("first_order", torch.tensor([(tower_names + tuple(sweep_alone)).index(p) for p in names]),
                              persistent=False)
         if fusion == "late":
@@ -143,13 +161,14 @@ class StereoNet(nn.Module):
 
     def forward(self, batch):
         f = torch.cat([self.left(batch["left"]), self.right(batch["right"])], -1)
+        aspect = aspect_input(batch, f, self.aspect)
         if self.sweep is None:
-            out = self.heads(f)
+            out = self.heads(torch.cat([f, aspect], -1))
         else:
             s = self.sweep(batch["left"], batch["right"])
-            out = self.heads(torch.cat([f, s], -1))
+            out = self.heads(torch.cat([f, s, aspect], -1))
             if self.alone is not None:
-                alone = self.alone(s)
+                alone = self.alone(torch.cat([s, aspect], -1))
                 out = {"params": torch.cat([out["params"], alone["params"]], -1)[:, self.first_order],
                        "log_scale": torch.cat([out["log_scale"], alone["log_scale"]], -1)[:, self.first_order],
                        "rotation": out["rotation"]}
@@ -341,7 +360,7 @@ def build_model(config: dict, stats: dict) -> CalibrationModel:
     if config["model"] == "ugcl":
         net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden, config["fusion"],
                         scaler, config["derotate"] is not False, config["sweep"], tuple(config["sweep_alone"]),
-                        config["orientation"])
+                        config["orientation"], config["aspect_input"])
     elif config["model"] == "deepfocal":
         net = DeepFocal(hidden)
     else:

@@ -57,3 +57,12 @@ def test_sweep_alone_is_checked():
         build_model({"derotate": True, "sweep_alone": ["b"]}, STATS)
     with pytest.raises(ValueError, match="needs the sweep"):
         build_model({"derotate": False, "sweep_alone": ["fy"]}, STATS)
+
+
+@pytest.mark.parametrize("aspect_input", [True, False])
+def test_the_heads_read_the_original_aspect_when_asked(aspect_input):
+    model = build_model({"aspect_input": aspect_input}, STATS).eval()
+    images = pair(1)
+    fy = [model.predict_with_sigma({**images, "scale": torch.tensor([scale])})["params"][0, PARAMS.index("fy")]
+          for scale in ([0.1, 0.1], [0.06, 0.08])]
+    assert (not torch.isclose(fy[0], fy[1], rtol=1e-6)) == aspect_input

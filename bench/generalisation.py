@@ -47,7 +47,7 @@ def render(out: Path, args) -> dict:
     for name, (towns, episodes, seed, split) in sets.items():
         raw, dst = out / "raw" / name, out / "shards" / name
         if not (dst / "manifest.json").exists():
-            options = {"randomise": True} if args.randomise and name != "style" else {}
+            options = {"randomise": args.randomise} if name != "style" else {}
             synth_cvgl(raw, episodes, 1, args.size, seed, towns, 2, args.workers, progress=True, **options)
             ingest.ingest("cvgl", raw, dst, ingest.make_config({"size": args.size, "workers": args.workers,
                                                                 "shard_size": 64, "split": split}), progress=True)
@@ -146,7 +146,9 @@ def main(argv=None) -> int:
     parser.add_argument("--test-episodes", type=int, default=300, help="cross-town and style rigs (default 300)")
     parser.add_argument("--size", type=int, default=48, help="px (default 48, the demo's)")
     parser.add_argument("--epochs", type=int, default=10, help="default 10, the demo's")
-    parser.add_argument("--randomise", action="store_true", help="render the training towns randomised")
+    parser.add_argument("--randomise", type=float, nargs="?", const=1.0, default=0.0, metavar="SHARE",
+                        help="render this share of the in-town and cross-town episodes randomised (default 0; 1 "
+                             "when given alone)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training override")
     args = parser.parse_args(argv)

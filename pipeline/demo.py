@@ -9,7 +9,7 @@ stages:
 
 The recipe is a TOML file of three tables; the default is manifests/demo.toml (built in as well, so the
 demo runs from any folder). A --config recipe is merged over it key by key; unknown keys are errors.
-  [synth]   episodes, frames, size, seed, towns, supersample (the options of `pipeline synth cvgl`)
+  [synth]   episodes, frames, size, seed, towns, supersample, randomise (the options of `pipeline synth cvgl`)
   [ingest]  the ingest settings (size, shard_size, workers, seed, split, ...: `pipeline ingest cvgl`'s
             options with underscores)
   [train]   the training settings (model, backbone, fusion, loss, epochs, batch_size, lr, ...:
@@ -35,7 +35,7 @@ from pipeline.synth.cli import synth_cvgl
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
 DEMO_DEFAULTS = {
     "synth": {"episodes": 1750, "frames": 1, "size": 48, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
-              "supersample": 2},
+              "supersample": 2, "randomise": 0.0},
     "ingest": {"size": 48, "shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.6, "val": 0.1, "test": 0.3}},
     "train": {"model": "ugcl", "backbone": "small", "fusion": "parallax", "loss": "ugcl-vp-wc-r",
               "weighting": "uncertainty", "epochs": 10, "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0},
@@ -44,6 +44,9 @@ DEMO_DEFAULTS = {
 
 def load_recipe(path: Path | None) -> dict:
     recipe = copy.deepcopy(DEMO_DEFAULTS) if path is None else merge_recipe(DEMO_DEFAULTS, path, ("ingest", "train"))
+    share = recipe["synth"]["randomise"]
+    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
+        raise ValueError(f"{path}: [synth] randomise must be a share in [0, 1], got {share!r}")
     ingest.make_config(recipe["ingest"])  # unknown ingest and train keys are errors too
     train.make_config({**recipe["train"], "shards": "-", "out": "-"})
     return recipe
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     s = recipe["synth"]
     synth_cvgl(raw, s["episodes"], s["frames"], s["size"], s["seed"], s["towns"], s["supersample"],
-               recipe["ingest"].get("workers", 1), progress=not args.quiet)
+               recipe["ingest"].get("workers", 1), progress=not args.quiet, randomise=s["randomise"])
     t_synth = time.time() - start
     manifest = ingest.ingest("cvgl", raw, shards, ingest.make_config(recipe["ingest"]), progress=not args.quiet)
     t_ingest = time.time() - start - t_synth

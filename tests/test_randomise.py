@@ -177,9 +177,16 @@ def test_heldout_episodes_render_with_their_camera_height_and_ingest(tmp_path):
 def test_cli_towns_and_randomise_flag(capsys):
     parser = cli.build_parser()
     args = parser.parse_args(["cvgl", "--out", "x"])
-    assert args.towns == ["Town01", "Town02", "Town03"] and args.randomise is False
+    assert args.towns == ["Town01", "Town02", "Town03"] and args.randomise == 0.0
     args = parser.parse_args(["cvgl", "--out", "x", "--towns", "Town01,Town10", "--randomise"])
-    assert args.towns == ["Town01", "Town10"] and args.randomise is True
+    assert args.towns == ["Town01", "Town10"] and args.randomise == 1.0
+    assert parser.parse_args(["cvgl", "--out", "x", "--randomise", "0.5"]).randomise == 0.5
+    with pytest.raises(SystemExit):
+        parser.parse_args(["cvgl", "--out", "x", "--randomise", "1.5"])
+    # a share: each episode's own draw, about that share of them
+    drawn = [cli.randomised(0.5, 0, e) for e in range(400)]
+    assert 0.42 < np.mean(drawn) < 0.58 and drawn == [cli.randomised(0.5, 0, e) for e in range(400)]
+    assert all(cli.randomised(1.0, 0, e) for e in range(50)) and not any(cli.randomised(0.0, 0, e) for e in range(50))
     with pytest.raises(SystemExit):
         parser.parse_args(["daimler", "--out", "x", "--towns", "Town10"])   # the held-out style is CVGL's only
     with pytest.raises(SystemExit):

@@ -8,6 +8,8 @@ import sys
 from functools import partial
 from pathlib import Path
 
+import numpy as np
+
 from pipeline.cli import add_quiet, command_parser
 from pipeline.progress import progress_bar
 from pipeline.synth import cvgl, daimler
@@ -43,10 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "in the default: " + "; ".join(f"{k}={v['style']}" for k, v in HELDOUT_STYLES.items())
                         + " (its own ranges of layout, colour, light, camera height and sensor, drawn per episode "
                           "whether or not --randomise is given)")
-    p.add_argument("--randomise", action="store_true",
-                   help="domain randomisation per episode: scene layout, colours, markings, sky, sun, fog, the "
-                        "left camera's height (1.2-2.0 m) and each image's exposure, gamma, colour, noise, blur, "
-                        "vignetting and JPEG; params.txt and depth stay exact (default off)")
+    p.add_argument("--randomise", type=_share, nargs="?", const=1.0, default=0.0, metavar="SHARE",
+                   help="domain randomisation of SHARE of the episodes (default 1 when given, 0 when not; which "
+                        "ones is drawn per episode): scene layout, colours, markings, sky, sun, fog, the left "
+                        "camera's height (1.2-2.0 m), the FoV (30-120 deg), the image aspect (1, 4:3, 16:9) and "
+                        "each image's exposure, gamma, colour, noise, blur, vignetting and JPEG; depth and the "
+                        "labels stay exact")
     p.add_argument("--supersample", type=int, default=2, help="anti-aliasing factor per axis (default 2)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     add_quiet(p)
@@ -68,18 +72,34 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _share(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}")
+    return value
+
+
+def randomised(share: float, seed: int, episode: int) -> bool:
+    """Whether episode `episode` of a set with `share` randomised episodes is one (its own random draw)."""
+    return share >= 1.0 or (share > 0.0 and np.random.default_rng([seed, episode, 17]).random() < share)
+
+
 def _one(episode: int, out: Path, towns: list, frames: int, size: int, seed: int, supersample: int,
-         randomise: bool = False) -> str:
+         randomise: float = 0.0) -> str:
     return str(cvgl.write_episode(out, towns[episode % len(towns)], episode, frames, size, seed, supersample,
-                                  randomise=randomise))
+                                  randomise=randomised(float(randomise), seed, episode)))
 
 
 def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int = 0, towns: list | None = None,
-               supersample: int = 2, workers: int = 1, progress: bool = True, randomise: bool = False) -> list[str]:
+               supersample: int = 2, workers: int = 1, progress: bool = True,
+               randomise: float = 0.0) -> list[str]:
     """Render `episodes` episodes (towns assigned in turn) into the CVGL episode layout under `out`.
 
-    randomise: domain randomisation of each episode (cvgl.write_episode); a held-out town's episodes are drawn
-    within its own ranges either way.
+    randomise: the share of episodes with domain randomisation (cvgl.write_episode; True = 1), each episode's
+    own draw; a held-out town's episodes are drawn within its own ranges either way.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from model.parameters import PARAMS, to_display
-from pipeline import evaluate, ingest, train
+from pipeline import evaluate, ingest, sigma_eval, train
 from pipeline.convert import write_motorcycle
 from pipeline.demo import DEMO_DEFAULTS
 from pipeline.synth import scene
@@ -67,6 +67,8 @@ def scores(predictions: Path) -> dict:
     out = {"N": s["N"]}
     for who in ("model", "constant"):
         out[who] = {p: {"MAE": s[who]["MAE"][p], "nMAE": s[who]["nMAE"][p]} for p in REPORTED}
+    for p in ("fx", "pitch"):   # σ: does its 68 % interval still hold 68 % off the training distribution?
+        out[f"inside68_{p}"] = sigma_eval.coverage(frame[f"pred_{p}"] - frame[f"gt_{p}"], frame[f"sigma_{p}"], 0.68)
     gt, pred = frame["gt_fx"].to_numpy(), frame["pred_fx"].to_numpy()
     out["pearson_fx"] = float(np.corrcoef(gt, pred)[0, 1]) if len(frame) > 2 and pred.std() > 0 else float("nan")
     out["pred_fx_std_over_gt_std"] = float(pred.std() / gt.std()) if gt.std() > 0 else float("nan")
@@ -104,8 +106,8 @@ def summarise(results: list[dict]) -> dict:
     for name in ("intown", "crosstown", "style"):
         if name not in results[0]:
             continue
-        summary[name] = {"N": results[0][name]["N"],
-                         "pearson_fx": mean([r[name]["pearson_fx"] for r in results])}
+        summary[name] = {"N": results[0][name]["N"], **{k: mean([r[name][k] for r in results])
+                                                        for k in ("pearson_fx", "inside68_fx", "inside68_pitch")}}
         for who in ("model", "constant"):
             summary[name][who] = {p: {m: mean([r[name][who][p][m] for r in results]) for m in ("MAE", "nMAE")}
                                   for p in REPORTED}
@@ -121,9 +123,10 @@ def summarise(results: list[dict]) -> dict:
 
 
 def markdown(summary: dict, seeds: list) -> str:
-    head = "| test set | N | predictor | " + " | ".join(f"{p} MAE | {p} nMAE" for p in REPORTED) + " | r(fx) |"
+    head = ("| test set | N | predictor | " + " | ".join(f"{p} MAE | {p} nMAE" for p in REPORTED)
+            + " | r(fx) | 68 % holds fx | 68 % holds θp |")
     lines = [f"Mean ± std over seeds {seeds}; fx, fy, d in px at the stored size, θp in degrees, b in m.", "",
-             head, "|---|---|---|" + "---|---|" * len(REPORTED) + "---|"]
+             head, "|---|---|---|" + "---|---|" * len(REPORTED) + "---|---|---|"]
     for name in ("intown", "crosstown", "style"):
         if name not in summary:
             continue
@@ -131,8 +134,9 @@ def markdown(summary: dict, seeds: list) -> str:
         for who in ("model", "constant"):
             cells = [f"{s[who][p]['MAE'][0]:.3g} ± {s[who][p]['MAE'][1]:.2g} | {s[who][p]['nMAE'][0]:.3f}"
                      for p in REPORTED]
-            r = f"{s['pearson_fx'][0]:.3f} ± {s['pearson_fx'][1]:.2g}" if who == "model" else "-"
-            lines.append(f"| {name} | {s['N']} | {who} | " + " | ".join(cells) + f" | {r} |")
+            extra = " | ".join(f"{s[k][0]:.3f} ± {s[k][1]:.2g}" if who == "model" else "-"
+                               for k in ("pearson_fx", "inside68_fx", "inside68_pitch"))
+            lines.append(f"| {name} | {s['N']} | {who} | " + " | ".join(cells) + f" | {extra} |")
     return "\n".join(lines) + "\n"
 
 

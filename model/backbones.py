@@ -32,40 +32,23 @@ def conv_bn(cin: int, cout: int, kernel: int, stride: int) -> nn.Sequential:
                          nn.ReLU(inplace=True))
 
 
-def edge_orientation(images: torch.Tensor, contrast: float = 0.05) -> torch.Tensor:
-    """(B,3,H,W) images in [0,1] to (B,2,H,W): m (cos 2φ, sin 2φ) of the grey gradient, φ its direction and
-    m = |g| / (|g| + contrast) in [0, 1): where the edges are and which way they run, whatever their colour or
-    contrast (φ and φ + π are the same line, hence 2φ)."""
-    grey = (0.299 * images[:, 0] + 0.587 * images[:, 1] + 0.114 * images[:, 2]).unsqueeze(1)
-    padded = nn.functional.pad(grey, (1, 1, 1, 1), mode="replicate")
-    gx = (padded[..., 1:-1, 2:] - padded[..., 1:-1, :-2]) / 2
-    gy = (padded[..., 2:, 1:-1] - padded[..., :-2, 1:-1]) / 2
-    norm = (gx * gx + gy * gy).clamp_min(1e-12)
-    m = norm.sqrt() / (norm.sqrt() + contrast)
-    return torch.cat([m * (gx * gx - gy * gy) / norm, m * 2 * gx * gy / norm], 1)
-
-
 class SmallCNN(nn.Module):
     """Plain CNN, the CPU default: six conv blocks (five strided) and a 2x2 spatial pool.
 
     The pool keeps a coarse layout (where the horizon and the road are), which
-    calibration needs and a global average would throw away. orientation: two more input channels, the edges'
-    orientation field (edge_orientation), a cue of vanishing points that holds for any texture and colour.
+    calibration needs and a global average would throw away.
     """
 
-    def __init__(self, width: int = 32, pool: int = 2, orientation: bool = False):
+    def __init__(self, width: int = 32, pool: int = 2):
         super().__init__()
         w = width
-        self.orientation = orientation
-        self.body = nn.Sequential(Normalise(), conv_bn(5 if orientation else 3, w, 5, 2), conv_bn(w, 2 * w, 3, 2),
-                                  conv_bn(2 * w, 4 * w, 3, 2), conv_bn(4 * w, 4 * w, 3, 1), conv_bn(4 * w, 8 * w, 3, 2),
-                                  conv_bn(8 * w, 8 * w, 3, 2), nn.AdaptiveAvgPool2d(pool), nn.Flatten())
+        self.body = nn.Sequential(Normalise(), conv_bn(3, w, 5, 2), conv_bn(w, 2 * w, 3, 2), conv_bn(2 * w, 4 * w, 3, 2),
+                                  conv_bn(4 * w, 4 * w, 3, 1), conv_bn(4 * w, 8 * w, 3, 2), conv_bn(8 * w, 8 * w, 3, 2),
+                                  nn.AdaptiveAvgPool2d(pool), nn.Flatten())
         self.features = 8 * w * pool * pool
 
     def forward(self, x):
-        if not self.orientation:
-            return self.body(x)
-        return self.body[1:](torch.cat([self.body[0](x), edge_orientation(x)], 1))
+        return self.body(x)
 
 
 class TorchvisionTower(nn.Module):
@@ -114,11 +97,9 @@ def load_local_weights(module: nn.Module, path: str) -> None:
 BACKBONES = ("small", "resnet18", "inception_v3")
 
 
-def build_backbone(name: str, weights: str | None = None, orientation: bool = False) -> nn.Module:
-    if orientation and name != "small":
-        raise ValueError(f"orientation channels are an input of the small backbone, not of {name!r}")
+def build_backbone(name: str, weights: str | None = None) -> nn.Module:
     if name == "small":
-        tower = SmallCNN(orientation=orientation)
+        tower = SmallCNN()
         if weights:
             load_local_weights(tower, weights)
         return tower

@@ -40,18 +40,15 @@ MODEL_DEFAULTS = {
                              # and the pitch; auto = on where the pitch is relative (derotate true)
     "sweep_alone": [],       # with the sweep: parameters whose heads read the sweep's features alone, not the towers'
                              # (e.g. fx, fy, pitch): then they cannot depend on the scene's appearance
-    "orientation": False,    # small backbone: two more input channels, the edges' orientation field
-                             # (backbones.edge_orientation), whatever the texture and colour
     "aspect_input": True,    # ugcl: the heads of K and the pitch read log(sy / sx) (the original width / height of an
                              # image stretched to the stored square; calib.json's scale)
     "square_pixels": True,   # fx = fy * sx / sy: the original pixels are square (CARLA; real cameras to ~0.1 %), so
                              # the stored fx follows from fy and the ingest's stretch (sx, sy); false: two free heads
 }
 ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate", "sweep",
-                     "sweep_alone", "orientation", "aspect_input", "square_pixels")
+                     "sweep_alone", "aspect_input", "square_pixels")
 # what a checkpoint of an earlier stereocal, whose config lacks a key, was built with
-LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "orientation": False, "aspect_input": False,
-                       "square_pixels": False}
+LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "aspect_input": False, "square_pixels": False}
 FUSIONS = ("late", "parallax")
 # with fusion "parallax": what the towers predict (and the derotation uses), and what sees the parallax too
 FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
@@ -137,10 +134,10 @@ class StereoNet(nn.Module):
 
     def __init__(self, backbone: str, shared: bool, weights: str, hidden, fusion: str = "late",
                  scaler: ParamScaler | None = None, derotate: bool = True, sweep: bool = False,
-                 sweep_alone: tuple = (), orientation: bool = False, aspect: bool = False):
+                 sweep_alone: tuple = (), aspect: bool = False):
         super().__init__()
-        self.left = build_backbone(backbone, weights or None, orientation)
-        self.right = self.left if shared else build_backbone(backbone, weights or None, orientation)
+        self.left = build_backbone(backbone, weights or None)
+        self.right = self.left if shared else build_backbone(backbone, weights or None)
         towers = 2 * self.left.features
         self.sweep = RotationSweep() if sweep else None
         self.aspect = ASPECT_COPIES if aspect else 0
@@ -340,8 +337,6 @@ def model_config(overrides: dict) -> dict:
         config["sweep"] = config["model"] == "ugcl" and config["derotate"] is True
     if config["sweep"] and config["model"] != "ugcl":
         raise ValueError(f"sweep is for the two-tower ugcl model, not {config['model']!r}")
-    if config["orientation"] and (config["model"] != "ugcl" or config["backbone"] != "small"):
-        raise ValueError("orientation channels are an input of the ugcl model's small backbone")
     alone = config["sweep_alone"]
     if not (isinstance(alone, list) and all(p in FROM_TOWERS for p in alone) and len(set(alone)) == len(alone)):
         raise ValueError(f"sweep_alone must be a list of distinct parameters of {FROM_TOWERS}, got {alone!r}")
@@ -360,7 +355,7 @@ def build_model(config: dict, stats: dict) -> CalibrationModel:
     if config["model"] == "ugcl":
         net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden, config["fusion"],
                         scaler, config["derotate"] is not False, config["sweep"], tuple(config["sweep_alone"]),
-                        config["orientation"], config["aspect_input"])
+                        config["aspect_input"])
     elif config["model"] == "deepfocal":
         net = DeepFocal(hidden)
     else:

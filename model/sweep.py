@@ -37,8 +37,9 @@ from model.parallax import grey
 # Defaults of RotationSweep; one comment per key.
 SWEEP_DEFAULTS = {
     "work_size": 32,                 # px: images are area-resized to this square before the sweep (CPU cost)
-    "focal_range": (0.17, 2.5),      # hypotheses of fy / H (image height): FoV about 23-142 deg over a square
-    "focal_steps": 12,               # log-spaced fy hypotheses, 1.27 apart
+    "focal_range": (0.2, 3.4),       # hypotheses of fy / H (image height): a square's FoV 17-136 deg; a 16:9 image
+                                     # stretched to a square: 30 deg at 3.3
+    "focal_steps": 14,               # log-spaced fy hypotheses, 1.24 apart
     "pitch_range_deg": (-40.0, 40.0),  # relative pitch hypotheses, deg (CVGL's rigs: -30..30)
     "pitch_steps": 25,               # 3.3 deg apart
     "cells": 2,                      # the score is kept per cell of a cells x cells grid over the left image

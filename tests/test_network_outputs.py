@@ -67,22 +67,3 @@ def test_the_heads_read_the_original_aspect_when_asked(aspect_input):
           for scale in ([0.1, 0.1], [0.06, 0.08])]
     assert (not torch.isclose(fy[0], fy[1], rtol=1e-6)) == aspect_input
 
-
-def test_edge_orientation_is_twice_the_gradient_angle_of_opencv():
-    import cv2
-    import numpy as np
-    from model.backbones import edge_orientation
-
-    rng = np.random.default_rng(0)
-    grey = cv2.GaussianBlur(rng.random((40, 40)).astype(np.float32), (7, 7), 2.0)
-    images = torch.from_numpy(grey)[None, None].expand(1, 3, 40, 40).contiguous()
-    channels = edge_orientation(images)[0].numpy()
-    gx = cv2.Sobel(grey, cv2.CV_64F, 1, 0, ksize=1)    # [-1, 0, 1]: the same differences, independently
-    gy = cv2.Sobel(grey, cv2.CV_64F, 0, 1, ksize=1)
-    inner = (slice(1, -1), slice(1, -1))
-    strong = np.hypot(gx, gy)[inner] > 1e-3
-    expected = np.angle(np.exp(2j * np.arctan2(gy, gx)))[inner][strong]
-    got = np.arctan2(channels[1], channels[0])[inner][strong]
-    assert np.abs(np.angle(np.exp(1j * (got - expected)))).max() < 1e-4
-    magnitude = np.hypot(channels[0], channels[1])[inner]
-    assert np.allclose(magnitude, (np.hypot(gx, gy) / 2 / (np.hypot(gx, gy) / 2 + 0.05))[inner], atol=1e-5)

@@ -40,18 +40,15 @@ MODEL_DEFAULTS = {
                              # and the pitch; auto = on where the pitch is relative (derotate true)
     "sweep_alone": [],       # with the sweep: parameters whose heads read the sweep's features alone, not the towers'
                              # (e.g. fx, fy, pitch): then they cannot depend on the scene's appearance
-    "refine": [],            # parallax: parameters of FROM_TOWERS the branch corrects: its heads add a residual read
-                             # from the displacement left after the derotation (a wrong pitch leaves a vertical shift)
     "aspect_input": True,    # ugcl: the heads of K and the pitch read log(sy / sx) (the original width / height of an
                              # image stretched to the stored square; calib.json's scale)
     "square_pixels": True,   # fx = fy * sx / sy: the original pixels are square (CARLA; real cameras to ~0.1 %), so
                              # the stored fx follows from fy and the ingest's stretch (sx, sy); false: two free heads
 }
 ARCHITECTURE_KEYS = ("model", "backbone", "shared_towers", "head_hidden", "fusion", "derotate", "sweep",
-                     "sweep_alone", "refine", "aspect_input", "square_pixels")
+                     "sweep_alone", "aspect_input", "square_pixels")
 # what a checkpoint of an earlier stereocal, whose config lacks a key, was built with
-LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "refine": [], "aspect_input": False,
-                       "square_pixels": False}
+LEGACY_ARCHITECTURE = {"sweep": False, "sweep_alone": [], "aspect_input": False, "square_pixels": False}
 FUSIONS = ("late", "parallax")
 # with fusion "parallax": what the towers predict (and the derotation uses), and what sees the parallax too
 FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
@@ -137,7 +134,7 @@ class StereoNet(nn.Module):
 
     def __init__(self, backbone: str, shared: bool, weights: str, hidden, fusion: str = "late",
                  scaler: ParamScaler | None = None, derotate: bool = True, sweep: bool = False,
-                 sweep_alone: tuple = (), aspect: bool = False, refine: tuple = ()):
+                 sweep_alone: tuple = (), aspect: bool = False):
         super().__init__()
         self.left = build_backbone(backbone, weights or None)
         self.right = self.left if shared else build_backbone(backbone, weights or None)
@@ -155,10 +152,7 @@ class StereoNet(nn.Module):
         else:
             self.heads = ParamHeads(first, hidden, tower_names)
             self.scaler, self.parallax = scaler, ParallaxBranch(derotate)
-            self.refine = tuple(refine)
-            self.parallax_heads = ParamHeads(towers + self.parallax.features, hidden,
-                                             FROM_PARALLAX + tuple(f"{p}_residual" for p in refine))
-            self.refined = [PARAMS.index(p) for p in refine]
+            self.parallax_heads = ParamHeads(towers + self.parallax.features, hidden, FROM_PARALLAX)
             self.register_buffer("order", torch.tensor([(FROM_TOWERS + FROM_PARALLAX).index(p) for p in PARAMS]),
                                  persistent=False)
 
@@ -184,15 +178,8 @@ class StereoNet(nn.Module):
         g = self.parallax(batch["left"], batch["right"], K, p["pitch"])
         # the towers' features are context here, not trained by it: the towers learn K, d and pitch, the branch b and t
         second = self.parallax_heads(torch.cat([f.detach(), g], -1))
-        n = len(FROM_PARALLAX)
-        params = torch.cat([out["params"], second["params"][:, :n]], -1)[:, self.order]
-        log_scale = torch.cat([out["log_scale"], second["log_scale"][:, :n]], -1)[:, self.order]
-        if self.refine:   # the towers' value plus the branch's residual; σ is the branch's, of the refined value
-            k = self.refined
-            params = params.index_add(1, torch.tensor(k, device=params.device), second["params"][:, n:])
-            log_scale = log_scale.clone()
-            log_scale[:, k] = second["log_scale"][:, n:]
-        return {"params": params, "log_scale": log_scale,
+        return {"params": torch.cat([out["params"], second["params"]], -1)[:, self.order],
+                "log_scale": torch.cat([out["log_scale"], second["log_scale"]], -1)[:, self.order],
                 "rotation": out["rotation"]}
 
 
@@ -350,11 +337,6 @@ def model_config(overrides: dict) -> dict:
         config["sweep"] = config["model"] == "ugcl" and config["derotate"] is True
     if config["sweep"] and config["model"] != "ugcl":
         raise ValueError(f"sweep is for the two-tower ugcl model, not {config['model']!r}")
-    refine = config["refine"]
-    if not (isinstance(refine, list) and all(p in FROM_TOWERS for p in refine) and len(set(refine)) == len(refine)):
-        raise ValueError(f"refine must be a list of distinct parameters of {FROM_TOWERS}, got {refine!r}")
-    if refine and config["fusion"] != "parallax":
-        raise ValueError(f"refine {refine} needs the parallax branch (fusion is {config['fusion']!r})")
     alone = config["sweep_alone"]
     if not (isinstance(alone, list) and all(p in FROM_TOWERS for p in alone) and len(set(alone)) == len(alone)):
         raise ValueError(f"sweep_alone must be a list of distinct parameters of {FROM_TOWERS}, got {alone!r}")
@@ -373,7 +355,7 @@ def build_model(config: dict, stats: dict) -> CalibrationModel:
     if config["model"] == "ugcl":
         net = StereoNet(config["backbone"], config["shared_towers"], config["weights"], hidden, config["fusion"],
                         scaler, config["derotate"] is not False, config["sweep"], tuple(config["sweep_alone"]),
-                        config["aspect_input"], tuple(config["refine"]))
+                        config["aspect_input"])
     elif config["model"] == "deepfocal":
         net = DeepFocal(hidden)
     else:

@@ -67,23 +67,3 @@ def test_the_heads_read_the_original_aspect_when_asked(aspect_input):
           for scale in ([0.1, 0.1], [0.06, 0.08])]
     assert (not torch.isclose(fy[0], fy[1], rtol=1e-6)) == aspect_input
 
-
-
-def test_refine_adds_the_parallax_branchs_residual_to_the_towers_value():
-    model = build_model({"derotate": True, "refine": ["fy", "pitch"]}, STATS).eval()
-    batch = pair(2)
-    before = model(batch)
-    heads = model.net.parallax_heads
-    with torch.no_grad():   # the residual heads come after b, tx, ty, tz
-        heads.heads[5][-1].bias += 0.5
-        heads.heads[4][-1].bias -= 0.25
-    after = model(batch)
-    shift = after["params"] - before["params"]
-    expected = torch.zeros(10)
-    expected[PARAMS.index("pitch")], expected[PARAMS.index("fy")] = 0.5, -0.25
-    expected[PARAMS.index("fx")] = -0.25 * STATS["fy"]["std"] / STATS["fx"]["std"]   # fx is tied to fy
-    assert torch.allclose(shift, expected.expand(2, -1), atol=1e-5)
-    with pytest.raises(ValueError, match="parallax"):
-        build_model({"fusion": "late", "refine": ["pitch"]}, STATS)
-    with pytest.raises(ValueError, match="refine"):
-        build_model({"refine": ["b"]}, STATS)

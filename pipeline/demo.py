@@ -35,10 +35,11 @@ from pipeline.synth.cli import synth_cvgl
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
 DEMO_DEFAULTS = {
     "synth": {"episodes": 1750, "frames": 1, "size": 48, "seed": 0, "towns": ["Town01", "Town02", "Town03"],
-              "supersample": 2, "randomise": 0.0},
+              "supersample": 2, "randomise": 0.5},
     "ingest": {"size": 48, "shard_size": 64, "workers": 2, "seed": 0, "split": {"train": 0.6, "val": 0.1, "test": 0.3}},
     "train": {"model": "ugcl", "backbone": "small", "fusion": "parallax", "loss": "ugcl-vp-wc-r",
-              "weighting": "uncertainty", "epochs": 10, "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0},
+              "weighting": "uncertainty", "epochs": 10, "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0,
+              "augment": True},
 }
 
 

@@ -22,7 +22,7 @@ KEY = "Town01-ep0007-f00003"
 VALID = {"key": KEY, "params": {"fx": 40.0, "fy": 40.0, "px": 23.5, "py": 23.5, "b": 0.5, "d": 3.1, "tx": 0.1,
                                 "ty": -0.5, "tz": 0.02, "pitch": 0.05},
          "ref_pixels": [{"u": 14.1, "v": 40.3, "d": 3.1, "X": 6.0, "Y": 1.0, "Z": -1.2}], "image_size": [48, 48],
-         "dataset": "cvgl"}
+         "scale": [0.06, 0.08], "dataset": "cvgl"}
 
 anything = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
                         lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=4), inner,
@@ -44,7 +44,7 @@ def calib_files(draw) -> bytes:
         if draw(st.booleans()):
             calib["ref_pixels"][0][draw(st.sampled_from(["u", "v"]))] = draw(number)
     elif kind == "structure":
-        field = draw(st.sampled_from(["params", "ref_pixels", "image_size", "key"]))
+        field = draw(st.sampled_from(["params", "ref_pixels", "image_size", "scale", "key"]))
         if draw(st.booleans()):
             del calib[field]
         else:
@@ -66,6 +66,8 @@ def check_accepted(calib: dict) -> None:
     assert calib["ref_pixels"] and all(math.isfinite(r["u"]) and math.isfinite(r["v"]) for r in calib["ref_pixels"])
     width, height = calib["image_size"]
     assert isinstance(width, int) and isinstance(height, int) and width >= 1 and height >= 1
+    assert all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+               for x in calib["scale"]) and len(calib["scale"]) == 2
 
 
 @settings(max_examples=1000, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])

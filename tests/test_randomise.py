@@ -18,8 +18,8 @@ from pipeline.sources.cvgl import parse_params
 from pipeline.synth import appearance as ap
 from pipeline.synth import cli, cvgl, render
 from pipeline.synth import scene as sc
+from test_renderer import depth_agrees_with_ray_caster
 
-A = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], np.float64)   # optical from FLU, by hand
 # sha256 of LeftRGB_000000.png of Town01 episode 0 (1 frame), seed 3, 48 px, rendered before randomisation existed
 PLAIN_SHA256 = "2b9c8c0030602c28b372c92d506fbf0bc2387946eb9f3a332de118366b7f0cf5"
 FILES = ("params.txt", "truth.json", "LeftRGB_000000.png", "RightRGB_000000.png", "LeftDepth_000000.npy",
@@ -62,11 +62,6 @@ def test_randomised_render_is_deterministic_and_varies(tmp_path):
     assert np.abs(mean(a) - mean(c)).max() > 2.0
 
 
-def ray_through(K, world_from_flu, u, v):
-    d_opt = np.linalg.solve(K, [u, v, 1.0])
-    return world_from_flu @ A.T @ d_opt
-
-
 @pytest.mark.parametrize("town", ["Town02", "Town10"])
 def test_randomised_depth_matches_brute_force_ray_caster(town, tmp_path):
     """The layout jitter moves geometry: the stored depth must still be exact for the scene that truth.json
@@ -81,21 +76,7 @@ def test_randomised_depth_matches_brute_force_ray_caster(town, tmp_path):
     for side in ("left", "right"):
         rot, centre = (np.array(truth["frames"][0][f"{side}_{k}"]) for k in ("rot", "centre"))
         depth = np.load(folder / f"{side.title()}Depth_000000.npy")
-        (ids, _), = render.rasterize(scene, K, rot, centre, size, size)
-        checked = 0
-        for u, v in rng.integers(1, size - 1, (80, 2)):
-            if len(np.unique(ids[v - 1:v + 2, u - 1:u + 2])) > 1:
-                continue   # on an edge the coverage rule decides, not the geometry
-            direction = ray_through(K, rot, u, v)
-            dist, face = scene.intersect(centre, direction)
-            assert face == ids[v, u]
-            expected = dist / np.linalg.norm(direction)
-            if math.isinf(expected):
-                assert math.isinf(depth[v, u])
-            else:
-                assert depth[v, u] == pytest.approx(expected, rel=1e-5)
-            checked += 1
-        assert checked > 25
+        assert depth_agrees_with_ray_caster(scene, K, rot, centre, depth, 80, rng) > 25
 
 
 def test_training_draws_stay_in_their_ranges():

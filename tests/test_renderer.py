@@ -20,18 +20,13 @@ def ray_through(K, world_from_flu, u, v):
     return world_from_flu @ A.T @ d_opt, d_opt
 
 
-@pytest.mark.parametrize("town", list(sc.TOWN_STYLES))
-def test_depth_matches_brute_force_ray_caster(town):
-    scene = sc.build_scene(town, 5, x_range=(-20.0, 150.0))
-    size = 64
-    K = cvgl.intrinsics(75.0, size)
-    rot = np.eye(3)
-    centre = np.array([12.0, sc.rig_lateral(scene), 1.6])
-    rgb, depth = render.render_view(scene, K, rot, centre, size, size)
-    (ids, _), = render.rasterize(scene, K, rot, centre, size, size)
-    rng = np.random.default_rng(0)
+def depth_agrees_with_ray_caster(scene, K, rot, centre, depth, samples, rng) -> int:
+    """Assert the rasteriser's face ids and depth (H,W) at `samples` random pixels off edges equal the
+    brute-force ray caster's (Scene.intersect); returns how many pixels were checked."""
+    height, width = depth.shape
+    (ids, _), = render.rasterize(scene, K, rot, centre, height, width)
     checked = 0
-    for u, v in rng.integers(1, size - 1, (100, 2)):
+    for u, v in zip(rng.integers(1, width - 1, samples), rng.integers(1, height - 1, samples)):
         if len(np.unique(ids[v - 1:v + 2, u - 1:u + 2])) > 1:
             continue  # on an edge the rasteriser's coverage rule decides, not the geometry
         direction, d_opt = ray_through(K, rot, u, v)
@@ -43,7 +38,18 @@ def test_depth_matches_brute_force_ray_caster(town):
         else:
             assert depth[v, u] == pytest.approx(expected, rel=1e-5)
         checked += 1
-    assert checked > 30
+    return checked
+
+
+@pytest.mark.parametrize("town", list(sc.TOWN_STYLES))
+def test_depth_matches_brute_force_ray_caster(town):
+    scene = sc.build_scene(town, 5, x_range=(-20.0, 150.0))
+    size = 64
+    K = cvgl.intrinsics(75.0, size)
+    rot = np.eye(3)
+    centre = np.array([12.0, sc.rig_lateral(scene), 1.6])
+    rgb, depth = render.render_view(scene, K, rot, centre, size, size)
+    assert depth_agrees_with_ray_caster(scene, K, rot, centre, depth, 100, np.random.default_rng(0)) > 30
 
 
 def test_rendering_is_deterministic_and_towns_differ(tmp_path):

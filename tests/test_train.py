@@ -32,6 +32,10 @@ def shards(tmp_path_factory):
     return root / "shards"
 
 
+# the paper's network (manifests/ablation-cpu.toml): late fusion, no rotation sweep, two free focal heads
+PAPER_NETWORK = {"fusion": "late", "sweep": False, "aspect_input": False, "square_pixels": False}
+
+
 def run(shards, out, **overrides):
     config = train.make_config({"shards": str(shards), "out": str(out), "workers": 1, "batch_size": 32,
                                 **overrides})
@@ -51,7 +55,7 @@ def train_count(shards: Path) -> int:
 
 
 def test_overfits_a_few_hundred_samples(shards, tmp_path):
-    _, rows = run(shards, tmp_path / "overfit", loss="baseline", epochs=20, val_split="", fusion="late")
+    _, rows = run(shards, tmp_path / "overfit", loss="baseline", epochs=20, val_split="", **PAPER_NETWORK)
     first, last = rows[0]["train/cam"], rows[-1]["train/cam"]
     steps = sum(r["train_samples"] for r in rows) / 32
     assert rows[0]["train_samples"] == train_count(shards) // 32 * 32 and steps <= 120
@@ -62,7 +66,7 @@ def test_overfits_a_few_hundred_samples(shards, tmp_path):
 def test_every_loss_variant_beats_the_constant_predictor(shards, tmp_path, loss, record_property):
     """The paper's late fusion on 180 rigs learns fx and θp; b needs the parallax branch and about a thousand rigs
     (the slow test below, at the demo's budget)."""
-    _, rows = run(shards, tmp_path / loss, loss=loss, epochs=10, fusion="late")
+    _, rows = run(shards, tmp_path / loss, loss=loss, epochs=10, **PAPER_NETWORK)
     const = constant_predictor_mae(shards)
     final = {p: rows[-1][f"val/abs_err/{p}"] for p in const}
     record_property("val_mae", final)

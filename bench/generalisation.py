@@ -9,7 +9,7 @@ recipe, then scored, with the same weights (so the same budget), on:
 - Middlebury Motorcycle (real, N = 1): fx in original pixels against 994.978 px.
 Every row has the constant predictor (the training labels' mean) beside it. nMAE = MAE / mean |GT|.
 
-  .venv/bin/python bench/generalisation.py --out /tmp/gen [--seeds 0,1,2] [--set sweep=false] [--randomise]
+  .venv/bin/python bench/generalisation.py --out /tmp/gen [--seeds 0,1,2] [--set sweep=false] [--randomise 0.5]
 
 --set KEY=VALUE overrides a training setting (the value read as JSON when it parses: --set sweep=false).
 Data are rendered once per --out and reused by later runs with other --set values (--runs names them).

@@ -53,8 +53,10 @@ def augment_pair(left: torch.Tensor, right: torch.Tensor, settings: dict | None 
             "contrast": _uniform((b, 1, 1, 1), s["contrast"], left),
             "colour": _uniform((b, 3, 1, 1), s["colour"], left),
             "grey": torch.rand(b, 1, 1, 1, device=left.device) < s["grey"],
-            "perm": torch.stack([torch.randperm(3) if torch.rand(()) < s["channel_shuffle"] else torch.arange(3)
-                                 for _ in range(b)]).to(left.device)}
+            # a random permutation per pair (argsort of uniforms), the identity for the pairs not shuffled
+            "perm": torch.where(torch.rand(b, 1, device=left.device) < s["channel_shuffle"],
+                                torch.rand(b, 3, device=left.device).argsort(1),
+                                torch.arange(3, device=left.device).expand(b, 3))}
     out = []
     for x in (left, right):
         x = torch.gather(x, 1, pair["perm"][:, :, None, None].expand_as(x))

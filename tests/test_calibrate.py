@@ -202,6 +202,16 @@ def test_shards_and_network_prior_in_original_pixels(trained, rendered, tmp_path
     assert rows.loc["network", "pred_pitch"] == pytest.approx(pred.pred_pitch, rel=1e-5, abs=1e-7)
 
 
+def test_the_prior_of_a_non_square_pair_has_square_pixels(trained):
+    """The prior passes the resize factors to the network: a 4:3 image stretched to 48 x 48 gets fx = fy in the
+    original pixels (without them fx = fy in the stored ones: 4/3 apart)."""
+    rng = np.random.default_rng(0)
+    left, right = (rng.integers(0, 255, (180, 240, 3), dtype=np.uint8) for _ in range(2))
+    prior = calibrate.NetworkPrior(trained / "run", "last")(left, right)
+    assert prior["fx"][0] == pytest.approx(prior["fy"][0], rel=1e-5)
+    assert prior["fx"][1] == pytest.approx(prior["fy"][1], rel=1e-5)
+
+
 def test_a_plane_dominant_pair_gets_a_note_in_calibration_json():
     from model import solver
     result = solver.prior_result(solver.generic_prior(320, 240), 320, 240)

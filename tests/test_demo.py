@@ -28,6 +28,9 @@ def test_unknown_recipe_keys_are_errors(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--config", str(bad), "--out",
                         str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and "shardsize" in r.stderr
+    bad.write_text("[synth]\nrandomise = 1.5\n")
+    with pytest.raises(ValueError, match=r"randomise must be a share in \[0, 1\], got 1.5"):
+        demo.load_recipe(bad)
 
 
 def test_small_demo_runs_end_to_end(tmp_path):

@@ -813,14 +813,27 @@ def prior_result(prior: dict, width: int, height: int, reason: dict | None = Non
     flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
              "b_from_prior": True, "plane_dominant": False, **(reason or {})}
     R, T = _prior_pose(prior)
-    t = np.array([prior[k][0] for k in ("tx", "ty", "tz")])
+    t = _prior_translation(prior)
+    params = {**{n: prior[n][0] for n in PARAMS}, **dict(zip(("tx", "ty", "tz"), t.tolist()))}
     return SolveResult(
-        params={n: prior[n][0] for n in PARAMS}, sigma={n: prior[n][1] for n in PARAMS}, yaw=prior["yaw"][0],
+        params=params, sigma={n: prior[n][1] for n in PARAMS}, yaw=prior["yaw"][0],
         roll=prior["roll"][0], sigma_yaw=prior["yaw"][1], sigma_roll=prior["roll"][1], model="prior",
         sources={n: "prior" for n in COVARIANCE_NAMES}, inliers=0, sampson_rms_px=float("nan"), flags=flags,
         covariance=np.diag([prior[n][1] ** 2 for n in COVARIANCE_NAMES]), covariance_names=COVARIANCE_NAMES,
         R=R, T=-R @ np.array(camera.FLU_TO_OPTICAL) @ t, d_all=[prior["d"][0]] * refs,
         sigma_d_all=[prior["d"][1]] * refs)
+
+
+def _prior_translation(prior: dict) -> np.ndarray:
+    """t of a prior-only result: the prior's direction at the prior's length b.
+
+    A network predicts b and (tx, ty, tz) with separate heads, so |t| need not equal b; a calibration has one
+    baseline (b = |t|), and b is the prior's metric word on it. A zero t keeps the generic prior's direction.
+    """
+    t = np.array([prior[k][0] for k in ("tx", "ty", "tz")], np.float64)
+    norm = np.linalg.norm(t)
+    direction = t / norm if norm > 0 else np.array([0.0, -1.0, 0.0])
+    return direction * prior["b"][0]
 
 
 def _reference_pixels(reference_pixels, width: int, height: int) -> np.ndarray:

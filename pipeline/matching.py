@@ -109,16 +109,28 @@ def robust_models(x1: np.ndarray, x2: np.ndarray, config: dict) -> tuple:
     none = np.zeros(n, bool)
     if n < MIN_MODEL_MATCHES:
         return None, none, None, none
-    cv2.setRNGSeed(config["seed"])
-    F, mask_f = cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, config["f_threshold_px"], config["confidence"],
-                                       config["max_iters"])
+    F, mask_f = _robust_fit(lambda: cv2.findFundamentalMat(x1, x2, cv2.USAC_MAGSAC, config["f_threshold_px"],
+                                                           config["confidence"], config["max_iters"]), config)
     if F is None or F.shape != (3, 3):   # no model, or several stacked (7-point solutions)
         F, mask_f = None, None
-    cv2.setRNGSeed(config["seed"])
-    H, mask_h = cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, config["h_threshold_px"], maxIters=config["max_iters"],
-                                   confidence=config["confidence"])
+    H, mask_h = _robust_fit(lambda: cv2.findHomography(x1, x2, cv2.USAC_MAGSAC, config["h_threshold_px"],
+                                                       maxIters=config["max_iters"], confidence=config["confidence"]),
+                            config)
     inliers = lambda mask: none if mask is None else mask.ravel().astype(bool)
     return F, inliers(mask_f), H, inliers(mask_h)
+
+
+def _robust_fit(fit, config: dict) -> tuple:
+    """(model, mask) of one seeded MAGSAC++ fit; (None, None) where OpenCV finds none.
+
+    USAC asserts rather than returning nothing on some degenerate sets (e.g. a few matches, most of them the same
+    keypoint repeated at other SIFT orientations): that is this pair's lack of a model, not an error of the run.
+    """
+    cv2.setRNGSeed(config["seed"])
+    try:
+        return fit()
+    except cv2.error:
+        return None, None
 
 
 def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None) -> Matches:

@@ -9,7 +9,7 @@ import torch
 
 from model import camera, solver
 from model.parameters import PARAMS
-from pipeline import matching
+from pipeline import calibrate, matching
 from pipeline.sources import cvgl as cvgl_source
 from pipeline.synth import cvgl
 
@@ -293,3 +293,33 @@ def test_exact_correspondences_give_the_exact_rig():
     for value, truth in ((r.params["pitch"], -0.25), (r.roll, 0.02), (r.yaw, 0.04)):
         assert abs(value - truth) < 1e-4
     assert direction_error_deg(r, (0.5, -0.4, 0.3)) < 0.02
+
+
+def test_repeated_keypoints_give_no_model_not_an_error():
+    """A 48 px render's 13 matches, most of them one keypoint at several SIFT orientations: USAC asserts there.
+
+    That is the pair's lack of a model (the solver flags few matches), not the end of `pipeline calibrate`'s run.
+    """
+    x1 = np.array([[12.58, 36.91], [14.34, 26.22], [20.0, 25.42], [29.53, 22.97], [35.38, 26.18], [43.41, 30.33],
+                   [62.58, 28.25], [62.58, 28.25], [62.58, 28.25], [66.13, 39.7], [66.43, 21.22], [76.49, 21.33],
+                   [76.49, 21.33]])
+    x2 = np.array([[70.39, 42.74], [15.88, 18.0], [21.78, 18.77], [28.88, 15.72], [32.87, 17.96], [23.56, 30.49],
+                   [61.72, 22.18], [61.72, 22.18], [61.72, 22.18], [63.53, 34.95], [65.73, 13.31], [75.76, 14.05],
+                   [75.76, 14.05]])
+    F, inliers_f, H, inliers_h = matching.robust_models(x1, x2, matching.make_config())
+    assert F is None and not inliers_f.any() and inliers_f.shape == (13,)
+    result = solver.solve(make_matches(x1, x2, (85, 48)))
+    assert result.flags["few_matches"] or result.model != "general"
+
+
+def test_prior_only_result_has_one_baseline():
+    """With nothing to fit the result is the prior; a network's b and t heads disagree (|t| != b), a calibration
+    does not: t keeps the prior's direction at the prior's b, and calibration.json validates."""
+    prior = {"b": (0.64, 0.05), "tx": (0.24, 0.1), "ty": (-0.5, 0.1), "tz": (0.1, 0.1)}
+    result = solver.solve(make_matches(np.zeros((0, 2)), np.zeros((0, 2)), (48, 48)), prior)
+    t = np.array([result.params[k] for k in ("tx", "ty", "tz")])
+    assert result.model == "prior" and result.flags["few_matches"]
+    assert np.linalg.norm(t) == pytest.approx(0.64, rel=1e-12)
+    assert t / np.linalg.norm(t) == pytest.approx(np.array([0.24, -0.5, 0.1]) / np.linalg.norm([0.24, -0.5, 0.1]))
+    assert result.T / np.linalg.norm(result.T) == pytest.approx(-result.R @ np.array(camera.FLU_TO_OPTICAL) @ t / 0.64)
+    calibrate.to_calibration(result, (48, 48), [(10.0, 40.0)]).validate()

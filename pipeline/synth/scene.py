@@ -146,6 +146,12 @@ class Scene:
         return float(dist[best]), best
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of two 3-vectors: np.cross's own formula without its per-call overhead (a scene has some 80 000
+    quads' worth of calls, two thirds of a 48 px render's time)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 class _Builder:
     def __init__(self):
         self.rows = []
@@ -155,12 +161,12 @@ class _Builder:
         normal = np.asarray(normal, np.float64)
         normal = normal / np.linalg.norm(normal)
         # wind the corners counter-clockwise seen from the front (the normal side)
-        if np.dot(np.cross(corners[1] - corners[0], corners[2] - corners[0]), normal) < 0:
+        if np.dot(_cross(corners[1] - corners[0], corners[2] - corners[0]), normal) < 0:
             corners = corners[::-1].copy()
         s = np.asarray(tex_s if tex_s is not None else corners[1] - corners[0], np.float64)
         s = s - np.dot(s, normal) * normal
         s /= np.linalg.norm(s)
-        t = np.cross(normal, s)
+        t = _cross(normal, s)
         origin = corners.min(axis=0) if material in (FACADE,) else corners[0]
         self.rows.append((corners, normal, material, np.asarray(color, np.float64), origin, s, t,
                           np.asarray(param, np.float64)))

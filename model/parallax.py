@@ -24,6 +24,22 @@ def grey(images: torch.Tensor) -> torch.Tensor:
     return (0.299 * images[:, 0] + 0.587 * images[:, 1] + 0.114 * images[:, 2]).unsqueeze(1)
 
 
+def box_mean(x: torch.Tensor, patch: int) -> torch.Tensor:
+    """(..., H, W) -> (..., H - patch + 1, W - patch + 1): the mean of each patch x patch window (no padding).
+
+    Separable sums of shifted slices: on the (B, candidates, H, W) cost volume of block_match, 3x faster on
+    the CPU than avg_pool2d, whose (patch, 1) and (1, patch) kernels took half of a 48 px training step.
+    """
+    h, w = x.shape[-2] - patch + 1, x.shape[-1] - patch + 1
+    rows = x[..., :h, :].clone()
+    for k in range(1, patch):
+        rows += x[..., k:k + h, :]
+    out = rows[..., :w].clone()
+    for k in range(1, patch):
+        out += rows[..., k:k + w]
+    return out / (patch * patch)
+
+
 def block_match(left: torch.Tensor, right: torch.Tensor, radius: int, patch: int = 5,
                 temperature: float = 0.05) -> torch.Tensor:
     """Dense displacement left -> right: normalised cross-correlation of grey patches, soft-argmax over a window.
@@ -39,9 +55,8 @@ def block_match(left: torch.Tensor, right: torch.Tensor, radius: int, patch: int
     if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 1:
         raise ValueError(f"expected two equal (B,1,H,W) images, got {tuple(left.shape)} and {tuple(right.shape)}")
 
-    def box(x):   # separable mean over the patch; the border replicated, so that it is not an edge
-        x = nn.functional.pad(x, (patch // 2,) * 4, mode="replicate")
-        return nn.functional.avg_pool2d(nn.functional.avg_pool2d(x, (patch, 1), 1), (1, patch), 1)
+    def box(x):   # mean over the patch; the border replicated, so that it is not an edge
+        return box_mean(nn.functional.pad(x, (patch // 2,) * 4, mode="replicate"), patch)
 
     def standardise(x):
         mean = box(x)

@@ -158,13 +158,15 @@ class RotationSweep(nn.Module):
                 warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
                 warp = torch.sparse_csr_tensor(self.warp_rows, self.warp_cols, self.warp_weights, self.warp_shape,
                                                check_invariants=False)
-            warped = (warp @ hr.T).T.reshape(b, n, -1)                                  # (B,N,S²), 0 off valid
-            # the five moments of each (hypothesis, cell) as matrix products: no (B,N,S²) temporaries but one
+            # (N,S²,B), 0 off valid: kept in the sparse product's own layout (a (B,N,S²) copy cost a third of this)
+            warped = (warp @ hr.T).view(n, -1, b)
+            # the five moments of each (hypothesis, cell) as matrix products, (B,N,cells²) each
             sum_l = (hl @ self.inside).view(b, n, -1)
             sum_ll = ((hl * hl) @ self.inside).view(b, n, -1)
-            sum_r = warped @ self.cell
-            sum_lr = torch.bmm(warped, hl.unsqueeze(-1) * self.cell)
-            sum_rr = warped.square_() @ self.cell
+            per_cell = lambda x: (x.transpose(1, 2) @ self.cell).transpose(0, 1)
+            sum_r = per_cell(warped)
+            sum_lr = per_cell(warped * hl.T)
+            sum_rr = per_cell(warped.square_())
             count = self.count.clamp_min(1.0)
             cov = sum_lr - sum_l * sum_r / count
             var = (sum_ll - sum_l ** 2 / count).clamp_min(0) * (sum_rr - sum_r ** 2 / count).clamp_min(0)

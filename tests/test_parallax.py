@@ -11,7 +11,7 @@ import torch
 from model import camera
 from model.losses import build_loss
 from model.network import PARAMS, build_model
-from model.parallax import ParallaxBranch, block_match, grey
+from model.parallax import ParallaxBranch, block_match, box_mean, grey
 from pipeline.synth import cvgl
 
 SIZE = 64
@@ -179,3 +179,17 @@ def test_parallax_model_learns_b_on_a_small_set():
     constant = (b_true - stats["b"]["mean"]).abs().mean().item()
     print(f"\nheld-out b MAE {error:.4f} m, the constant predictor's {constant:.4f} m ({error / constant:.2f})")
     assert error < 0.4 * constant, (error, constant)
+
+
+def test_box_mean_is_opencvs_box_filter():
+    """box_mean (block matching's patch mean) against cv2.blur on the valid interior, for odd and even patches."""
+    rng = np.random.default_rng(0)
+    image = rng.random((2, 3, 17, 23)).astype(np.float32)
+    for patch in (1, 4, 5):
+        ours = box_mean(torch.from_numpy(image), patch).numpy()
+        assert ours.shape == (2, 3, 17 - patch + 1, 23 - patch + 1)
+        lo = patch // 2                    # cv2.blur's window for an even size: anchor at its centre (size // 2)
+        for b in range(2):
+            for c in range(3):
+                ref = cv2.blur(image[b, c], (patch, patch), borderType=cv2.BORDER_REFLECT)
+                np.testing.assert_allclose(ours[b, c], ref[lo:lo + ours.shape[2], lo:lo + ours.shape[3]], atol=2e-7)

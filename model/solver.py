@@ -428,7 +428,10 @@ def _essential_starts(x1: np.ndarray, x2: np.ndarray, focals, pp: np.ndarray, co
     for f in focals:
         K = np.array([[f, 0, pp[0]], [0, f, pp[1]], [0, 0, 1.0]])
         cv2.setRNGSeed(0)
-        E, mask = cv2.findEssentialMat(x1, x2, K, cv2.USAC_MAGSAC, 0.999, config["poselib_threshold_px"])
+        try:
+            E, mask = cv2.findEssentialMat(x1, x2, K, cv2.USAC_MAGSAC, 0.999, config["poselib_threshold_px"])
+        except cv2.error:   # USAC asserts on some degenerate sets (see matching.robust_models): no start at this f
+            continue
         if E is None or E.shape != (3, 3):
             continue
         _, R, T, _ = cv2.recoverPose(E, x1, x2, K, mask=mask)

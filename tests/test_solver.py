@@ -323,3 +323,13 @@ def test_prior_only_result_has_one_baseline():
     assert t / np.linalg.norm(t) == pytest.approx(np.array([0.24, -0.5, 0.1]) / np.linalg.norm([0.24, -0.5, 0.1]))
     assert result.T / np.linalg.norm(result.T) == pytest.approx(-result.R @ np.array(camera.FLU_TO_OPTICAL) @ t / 0.64)
     calibrate.to_calibration(result, (48, 48), [(10.0, 40.0)]).validate()
+
+
+def test_an_essential_fit_that_opencv_refuses_costs_a_start_not_the_solve(monkeypatch):
+    """USAC's assertion inside findEssentialMat (degenerate sets) drops that focal start; the solve goes on."""
+    def refuse(*args, **kwargs):
+        raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")
+
+    monkeypatch.setattr(solver.cv2, "findEssentialMat", refuse)
+    result = solver.solve(synthetic_matches())
+    assert result.model == "general" and abs(result.params["fx"] / 220.0 - 1) < 0.015

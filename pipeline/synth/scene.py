@@ -147,8 +147,8 @@ class Scene:
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b of two 3-vectors: np.cross's own formula without its per-call overhead (a scene has some 80 000
-    quads' worth of calls, two thirds of a 48 px render's time)."""
+    """a x b of two 3-vectors: np.cross's own formula without its per-call overhead (two calls per quad, some
+    2000 per scene: with np.cross, scene building was two thirds of a 48 px render's time)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 

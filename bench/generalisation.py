@@ -69,9 +69,26 @@ def scores(predictions: Path) -> dict:
         out[who] = {p: {"MAE": s[who]["MAE"][p], "nMAE": s[who]["nMAE"][p]} for p in REPORTED}
     for p in ("fx", "pitch"):   # σ: does its 68 % interval still hold 68 % off the training distribution?
         out[f"inside68_{p}"] = sigma_eval.coverage(frame[f"pred_{p}"] - frame[f"gt_{p}"], frame[f"sigma_{p}"], 0.68)
+    out["by_pitch"] = by_pitch(frame)
     gt, pred = frame["gt_fx"].to_numpy(), frame["pred_fx"].to_numpy()
     out["pearson_fx"] = float(np.corrcoef(gt, pred)[0, 1]) if len(frame) > 2 and pred.std() > 0 else float("nan")
     out["pred_fx_std_over_gt_std"] = float(pred.std() / gt.std()) if gt.std() > 0 else float("nan")
+    return out
+
+
+PITCH_BINS_DEG = (0, 5, 10, 20, 40)   # |relative pitch| bins: f is unseen by the pair's rotation below about 5 deg
+
+
+def by_pitch(frame) -> dict:
+    """fx nMAE and θp MAE (deg) per |true θp| bin: where the errors are (a large relative pitch: less overlap)."""
+    pitch = np.degrees(np.abs(frame["gt_pitch"].to_numpy()))
+    out = {}
+    for lo, hi in zip(PITCH_BINS_DEG[:-1], PITCH_BINS_DEG[1:]):
+        rows = frame[(pitch >= lo) & (pitch < hi)]
+        if len(rows):
+            fx_nmae = (rows["pred_fx"] - rows["gt_fx"]).abs().sum() / rows["gt_fx"].abs().sum()
+            pitch_mae = np.degrees((rows["pred_pitch"] - rows["gt_pitch"]).abs().mean())
+            out[f"{lo}-{hi}"] = {"N": len(rows), "fx_nMAE": float(fx_nmae), "pitch_MAE_deg": float(pitch_mae)}
     return out
 
 

@@ -29,11 +29,11 @@ from model.parameters import PARAMS, to_display
 from pipeline import evaluate, ingest, sigma_eval, train
 from pipeline.convert import write_motorcycle
 from pipeline.demo import DEMO_DEFAULTS
-from pipeline.synth import scene
 from pipeline.synth.cli import synth_cvgl
 
 MIDDLEBURY_FX = 994.978     # px at the original 741 px width (scikit-image's Motorcycle calibration)
 REPORTED = ("fx", "fy", "pitch", "b", "d")
+SETS = ("intown", "crosstown", "style")   # the rendered test sets (render's keys); Middlebury is scored apart
 
 
 def render(out: Path, args) -> dict:
@@ -42,8 +42,6 @@ def render(out: Path, args) -> dict:
             "crosstown": (["Town03"], args.test_episodes, 1, {"test": 1.0}),
             "style": (["Town10"], args.test_episodes, 2, {"test": 1.0})}
     shards = {}
-    if "Town10" not in getattr(scene, "HELDOUT_STYLES", {}):
-        del sets["style"]   # a renderer without the held-out style
     for name, (towns, episodes, seed, split) in sets.items():
         raw, dst = out / "raw" / name, out / "shards" / name
         if not (dst / "manifest.json").exists():
@@ -107,9 +105,8 @@ def run_seed(seed: int, shards: dict, out: Path, overrides: dict, epochs: int) -
         train.train(train.make_config(config), progress=True)
         (run / "bench_train_s.txt").write_text(f"{time.time() - start:.1f}\n")
     result = {"train_s": float((run / "bench_train_s.txt").read_text())}
-    for name in ("intown", "crosstown", "style"):
-        if (shards[name] / "manifest.json").exists():
-            result[name] = scores(evaluate.predict(run, str(shards[name]), run / f"eval-{name}", progress=False))
+    for name in SETS:
+        result[name] = scores(evaluate.predict(run, str(shards[name]), run / f"eval-{name}", progress=False))
     result["middlebury_fx_px"] = middlebury_fx(evaluate.predict(run, str(shards["middlebury"]),
                                                                 run / "eval-middlebury", progress=False))
     return result
@@ -120,19 +117,16 @@ def summarise(results: list[dict]) -> dict:
         return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
     summary = {}
-    for name in ("intown", "crosstown", "style"):
-        if name not in results[0]:
-            continue
+    for name in SETS:
         summary[name] = {"N": results[0][name]["N"], **{k: mean([r[name][k] for r in results])
                                                         for k in ("pearson_fx", "inside68_fx", "inside68_pitch")}}
         for who in ("model", "constant"):
             summary[name][who] = {p: {m: mean([r[name][who][p][m] for r in results]) for m in ("MAE", "nMAE")}
                                   for p in REPORTED}
-    for name in ("crosstown", "style"):
-        if name in summary:
-            summary[f"{name}_over_intown_nMAE"] = {
-                p: float(np.mean([r[name]["model"][p]["nMAE"] / r["intown"]["model"][p]["nMAE"] for r in results]))
-                for p in ("fx", "pitch")}
+    for name in SETS[1:]:
+        summary[f"{name}_over_intown_nMAE"] = {
+            p: float(np.mean([r[name]["model"][p]["nMAE"] / r["intown"]["model"][p]["nMAE"] for r in results]))
+            for p in ("fx", "pitch")}
     summary["middlebury_fx_px"] = mean([r["middlebury_fx_px"] for r in results])
     summary["middlebury_fx_rel_err"] = float(np.mean([abs(r["middlebury_fx_px"] / MIDDLEBURY_FX - 1)
                                                       for r in results]))
@@ -144,9 +138,7 @@ def markdown(summary: dict, seeds: list) -> str:
             + " | r(fx) | 68 % holds fx | 68 % holds θp |")
     lines = [f"Mean ± std over seeds {seeds}; fx, fy, d in px at the stored size, θp in degrees, b in m.", "",
              head, "|---|---|---|" + "---|---|" * len(REPORTED) + "---|---|---|"]
-    for name in ("intown", "crosstown", "style"):
-        if name not in summary:
-            continue
+    for name in SETS:
         s = summary[name]
         for who in ("model", "constant"):
             cells = [f"{s[who][p]['MAE'][0]:.3g} ± {s[who][p]['MAE'][1]:.2g} | {s[who][p]['nMAE'][0]:.3f}"

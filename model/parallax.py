@@ -40,6 +40,12 @@ def box_mean(x: torch.Tensor, patch: int) -> torch.Tensor:
     return out / (patch * patch)
 
 
+def local_mean(x: torch.Tensor, patch: int) -> torch.Tensor:
+    """(B,C,H,W) -> (B,C,H,W): the mean of the odd patch x patch window around each pixel, the border replicated
+    (so that it is not an edge)."""
+    return box_mean(nn.functional.pad(x, (patch // 2,) * 4, mode="replicate"), patch)
+
+
 def block_match(left: torch.Tensor, right: torch.Tensor, radius: int, patch: int = 5,
                 temperature: float = 0.05) -> torch.Tensor:
     """Dense displacement left -> right: normalised cross-correlation of grey patches, soft-argmax over a window.
@@ -55,19 +61,16 @@ def block_match(left: torch.Tensor, right: torch.Tensor, radius: int, patch: int
     if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 1:
         raise ValueError(f"expected two equal (B,1,H,W) images, got {tuple(left.shape)} and {tuple(right.shape)}")
 
-    def box(x):   # mean over the patch; the border replicated, so that it is not an edge
-        return box_mean(nn.functional.pad(x, (patch // 2,) * 4, mode="replicate"), patch)
-
     def standardise(x):
-        mean = box(x)
-        return (x - mean) / (box((x - mean) ** 2).sqrt() + 1e-2)
+        mean = local_mean(x, patch)
+        return (x - mean) / (local_mean((x - mean) ** 2, patch).sqrt() + 1e-2)
 
     h, w = left.shape[-2:]
     zl = standardise(left)
     zr = nn.functional.pad(standardise(right), (radius,) * 4)
     offsets = [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)]
-    cost = box(torch.cat([zl * zr[:, :, radius + dy:radius + dy + h, radius + dx:radius + dx + w]
-                          for dy, dx in offsets], 1))
+    cost = local_mean(torch.cat([zl * zr[:, :, radius + dy:radius + dy + h, radius + dx:radius + dx + w]
+                                 for dy, dx in offsets], 1), patch)
     prob = torch.softmax(cost / temperature, 1)
     off = torch.tensor(offsets, dtype=prob.dtype, device=prob.device)
     dv = (prob * off[:, 0].view(1, -1, 1, 1)).sum(1, keepdim=True)

@@ -32,7 +32,7 @@ from torch import nn
 from model import camera
 from model.backbones import conv_bn
 from model.config import check_keys
-from model.parallax import grey
+from model.parallax import grey, local_mean
 
 # Defaults of RotationSweep; one comment per key.
 SWEEP_DEFAULTS = {
@@ -63,8 +63,7 @@ def sweep_homographies(size: int, focal: torch.Tensor, pitch: torch.Tensor) -> t
 
 def high_pass(images: torch.Tensor) -> torch.Tensor:
     """(B,1,H,W) grey minus its 5x5 box blur: edges and texture, not the sky's gradient or the exposure."""
-    blurred = nn.functional.avg_pool2d(nn.functional.pad(images, (2, 2, 2, 2), mode="replicate"), 5, 1)
-    return images - blurred
+    return images - local_mean(images, 5)
 
 
 def bilinear_matrix(grid: torch.Tensor, valid: torch.Tensor, size: int) -> torch.Tensor:

@@ -30,7 +30,7 @@ from model.parameters import DISPLAY_UNITS, to_display
 from pipeline import evaluate, ingest, review, train
 from pipeline.cli import command_parser, report_error
 from pipeline.recipe import merge_recipe
-from pipeline.synth.cli import synth_cvgl
+from pipeline.synth.cli import check_share, synth_cvgl
 
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
 DEMO_DEFAULTS = {
@@ -46,8 +46,10 @@ DEMO_DEFAULTS = {
 def load_recipe(path: Path | None) -> dict:
     recipe = copy.deepcopy(DEMO_DEFAULTS) if path is None else merge_recipe(DEMO_DEFAULTS, path, ("ingest", "train"))
     share = recipe["synth"]["randomise"]
-    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
-        raise ValueError(f"{path}: [synth] randomise must be a share in [0, 1], got {share!r}")
+    try:
+        check_share(share)
+    except ValueError:
+        raise ValueError(f"{path}: [synth] randomise must be a share in [0, 1], got {share!r}") from None
     ingest.make_config(recipe["ingest"])  # unknown ingest and train keys are errors too
     train.make_config({**recipe["train"], "shards": "-", "out": "-"})
     return recipe

@@ -30,7 +30,8 @@ import pyarrow.parquet as pq
 import torch
 
 from model.losses import projection_proxies, reference_points
-from model.network import ARCHITECTURE_KEYS, LEGACY_ARCHITECTURE, CheckpointError, build_model, load_weights, read_checkpoint
+from model.network import (ARCHITECTURE_KEYS, LEGACY_ARCHITECTURE, CheckpointError, build_model, load_weights,
+                           read_checkpoint)
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
 from pipeline.cli import command_parser, non_negative_int, positive_int, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards

@@ -309,7 +309,7 @@ def test_repeated_keypoints_give_no_model_not_an_error():
     F, inliers_f, H, inliers_h = matching.robust_models(x1, x2, matching.make_config())
     assert F is None and not inliers_f.any() and inliers_f.shape == (13,)
     result = solver.solve(make_matches(x1, x2, (85, 48)))
-    assert result.flags["few_matches"] or result.model != "general"
+    assert result.model == "prior" and result.flags["few_matches"]
 
 
 def test_prior_only_result_has_one_baseline():

@@ -72,14 +72,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_share(value) -> float:
+    """A share of randomised episodes: a number in [0, 1] (not a bool); ValueError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"expected a share in [0, 1], got {value!r}")
+    return float(value)
+
+
 def _share(text: str) -> float:
     try:
-        value = float(text)
+        return check_share(float(text))
     except ValueError:
-        value = -1.0
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}")
-    return value
+        raise argparse.ArgumentTypeError(f"expected a share in [0, 1], got {text!r}") from None
 
 
 def randomised(share: float, seed: int, episode: int) -> bool:
@@ -90,7 +94,7 @@ def randomised(share: float, seed: int, episode: int) -> bool:
 def _one(episode: int, out: Path, towns: list, frames: int, size: int, seed: int, supersample: int,
          randomise: float = 0.0) -> str:
     return str(cvgl.write_episode(out, towns[episode % len(towns)], episode, frames, size, seed, supersample,
-                                  randomise=randomised(float(randomise), seed, episode)))
+                                  randomise=randomised(randomise, seed, episode)))
 
 
 def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int = 0, towns: list | None = None,
@@ -101,10 +105,11 @@ def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int
     randomise: the share of episodes with domain randomisation (cvgl.write_episode; True = 1), each episode's
     own draw; a held-out town's episodes are drawn within its own ranges either way.
     """
+    share = check_share(float(randomise))   # before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     job = partial(_one, out=out, towns=list(towns or TOWN_STYLES), frames=frames, size=size, seed=seed,
-                  supersample=supersample, randomise=randomise)
+                  supersample=supersample, randomise=share)
     folders = []
     with progress_bar(total=episodes * frames, desc="synth cvgl", unit="pair", enabled=progress) as bar:
         if workers > 1 and episodes > 1:

@@ -137,7 +137,8 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
             np.save(folder / frame_name(f"{side}Depth", i, "npy"), depth)
     truth = {
         "town": town, "style": scene.style["style"], "scene_seed": scene_seed, "episode": episode, "seed": seed,
-        "size": size, "width": width, "height": size, "K": K.tolist(), "params": rig["params"], "rig": {k: v for k, v in rig.items() if k != "params"},
+        "size": size, "width": width, "height": size, "K": K.tolist(), "params": rig["params"],
+        "rig": {k: v for k, v in rig.items() if k != "params"},
         "x_range": [-20.0, x_start + travel + 180.0],
         "frames": [{k: np.asarray(v).tolist() for k, v in pose.items()} for pose in poses],
     }

@@ -2,9 +2,15 @@
 Run by hand, not as a test:
 
     .venv/bin/python bench/solver.py [--seed 21] [--episodes 100] [--size 300] [--mode both] [--root DIR]
+                                     [--towns Town10] [--matches truth --noise 0.1]
 
 Renders (or reuses under --root) one-frame CVGL episodes at --size px with a seed of their own (21 is the held-out
-seed of the figures we report; tune on another, e.g. 7), matches each pair at that size and solves it:
+seed of the figures we report; tune on another, e.g. 7) of --towns (default the training styles; Town10 is the
+renderer's held-out style), matches each pair at that size and solves it. The matches are SIFT's
+(pipeline/matching.py, what `pipeline calibrate` uses) or, with --matches truth, the true correspondences of a
+grid of right pixels (from the renderer's depth) with Gaussian noise of --noise px per coordinate, through the
+same robust fits: how well the pair's geometry could give the calibration at that size with matches of that
+accuracy (the bound of any matcher, learned or not). Priors:
 - geometry: weak generic priors only (solver.generic_prior);
 - prior: a simulated network prior, fx ~ truth (1 + N(0, 0.1)), pitch ~ truth + N(0, 3 deg), b ~ truth
   (1 + N(0, 0.1)), each with that width as its sigma (the other parameters keep the generic prior).
@@ -32,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from model import camera, solver  # noqa: E402
 from pipeline import matching  # noqa: E402
+from pipeline.decode import RejectError  # noqa: E402
 from pipeline.sources import cvgl as cvgl_source  # noqa: E402
 from pipeline.synth.cli import synth_cvgl  # noqa: E402
 from pipeline.sources.cvgl import camera_parameters  # noqa: E402
@@ -73,12 +80,24 @@ def errors_of(result: solver.SolveResult, truth: dict) -> dict:
     out = {"fx_rel": abs(p["fx"] - truth["fx"]) / truth["fx"], "pitch_deg": math.degrees(abs(p["pitch"] -
                                                                                              truth["pitch"])),
            "t_deg": math.degrees(math.acos(max(-1.0, min(1.0, cos)))), "d_abs": abs(p["d"] - truth["d"]),
-           "d_true": truth["d"], "model": result.model, "f_unobservable": bool(result.flags["f_unobservable"]),
+           "d_true": truth["d"], "pitch_true_deg": math.degrees(truth["pitch"]), "model": result.model, "f_unobservable": bool(result.flags["f_unobservable"]),
            "answered": all(math.isfinite(v) and v > 0 for v in s.values()), "seconds": result.seconds}
     for name in ("fx", "pitch", "b", "d", "tx", "ty", "tz"):
         out[f"in_sigma_{name}"] = abs(p[name] - truth[name]) <= s[name]
         out[f"z_{name}"] = abs(p[name] - truth[name]) / s[name]
     return out
+
+
+PITCH_BINS_DEG = (0, 5, 10, 20, 40)   # |true relative pitch| bins, bench/generalisation.py's
+
+
+def by_pitch(fx_rel: np.ndarray, pitch_deg: np.ndarray) -> dict:
+    """Mean fx relative error and N per |true pitch| bin: a pair without relative rotation says nothing of f."""
+    bins = {}
+    for lo, hi in zip(PITCH_BINS_DEG[:-1], PITCH_BINS_DEG[1:]):
+        m = (np.abs(pitch_deg) >= lo) & (np.abs(pitch_deg) < hi)
+        bins[f"{lo}-{hi}"] = {"N": int(m.sum()), "mean": float(fx_rel[m].mean()) if m.any() else None}
+    return bins
 
 
 def summarise(rows: list) -> dict:
@@ -92,6 +111,7 @@ def summarise(rows: list) -> dict:
             "d_nMAE": float(col("d_abs").mean() / np.abs(col("d_true")).mean()),
             "fraction_in_1sigma": {n: float(col(f"in_sigma_{n}").mean())
                                    for n in ("fx", "pitch", "b", "d", "tx", "ty", "tz")},
+            "fx_rel_error_by_pitch": by_pitch(fx, col("pitch_true_deg")),
             "fails": int(sum(r["model"] == "prior" for r in rows)),
             "models": {m: int(sum(r["model"] == m for r in rows)) for m in ("general", "rotation", "prior")},
             "f_unobservable": int(col("f_unobservable").sum()),
@@ -99,21 +119,54 @@ def summarise(rows: list) -> dict:
             "seconds_per_pair": float(col("seconds").mean())}
 
 
+def true_matches(folder: Path, truth: dict, noise_px: float, rng: np.random.Generator, step: int) -> matching.Matches:
+    """Matches of every `step`-th right pixel with its true left pixel (the right depth back-projected by the
+    true rig and projected into the left camera), each coordinate plus N(0, noise_px), fitted as SIFT's are."""
+    depth = np.load(folder / "RightDepth_000000.npy").astype(np.float64)
+    h, w = depth.shape
+    v, u = np.mgrid[step // 2:h:step, step // 2:w:step]
+    uv = np.stack([u.ravel(), v.ravel()], -1).astype(np.float64)
+    z = depth[v.ravel(), u.ravel()]
+    uv, z = uv[np.isfinite(z) & (z > 0)], z[np.isfinite(z) & (z > 0)]
+    f64 = lambda *x: camera.as_float64([list(x)])
+    K = camera.intrinsics_matrix(*(camera.as_float64([truth[k]]) for k in ("fx", "fy", "px", "py")))
+    t, pitch, b = f64(truth["tx"], truth["ty"], truth["tz"]), camera.as_float64([truth["pitch"]]), camera.as_float64([truth["b"]])
+    d = camera.depth_to_disparity(camera.as_float64(z)[None], K[:, 0, 0], b)
+    points = camera.disparity_to_points(camera.as_float64(uv)[None], d, K, b, pitch, t)
+    left, depth_left = camera.project_points(camera.camera_projection_matrix(K, camera.as_float64([0.0]),
+                                                                              f64(0.0, 0.0, 0.0)), points)
+    left, depth_left = left[0].numpy(), depth_left[0].numpy()
+    seen = (depth_left > 0) & (left[:, 0] >= 0) & (left[:, 0] <= w - 1) & (left[:, 1] >= 0) & (left[:, 1] <= h - 1)
+    x1 = left[seen] + rng.normal(0.0, noise_px, left[seen].shape)
+    x2 = uv[seen] + rng.normal(0.0, noise_px, uv[seen].shape)
+    F, inliers_f, H, inliers_h = matching.robust_models(x1, x2, matching.make_config())
+    return matching.Matches(x1, x2, inliers_f, inliers_h, F, H, (w, h), (len(x1), len(x2)))
+
+
 def run(root: Path, episodes: int, size: int, seed: int, modes: list, workers: int, config: dict | None = None,
-        rows_out: Path | None = None) -> dict:
+        rows_out: Path | None = None, towns: list | None = None, truth_noise: float | None = None) -> dict:
     folders = sorted(root.glob("*/episode_*"))
     if len(folders) < episodes:
-        synth_cvgl(root, episodes, 1, size, seed, workers=workers, progress=False)
+        synth_cvgl(root, episodes, 1, size, seed, towns=towns, workers=workers, progress=False)
         folders = sorted(root.glob("*/episode_*"))
     folders = sorted(folders, key=lambda f: f.name)[:episodes]
     rows = {mode: [] for mode in modes}
+    skipped = []
     for folder in folders:
-        truth = truth_of(folder)
+        try:
+            truth = truth_of(folder)
+        except RejectError as err:   # as the ingest would: no label for this pair (e.g. no reference pixel)
+            skipped.append(f"{folder.name}: {err.reason}")
+            continue
         left, right = (cv2.imread(str(folder / f"{s}RGB_000000.png")) for s in ("Left", "Right"))
         started = time.perf_counter()
-        matches = matching.match_pair(left, right)
-        match_seconds = time.perf_counter() - started
         episode = int(folder.name.split("_")[-1])
+        if truth_noise is None:
+            matches = matching.match_pair(left, right)
+        else:
+            matches = true_matches(folder, truth, truth_noise, np.random.default_rng([seed, episode, 5]),
+                                   max(1, round(left.shape[0] / 40)))
+        match_seconds = time.perf_counter() - started
         for mode in modes:
             prior = simulated_prior(truth, np.random.default_rng([seed, episode, 99])) if mode == "prior" else None
             result = solver.solve(matches, prior, reference_pixels=[truth["ref"]], config=config)
@@ -121,7 +174,8 @@ def run(root: Path, episodes: int, size: int, seed: int, modes: list, workers: i
             rows[mode].append({"episode": episode, **errors_of(result, truth)})
     if rows_out is not None:
         rows_out.write_text(json.dumps(rows, indent=0))
-    return {"seed": seed, "size": size, "episodes": len(folders), "root": str(root),
+    return {"seed": seed, "size": size, "episodes": len(folders), "root": str(root), "towns": towns or "training",
+            "matches": "sift" if truth_noise is None else f"truth + N(0, {truth_noise} px)", "skipped": skipped,
             **{mode: summarise(r) for mode, r in rows.items()}}
 
 
@@ -135,11 +189,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
     parser.add_argument("--config", type=json.loads, default=None, help="solver settings as JSON (model/solver.py)")
     parser.add_argument("--rows", type=Path, default=None, help="also write every pair's errors here (JSON)")
+    parser.add_argument("--towns", type=lambda s: s.split(","), default=None,
+                        help="comma-separated towns to render (default the training styles; Town10: held-out style)")
+    parser.add_argument("--matches", choices=("sift", "truth"), default="sift",
+                        help="SIFT's matches (default) or the true correspondences plus --noise")
+    parser.add_argument("--noise", type=float, default=0.0, help="with --matches truth: noise px per coordinate")
     args = parser.parse_args(argv)
     modes = ["geometry", "prior"] if args.mode == "both" else [args.mode]
-    root = args.root or Path(tempfile.gettempdir()) / f"stereocal-bench-solver-s{args.seed}-{args.size}"
-    print(json.dumps(run(root, args.episodes, args.size, args.seed, modes, args.workers, args.config, args.rows),
-                     indent=1))
+    towns = "-".join(args.towns) if args.towns else "train"
+    root = args.root or Path(tempfile.gettempdir()) / f"stereocal-bench-solver-s{args.seed}-{args.size}-{towns}"
+    noise = args.noise if args.matches == "truth" else None
+    print(json.dumps(run(root, args.episodes, args.size, args.seed, modes, args.workers, args.config, args.rows,
+                         args.towns, noise), indent=1))
     return 0
 
 

@@ -57,6 +57,14 @@ DEFAULTS = {
     "plane_share": 0.85,           # flag plane_dominant when this share of F's inliers also fit one homography: a
                                    # (nearly) planar scene leaves f, R, t a one-parameter family the prior decides
                                    # (set on seed 8 renders: 13 % of pairs flagged, 5 of the 8 t errors > 10 deg)
+    "right_of_left": True,         # the order LEFT RIGHT: the right camera's centre lies to the left camera's right
+                                   # (t's W-y <= 0). A general fit that puts it on the left is refitted with that side
+                                   # imposed and the refit kept, flag side_from_order, unless the matches fit the left
+                                   # side better by more than side_evidence (then the images are swapped and the fit
+                                   # says so): a mostly planar scene leaves two (R, t) twins that fit about alike
+    "side_evidence": 40.0,         # robust cost (chi^2 units) by which the left side must win to be kept (set on
+                                   # seed-5 renders of the training styles at 240 px: 58 swapped pairs won by a
+                                   # median 285, 52 at the 10th percentile; the two twins of 60 unswapped, 1 and 37)
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
     "d_extrapolation": 4.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
@@ -66,6 +74,8 @@ PRIOR_NAMES = PARAMS + ("yaw", "roll")
 LOSSES = ("cauchy", "huber")
 FIT_SETS = ("f_inliers", "union", "all")
 DTYPE = torch.float64
+SIDE_SIGMA = 1e-3   # the imposed side's row: zero up to 0.001 (unit direction) right of the left camera, one chi^2
+                    # unit at 0 and stiff beyond, so that its balance with the data lies on the stated side
 
 
 @dataclass
@@ -80,7 +90,9 @@ class SolveResult:
     inliers: fitted matches within 3 noise of the chosen model; sampson_rms_px: their RMS first-order geometric
     error (Sampson's for F, the transfer error's for a rotation);
     flags: few_matches, f_unobservable, t_unobservable, d_from_prior, b_from_prior (always: metric scale),
-    plane_dominant (most matches on one plane: f and the t direction may be off by more than sigma says);
+    plane_dominant (most matches on one plane: f and the t direction may be off by more than sigma says),
+    side_from_order (the matches could not tell on which side of the left camera the right one is; the order
+    LEFT RIGHT decided);
     covariance: (12,12) over covariance_names (the ten PARAMS, yaw, roll), the fit's posterior with the prior's
     variance for what was not fitted; R, T: OpenCV's stereo extrinsics, x_right_opt = R x_left_opt + T, T in m;
     d_all, sigma_d_all: d at every reference pixel; noise_px: the matching noise estimated (before
@@ -250,7 +262,10 @@ def _residuals(state: dict, delta: torch.Tensor, data: dict, model: _Model) -> t
     data_rows = _data_residuals(moved, data["x1"], data["x2"], model) / data["noise"]
     reported = _reported(moved)
     values = torch.stack([reported[name] for name, _, _ in data["prior_rows"]], -1)
-    return data_rows, (values - data["prior_mu"]) / data["prior_sigma"]
+    prior_rows = (values - data["prior_mu"]) / data["prior_sigma"]
+    if data.get("side"):   # one-sided: zero (no cost, no gradient) while the right camera is SIDE_SIGMA right
+        prior_rows = torch.cat([prior_rows, torch.relu(reported["uy"] / SIDE_SIGMA + 1.0).unsqueeze(-1)], -1)
+    return data_rows, prior_rows
 
 
 # --- Levenberg-Marquardt, batched over starts -------------------------------------------------------------------
@@ -560,16 +575,17 @@ def _facing(state: dict, data: dict) -> dict:
 
 
 def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndarray | None, prior: dict,
-                 pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None) -> dict:
+                 pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None, side: bool = False) -> dict:
     """MAP fit of the general model (f, R, t direction) to the matches x1 <-> x2 from the prior's, PoseLib's
-    (extra_start) and the essential matrix's starts (from the F inliers)."""
+    (extra_start) and the essential matrix's starts (from the F inliers); side: the right camera kept on the
+    left camera's right (t's W-y <= 0, a one-sided row)."""
     model = _Model(True, config["fit_principal_point"], not config["shared_focal"])
     f0 = prior["fx"][0]
     R0, T0 = _prior_pose(prior)
     closed_form = (extra_start, _essential_start(F, x1[inliers], x2[inliers], f0, pp))
     starts = [(f0, R0, T0)] + [s for s in closed_form if s is not None]
     starts += _essential_starts(x1[inliers], x2[inliers], [f0 * k for k in config["focal_starts"]], pp, config)
-    data = _data(x1, x2, noise, prior, model)
+    data = {**_data(x1, x2, noise, prior, model), "side": side}
     state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
     state = _facing(state, data)
     state, cost = levenberg_marquardt(state, data, model, config)
@@ -577,6 +593,18 @@ def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndar
     best, best_cost = _best(state, cost, front >= 0.5)
     return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts),
             "in_front": float(front.max()), "width": 2.0 * pp[0] + 1.0}
+
+
+def _on_stated_side(fit: dict, x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndarray | None,
+                    prior: dict, pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None) -> tuple:
+    """(fit, side_from_order): a general fit with the right camera on the left camera's left refitted with the
+    stated side imposed, and the refit kept unless the free fit's cost is lower by more than side_evidence."""
+    if not config["right_of_left"] or float(_reported(fit["state"])["uy"][0]) <= 0.0:
+        return fit, False
+    sided = _fit_general(x1, x2, inliers, F, prior, pp, noise, config, extra_start, side=True)
+    if sided["cost"] > fit["cost"] + config["side_evidence"]:
+        return fit, False
+    return sided, True
 
 
 def _refit(fit: dict, noise: float, config: dict) -> dict:
@@ -814,7 +842,7 @@ def prior_result(prior: dict, width: int, height: int, reason: dict | None = Non
     """The prior itself as a result (model "prior"): what is returned when there is nothing to fit."""
     prior = merge_prior(prior, width, height) if set(prior) != set(PRIOR_NAMES) else prior
     flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
-             "b_from_prior": True, "plane_dominant": False, **(reason or {})}
+             "b_from_prior": True, "plane_dominant": False, "side_from_order": False, **(reason or {})}
     R, T = _prior_pose(prior)
     t = _prior_translation(prior)
     params = {**{n: prior[n][0] for n in PARAMS}, **dict(zip(("tx", "ty", "tz"), t.tolist()))}
@@ -891,6 +919,8 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     noise = _noise(np.sqrt(_squared_errors(general, x1[used], x2[used])), config)   # the fitted model's, not F's
     whitening = noise * config["noise_inflation"]
     general = _refit(general, whitening, config)
+    general, side_from_order = _on_stated_side(general, x1[used], x2[used], inliers_f[used], F, prior, pp,
+                                               whitening, config, shared_focal)
     state = general["state"]
     rotation_set = used | np.asarray(matches.inliers_h, bool)
     rotation = _fit_rotation(x1[rotation_set], x2[rotation_set], matches.H, prior, pp, whitening, width, config,
@@ -900,4 +930,6 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
     chosen = general if scores["general"] <= scores["rotation"] else rotation
     on_plane = float((inliers_f & np.asarray(matches.inliers_h, bool)).sum() / inliers_f.sum())
-    return _result(chosen, prior, refs, whitening, scores, config, started, on_plane)
+    result = _result(chosen, prior, refs, whitening, scores, config, started, on_plane)
+    result.flags["side_from_order"] = bool(side_from_order and chosen is general)
+    return result

@@ -210,6 +210,8 @@ def check_pair(left: np.ndarray, right: np.ndarray, pair: Pair, config: dict) ->
 
 PLANE_NOTE = ("most matches lie on one plane: f and the direction of t may be off by more than their sigma; "
               "a pair with more depth in view (near and far objects) constrains them")
+SIDE_NOTE = ("the matches fit the right camera on either side of the left one about equally well; the order "
+             "LEFT RIGHT decided: check that the images are not swapped")
 
 
 def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list) -> Calibration:
@@ -219,7 +221,7 @@ def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list
     words = {"geometry": "geometry+prior", "triangulation": "geometry", "prior": "prior",
              "direction: geometry, length: prior": "geometry+prior", "direction: prior, length: prior": "prior"}
     sources = {k: words[v] for k, v in result.sources.items()}
-    notes = [PLANE_NOTE] if flags.get("plane_dominant") else []
+    notes = [note for flag, note in (("plane_dominant", PLANE_NOTE), ("side_from_order", SIDE_NOTE)) if flags.get(flag)]
     return Calibration(params=dict(result.params), sigma=dict(result.sigma), image_size=size, model=result.model,
                        yaw=result.yaw, roll=result.roll, sigma_yaw=result.sigma_yaw, sigma_roll=result.sigma_roll,
                        inliers=int(result.inliers),

@@ -212,10 +212,13 @@ def test_the_prior_of_a_non_square_pair_has_square_pixels(trained):
     assert prior["fx"][1] == pytest.approx(prior["fy"][1], rel=1e-5)
 
 
-def test_a_plane_dominant_pair_gets_a_note_in_calibration_json():
+@pytest.mark.parametrize("flag, note", [("plane_dominant", calibrate.PLANE_NOTE),
+                                        ("side_from_order", calibrate.SIDE_NOTE)])
+def test_a_flagged_pair_gets_its_note_in_calibration_json(flag, note):
     from model import solver
     result = solver.prior_result(solver.generic_prior(320, 240), 320, 240)
     for flagged in (False, True):
-        result.flags["plane_dominant"] = flagged
+        result.flags[flag] = flagged
         saved = json.loads(calibrate.to_calibration(result, (320, 240), [(100.0, 200.0)]).to_json())
-        assert (calibrate.PLANE_NOTE in saved["notes"]) is flagged and saved["flags"]["plane_dominant"] is flagged
+        assert (note in saved["notes"]) is flagged and saved["flags"][flag] is flagged
+        assert saved["notes"] == ([note] if flagged else [])

@@ -333,3 +333,25 @@ def test_an_essential_fit_that_opencv_refuses_costs_a_start_not_the_solve(monkey
     monkeypatch.setattr(solver.cv2, "findEssentialMat", refuse)
     result = solver.solve(synthetic_matches())
     assert result.model == "general" and abs(result.params["fx"] / 220.0 - 1) < 0.015
+
+
+def test_swapped_images_keep_the_side_their_matches_show():
+    """Images given RIGHT LEFT: the matches put the 'right' camera clearly on the left; the solver keeps that fit
+    (Calibration.validate then reports the swap) rather than forcing the stated side onto it."""
+    m = synthetic_matches()
+    swapped = solver.solve(make_matches(m.x2, m.x1))
+    assert swapped.params["ty"] > 0 and not swapped.flags["side_from_order"]
+    assert not solver.solve(m).flags["side_from_order"]
+
+
+def test_a_fit_the_matches_cannot_place_takes_the_stated_side():
+    """A baseline almost along the optical axis, 0.7 deg onto the wrong side: the data cannot tell the sides apart
+    (within side_evidence), so the order LEFT RIGHT decides and says so; without right_of_left the fit stays."""
+    t = (0.6, 0.0075, 0.1)
+    free = solver.solve(synthetic_matches(t=t), config={"right_of_left": False})
+    assert free.params["ty"] > 0 and not free.flags["side_from_order"]
+    sided = solver.solve(synthetic_matches(t=t))
+    assert sided.flags["side_from_order"] and sided.params["ty"] < 0
+    # the rest of the fit hardly moves: f and pitch within their sigma of the free fit's
+    assert abs(sided.params["fx"] - free.params["fx"]) < free.sigma["fx"]
+    assert abs(sided.params["pitch"] - free.params["pitch"]) < free.sigma["pitch"]

@@ -34,7 +34,7 @@ from model.config import check_keys
 from model.parameters import PARAMS
 
 __all__ = ["DEFAULTS", "PRIOR_NAMES", "SolveResult", "make_config", "generic_prior", "merge_prior", "solve",
-           "prior_result", "focal_from_rotation_homography", "gric"]
+           "prior_result", "prior_rotation_homography", "focal_from_rotation_homography", "gric"]
 
 # Settings of the solver; one comment per key.
 DEFAULTS = {
@@ -62,6 +62,11 @@ DEFAULTS = {
                                    # imposed and the refit kept, flag side_from_order, unless the matches fit the left
                                    # side better by more than side_evidence (then the images are swapped and the fit
                                    # says so): a mostly planar scene leaves two (R, t) twins that fit about alike
+    "dense_weight": 0.1,           # weight of a dense-flow match (pipeline/matching.py) against a SIFT one in the fit:
+                                   # neighbouring grid points share DIS's patches, so their errors are not
+                                   # independent (set on seed-7 renders of the training styles at 240 px: the 68 %
+                                   # intervals of fx and pitch held 63 % and 52 % of the errors at 0.25, 62 % and
+                                   # 60 % at 0.1; SIFT alone, 60 % and 58 % without the prior)
     "side_evidence": 40.0,         # robust cost (chi^2 units) by which the left side must win to be kept (set on
                                    # seed-5 renders of the training styles at 240 px: 58 swapped pairs won by a
                                    # median 285, 52 at the 10th percentile; the two twins of 60 unswapped, 1 and 37)
@@ -309,7 +314,7 @@ def _cost(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
     rows, prior = _residuals(state, zero, data, model)
     rho = _robust((rows ** 2).sum(-1), config)[0]
     cap = _robust(torch.tensor(25.0 * config["loss_scale"] ** 2, dtype=DTYPE), config)[0]
-    return torch.where(_behind(state, data, model), cap, rho).sum(-1) + (prior ** 2).sum(-1)
+    return (torch.where(_behind(state, data, model), cap, rho) * data["weight"]).sum(-1) + (prior ** 2).sum(-1)
 
 
 def _jacobian(state: dict, data: dict, model: _Model) -> tuple:
@@ -333,7 +338,7 @@ def _normal_equations(state: dict, data: dict, model: _Model, config: dict) -> t
     """Gauss-Newton Hessian (B,p,p) and gradient (B,p) of the IRLS-weighted whitened residuals at the state."""
     B, p = state["R"].shape[0], len(model.names)
     rows, prior, j_rows, j_prior = _jacobian(state, data, model)
-    weight = torch.where(_behind(state, data, model), 0.0, _robust((rows ** 2).sum(-1), config)[1])
+    weight = torch.where(_behind(state, data, model), 0.0, _robust((rows ** 2).sum(-1), config)[1]) * data["weight"]
     root_w = torch.sqrt(weight)[..., None]
     J = torch.cat([(root_w[..., None] * j_rows).reshape(B, -1, p), j_prior], 1)
     r = torch.cat([(root_w * rows).reshape(B, -1), prior], 1)
@@ -406,6 +411,14 @@ def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> di
         state["T"] = T / T.norm(dim=-1, keepdim=True)
         state["basis"] = _tangent_basis(state["T"])
     return state
+
+
+def prior_rotation_homography(prior: dict, width: int, height: int) -> np.ndarray:
+    """(3,3) K R K^-1 of a prior's intrinsics and rotation (generic_prior filling what it lacks): where the far
+    scene of the left image lands in the right one (right ~ H left)."""
+    prior = merge_prior(prior, width, height)
+    K = camera.intrinsics_matrix(*camera.as_float64([[prior[k][0]] for k in ("fx", "fy", "px", "py")]))
+    return camera.rotation_homography(K, camera.as_float64(_prior_pose(prior)[0]).unsqueeze(0))[0].numpy()
 
 
 def _prior_pose(prior: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -552,9 +565,10 @@ def _noise(e: np.ndarray, config: dict) -> float:
 # --- the two fits -----------------------------------------------------------------------------------------------
 
 
-def _data(x1: np.ndarray, x2: np.ndarray, noise: float, prior: dict, model: _Model) -> dict:
+def _data(x1: np.ndarray, x2: np.ndarray, noise: float, prior: dict, model: _Model, weight: np.ndarray) -> dict:
     rows = _prior_rows(prior, model)
-    return {"x1": camera.as_float64(x1).unsqueeze(0), "x2": camera.as_float64(x2).unsqueeze(0), "noise": float(noise), "prior_rows": rows,
+    return {"x1": camera.as_float64(x1).unsqueeze(0), "x2": camera.as_float64(x2).unsqueeze(0), "noise": float(noise),
+            "weight": camera.as_float64(weight).unsqueeze(0), "prior_rows": rows,
             "prior_mu": camera.as_float64([mu for _, mu, _ in rows]), "prior_sigma": camera.as_float64([sigma for _, _, sigma in rows])}
 
 
@@ -575,17 +589,18 @@ def _facing(state: dict, data: dict) -> dict:
 
 
 def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndarray | None, prior: dict,
-                 pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None, side: bool = False) -> dict:
+                 pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None, weight: np.ndarray,
+                 side: bool = False) -> dict:
     """MAP fit of the general model (f, R, t direction) to the matches x1 <-> x2 from the prior's, PoseLib's
-    (extra_start) and the essential matrix's starts (from the F inliers); side: the right camera kept on the
-    left camera's right (t's W-y <= 0, a one-sided row)."""
+    (extra_start) and the essential matrix's starts (from the F inliers); weight: each match's (N,); side: the
+    right camera kept on the left camera's right (t's W-y <= 0, a one-sided row)."""
     model = _Model(True, config["fit_principal_point"], not config["shared_focal"])
     f0 = prior["fx"][0]
     R0, T0 = _prior_pose(prior)
     closed_form = (extra_start, _essential_start(F, x1[inliers], x2[inliers], f0, pp))
     starts = [(f0, R0, T0)] + [s for s in closed_form if s is not None]
     starts += _essential_starts(x1[inliers], x2[inliers], [f0 * k for k in config["focal_starts"]], pp, config)
-    data = {**_data(x1, x2, noise, prior, model), "side": side}
+    data = {**_data(x1, x2, noise, prior, model, weight), "side": side}
     state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
     state = _facing(state, data)
     state, cost = levenberg_marquardt(state, data, model, config)
@@ -596,12 +611,13 @@ def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndar
 
 
 def _on_stated_side(fit: dict, x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndarray | None,
-                    prior: dict, pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None) -> tuple:
+                    prior: dict, pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None,
+                    weight: np.ndarray) -> tuple:
     """(fit, side_from_order): a general fit with the right camera on the left camera's left refitted with the
     stated side imposed, and the refit kept unless the free fit's cost is lower by more than side_evidence."""
     if not config["right_of_left"] or float(_reported(fit["state"])["uy"][0]) <= 0.0:
         return fit, False
-    sided = _fit_general(x1, x2, inliers, F, prior, pp, noise, config, extra_start, side=True)
+    sided = _fit_general(x1, x2, inliers, F, prior, pp, noise, config, extra_start, weight, side=True)
     if sided["cost"] > fit["cost"] + config["side_evidence"]:
         return fit, False
     return sided, True
@@ -615,7 +631,7 @@ def _refit(fit: dict, noise: float, config: dict) -> dict:
 
 
 def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: dict, pp: np.ndarray, noise: float,
-                  width: int, config: dict, extra_start: tuple | None) -> dict:
+                  width: int, config: dict, extra_start: tuple | None, weight: np.ndarray) -> dict:
     """MAP fit of the rotation-only model x2 ~ K R K^-1 x1 (f, R) from the prior's and the homography's starts."""
     model = _Model(False, config["fit_principal_point"], not config["shared_focal"])
     starts = [(prior["fx"][0], _prior_pose(prior)[0], None)]
@@ -623,7 +639,7 @@ def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: d
         starts.append((*focal_from_rotation_homography(H, pp, width), None))
     if extra_start is not None:
         starts.append(extra_start)
-    data = _data(x1, x2, noise, prior, model)
+    data = _data(x1, x2, noise, prior, model, weight)
     state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
     state, cost = levenberg_marquardt(state, data, model, config)
     best, best_cost = _best(state, cost, torch.ones_like(cost, dtype=torch.bool))
@@ -914,22 +930,27 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     e_all = camera.sampson_distance(camera.as_float64(F).unsqueeze(0), camera.as_float64(x1).unsqueeze(0), camera.as_float64(x2).unsqueeze(0))[0].numpy()
     shared_focal, inliers_p = _poselib_start(x1, x2, pp, config)
     used = {"f_inliers": inliers_f, "union": inliers_f | inliers_p, "all": np.ones(len(x1), bool)}[config["fit_set"]]
+    is_sift = np.arange(len(x1)) < len(x1) - getattr(matches, "dense", 0)   # the dense-flow rows come last
+    weight = np.where(is_sift, 1.0, config["dense_weight"])
+    # the noise from SIFT's matches where there are enough: the flow's are smooth, their residuals too small
+    judged = is_sift if (is_sift & inliers_f).sum() >= config["min_inliers"] else np.ones(len(x1), bool)
     general = _fit_general(x1[used], x2[used], inliers_f[used], F, prior, pp,
-                           _noise(e_all, config) * config["noise_inflation"], config, shared_focal)
-    noise = _noise(np.sqrt(_squared_errors(general, x1[used], x2[used])), config)   # the fitted model's, not F's
+                           _noise(e_all[judged], config) * config["noise_inflation"], config, shared_focal, weight[used])
+    noise = _noise(np.sqrt(_squared_errors(general, x1[used & judged], x2[used & judged])), config)   # the fit's
     whitening = noise * config["noise_inflation"]
     general = _refit(general, whitening, config)
     general, side_from_order = _on_stated_side(general, x1[used], x2[used], inliers_f[used], F, prior, pp,
-                                               whitening, config, shared_focal)
+                                               whitening, config, shared_focal, weight[used])
     state = general["state"]
     rotation_set = used | np.asarray(matches.inliers_h, bool)
     rotation = _fit_rotation(x1[rotation_set], x2[rotation_set], matches.H, prior, pp, whitening, width, config,
-                             (float(torch.exp(state["log_f"][0])), state["R"][0].numpy(), None))
+                             (float(torch.exp(state["log_f"][0])), state["R"][0].numpy(), None), weight[rotation_set])
     # GRIC judges both models on every tentative match (an outlier costs each model its cap)
     scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
     chosen = general if scores["general"] <= scores["rotation"] else rotation
-    on_plane = float((inliers_f & np.asarray(matches.inliers_h, bool)).sum() / inliers_f.sum())
+    # judged on SIFT's matches too: the dense grid covers the road, a plane, in every street scene
+    on_plane = float((inliers_f & judged & np.asarray(matches.inliers_h, bool)).sum() / (inliers_f & judged).sum())
     result = _result(chosen, prior, refs, whitening, scores, config, started, on_plane)
     result.flags["side_from_order"] = bool(side_from_order and chosen is general)
     return result

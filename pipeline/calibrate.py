@@ -7,7 +7,8 @@
 Per pair: SIFT matches and MAGSAC++ two-view models (pipeline/matching.py) on the full-resolution images, then
 the MAP solver (model/solver.py): Levenberg-Marquardt on a robust Sampson error plus a prior on every parameter.
 Without --run the prior is weak and generic; with a trained run the network's prediction and its sigma are the
-prior (the resize to the network's input undone exactly). What two views cannot give (b and |t|: metric scale;
+prior (the resize to the network's input undone exactly), and the prior's fit adds dense flow matches, the right
+image derotated by the prior's rotation (matching.densify). What two views cannot give (b and |t|: metric scale;
 f of a rectified pair; t of a pure rotation) comes from the prior and calibration.json says so.
 
 A folder's pairs: LEFT/RIGHT subfolders (left/ and right/, any case) with the same file names, or files whose
@@ -240,8 +241,10 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     matches = matching.match_pair(left, right, config["matching"])
     network = prior(left, right) if prior is not None else None
     results = {"geometry": solver.solve(matches, None, refs, config["solver"])}
-    if network is not None:
-        results["hybrid"] = solver.solve(matches, network, refs, config["solver"])
+    if network is not None:   # plus dense matches, the right image derotated by the network's K R K^-1
+        derotated = matching.densify(left, right, matches, config["matching"],
+                                     solver.prior_rotation_homography(network, width, height))
+        results["hybrid"] = solver.solve(derotated, network, refs, config["solver"])
     chosen = results.get("hybrid", results["geometry"])
     calibration = to_calibration(chosen, (width, height), refs)
     with warnings.catch_warnings(record=True) as notes:   # e.g. a vertical rig: no Cityscapes / KITTI file

@@ -2,7 +2,8 @@
 
 Images in, matches out: SIFT keypoints, Lowe's ratio test and a mutual nearest-neighbour check, then MAGSAC++
 (cv2.USAC_MAGSAC) for a fundamental matrix (the general two-view model) and a homography (a pure rotation, or a
-plane). The calibration solver (model/solver.py) takes these matches and their inlier masks; it never sees pixels.
+plane). Given a prior's rotation, dense matches (OpenCV's DIS optical flow on a grid, the right image derotated
+first) join SIFT's: on smooth, dark or noisy images SIFT finds few. The calibration solver (model/solver.py) takes these matches and their inlier masks; it never sees pixels.
 This lives in pipeline/ beside the other image processing (pipeline/transforms.py's block matching) because it
 works on images with OpenCV, while model/ holds the torch geometry and the solver that consume matches.
 
@@ -29,7 +30,15 @@ DEFAULTS = {
     "confidence": 0.9999,          # RANSAC confidence of both robust fits
     "max_iters": 10000,            # RANSAC iteration cap of both robust fits
     "seed": 0,                     # cv2.setRNGSeed before the robust fits, so a pair always gives the same inliers
+    "dense_grid": 40,              # with a prior (calibrate --run): dense matches added to SIFT's, a grid this many
+                                   # points across the width, each followed by OpenCV's DIS optical flow into the
+                                   # right image derotated by the prior's rotation (0: SIFT only). On smooth, dark or
+                                   # noisy images (a road at dusk) SIFT finds 20-60 matches, the flow hundreds
+    "dense_fb_px": 0.3,            # a grid point is kept when the backward flow returns it within this (px)
+    "dense_texture_share": 0.7,    # and when its image gradient is among this share of the grid's strongest
 }
+MIN_GRADIENT = 8.0                 # least blurred Sobel magnitude of a dense grid point (1 grey level per px): a blank
+                                   # or flat image gives no dense matches
 MIN_MODEL_MATCHES = 8              # below this many matches neither robust fit is attempted
 
 
@@ -40,7 +49,7 @@ class Matches:
     x1, x2: (N,2) float64 pixels of the left and right image (x1[i] <-> x2[i]);
     inliers_f, inliers_h: (N,) bool, MAGSAC++ inliers of F and of H (all False where no model was fitted);
     F, H: (3,3) with x2^T F x1 = 0 and x2 ~ H x1, or None; size: (width, height) of both images;
-    keypoints: (left, right) SIFT keypoint counts.
+    keypoints: (left, right) SIFT keypoint counts; dense: how many of the matches (the last ones) are dense flow's.
     """
     x1: np.ndarray
     x2: np.ndarray
@@ -50,6 +59,7 @@ class Matches:
     H: np.ndarray | None
     size: tuple[int, int]
     keypoints: tuple[int, int]
+    dense: int = 0
 
     def __len__(self) -> int:
         return len(self.x1)
@@ -133,8 +143,33 @@ def _robust_fit(fit, config: dict) -> tuple:
         return None, None
 
 
-def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None) -> Matches:
-    """Matches between a left and a right image of the same size (BGR or grey, uint8 or wider).
+def dense_matches(g1: np.ndarray, g2: np.ndarray, H: np.ndarray, config: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(M,2) left and (M,2) right pixels of a grid over the left grey image, matched by DIS optical flow into the
+    right grey image derotated by H (right ~ H left, e.g. a rotation homography K R K^-1): grid points whose
+    forward-backward flow closes within dense_fb_px, that land inside the right image, on texture."""
+    h, w = g1.shape
+    step = max(1, round(w / config["dense_grid"]))
+    warped = cv2.warpPerspective(g2, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)   # warped(x) = g2(H x)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    forward, backward = dis.calc(g1, warped, None), dis.calc(warped, g1, None)
+    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+    x1 = np.stack([xs.ravel(), ys.ravel()], -1).astype(np.float32)
+    moved = forward[ys, xs].reshape(-1, 2)
+    xd = x1 + moved
+    back = cv2.remap(backward, xd[:, :1], xd[:, 1:], cv2.INTER_LINEAR).reshape(-1, 2)
+    gradient = cv2.GaussianBlur(cv2.magnitude(cv2.Sobel(g1, cv2.CV_32F, 1, 0), cv2.Sobel(g1, cv2.CV_32F, 0, 1)),
+                                (5, 5), 0)[ys, xs].ravel()
+    x2 = cv2.perspectiveTransform(xd.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+    inside = lambda x: (x[:, 0] >= 0) & (x[:, 0] <= w - 1) & (x[:, 1] >= 0) & (x[:, 1] <= h - 1)
+    keep = (inside(xd) & inside(x2) & (np.linalg.norm(moved + back, axis=1) < config["dense_fb_px"])
+            & (gradient >= np.quantile(gradient, 1.0 - config["dense_texture_share"])) & (gradient >= MIN_GRADIENT))
+    return x1[keep].astype(np.float64), x2[keep]
+
+
+def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None,
+               derotation: np.ndarray | None = None) -> Matches:
+    """Matches between a left and a right image of the same size (BGR or grey, uint8 or wider): SIFT's and, given
+    a `derotation` (3x3, right ~ H left: a prior's rotation homography K R K^-1), dense flow matches (densify).
 
     A blank or featureless image gives few or no matches (the solver flags it); images of different sizes or
     that are not images raise ValueError naming what is wrong.
@@ -148,4 +183,25 @@ def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None) 
     pairs = match_descriptors(d1, d2, config["ratio"], config["mutual"])
     x1, x2 = k1[pairs[:, 0]], k2[pairs[:, 1]]
     F, inliers_f, H, inliers_h = robust_models(x1, x2, config)
-    return Matches(x1, x2, inliers_f, inliers_h, F, H, (g1.shape[1], g1.shape[0]), (len(k1), len(k2)))
+    sift = Matches(x1, x2, inliers_f, inliers_h, F, H, (g1.shape[1], g1.shape[0]), (len(k1), len(k2)))
+    return sift if derotation is None else densify(g1, g2, sift, config, derotation)
+
+
+def densify(left: np.ndarray, right: np.ndarray, matches: Matches, config: dict | None, derotation: np.ndarray) -> Matches:
+    """`matches` with its dense rows made anew: dense_matches of the right image derotated by `derotation` (3x3,
+    right ~ H left) after the SIFT rows, and both robust models refitted on them all. Unchanged where dense_grid
+    is 0 or an image is under 16 px.
+
+    Only with a prior's rotation: DIS follows small motions, and without a prior on f the dense rows of a
+    rectified pair let the fit trade a yaw for a baseline on the other side at a far too long f (a rendered
+    480x240 pair: f 8x the truth, the right camera on the left)."""
+    config = make_config(config)
+    g1, g2 = to_gray(left, "left image"), to_gray(right, "right image")
+    if config["dense_grid"] <= 0 or min(g1.shape) < 16:
+        return matches
+    d1, d2 = dense_matches(g1, g2, np.asarray(derotation, np.float64), config)
+    sift = len(matches) - matches.dense
+    x1 = np.concatenate([np.reshape(matches.x1, (-1, 2))[:sift], d1])
+    x2 = np.concatenate([np.reshape(matches.x2, (-1, 2))[:sift], d2])
+    F, inliers_f, H, inliers_h = robust_models(x1, x2, config)
+    return Matches(x1, x2, inliers_f, inliers_h, F, H, matches.size, matches.keypoints, len(d1))

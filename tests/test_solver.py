@@ -355,3 +355,62 @@ def test_a_fit_the_matches_cannot_place_takes_the_stated_side():
     # the rest of the fit hardly moves: f and pitch within their sigma of the free fit's
     assert abs(sided.params["fx"] - free.params["fx"]) < free.sigma["fx"]
     assert abs(sided.params["pitch"] - free.params["pitch"]) < free.sigma["pitch"]
+
+
+def _texture(seed=0, size=(240, 320)):
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.integers(0, 255, size, dtype=np.uint8), (0, 0), 1.5)
+
+
+def test_dense_matches_follow_a_known_homography():
+    """The right image is the left one warped by H (right ~ H left); derotated by an H off by 2 px and 0.5 %,
+    DIS's flow takes the rest: every dense match lands where H puts it (measured: 0.037 px RMS, 0.16 px at most)."""
+    left = _texture()
+    H = np.array([[1.02, 0.01, 6.0], [-0.005, 0.99, -4.0], [2e-5, -1e-5, 1.0]])
+    right = cv2.warpPerspective(left, H, (320, 240), flags=cv2.INTER_LINEAR)
+    near = np.diag([1.005, 1.0, 1.0]) @ H + np.array([[0, 0, 2.0], [0, 0, -2.0], [0, 0, 0]])
+    x1, x2 = matching.dense_matches(left, right, near, matching.make_config())
+    assert len(x1) > 600     # of a 40 x 30 grid, the 70 % most textured, less the border
+    h = np.c_[x1, np.ones(len(x1))] @ H.T
+    err = np.linalg.norm(x2 - h[:, :2] / h[:, 2:], axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.06 and np.max(err) < 0.3
+    assert len(matching.dense_matches(np.zeros_like(left), right, near, matching.make_config())[0]) == 0
+
+
+def test_dense_rows_come_only_with_a_derotation_after_sifts():
+    left = _texture(1)
+    right = cv2.warpAffine(left, np.float32([[1, 0, -5], [0, 1, 0]]), (320, 240))
+    sift = matching.match_pair(left, right)
+    assert sift.dense == 0
+    both = matching.match_pair(left, right, derotation=np.eye(3))
+    assert both.dense > 300 and len(both) == len(sift) + both.dense
+    assert np.array_equal(both.x1[:len(sift)], sift.x1) and np.array_equal(both.x2[:len(sift)], sift.x2)
+    again = matching.densify(left, right, both, None, np.eye(3))      # dense rows replaced, not added
+    assert len(again) == len(both)
+    assert matching.match_pair(left, right, {"dense_grid": 0}, np.eye(3)).dense == 0
+
+
+def test_dense_rows_weigh_dense_weight_each():
+    """The same matches marked dense: the data weigh dense_weight as much, so sigma of f grows by 1 / sqrt of it
+    (the weak generic prior hardly counts)."""
+    m = synthetic_matches(outliers=0.0)
+    dense = matching.Matches(m.x1, m.x2, m.inliers_f, m.inliers_h, m.F, m.H, m.size, m.keypoints, len(m.x1))
+    sift, weighed = solver.solve(m), solver.solve(dense)
+    assert abs(weighed.params["fx"] / sift.params["fx"] - 1) < 0.005                # measured 0.24 %
+    expected = solver.DEFAULTS["dense_weight"] ** -0.5
+    assert weighed.sigma["fx"] / sift.sigma["fx"] == pytest.approx(expected, rel=0.01)
+
+
+def test_the_plane_share_is_judged_on_sifts_matches():
+    """Road and walls from SIFT, many more road points from the dense grid: not plane-dominant (the grid covers
+    the road in every street scene); the same rows all from SIFT: flagged."""
+    f, pitch, t = 230.0, 0.12, (0.4, -0.5, 0.2)
+    rng = np.random.default_rng(6)
+    _, P_left, P_right = rig_projections(f, 0.0, pitch, 0.0, t)
+    road, walls = street_points(rng, 1500)
+    x1, x2 = seen_pixels(P_left, P_right, np.concatenate([road[:150], walls[:150]]), rng)
+    d1, d2 = seen_pixels(P_left, P_right, road[150:], rng)
+    m = make_matches(np.concatenate([x1, d1]), np.concatenate([x2, d2]))
+    assert solver.solve(m).flags["plane_dominant"]
+    marked = matching.Matches(m.x1, m.x2, m.inliers_f, m.inliers_h, m.F, m.H, m.size, m.keypoints, len(d1))
+    assert not solver.solve(marked).flags["plane_dominant"]

@@ -4,7 +4,8 @@
 
 Renders Daimler-layout pairs at 800x600 (pipeline synth daimler), then times on one thread (torch and OpenCV):
 SIFT extraction alone on both images (the bound: nothing that matches SIFT can be faster), matching plus the
-solver (what a calibration costs), and the whole of calibrate_pair with every output file written.
+solver (what a calibration costs), what a prior's fit adds (the dense flow rows and a second solve), and the whole
+of calibrate_pair (without a prior) with every output file written.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def main(argv=None) -> int:
     config = calibrate.make_config({})
     sift = cv2.SIFT_create(nfeatures=matching.DEFAULTS["max_features"],
                            contrastThreshold=matching.DEFAULTS["contrast_threshold"])
-    times = {"sift": 0.0, "match_and_solve": 0.0, "calibrate_pair": 0.0}
+    times = {"sift": 0.0, "match_and_solve": 0.0, "dense_and_solve": 0.0, "calibrate_pair": 0.0}
     for pair in pairs:
         left, right = calibrate.read_image(pair.left), calibrate.read_image(pair.right)
         start = time.perf_counter()
@@ -49,8 +50,15 @@ def main(argv=None) -> int:
             sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), None)
         times["sift"] += time.perf_counter() - start
         start = time.perf_counter()
-        solver.solve(matching.match_pair(left, right, config["matching"]), None, None, config["solver"])
+        matches = matching.match_pair(left, right, config["matching"])
+        solver.solve(matches, None, None, config["solver"])
         times["match_and_solve"] += time.perf_counter() - start
+        start = time.perf_counter()   # what a prior's fit adds: the dense rows (derotated by the generic prior's K)
+        prior = solver.generic_prior(args.width, args.height)
+        dense = matching.densify(left, right, matches, config["matching"],
+                                 solver.prior_rotation_homography(prior, args.width, args.height))
+        solver.solve(dense, prior, None, config["solver"])
+        times["dense_and_solve"] += time.perf_counter() - start
         start = time.perf_counter()
         calibrate.calibrate_pair(pair, None, config, work / "out" / pair.name)
         times["calibrate_pair"] += time.perf_counter() - start
@@ -58,6 +66,7 @@ def main(argv=None) -> int:
     print(json.dumps({"pairs": n, "size": [args.width, args.height], "threads": 1,
                       "sift_only_pairs_per_s": round(n / times["sift"], 2),
                       "match_and_solve_pairs_per_s": round(n / times["match_and_solve"], 2),
+                      "dense_and_solve_pairs_per_s": round(n / times["dense_and_solve"], 2),
                       "calibrate_pair_with_outputs_pairs_per_s": round(n / times["calibrate_pair"], 2),
                       "seconds_per_pair": {k: round(v / n, 3) for k, v in times.items()}}, indent=1))
     return 0

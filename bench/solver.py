@@ -80,7 +80,8 @@ def errors_of(result: solver.SolveResult, truth: dict) -> dict:
     out = {"fx_rel": abs(p["fx"] - truth["fx"]) / truth["fx"], "pitch_deg": math.degrees(abs(p["pitch"] -
                                                                                              truth["pitch"])),
            "t_deg": math.degrees(math.acos(max(-1.0, min(1.0, cos)))), "d_abs": abs(p["d"] - truth["d"]),
-           "d_true": truth["d"], "pitch_true_deg": math.degrees(truth["pitch"]), "model": result.model, "f_unobservable": bool(result.flags["f_unobservable"]),
+           "d_true": truth["d"], "pitch_true_deg": math.degrees(truth["pitch"]),
+           "model": result.model, "f_unobservable": bool(result.flags["f_unobservable"]),
            "answered": all(math.isfinite(v) and v > 0 for v in s.values()), "seconds": result.seconds}
     for name in ("fx", "pitch", "b", "d", "tx", "ty", "tz"):
         out[f"in_sigma_{name}"] = abs(p[name] - truth[name]) <= s[name]
@@ -130,7 +131,7 @@ def true_matches(folder: Path, truth: dict, noise_px: float, rng: np.random.Gene
     uv, z = uv[np.isfinite(z) & (z > 0)], z[np.isfinite(z) & (z > 0)]
     f64 = lambda *x: camera.as_float64([list(x)])
     K = camera.intrinsics_matrix(*(camera.as_float64([truth[k]]) for k in ("fx", "fy", "px", "py")))
-    t, pitch, b = f64(truth["tx"], truth["ty"], truth["tz"]), camera.as_float64([truth["pitch"]]), camera.as_float64([truth["b"]])
+    t, pitch, b = f64(truth["tx"], truth["ty"], truth["tz"]), *(camera.as_float64([truth[k]]) for k in ("pitch", "b"))
     d = camera.depth_to_disparity(camera.as_float64(z)[None], K[:, 0, 0], b)
     points = camera.disparity_to_points(camera.as_float64(uv)[None], d, K, b, pitch, t)
     left, depth_left = camera.project_points(camera.camera_projection_matrix(K, camera.as_float64([0.0]),

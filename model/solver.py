@@ -935,7 +935,8 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     # the noise from SIFT's matches where there are enough: the flow's are smooth, their residuals too small
     judged = is_sift if (is_sift & inliers_f).sum() >= config["min_inliers"] else np.ones(len(x1), bool)
     general = _fit_general(x1[used], x2[used], inliers_f[used], F, prior, pp,
-                           _noise(e_all[judged], config) * config["noise_inflation"], config, shared_focal, weight[used])
+                           _noise(e_all[judged], config) * config["noise_inflation"], config, shared_focal,
+                           weight[used])
     noise = _noise(np.sqrt(_squared_errors(general, x1[used & judged], x2[used & judged])), config)   # the fit's
     whitening = noise * config["noise_inflation"]
     general = _refit(general, whitening, config)

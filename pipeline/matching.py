@@ -3,7 +3,8 @@
 Images in, matches out: SIFT keypoints, Lowe's ratio test and a mutual nearest-neighbour check, then MAGSAC++
 (cv2.USAC_MAGSAC) for a fundamental matrix (the general two-view model) and a homography (a pure rotation, or a
 plane). Given a prior's rotation, dense matches (OpenCV's DIS optical flow on a grid, the right image derotated
-first) join SIFT's: on smooth, dark or noisy images SIFT finds few. The calibration solver (model/solver.py) takes these matches and their inlier masks; it never sees pixels.
+first) join SIFT's: on smooth, dark or noisy images SIFT finds few. The calibration solver (model/solver.py)
+takes these matches and their inlier masks; it never sees pixels.
 This lives in pipeline/ beside the other image processing (pipeline/transforms.py's block matching) because it
 works on images with OpenCV, while model/ holds the torch geometry and the solver that consume matches.
 
@@ -187,7 +188,8 @@ def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None,
     return sift if derotation is None else densify(g1, g2, sift, config, derotation)
 
 
-def densify(left: np.ndarray, right: np.ndarray, matches: Matches, config: dict | None, derotation: np.ndarray) -> Matches:
+def densify(left: np.ndarray, right: np.ndarray, matches: Matches, config: dict | None,
+            derotation: np.ndarray) -> Matches:
     """`matches` with its dense rows made anew: dense_matches of the right image derotated by `derotation` (3x3,
     right ~ H left) after the SIFT rows, and both robust models refitted on them all. Unchanged where dense_grid
     is 0 or an image is under 16 px.

@@ -414,3 +414,38 @@ def test_the_plane_share_is_judged_on_sifts_matches():
     assert solver.solve(m).flags["plane_dominant"]
     marked = matching.Matches(m.x1, m.x2, m.inliers_f, m.inliers_h, m.F, m.H, m.size, m.keypoints, len(d1))
     assert not solver.solve(marked).flags["plane_dominant"]
+
+
+def test_prior_rotation_homography_maps_the_far_scene_as_opencv_projects_it():
+    """H of a prior (pitch, yaw, roll, fx != fy) against cv2.projectPoints of points 1e6 m away: the same pixels."""
+    prior = {"fx": (250.0, 1.0), "fy": (260.0, 1.0), "px": (161.0, 1.0), "py": (118.0, 1.0), "pitch": (0.3, 0.1),
+             "yaw": (-0.05, 0.1), "roll": (0.02, 0.1), "tx": (0.2, 0.1), "ty": (-0.5, 0.1), "tz": (0.1, 0.1)}
+    H = solver.prior_rotation_homography(prior, *SIZE)
+    K = np.array([[250.0, 0, 161.0], [0, 260.0, 118.0], [0, 0, 1]])
+    R, T = camera.rig_to_stereo_extrinsics(t64(0.02), t64(0.3), t64(-0.05), torch.tensor([[0.2, -0.5, 0.1]], dtype=D))
+    rays = np.random.default_rng(3).uniform([-0.5, -0.4, 1.0], [0.5, 0.4, 1.0], (50, 3))     # left optical frame
+    x1 = cv2.projectPoints(rays * 1e6, np.zeros(3), np.zeros(3), K, None)[0].reshape(-1, 2)
+    x2 = cv2.projectPoints(rays * 1e6, cv2.Rodrigues(R[0].numpy())[0], T[0].numpy(), K, None)[0].reshape(-1, 2)
+    mapped = cv2.perspectiveTransform(x1.reshape(-1, 1, 2), H).reshape(-1, 2)
+    assert np.abs(mapped - x2).max() < 1e-3      # the baseline at 1e6 m: 1e-4 px
+
+
+def test_calibrate_derotates_the_dense_rows_by_the_networks_rotation(monkeypatch, tmp_path):
+    """The prior's fit: dense rows derotated by the network prior's K R K^-1; the geometry-only fit: SIFT's alone."""
+    left = _texture(2)
+    right = cv2.warpAffine(left, np.float32([[1, 0, -6], [0, 1, 2]]), (320, 240))
+    paths = []
+    for name, image in (("left.png", left), ("right.png", right)):
+        cv2.imwrite(str(tmp_path / name), image)
+        paths.append(tmp_path / name)
+    network = {**solver.generic_prior(*SIZE), "pitch": (0.1, 0.05)}
+    seen = []
+    real = matching.densify
+    monkeypatch.setattr(matching, "densify", lambda *a: seen.append(a[4]) or real(*a))
+    solved = []
+    real_solve = solver.solve
+    monkeypatch.setattr(solver, "solve", lambda m, p, *a: solved.append((m.dense, p is None)) or real_solve(m, p, *a))
+    pair = calibrate.Pair("p", paths[0], paths[1])
+    calibrate.calibrate_pair(pair, lambda l, r: network, calibrate.make_config({}), tmp_path / "out")
+    assert len(seen) == 1 and np.allclose(seen[0], solver.prior_rotation_homography(network, *SIZE))
+    assert solved[0] == (0, True) and solved[1][0] > 0 and not solved[1][1]

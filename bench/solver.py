@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from model import camera, solver  # noqa: E402
 from pipeline import matching  # noqa: E402
+from bench.generalisation import PITCH_BINS_DEG  # noqa: E402
 from pipeline.decode import RejectError  # noqa: E402
 from pipeline.sources import cvgl as cvgl_source  # noqa: E402
 from pipeline.synth.cli import synth_cvgl  # noqa: E402
@@ -89,7 +90,6 @@ def errors_of(result: solver.SolveResult, truth: dict) -> dict:
     return out
 
 
-PITCH_BINS_DEG = (0, 5, 10, 20, 40)   # |true relative pitch| bins, bench/generalisation.py's
 
 
 def by_pitch(fx_rel: np.ndarray, pitch_deg: np.ndarray) -> dict:

@@ -784,7 +784,7 @@ def _sources(model: _Model, flags: dict) -> dict:
 
 
 def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict, config: dict,
-            started: float, plane_share: float = 0.0) -> SolveResult:
+            started: float, plane_share: float = 0.0, side_from_order: bool = False) -> SolveResult:
     """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
     model = fit["model"]
     idx = {name: i for i, name in enumerate(COVARIANCE_NAMES)}
@@ -793,7 +793,7 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict
     ratio = math.sqrt(cov[0, 0]) / values[0] / (prior["fx"][1] / prior["fx"][0])
     flags = {"few_matches": False, "f_unobservable": bool(ratio > config["f_unobservable_ratio"]),
              "t_unobservable": not model.translation, "d_from_prior": plans[0] is None, "b_from_prior": True,
-             "plane_dominant": bool(plane_share >= config["plane_share"])}
+             "plane_dominant": bool(plane_share >= config["plane_share"]), "side_from_order": bool(side_from_order)}
     if model.translation:   # t's spread on the sphere against the prior's (the length's part taken out)
         u, (u_prior, su_prior) = values[6:9] / prior["b"][0], _prior_direction(prior)
         post = (np.trace(cov[6:9, 6:9]) - prior["b"][1] ** 2 * float(u @ u)) / prior["b"][0] ** 2
@@ -952,6 +952,5 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     chosen = general if scores["general"] <= scores["rotation"] else rotation
     # judged on SIFT's matches too: the dense grid covers the road, a plane, in every street scene
     on_plane = float((inliers_f & judged & np.asarray(matches.inliers_h, bool)).sum() / (inliers_f & judged).sum())
-    result = _result(chosen, prior, refs, whitening, scores, config, started, on_plane)
-    result.flags["side_from_order"] = bool(side_from_order and chosen is general)
-    return result
+    return _result(chosen, prior, refs, whitening, scores, config, started, on_plane,
+                   side_from_order and chosen is general)

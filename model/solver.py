@@ -70,6 +70,16 @@ DEFAULTS = {
     "side_evidence": 40.0,         # robust cost (chi^2 units) by which the left side must win to be kept (set on
                                    # seed-5 renders of the training styles at 240 px: 58 swapped pairs won by a
                                    # median 285, 52 at the 10th percentile; the two twins of 60 unswapped, 1 and 37)
+    "prior_conflict": 4.0,         # a fitted f further than this many prior sigma (in log f) from the prior's is a
+                                   # wrong basin, not a measurement (f -> infinity trades the pitch for an image
+                                   # shift on a plane): R, t are refitted at the prior's f, flag prior_conflict (set
+                                   # on seed-5 and seed-7 renders of the training styles: the largest pull 2.4 sigma)
+    "jackknife_blocks": 4,         # sigma at least the delete-a-block jackknife's over this many spatial blocks of
+                                   # the matches (a power of two; 0: the posterior's alone): errors shared within a
+                                   # part of the image are not independent noise (set on seed-7 renders at 240 px:
+                                   # 68 % intervals of fx / pitch held 30 / 25 % of the held-out style's errors
+                                   # with 0, 40 / 40 % with 2, 55 / 40 % with 4, 50 / 40 % with 8 blocks; 62 / 60 %
+                                   # and 78 / 73 % (4 blocks) on the training styles)
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
     "d_extrapolation": 4.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
@@ -79,6 +89,7 @@ PRIOR_NAMES = PARAMS + ("yaw", "roll")
 LOSSES = ("cauchy", "huber")
 FIT_SETS = ("f_inliers", "union", "all")
 DTYPE = torch.float64
+PIN_SIGMA = 1e-4    # relative sigma of f held at the prior's (prior_conflict): the fit of R and t at that f
 SIDE_SIGMA = 1e-3   # the imposed side's row: zero up to 0.001 (unit direction) right of the left camera, one chi^2
                     # unit at 0 and stiff beyond, so that its balance with the data lies on the stated side
 
@@ -97,7 +108,8 @@ class SolveResult:
     flags: few_matches, f_unobservable, t_unobservable, d_from_prior, b_from_prior (always: metric scale),
     plane_dominant (most matches on one plane: f and the t direction may be off by more than sigma says),
     side_from_order (the matches could not tell on which side of the left camera the right one is; the order
-    LEFT RIGHT decided);
+    LEFT RIGHT decided), prior_conflict (the fit's f was further from the prior's than prior_conflict sigma: f is
+    the prior's, R and t fitted at it);
     covariance: (12,12) over covariance_names (the ten PARAMS, yaw, roll), the fit's posterior with the prior's
     variance for what was not fitted; R, T: OpenCV's stereo extrinsics, x_right_opt = R x_left_opt + T, T in m;
     d_all, sigma_d_all: d at every reference pixel; noise_px: the matching noise estimated (before
@@ -133,6 +145,9 @@ def make_config(overrides: dict | None = None) -> dict:
         raise ValueError(f"unknown solver loss {config['loss']!r}; choose from {LOSSES}")
     if config["fit_set"] not in FIT_SETS:
         raise ValueError(f"unknown solver fit_set {config['fit_set']!r}; choose from {FIT_SETS}")
+    blocks = config["jackknife_blocks"]
+    if not isinstance(blocks, int) or blocks < 0 or (blocks > 1 and blocks & (blocks - 1)):
+        raise ValueError(f"solver jackknife_blocks must be 0, 1 or a power of two, not {blocks!r}")
     return config
 
 
@@ -566,10 +581,15 @@ def _noise(e: np.ndarray, config: dict) -> float:
 
 
 def _data(x1: np.ndarray, x2: np.ndarray, noise: float, prior: dict, model: _Model, weight: np.ndarray) -> dict:
+    return _with_prior({"x1": camera.as_float64(x1).unsqueeze(0), "x2": camera.as_float64(x2).unsqueeze(0),
+                        "noise": float(noise), "weight": camera.as_float64(weight).unsqueeze(0)}, prior, model)
+
+
+def _with_prior(data: dict, prior: dict, model: _Model) -> dict:
+    """data with the prior rows of `prior`."""
     rows = _prior_rows(prior, model)
-    return {"x1": camera.as_float64(x1).unsqueeze(0), "x2": camera.as_float64(x2).unsqueeze(0), "noise": float(noise),
-            "weight": camera.as_float64(weight).unsqueeze(0), "prior_rows": rows,
-            "prior_mu": camera.as_float64([mu for _, mu, _ in rows]), "prior_sigma": camera.as_float64([sigma for _, _, sigma in rows])}
+    return {**data, "prior_rows": rows, "prior_mu": camera.as_float64([mu for _, mu, _ in rows]),
+            "prior_sigma": camera.as_float64([sigma for _, _, sigma in rows])}
 
 
 def _best(state: dict, cost: torch.Tensor, usable: torch.Tensor) -> tuple[dict, float]:
@@ -722,25 +742,28 @@ def _prior_direction(prior: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.array([mu for _, mu, _ in rows]), np.array([s for _, _, s in rows])
 
 
+def _outputs(state: dict, z: torch.Tensor, data: dict, plan: dict | None, prior: dict, model: _Model) -> torch.Tensor:
+    """(12,) outputs over COVARIANCE_NAMES of the state moved by local increments z[:p], with b = z[p]: t is b
+    times the fitted direction (the prior's where there is none), d the plan's (the prior's without one)."""
+    p = len(model.names)
+    moved = _apply(state, z[:p].unsqueeze(0), model)
+    rep = {k: v[0] for k, v in _reported(moved).items()}
+    b = z[p]
+    u = torch.stack([rep["ux"], rep["uy"], rep["uz"]]) if model.translation else \
+        camera.as_float64(_prior_direction(prior)[0])
+    d = _disparity(moved, data, plan)[0] if plan is not None else camera.as_float64(prior["d"][0])
+    return torch.stack([torch.exp(rep["log_fx"]), torch.exp(rep["log_fy"]), rep["px"], rep["py"], b, d,
+                        b * u[0], b * u[1], b * u[2], rep["pitch"], rep["yaw"], rep["roll"]])
+
+
 def _output_covariance(fit: dict, plan: dict | None, prior: dict, config: dict) -> tuple[np.ndarray, np.ndarray]:
     """Values (12,) and covariance (12,12) over COVARIANCE_NAMES: the fit's posterior pushed through the outputs
     (b = |t| an independent input with the prior's sigma), plus the prior's variance where nothing was fitted."""
     model, state, data = fit["model"], fit["state"], fit["data"]
     p = len(model.names)
-    u_prior, su_prior = _prior_direction(prior)
-    d_prior = prior["d"][0]
-
-    def outputs(z: torch.Tensor) -> torch.Tensor:
-        moved = _apply(state, z[:p].unsqueeze(0), model)
-        rep = {k: v[0] for k, v in _reported(moved).items()}
-        b = z[p]
-        u = torch.stack([rep["ux"], rep["uy"], rep["uz"]]) if model.translation else camera.as_float64(u_prior)
-        d = _disparity(moved, data, plan)[0] if plan is not None else camera.as_float64(d_prior)
-        return torch.stack([torch.exp(rep["log_fx"]), torch.exp(rep["log_fy"]), rep["px"], rep["py"], b, d,
-                            b * u[0], b * u[1], b * u[2], rep["pitch"], rep["yaw"], rep["roll"]])
-
+    su_prior = _prior_direction(prior)[1]
     z0 = torch.cat([torch.zeros(p, dtype=DTYPE), camera.as_float64([prior["b"][0]])])
-    G = jacfwd(outputs)(z0)
+    G = jacfwd(lambda z: _outputs(state, z, data, plan, prior, model))(z0)
     inputs = torch.zeros(p + 1, p + 1, dtype=DTYPE)
     inputs[:p, :p] = _covariance(state, data, model, config)[0]
     inputs[p, p] = prior["b"][1] ** 2
@@ -751,7 +774,48 @@ def _output_covariance(fit: dict, plan: dict | None, prior: dict, config: dict) 
     extra[5] = plan["variance"] if plan is not None else prior["d"][1] ** 2
     if not model.translation:
         extra[6:9] = (prior["b"][0] * su_prior) ** 2
-    return outputs(z0).detach().numpy(), cov + np.diag(extra)
+    return _outputs(state, z0, data, plan, prior, model).detach().numpy(), cov + np.diag(extra)
+
+
+def _spatial_blocks(x: np.ndarray, blocks: int) -> list:
+    """Index arrays of `blocks` (a power of two) compact groups of near-equal count of the points x (N,2): split
+    at the median u, then each half at its median v, and so on."""
+    parts = [np.arange(len(x))]
+    for level in range(blocks.bit_length() - 1):
+        parts = [half for part in parts
+                 for half in np.array_split(part[np.argsort(x[part, level % 2], kind="stable")], 2)]
+    return parts
+
+
+def _jackknife_variance(fit: dict, plan: dict | None, prior: dict, config: dict) -> np.ndarray | None:
+    """(12,) delete-a-block jackknife variance of the outputs: the fit continued with one spatial block of the
+    matches left out at a time, (k - 1) / k times the sum of squared deviations; None when jackknife_blocks < 2.
+
+    The posterior's covariance counts independent matching noise only. Errors shared by the matches of one part of
+    the image (a plane, a blurred or fogged region, a near object's parallax) move the fit when that part is left
+    out: on unseen scenes those dominate (docs/method.md)."""
+    k = int(config["jackknife_blocks"])
+    if k < 2:
+        return None
+    model, data = fit["model"], fit["data"]
+    z0 = torch.cat([torch.zeros(len(model.names), dtype=DTYPE), camera.as_float64([prior["b"][0]])])
+    outs = []
+    for block in _spatial_blocks(data["x1"][0].numpy(), k):
+        weight = data["weight"].clone()
+        weight[0, torch.as_tensor(block)] = 0.0
+        left_out = {**data, "weight": weight}
+        state, _ = levenberg_marquardt(fit["state"], left_out, model, config)
+        outs.append(_outputs(state, z0, left_out, plan, prior, model).detach().numpy())
+    v = np.stack(outs)
+    return (k - 1) / k * ((v - v.mean(0)) ** 2).sum(0)
+
+
+def _widened(cov: np.ndarray, variance: np.ndarray | None) -> np.ndarray:
+    """cov with every variance raised to at least `variance` (12,), its correlations kept."""
+    if variance is None:
+        return cov
+    scale = np.sqrt(np.maximum(1.0, variance / np.maximum(np.diag(cov), 1e-300)))
+    return cov * np.outer(scale, scale)
 
 
 def _fuse(value: float, variance: float, mu: float, sigma: float) -> tuple[float, float]:
@@ -784,21 +848,27 @@ def _sources(model: _Model, flags: dict) -> dict:
 
 
 def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict, config: dict,
-            started: float, plane_share: float = 0.0, side_from_order: bool = False) -> SolveResult:
+            started: float, plane_share: float = 0.0, side_from_order: bool = False,
+            prior_conflict: bool = False) -> SolveResult:
     """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
     model = fit["model"]
     idx = {name: i for i, name in enumerate(COVARIANCE_NAMES)}
     plans = _disparity_plans(fit, refs, config) if model.translation else [None] * len(refs)
     values, cov = _output_covariance(fit, plans[0], prior, config)
+    if prior_conflict:   # f held at the prior's: its sigma moves R, t and d
+        cov = cov + _focal_spread(fit, plans[0], prior, config)
     ratio = math.sqrt(cov[0, 0]) / values[0] / (prior["fx"][1] / prior["fx"][0])
-    flags = {"few_matches": False, "f_unobservable": bool(ratio > config["f_unobservable_ratio"]),
+    flags = {"few_matches": False, "f_unobservable": bool(ratio > config["f_unobservable_ratio"] or prior_conflict),
              "t_unobservable": not model.translation, "d_from_prior": plans[0] is None, "b_from_prior": True,
-             "plane_dominant": bool(plane_share >= config["plane_share"]), "side_from_order": bool(side_from_order)}
+             "plane_dominant": bool(plane_share >= config["plane_share"]), "side_from_order": bool(side_from_order),
+             "prior_conflict": bool(prior_conflict)}
     if model.translation:   # t's spread on the sphere against the prior's (the length's part taken out)
         u, (u_prior, su_prior) = values[6:9] / prior["b"][0], _prior_direction(prior)
         post = (np.trace(cov[6:9, 6:9]) - prior["b"][1] ** 2 * float(u @ u)) / prior["b"][0] ** 2
         tangent_prior = float((su_prior ** 2).sum() - (u_prior ** 2 * su_prior ** 2).sum())
         flags["t_unobservable"] = bool(math.sqrt(max(post, 0.0) / tangent_prior) > config["t_unobservable_ratio"])
+    # what the data say of f and t (the flags) from the posterior; how far to trust it from the jackknife too
+    cov = _widened(cov, _jackknife_variance(fit, plans[0], prior, config))
     if flags["f_unobservable"]:
         _replace(values, cov, idx["fx"], *prior["fx"])
         _replace(values, cov, idx["fy"], *(prior["fx"] if config["shared_focal"] else prior["fy"]))
@@ -858,7 +928,8 @@ def prior_result(prior: dict, width: int, height: int, reason: dict | None = Non
     """The prior itself as a result (model "prior"): what is returned when there is nothing to fit."""
     prior = merge_prior(prior, width, height) if set(prior) != set(PRIOR_NAMES) else prior
     flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
-             "b_from_prior": True, "plane_dominant": False, "side_from_order": False, **(reason or {})}
+             "b_from_prior": True, "plane_dominant": False, "side_from_order": False, "prior_conflict": False,
+             **(reason or {})}
     R, T = _prior_pose(prior)
     t = _prior_translation(prior)
     params = {**{n: prior[n][0] for n in PARAMS}, **dict(zip(("tx", "ty", "tz"), t.tolist()))}
@@ -950,7 +1021,40 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
     chosen = general if scores["general"] <= scores["rotation"] else rotation
+    conflict = _prior_conflict(chosen, prior, config)
+    if conflict and chosen is general:
+        chosen = _fit_general(x1[used], x2[used], inliers_f[used], F, _pinned_focal(prior), pp, whitening, config,
+                              None, weight[used], side=side_from_order)
+    elif conflict:
+        chosen = _fit_rotation(x1[rotation_set], x2[rotation_set], matches.H, _pinned_focal(prior), pp, whitening,
+                               width, config, None, weight[rotation_set])
     # judged on SIFT's matches too: the dense grid covers the road, a plane, in every street scene
     on_plane = float((inliers_f & judged & np.asarray(matches.inliers_h, bool)).sum() / (inliers_f & judged).sum())
     return _result(chosen, prior, refs, whitening, scores, config, started, on_plane,
-                   side_from_order and chosen is general)
+                   side_from_order and chosen["model"].translation, conflict)
+
+
+def _prior_conflict(fit: dict, prior: dict, config: dict) -> bool:
+    """The fit's f further than prior_conflict prior sigma (in log f) from the prior's f."""
+    mu, sigma = prior["fx"]
+    return abs(float(fit["state"]["log_f"][0]) - math.log(mu)) > config["prior_conflict"] * sigma / mu
+
+
+def _pinned_focal(prior: dict, factor: float = 1.0) -> dict:
+    """The prior with f (fx and fy) held at its mean times `factor`."""
+    return {**prior, **{k: (factor * prior[k][0], PIN_SIGMA * factor * prior[k][0]) for k in ("fx", "fy")}}
+
+
+def _focal_spread(fit: dict, plan: dict | None, prior: dict, config: dict) -> np.ndarray:
+    """(12,12) what the prior's sigma of f does to the outputs of a fit made with f held at the prior's: the fit
+    continued at f e^(+-s) (s: the prior's sigma of log f), the outer product of half the outputs' difference."""
+    model = fit["model"]
+    s = prior["fx"][1] / prior["fx"][0]
+    z0 = torch.cat([torch.zeros(len(model.names), dtype=DTYPE), camera.as_float64([prior["b"][0]])])
+    outs = []
+    for factor in (math.exp(s), math.exp(-s)):
+        data = _with_prior(fit["data"], _pinned_focal(prior, factor), model)
+        state, _ = levenberg_marquardt(fit["state"], data, model, config)
+        outs.append(_outputs(state, z0, data, plan, prior, model).detach().numpy())
+    half = (outs[0] - outs[1]) / 2.0
+    return np.outer(half, half)

@@ -211,6 +211,8 @@ def check_pair(left: np.ndarray, right: np.ndarray, pair: Pair, config: dict) ->
 
 PLANE_NOTE = ("most matches lie on one plane: f and the direction of t may be off by more than their sigma; "
               "a pair with more depth in view (near and far objects) constrains them")
+CONFLICT_NOTE = ("the matches pulled f far outside the prior (a wrong solution, e.g. a plane seen with a long focal "
+                 "length): f is the prior's and R, t are fitted at it; check f against a second pair")
 SIDE_NOTE = ("the matches fit the right camera on either side of the left one about equally well; the order "
              "LEFT RIGHT decided: check that the images are not swapped")
 
@@ -222,7 +224,8 @@ def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list
     words = {"geometry": "geometry+prior", "triangulation": "geometry", "prior": "prior",
              "direction: geometry, length: prior": "geometry+prior", "direction: prior, length: prior": "prior"}
     sources = {k: words[v] for k, v in result.sources.items()}
-    notes = [note for flag, note in (("plane_dominant", PLANE_NOTE), ("side_from_order", SIDE_NOTE)) if flags.get(flag)]
+    notes = [note for flag, note in (("plane_dominant", PLANE_NOTE), ("side_from_order", SIDE_NOTE),
+                                     ("prior_conflict", CONFLICT_NOTE)) if flags.get(flag)]
     return Calibration(params=dict(result.params), sigma=dict(result.sigma), image_size=size, model=result.model,
                        yaw=result.yaw, roll=result.roll, sigma_yaw=result.sigma_yaw, sigma_roll=result.sigma_roll,
                        inliers=int(result.inliers),

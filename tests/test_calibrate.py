@@ -213,7 +213,8 @@ def test_the_prior_of_a_non_square_pair_has_square_pixels(trained):
 
 
 @pytest.mark.parametrize("flag, note", [("plane_dominant", calibrate.PLANE_NOTE),
-                                        ("side_from_order", calibrate.SIDE_NOTE)])
+                                        ("side_from_order", calibrate.SIDE_NOTE),
+                                        ("prior_conflict", calibrate.CONFLICT_NOTE)])
 def test_a_flagged_pair_gets_its_note_in_calibration_json(flag, note):
     from model import solver
     result = solver.prior_result(solver.generic_prior(320, 240), 320, 240)

@@ -449,3 +449,67 @@ def test_calibrate_derotates_the_dense_rows_by_the_networks_rotation(monkeypatch
     calibrate.calibrate_pair(pair, lambda l, r: network, calibrate.make_config({}), tmp_path / "out")
     assert len(seen) == 1 and np.allclose(seen[0], solver.prior_rotation_homography(network, *SIZE))
     assert solved[0] == (0, True) and solved[1][0] > 0 and not solved[1][1]
+
+
+def _quadrants(x):
+    """The four blocks of the jackknife, computed here: halves at the median u, each at its median v."""
+    left = x[:, 0] <= np.median(x[:, 0])
+    return [half & (x[:, 1] <= np.median(x[half, 1])) for half in (left, ~left)] + \
+           [half & (x[:, 1] > np.median(x[half, 1])) for half in (left, ~left)]
+
+
+def test_spatial_blocks_are_the_quadrants_at_the_medians():
+    u, v = np.meshgrid(np.arange(20.0), np.arange(16.0))
+    x = np.stack([u.ravel() * 16 + 0.1 * v.ravel(), v.ravel() * 15 + 0.1 * u.ravel()], -1)   # no ties
+    blocks = solver._spatial_blocks(x, 4)
+    assert sorted(np.concatenate(blocks).tolist()) == list(range(len(x))) and {len(b) for b in blocks} == {80}
+    assert sorted(sorted(b.tolist()) for b in blocks) == sorted(sorted(np.flatnonzero(q).tolist()) for q in _quadrants(x))
+    assert len(solver._spatial_blocks(x, 8)) == 8 and len(solver._spatial_blocks(x, 1)) == 1
+    with pytest.raises(ValueError, match="jackknife_blocks must be 0, 1 or a power of two, not 3"):
+        solver.make_config({"jackknife_blocks": 3})
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_sigma_is_at_least_the_delete_a_block_jackknifes(seed):
+    """One quarter of the image matched 2 px worse than the rest (blur, fog): the noise estimate and the
+    posterior follow the good three quarters; leaving each quarter out in turn (solve on the rest, here) shows
+    how far the fit moves. sigma = max(posterior's, jackknife's); measured within 2-4 % of these re-solves (the
+    solver continues its own fit instead of starting afresh)."""
+    from dataclasses import replace
+    clean = synthetic_matches(n=120, noise=0.3, outliers=0.0, seed=seed)
+    rng = np.random.default_rng(10 + seed)
+    worse = _quadrants(clean.x1)[0]
+    x2 = clean.x2.copy()
+    x2[worse] += rng.normal(0.0, 2.0, (int(worse.sum()), 2))
+    m = replace(make_matches(clean.x1, x2), inliers_f=np.ones(len(x2), bool))   # all fitted: blocks over all
+    config = {"noise_px": 0.3}
+    posterior = solver.solve(m, config={**config, "jackknife_blocks": 0})
+    reported = solver.solve(m, config=config)
+    rest = [solver.solve(replace(m, x1=m.x1[~q], x2=m.x2[~q], inliers_f=m.inliers_f[~q], inliers_h=m.inliers_h[~q]),
+                         config={**config, "jackknife_blocks": 0}) for q in _quadrants(m.x1)]
+    for name in ("fx", "pitch"):
+        v = np.array([r.params[name] for r in rest])
+        jackknife = math.sqrt(3 / 4 * ((v - v.mean()) ** 2).sum())
+        assert name != "fx" or jackknife > 1.15 * posterior.sigma[name]
+        assert reported.sigma[name] == pytest.approx(max(jackknife, posterior.sigma[name]), rel=0.05)
+    assert reported.params == posterior.params
+
+
+def test_a_fit_far_outside_the_priors_f_takes_the_priors_f_and_its_sigma():
+    """Matches that fix f = 220 against a prior of 110 +- 11 (6.9 sigma in log f): prior_conflict. f is the
+    prior's; R, t are fitted at it, and f's sigma carried into them, as solves with f pinned at 110 and at
+    110 e^(+-0.1) give them."""
+    m = synthetic_matches(noise=0.3, outliers=0.0, seed=6)
+    config = {"jackknife_blocks": 0, "noise_px": 0.3}   # one whitening for all the solves compared
+    free = solver.solve(m, prior={"fx": (110.0, 11.0)}, config={**config, "prior_conflict": 1e9})
+    assert not free.flags["prior_conflict"] and abs(free.params["fx"] / 220.0 - 1) < 0.05
+    r = solver.solve(m, prior={"fx": (110.0, 11.0)}, config=config)
+    assert r.flags["prior_conflict"] and r.flags["f_unobservable"] and r.sources["fx"] == "prior"
+    assert (r.params["fx"], r.sigma["fx"]) == (110.0, 11.0)
+    pinned = {k: solver.solve(m, prior={"fx": (110.0 * k, 1e-4 * 110.0 * k)}, config=config)
+              for k in (1.0, math.exp(0.1), math.exp(-0.1))}
+    # measured: pitch 5.5e-5 rad apart (0.06 of the pinned fit's sigma), sigma 1.7 % apart
+    assert r.params["pitch"] == pytest.approx(pinned[1.0].params["pitch"], abs=1e-4)
+    spread = (pinned[math.exp(0.1)].params["pitch"] - pinned[math.exp(-0.1)].params["pitch"]) / 2
+    assert abs(spread) > 5 * pinned[1.0].sigma["pitch"]
+    assert r.sigma["pitch"] == pytest.approx(math.hypot(pinned[1.0].sigma["pitch"], spread), rel=0.03)

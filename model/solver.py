@@ -756,13 +756,18 @@ def _outputs(state: dict, z: torch.Tensor, data: dict, plan: dict | None, prior:
                         b * u[0], b * u[1], b * u[2], rep["pitch"], rep["yaw"], rep["roll"]])
 
 
+def _at_fit(model: _Model, prior: dict) -> torch.Tensor:
+    """The argument z of _outputs at the fitted state: no increment, b the prior's."""
+    return torch.cat([torch.zeros(len(model.names), dtype=DTYPE), camera.as_float64([prior["b"][0]])])
+
+
 def _output_covariance(fit: dict, plan: dict | None, prior: dict, config: dict) -> tuple[np.ndarray, np.ndarray]:
     """Values (12,) and covariance (12,12) over COVARIANCE_NAMES: the fit's posterior pushed through the outputs
     (b = |t| an independent input with the prior's sigma), plus the prior's variance where nothing was fitted."""
     model, state, data = fit["model"], fit["state"], fit["data"]
     p = len(model.names)
     su_prior = _prior_direction(prior)[1]
-    z0 = torch.cat([torch.zeros(p, dtype=DTYPE), camera.as_float64([prior["b"][0]])])
+    z0 = _at_fit(model, prior)
     G = jacfwd(lambda z: _outputs(state, z, data, plan, prior, model))(z0)
     inputs = torch.zeros(p + 1, p + 1, dtype=DTYPE)
     inputs[:p, :p] = _covariance(state, data, model, config)[0]
@@ -798,7 +803,7 @@ def _jackknife_variance(fit: dict, plan: dict | None, prior: dict, config: dict)
     if k < 2:
         return None
     model, data = fit["model"], fit["data"]
-    z0 = torch.cat([torch.zeros(len(model.names), dtype=DTYPE), camera.as_float64([prior["b"][0]])])
+    z0 = _at_fit(model, prior)
     outs = []
     for block in _spatial_blocks(data["x1"][0].numpy(), k):
         weight = data["weight"].clone()
@@ -1050,7 +1055,7 @@ def _focal_spread(fit: dict, plan: dict | None, prior: dict, config: dict) -> np
     continued at f e^(+-s) (s: the prior's sigma of log f), the outer product of half the outputs' difference."""
     model = fit["model"]
     s = prior["fx"][1] / prior["fx"][0]
-    z0 = torch.cat([torch.zeros(len(model.names), dtype=DTYPE), camera.as_float64([prior["b"][0]])])
+    z0 = _at_fit(model, prior)
     outs = []
     for factor in (math.exp(s), math.exp(-s)):
         data = _with_prior(fit["data"], _pinned_focal(prior, factor), model)

@@ -356,7 +356,11 @@ def calibration_scores(frame: pd.DataFrame) -> pd.DataFrame:
         inside = {p: float(((g[f"pred_{p}"] - g[f"gt_{p}"]).abs() <= g[f"sigma_{p}"]).mean())
                   for p in ("fx", "pitch", "b")}
         rows.append({"method": method, "N": len(g), "fx rel. error mean %": fx_rel.mean(),
-                     "fx rel. error median %": fx_rel.median(), "θp MAE deg": pitch.mean(),
+                     "fx rel. error median %": fx_rel.median(),
+                     "fx nMAE %": float((g.pred_fx - g.gt_fx).abs().mean() / g.gt_fx.abs().mean() * 100),
+                     "r(fx)": float(np.corrcoef(g.gt_fx, g.pred_fx)[0, 1])   # does fx follow the truth at all
+                     if len(g) > 2 and g.pred_fx.std() > 0 and g.gt_fx.std() > 0 else float("nan"),
+                     "θp MAE deg": pitch.mean(),
                      "θp median deg": pitch.median(), "t-direction mean deg": direction.mean(),
                      "t-direction median deg": float(np.median(direction)),
                      "t-direction > 10 deg %": float((direction > 10).mean() * 100),

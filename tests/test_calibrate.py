@@ -153,6 +153,21 @@ def test_eval_scores_every_method_on_the_same_pairs(tmp_path):
         assert table.loc[method, "t-direction > 10 deg % of the others"] == 0.0
     assert table.loc["network", "d nMAE %"] == pytest.approx(0.0) and table.loc["network", "68 % holds fx"] == 0.0
     assert "| geometry | 3 |" in evaluate.score_calibrations(path)
+    assert math.isnan(table.loc["geometry", "r(fx)"])   # every true fx the same: no correlation to speak of
+
+
+def test_calibration_scores_give_fx_nmae_and_its_correlation(tmp_path):
+    """nMAE is MAE / mean |GT| (the issue's measure), not the mean relative error; r is Pearson's, as pandas has it."""
+    gt_fx, pred_fx = [100.0, 200.0, 400.0], [110.0, 200.0, 380.0]
+    base = {"px": 99.5, "py": 99.5, "b": 0.5, "d": 10.0, "tx": 0.0, "ty": -0.5, "tz": 0.0, "pitch": 0.1}
+    rows = [{"key": f"k{i}", "method": "hybrid", "model": "general",
+             **{f"gt_{p}": v for p, v in {**base, "fx": g, "fy": g}.items()},
+             **{f"pred_{p}": v for p, v in {**base, "fx": f, "fy": f}.items()}, **{f"sigma_{p}": 1.0 for p in PARAMS}}
+            for i, (g, f) in enumerate(zip(gt_fx, pred_fx))]
+    table = evaluate.calibration_scores(pd.DataFrame(rows)).set_index("method")
+    assert table.loc["hybrid", "fx nMAE %"] == pytest.approx(100 * 30 / 700)
+    assert table.loc["hybrid", "fx rel. error mean %"] == pytest.approx(100 * (0.1 + 0.05) / 3)
+    assert table.loc["hybrid", "r(fx)"] == pytest.approx(pd.Series(gt_fx).corr(pd.Series(pred_fx)))
 
 
 def test_rendered_daimler_rig_is_rectified_f_from_the_prior(tmp_path):

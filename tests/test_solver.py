@@ -1,6 +1,7 @@
 """model/solver.py and pipeline/matching.py: known rigs recovered, degenerate rigs flagged, bad input reported."""
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -475,7 +476,6 @@ def test_sigma_is_at_least_the_delete_a_block_jackknifes(seed):
     posterior follow the good three quarters; leaving each quarter out in turn (solve on the rest, here) shows
     how far the fit moves. sigma = max(posterior's, jackknife's); measured within 2-4 % of these re-solves (the
     solver continues its own fit instead of starting afresh)."""
-    from dataclasses import replace
     clean = synthetic_matches(n=120, noise=0.3, outliers=0.0, seed=seed)
     rng = np.random.default_rng(10 + seed)
     worse = _quadrants(clean.x1)[0]

@@ -90,8 +90,6 @@ def errors_of(result: solver.SolveResult, truth: dict) -> dict:
     return out
 
 
-
-
 def by_pitch(fx_rel: np.ndarray, pitch_deg: np.ndarray) -> dict:
     """Mean fx relative error and N per |true pitch| bin: a pair without relative rotation says nothing of f."""
     bins = {}

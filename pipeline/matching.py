@@ -167,10 +167,9 @@ def dense_matches(g1: np.ndarray, g2: np.ndarray, H: np.ndarray, config: dict) -
     return x1[keep].astype(np.float64), x2[keep]
 
 
-def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None,
-               derotation: np.ndarray | None = None) -> Matches:
-    """Matches between a left and a right image of the same size (BGR or grey, uint8 or wider): SIFT's and, given
-    a `derotation` (3x3, right ~ H left: a prior's rotation homography K R K^-1), dense flow matches (densify).
+def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None) -> Matches:
+    """SIFT's matches between a left and a right image of the same size (BGR or grey, uint8 or wider); densify
+    adds dense flow matches to them given a prior's rotation.
 
     A blank or featureless image gives few or no matches (the solver flags it); images of different sizes or
     that are not images raise ValueError naming what is wrong.
@@ -184,8 +183,7 @@ def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None,
     pairs = match_descriptors(d1, d2, config["ratio"], config["mutual"])
     x1, x2 = k1[pairs[:, 0]], k2[pairs[:, 1]]
     F, inliers_f, H, inliers_h = robust_models(x1, x2, config)
-    sift = Matches(x1, x2, inliers_f, inliers_h, F, H, (g1.shape[1], g1.shape[0]), (len(k1), len(k2)))
-    return sift if derotation is None else densify(g1, g2, sift, config, derotation)
+    return Matches(x1, x2, inliers_f, inliers_h, F, H, (g1.shape[1], g1.shape[0]), (len(k1), len(k2)))
 
 
 def densify(left: np.ndarray, right: np.ndarray, matches: Matches, config: dict | None,

@@ -383,12 +383,12 @@ def test_dense_rows_come_only_with_a_derotation_after_sifts():
     right = cv2.warpAffine(left, np.float32([[1, 0, -5], [0, 1, 0]]), (320, 240))
     sift = matching.match_pair(left, right)
     assert sift.dense == 0
-    both = matching.match_pair(left, right, derotation=np.eye(3))
+    both = matching.densify(left, right, sift, None, np.eye(3))
     assert both.dense > 300 and len(both) == len(sift) + both.dense
     assert np.array_equal(both.x1[:len(sift)], sift.x1) and np.array_equal(both.x2[:len(sift)], sift.x2)
     again = matching.densify(left, right, both, None, np.eye(3))      # dense rows replaced, not added
     assert len(again) == len(both)
-    assert matching.match_pair(left, right, {"dense_grid": 0}, np.eye(3)).dense == 0
+    assert matching.densify(left, right, sift, {"dense_grid": 0}, np.eye(3)).dense == 0
 
 
 def test_dense_rows_weigh_dense_weight_each():

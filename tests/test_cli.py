@@ -32,10 +32,14 @@ def test_top_level_help_lists_commands():
                                   ["convert", "middlebury", "--help"], ["ingest", "--help"],
                                   ["ingest", "cvgl", "--help"], ["ingest", "daimler", "--help"], ["train", "--help"],
                                   ["eval", "--help"], ["experiment", "--help"], ["demo", "--help"]])
-def test_every_command_has_help(args):
-    r = run(*args)
-    assert r.returncode == 0, r.stderr
-    assert "usage:" in r.stdout and "--" in r.stdout
+def test_every_command_has_help(args, capsys):
+    """In-process (cli.main, as the console script calls it): a subprocess each would spend most of its time
+    importing torch; the tests above and below run the real executable."""
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(args)
+    out = capsys.readouterr()
+    assert exit_.value.code == 0, out.err
+    assert "usage:" in out.out and "--" in out.out
 
 
 def parsers():

@@ -802,17 +802,19 @@ def _jackknife_variance(fit: dict, plan: dict | None, prior: dict, config: dict)
     k = int(config["jackknife_blocks"])
     if k < 2:
         return None
-    model, data = fit["model"], fit["data"]
-    z0 = _at_fit(model, prior)
-    outs = []
+    data, outs = fit["data"], []
     for block in _spatial_blocks(data["x1"][0].numpy(), k):
         weight = data["weight"].clone()
         weight[0, torch.as_tensor(block)] = 0.0
-        left_out = {**data, "weight": weight}
-        state, _ = levenberg_marquardt(fit["state"], left_out, model, config)
-        outs.append(_outputs(state, z0, left_out, plan, prior, model).detach().numpy())
+        outs.append(_continued_outputs(fit, {**data, "weight": weight}, plan, prior, config))
     v = np.stack(outs)
     return (k - 1) / k * ((v - v.mean(0)) ** 2).sum(0)
+
+
+def _continued_outputs(fit: dict, data: dict, plan: dict | None, prior: dict, config: dict) -> np.ndarray:
+    """(12,) outputs of the fit continued by LM from its state on other data (other weights or prior rows)."""
+    state, _ = levenberg_marquardt(fit["state"], data, fit["model"], config)
+    return _outputs(state, _at_fit(fit["model"], prior), data, plan, prior, fit["model"]).detach().numpy()
 
 
 def _widened(cov: np.ndarray, variance: np.ndarray | None) -> np.ndarray:
@@ -1053,13 +1055,8 @@ def _pinned_focal(prior: dict, factor: float = 1.0) -> dict:
 def _focal_spread(fit: dict, plan: dict | None, prior: dict, config: dict) -> np.ndarray:
     """(12,12) what the prior's sigma of f does to the outputs of a fit made with f held at the prior's: the fit
     continued at f e^(+-s) (s: the prior's sigma of log f), the outer product of half the outputs' difference."""
-    model = fit["model"]
     s = prior["fx"][1] / prior["fx"][0]
-    z0 = _at_fit(model, prior)
-    outs = []
-    for factor in (math.exp(s), math.exp(-s)):
-        data = _with_prior(fit["data"], _pinned_focal(prior, factor), model)
-        state, _ = levenberg_marquardt(fit["state"], data, model, config)
-        outs.append(_outputs(state, z0, data, plan, prior, model).detach().numpy())
+    outs = [_continued_outputs(fit, _with_prior(fit["data"], _pinned_focal(prior, factor), fit["model"]), plan,
+                               prior, config) for factor in (math.exp(s), math.exp(-s))]
     half = (outs[0] - outs[1]) / 2.0
     return np.outer(half, half)

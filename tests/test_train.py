@@ -65,15 +65,16 @@ def test_overfits_a_few_hundred_samples(shards, tmp_path):
 @pytest.mark.parametrize("loss", LOSSES)
 def test_every_loss_variant_beats_the_constant_predictor(shards, tmp_path, loss, record_property):
     """The paper's late fusion on 180 rigs learns fx and θp; b needs the parallax branch and about a thousand rigs
-    (the slow test below, at the demo's budget). At 6 epochs measured at 0.68-0.81 of
-    the constant's fx MAE and 0.30-0.42 of its θp MAE."""
+    (the slow test below, at the demo's budget). At 6 epochs measured at 0.68-0.81 of the constant's fx MAE and
+    0.30-0.42 of its θp MAE. An untrained network (lr 0) is at 0.98 and 0.97: just below the constant, so the
+    bounds are tighter than "below the constant"."""
     _, rows = run(shards, tmp_path / loss, loss=loss, epochs=6, **PAPER_NETWORK)
     const = constant_predictor_mae(shards)
     final = {p: rows[-1][f"val/abs_err/{p}"] for p in const}
     record_property("val_mae", final)
     record_property("constant_mae", const)
     print(f"\n{loss}: held-out MAE {final} vs constant predictor {const}")
-    assert final["fx"] < const["fx"] and final["pitch"] < const["pitch"], (final, const)
+    assert final["fx"] < 0.9 * const["fx"] and final["pitch"] < 0.6 * const["pitch"], (final, const)
 
 
 @pytest.fixture(scope="module")

@@ -51,7 +51,7 @@ DEFAULTS = {
     "max_iterations": 60,          # Levenberg-Marquardt iterations per start
     "tolerance": 1e-2,             # converged when a step lowers the cost (chi^2 units) by less: moves ~0.1 sigma
     "poselib_threshold_px": 1.0,   # PoseLib's epipolar threshold (px) for the shared-focal start
-    "focal_starts": (0.5, 0.7, 1.4),  # further starts: the essential matrix at these multiples of the prior's f
+    "focal_starts": (0.5, 0.7, 1.4, 2.5),  # further starts: the essential matrix at these multiples of the prior's f
     "f_unobservable_ratio": 0.9,   # f is "prior" when the posterior sigma of log f exceeds this x the prior's
     "t_unobservable_ratio": 0.9,   # t direction is "prior" when its posterior sigma exceeds this x the prior's
     "plane_share": 0.85,           # flag plane_dominant when this share of F's inliers also fit one homography: a
@@ -87,6 +87,11 @@ DEFAULTS = {
 # The names a prior may give (mu, sigma) for: the ten parameters plus the two other angles of the rotation.
 PRIOR_NAMES = PARAMS + ("yaw", "roll")
 LOSSES = ("cauchy", "huber")
+FOV_RANGE_DEG = (15.0, 130.0)   # horizontal fields of view of real lenses (a 15 deg tele to a 130 deg fisheye-like
+                                # wide angle): the generic prior on f is flat over them
+BAND_SOFT = 0.05                # the band's walls: one chi^2 unit at 5 % outside it
+BAND_REGULARISER = 3.0          # sigma of log f of the Gaussian row under a band: it keeps the normal equations
+                                # regular where the data leave f free, and pulls by < 0.1 chi^2 inside the band
 FIT_SETS = ("f_inliers", "union", "all")
 DTYPE = torch.float64
 PIN_SIGMA = 1e-4    # relative sigma of f held at the prior's (prior_conflict): the fit of R and t at that f
@@ -151,16 +156,27 @@ def make_config(overrides: dict | None = None) -> dict:
     return config
 
 
+def focal_band(width: int) -> tuple[float, float]:
+    """(f_lo, f_hi) px: the focal lengths of a lens whose horizontal field of view over `width` px is
+    FOV_RANGE_DEG[1] (the shortest) and FOV_RANGE_DEG[0] (the longest)."""
+    return tuple(float(width) / (2.0 * math.tan(math.radians(fov) / 2.0)) for fov in FOV_RANGE_DEG[::-1])
+
+
 def generic_prior(width: int, height: int) -> dict:
     """Weak priors for a camera nothing is known about: {name: (mu, sigma)} for PRIOR_NAMES.
 
-    f: log-normal around the image width, one sigma a factor 2 (fields of view 28-90 deg); principal point at the
-    image centre +- 3 % of the width; the relative rotation 0 +- 10 deg per angle; t: the right camera 0.5 m to the
-    right (W: -y) +- 0.3 m per axis; d: that baseline seeing a point 10 m away (f = W), +- 5x that.
+    f: flat in log f over the focal lengths of real lenses (focal_band: fields of view 15-130 deg; merge_prior adds
+    the band, here (mu, sigma) is its centre and its spread, sigma of log f = (log f_hi - log f_lo) / sqrt(12));
+    a Gaussian around the image width would pull a narrow lens (f 2.4 x the width) to the width. Principal point
+    at the image centre +- 3 % of the width; the relative rotation 0 +- 10 deg per angle; t: the right camera
+    0.5 m to the right (W: -y) +- 0.3 m per axis, a placeholder length (images cannot show it); d: that baseline
+    seeing a point 10 m away (f = W), +- 5x that.
     """
     w = float(width)
     deg10 = math.radians(10.0)
-    prior = {"fx": (w, w * math.log(2.0)), "fy": (w, w * math.log(2.0)), "px": ((width - 1) / 2.0, 0.03 * w),
+    lo, hi = focal_band(width)
+    centre, spread = math.sqrt(lo * hi), math.log(hi / lo) / math.sqrt(12.0)
+    prior = {"fx": (centre, centre * spread), "fy": (centre, centre * spread), "px": ((width - 1) / 2.0, 0.03 * w),
              "py": ((height - 1) / 2.0, 0.03 * w), "b": (0.5, 0.5), "tx": (0.0, 0.3), "ty": (-0.5, 0.3),
              "tz": (0.0, 0.3), "pitch": (0.0, deg10), "yaw": (0.0, deg10), "roll": (0.0, deg10),
              "d": (0.05 * w, 0.25 * w)}
@@ -168,15 +184,31 @@ def generic_prior(width: int, height: int) -> dict:
 
 
 def merge_prior(prior: dict | None, width: int, height: int) -> dict:
-    """The generic prior overridden by `prior`'s (mu, sigma) entries; unknown names or sigma <= 0 are ValueErrors."""
-    prior = prior or {}
+    """The generic prior overridden by `prior`'s (mu, sigma) entries; unknown names or sigma <= 0 are ValueErrors.
+
+    Where `prior` gives no fx, the merged prior also holds "fx_band": (log f_lo, log f_hi) of focal_band, the flat
+    prior the fit uses instead of a Gaussian on f (the Gaussian row then only regularises, sigma BAND_REGULARISER);
+    "aspect": (mu, sigma) of fy / fx, when given, is a prior on the pixel aspect (fitted with shared_focal off,
+    held at mu with it on).
+    """
+    prior = dict(prior or {})
+    aspect = prior.pop("aspect", None)
     check_keys(prior, PRIOR_NAMES, "prior")
     merged = generic_prior(width, height)
+    if "fx" not in prior:
+        merged["fx_band"] = tuple(math.log(f) for f in focal_band(width))
     for name, value in prior.items():
         mu, sigma = (float(v) for v in value)
         if not (math.isfinite(mu) and math.isfinite(sigma) and sigma > 0):
             raise ValueError(f"prior {name!r}: need a finite mu and a sigma > 0, got ({mu}, {sigma})")
         merged[name] = (mu, sigma)
+    if aspect is not None:
+        mu, sigma = (float(v) for v in aspect)
+        if not (math.isfinite(mu) and mu > 0 and math.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"prior 'aspect': need a finite fy / fx > 0 and a sigma > 0, got ({mu}, {sigma})")
+        merged["aspect"] = (mu, sigma)
+        if "fy" not in prior:   # fy follows fx at the stated aspect
+            merged["fy"] = (mu * merged["fx"][0], mu * merged["fx"][1])
     if merged["fx"][0] <= 0 or merged["b"][0] <= 0:
         raise ValueError(f"prior fx and b must be positive, got fx {merged['fx'][0]}, b {merged['b'][0]}")
     return merged
@@ -187,14 +219,16 @@ def merge_prior(prior: dict | None, width: int, height: int) -> dict:
 
 @dataclass
 class _Model:
-    """Which local parameters a model has: log f, rotation increment (3), t on the sphere (2), pp (2), aspect."""
+    """Which local parameters a model has: log f (unless held: a focal profile), rotation increment (3), t on the
+    sphere (2), pp (2), aspect."""
     translation: bool
     principal_point: bool
     aspect: bool
+    focal: bool = True
 
     @property
     def names(self) -> tuple:
-        names = ("log_f", "w1", "w2", "w3") + (("t1", "t2") if self.translation else ())
+        names = (("log_f",) if self.focal else ()) + ("w1", "w2", "w3") + (("t1", "t2") if self.translation else ())
         return names + (("px", "py") if self.principal_point else ()) + (("log_aspect",) if self.aspect else ())
 
     def index(self, name: str) -> int:
@@ -212,15 +246,17 @@ def _tangent_basis(T: torch.Tensor) -> torch.Tensor:
 def _apply(state: dict, delta: torch.Tensor, model: _Model) -> dict:
     """The state moved by local increments delta (B,p): f and pp additively, R on SO(3), T on the sphere."""
     out = dict(state)
-    out["log_f"] = state["log_f"] + delta[:, 0]
-    out["R"] = camera.axis_angle_to_rotation(delta[:, 1:4]) @ state["R"]
+    at = lambda name, n=1: delta[:, model.index(name):model.index(name) + n]
+    if model.focal:
+        out["log_f"] = state["log_f"] + at("log_f")[:, 0]
+    out["R"] = camera.axis_angle_to_rotation(at("w1", 3)) @ state["R"]
     if model.translation:
-        moved = state["T"] + (state["basis"] @ delta[:, 4:6].unsqueeze(-1)).squeeze(-1)
+        moved = state["T"] + (state["basis"] @ at("t1", 2).unsqueeze(-1)).squeeze(-1)
         out["T"] = moved / moved.norm(dim=-1, keepdim=True)
     if model.principal_point:
-        out["pp"] = state["pp"] + delta[:, model.index("px"):model.index("px") + 2]
+        out["pp"] = state["pp"] + at("px", 2)
     if model.aspect:
-        out["log_aspect"] = state["log_aspect"] + delta[:, model.index("log_aspect")]
+        out["log_aspect"] = state["log_aspect"] + at("log_aspect")[:, 0]
     return out
 
 
@@ -250,13 +286,19 @@ def _reported(state: dict) -> dict:
     roll, pitch, yaw, u = camera.stereo_extrinsics_to_rig(R, T)
     return {"log_fx": state["log_f"], "log_fy": state["log_f"] + state["log_aspect"], "px": state["pp"][:, 0],
             "py": state["pp"][:, 1], "pitch": pitch, "yaw": yaw, "roll": roll, "ux": u[:, 0], "uy": u[:, 1],
-            "uz": u[:, 2]}
+            "uz": u[:, 2], "log_aspect": state["log_aspect"]}
 
 
 def _prior_rows(prior: dict, model: _Model) -> list:
-    """(reported name, mu, sigma) of each prior row the model has, in the units of _reported."""
-    rows = [("log_fx", math.log(prior["fx"][0]), prior["fx"][1] / prior["fx"][0])]
-    if model.aspect:
+    """(reported name, mu, sigma) of each prior row the model has, in the units of _reported. A model with f held
+    (a focal profile) has no row on f: the profile adds f's prior itself (_focal_prior_cost)."""
+    rows = []
+    if model.focal:
+        sigma = BAND_REGULARISER if "fx_band" in prior else prior["fx"][1] / prior["fx"][0]
+        rows.append(("log_fx", math.log(prior["fx"][0]), sigma))
+    if model.aspect and "aspect" in prior:
+        rows.append(("log_aspect", math.log(prior["aspect"][0]), prior["aspect"][1] / prior["aspect"][0]))
+    elif model.aspect:
         rows.append(("log_fy", math.log(prior["fy"][0]), prior["fy"][1] / prior["fy"][0]))
     if model.principal_point:
         rows += [("px", *prior["px"]), ("py", *prior["py"])]
@@ -279,13 +321,29 @@ def _direction_prior(prior: dict) -> list:
 def _residuals(state: dict, delta: torch.Tensor, data: dict, model: _Model) -> tuple[torch.Tensor, torch.Tensor]:
     """Whitened data residuals (B,N,c) (pixels / noise) and prior rows (B,P) at state + delta."""
     moved = _apply(state, delta, model)
-    data_rows = _data_residuals(moved, data["x1"], data["x2"], model) / data["noise"]
+    data_rows = _data_residuals(moved, data["x1"], data["x2"], model) / data["noise"].unsqueeze(-1)
     reported = _reported(moved)
     values = torch.stack([reported[name] for name, _, _ in data["prior_rows"]], -1)
     prior_rows = (values - data["prior_mu"]) / data["prior_sigma"]
     if data.get("side"):   # one-sided: zero (no cost, no gradient) while the right camera is SIDE_SIGMA right
         prior_rows = torch.cat([prior_rows, torch.relu(reported["uy"] / SIDE_SIGMA + 1.0).unsqueeze(-1)], -1)
+    if data.get("band") is not None and model.focal:   # flat inside the band, walls outside
+        prior_rows = torch.cat([prior_rows, _band_row(reported["log_fx"], data["band"]).unsqueeze(-1)], -1)
     return data_rows, prior_rows
+
+
+def _band_row(log_f: torch.Tensor, band: tuple) -> torch.Tensor:
+    """(B,) the band prior's row: 0 inside [log f_lo, log f_hi], growing by one per BAND_SOFT outside."""
+    return (torch.relu(band[0] - log_f) + torch.relu(log_f - band[1])) / BAND_SOFT
+
+
+def _focal_prior_cost(log_f: torch.Tensor, prior: dict) -> torch.Tensor:
+    """(B,) what f's prior adds to the cost (chi^2 units) at log f: the band's walls and its regulariser, or the
+    Gaussian of a stated f."""
+    mu = math.log(prior["fx"][0])
+    if "fx_band" in prior:
+        return ((log_f - mu) / BAND_REGULARISER) ** 2 + _band_row(log_f, prior["fx_band"]) ** 2
+    return ((log_f - mu) / (prior["fx"][1] / prior["fx"][0])) ** 2
 
 
 # --- Levenberg-Marquardt, batched over starts -------------------------------------------------------------------
@@ -444,6 +502,14 @@ def _prior_pose(prior: dict) -> tuple[np.ndarray, np.ndarray]:
     return R[0].numpy(), (T[0] / T[0].norm()).numpy()
 
 
+def _start_aspect(prior: dict, model: _Model) -> float:
+    """log fy / fx of the starts: the stated aspect's (held there unless fitted), else the prior's fy / fx when
+    the aspect is fitted, else 0."""
+    if "aspect" in prior:
+        return math.log(prior["aspect"][0])
+    return math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0
+
+
 def _poselib_start(x1: np.ndarray, x2: np.ndarray, pp: np.ndarray, config: dict) -> tuple:
     """PoseLib's shared-focal relative pose (6-point LO-RANSAC + refinement) on all matches: ((f, R, unit T) or
     None, its inlier mask). Its model has our six degrees of freedom, so its consensus is not MAGSAC's F's."""
@@ -580,16 +646,22 @@ def _noise(e: np.ndarray, config: dict) -> float:
 # --- the two fits -----------------------------------------------------------------------------------------------
 
 
-def _data(x1: np.ndarray, x2: np.ndarray, noise: float, prior: dict, model: _Model, weight: np.ndarray) -> dict:
+def _noise_rows(noise, n: int) -> torch.Tensor:
+    """(1,N) matching noise per match (px) of a scalar or an (N,) array (rig mode: each frame its own)."""
+    return camera.as_float64(np.broadcast_to(np.asarray(noise, np.float64), (n,)).copy()).unsqueeze(0)
+
+
+def _data(x1: np.ndarray, x2: np.ndarray, noise, prior: dict, model: _Model, weight: np.ndarray) -> dict:
     return _with_prior({"x1": camera.as_float64(x1).unsqueeze(0), "x2": camera.as_float64(x2).unsqueeze(0),
-                        "noise": float(noise), "weight": camera.as_float64(weight).unsqueeze(0)}, prior, model)
+                        "noise": _noise_rows(noise, len(x1)), "weight": camera.as_float64(weight).unsqueeze(0)},
+                       prior, model)
 
 
 def _with_prior(data: dict, prior: dict, model: _Model) -> dict:
     """data with the prior rows of `prior`."""
     rows = _prior_rows(prior, model)
     return {**data, "prior_rows": rows, "prior_mu": camera.as_float64([mu for _, mu, _ in rows]),
-            "prior_sigma": camera.as_float64([sigma for _, _, sigma in rows])}
+            "prior_sigma": camera.as_float64([sigma for _, _, sigma in rows]), "band": prior.get("fx_band")}
 
 
 def _best(state: dict, cost: torch.Tensor, usable: torch.Tensor) -> tuple[dict, float]:
@@ -621,7 +693,7 @@ def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndar
     starts = [(f0, R0, T0)] + [s for s in closed_form if s is not None]
     starts += _essential_starts(x1[inliers], x2[inliers], [f0 * k for k in config["focal_starts"]], pp, config)
     data = {**_data(x1, x2, noise, prior, model, weight), "side": side}
-    state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
+    state = _state(starts, pp, _start_aspect(prior, model), model)
     state = _facing(state, data)
     state, cost = levenberg_marquardt(state, data, model, config)
     front = _in_front(state, data["x1"], data["x2"])
@@ -643,9 +715,9 @@ def _on_stated_side(fit: dict, x1: np.ndarray, x2: np.ndarray, inliers: np.ndarr
     return sided, True
 
 
-def _refit(fit: dict, noise: float, config: dict) -> dict:
-    """The fit continued from where it ended with the data whitened by a new noise level."""
-    data = {**fit["data"], "noise": float(noise)}
+def _refit(fit: dict, noise, config: dict) -> dict:
+    """The fit continued from where it ended with the data whitened by a new noise level (a scalar or per match)."""
+    data = {**fit["data"], "noise": _noise_rows(noise, fit["data"]["x1"].shape[1])}
     state, cost = levenberg_marquardt(fit["state"], data, fit["model"], config)
     return {**fit, "state": state, "cost": float(cost[0]), "data": data}
 
@@ -660,7 +732,7 @@ def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: d
     if extra_start is not None:
         starts.append(extra_start)
     data = _data(x1, x2, noise, prior, model, weight)
-    state = _state(starts, pp, math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0, model)
+    state = _state(starts, pp, _start_aspect(prior, model), model)
     state, cost = levenberg_marquardt(state, data, model, config)
     best, best_cost = _best(state, cost, torch.ones_like(cost, dtype=torch.bool))
     return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts)}
@@ -703,7 +775,7 @@ def _disparity_plans(fit: dict, refs: np.ndarray, config: dict) -> list:
     state, data = fit["state"], fit["data"]
     z1, z2 = (z[0] for z in _depths(state, data["x1"], data["x2"]))
     d = (torch.exp(state["log_f"][0]) / z2).numpy()
-    rows = _data_residuals(state, data["x1"], data["x2"], fit["model"])[0, :, 0].numpy() / data["noise"]
+    rows = _data_residuals(state, data["x1"], data["x2"], fit["model"])[0, :, 0].numpy() / data["noise"][0].numpy()
     valid = np.flatnonzero((z1 > 0).numpy() & (z2 > 0).numpy() & np.isfinite(d) & (np.abs(rows) < 3.0))
     x2 = data["x2"][0].numpy()
     plans = []
@@ -933,7 +1005,7 @@ def _other_disparity(fit: dict, plan: dict, config: dict) -> tuple[float, float]
 
 def prior_result(prior: dict, width: int, height: int, reason: dict | None = None, refs: int = 1) -> SolveResult:
     """The prior itself as a result (model "prior"): what is returned when there is nothing to fit."""
-    prior = merge_prior(prior, width, height) if set(prior) != set(PRIOR_NAMES) else prior
+    prior = merge_prior(prior, width, height) if not set(PRIOR_NAMES) <= set(prior) else prior
     flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
              "b_from_prior": True, "plane_dominant": False, "side_from_order": False, "prior_conflict": False,
              **(reason or {})}
@@ -1001,7 +1073,7 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     inliers_f = np.asarray(matches.inliers_f, bool)
     if inliers_f.sum() < config["min_inliers"]:
         return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": int(inliers_f.sum())}, len(refs))
-    pp = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+    pp = np.array([prior["px"][0], prior["py"][0]])   # the image centre unless the user or a prior says otherwise
     F = matches.F
     if F is None or np.shape(F) != (3, 3) or not np.all(np.isfinite(F)):
         return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": 0}, len(refs))
@@ -1048,8 +1120,9 @@ def _prior_conflict(fit: dict, prior: dict, config: dict) -> bool:
 
 
 def _pinned_focal(prior: dict, factor: float = 1.0) -> dict:
-    """The prior with f (fx and fy) held at its mean times `factor`."""
-    return {**prior, **{k: (factor * prior[k][0], PIN_SIGMA * factor * prior[k][0]) for k in ("fx", "fy")}}
+    """The prior with f (fx and fy) held at its mean times `factor` (no band)."""
+    held = {k: v for k, v in prior.items() if k != "fx_band"}
+    return {**held, **{k: (factor * prior[k][0], PIN_SIGMA * factor * prior[k][0]) for k in ("fx", "fy")}}
 
 
 def _focal_spread(fit: dict, plan: dict | None, prior: dict, config: dict) -> np.ndarray:

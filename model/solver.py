@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -80,6 +80,14 @@ DEFAULTS = {
                                    # 68 % intervals of fx / pitch held 30 / 25 % of the held-out style's errors
                                    # with 0, 40 / 40 % with 2, 55 / 40 % with 4, 50 / 40 % with 8 blocks; 62 / 60 %
                                    # and 78 / 73 % (4 blocks) on the training styles)
+    "profile_offsets": (0.02, 0.05, 0.1, 0.18, 0.3, 0.5, 0.8, 1.2, 1.8, 2.8),   # log f offsets (each side of the fit) at
+                                   # which the focal profile refits the pose with f held: the 68 % interval of f is
+                                   # where the profile's cost stays within 1 (chi^2 units) of its least; () : none
+    "f_unobservable_delta": 4.0,   # under the flat generic prior, f is unobservable (the prior's) where the matches'
+                                   # own profile stays within this (chi^2, 2 sigma) over f_unobservable_ratio x 68 % of
+                                   # the band: a rectified pair's spurious pull (Middlebury: 1 chi^2 between 480 and
+                                   # 1000 px) is no measurement
+    "f_weak": 0.1,                 # flag f_weak when the 68 % interval of f is wider than +- this share of f
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
     "d_extrapolation": 4.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
@@ -89,11 +97,13 @@ PRIOR_NAMES = PARAMS + ("yaw", "roll")
 LOSSES = ("cauchy", "huber")
 FOV_RANGE_DEG = (15.0, 130.0)   # horizontal fields of view of real lenses (a 15 deg tele to a 130 deg fisheye-like
                                 # wide angle): the generic prior on f is flat over them
+BAND_SHARE_68 = 0.6827          # the share of a flat prior's band that holds 68 % of it
 BAND_SOFT = 0.05                # the band's walls: one chi^2 unit at 5 % outside it
 BAND_REGULARISER = 3.0          # sigma of log f of the Gaussian row under a band: it keeps the normal equations
                                 # regular where the data leave f free, and pulls by < 0.1 chi^2 inside the band
 FIT_SETS = ("f_inliers", "union", "all")
 DTYPE = torch.float64
+JACKKNIFE_FRAMES = 12   # rig mode: the frame jackknife leaves out one of at most this many groups of whole frames
 PIN_SIGMA = 1e-4    # relative sigma of f held at the prior's (prior_conflict): the fit of R and t at that f
 SIDE_SIGMA = 1e-3   # the imposed side's row: zero up to 0.001 (unit direction) right of the left camera, one chi^2
                     # unit at 0 and stiff beyond, so that its balance with the data lies on the stated side
@@ -140,6 +150,8 @@ class SolveResult:
     noise_px: float = float("nan")
     gric: dict = field(default_factory=dict)
     seconds: float = 0.0
+    f_interval: tuple = (float("nan"), float("nan"))
+    profile: dict | None = None
 
 
 def make_config(overrides: dict | None = None) -> dict:
@@ -380,6 +392,13 @@ def _behind(state: dict, data: dict, model: _Model) -> torch.Tensor:
         return ((z1 <= 0) | (z2 <= 0)) & apart
 
 
+def _behind_mask(state: dict, data: dict, model: _Model) -> torch.Tensor:
+    """_behind, or the mask the data hold ("behind": a profile judges every f with the fit's behind matches, so
+    that one match changing side, a jump of one cap, does not read as information about f)."""
+    held = data.get("behind")
+    return _behind(state, data, model) if held is None else held.expand(state["R"].shape[0], -1)
+
+
 def _cost(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
     """(B,) robust cost: sum of rho over matches (a match behind a camera costs what one 5 sigma off does) plus
     the squared prior rows."""
@@ -387,7 +406,7 @@ def _cost(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
     rows, prior = _residuals(state, zero, data, model)
     rho = _robust((rows ** 2).sum(-1), config)[0]
     cap = _robust(torch.tensor(25.0 * config["loss_scale"] ** 2, dtype=DTYPE), config)[0]
-    return (torch.where(_behind(state, data, model), cap, rho) * data["weight"]).sum(-1) + (prior ** 2).sum(-1)
+    return (torch.where(_behind_mask(state, data, model), cap, rho) * data["weight"]).sum(-1) + (prior ** 2).sum(-1)
 
 
 def _jacobian(state: dict, data: dict, model: _Model) -> tuple:
@@ -411,7 +430,7 @@ def _normal_equations(state: dict, data: dict, model: _Model, config: dict) -> t
     """Gauss-Newton Hessian (B,p,p) and gradient (B,p) of the IRLS-weighted whitened residuals at the state."""
     B, p = state["R"].shape[0], len(model.names)
     rows, prior, j_rows, j_prior = _jacobian(state, data, model)
-    weight = torch.where(_behind(state, data, model), 0.0, _robust((rows ** 2).sum(-1), config)[1]) * data["weight"]
+    weight = torch.where(_behind_mask(state, data, model), 0.0, _robust((rows ** 2).sum(-1), config)[1]) * data["weight"]
     root_w = torch.sqrt(weight)[..., None]
     J = torch.cat([(root_w[..., None] * j_rows).reshape(B, -1, p), j_prior], 1)
     r = torch.cat([(root_w * rows).reshape(B, -1), prior], 1)
@@ -744,6 +763,112 @@ def _squared_errors(fit: dict, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     return (rows ** 2).sum(-1)[0].numpy()
 
 
+# --- the profile of the cost over f ----------------------------------------------------------------------------
+
+
+def focal_profile(fit: dict, prior: dict, log_f: torch.Tensor, config: dict, with_prior: bool = True,
+                  F: np.ndarray | None = None) -> tuple:
+    """The fit refitted with f held at each of log_f (G,): (states, costs (G,)), the pose (and the principal point,
+    aspect where fitted) free. with_prior: the cost includes f's prior (_focal_prior_cost), else the data and the
+    other priors only (to add profiles of fits that share f, the prior counted once). F: the robust fundamental
+    matrix of a general fit: each f also starts from its essential matrix K^T F K, the best of the two kept.
+
+    A nearly parallel rig, a narrow lens or a planar scene leave a long flat valley along log f in which f trades
+    with the rotation and the depth: the Hessian at the fit sees its curvature at one point only, the profile sees
+    the valley. Starting every f from the fit's pose alone would follow the fit's basin (a rectified pair's fit at
+    a long f trades a yaw for the baseline; at the true f the pose is another)."""
+    model = replace(fit["model"], focal=False)
+    data = _with_prior(fit["data"], prior, model)
+    data["behind"] = _behind(fit["state"], fit["data"], fit["model"])
+    G = log_f.shape[0]
+    state = {k: v.expand(G, *v.shape[1:]).clone() for k, v in fit["state"].items()}
+    state["log_f"] = log_f.clone()
+    starts = _essential_profile_starts(fit, log_f, F) if model.translation and F is not None else None
+    if starts is not None:
+        state = {k: torch.cat([v, starts[k]]) for k, v in state.items()}
+    state, cost = levenberg_marquardt(state, data, model, config)
+    if starts is not None:   # per f the better of the two starts
+        pick = torch.where(cost[G:] < cost[:G], torch.arange(G) + G, torch.arange(G))
+        state, cost = {k: v[pick] for k, v in state.items()}, cost[pick]
+    return state, cost + _focal_prior_cost(state["log_f"], prior) if with_prior else cost
+
+
+def _essential_profile_starts(fit: dict, log_f: torch.Tensor, F: np.ndarray) -> dict:
+    """States at each log f whose pose is the essential matrix K^T F K's (cv2.recoverPose on the fit's matches)."""
+    x1, x2 = fit["data"]["x1"][0].numpy(), fit["data"]["x2"][0].numpy()
+    pp = fit["state"]["pp"][0].numpy()
+    poses = [_essential_start(F, x1, x2, math.exp(float(v)), pp) for v in log_f]
+    state = {k: v.expand(len(poses), *v.shape[1:]).clone() for k, v in fit["state"].items()}
+    state["log_f"] = log_f.clone()
+    state["R"] = camera.as_float64([R for _, R, _ in poses])
+    T = camera.as_float64([T for _, _, T in poses])
+    sign = torch.sign((T * fit["state"]["T"]).sum(-1, keepdim=True)).clamp_min(0.0) * 2.0 - 1.0
+    state["T"] = T * sign    # the sign of the fit's (cheirality decided it there)
+    state["basis"] = _tangent_basis(state["T"])
+    return state
+
+
+def _crossing(offsets: np.ndarray, delta: np.ndarray, start: int, step: int, level: float = 1.0) -> tuple:
+    """The offset where delta first exceeds `level` walking from `start` by `step` (linear between grid points),
+    and whether it does within the grid (False: the interval is open on that side, at the grid's end)."""
+    i = start
+    while 0 <= i + step < len(offsets):
+        j = i + step
+        if delta[j] > level:
+            share = (level - delta[i]) / max(delta[j] - delta[i], 1e-12)
+            return float(offsets[i] + np.clip(share, 0.0, 1.0) * (offsets[j] - offsets[i])), True
+        i = j
+    return float(offsets[i]), False
+
+
+def _profile_outputs(state: dict, b: float) -> np.ndarray:
+    """(G,12) the outputs over COVARIANCE_NAMES that a profile's states give (d, px, py and b: nan, no floor)."""
+    rep = {k: v.detach().numpy() for k, v in _reported(state).items()}
+    fx = np.exp(rep["log_fx"])
+    nan = np.full_like(fx, np.nan)
+    return np.stack([fx, np.exp(rep["log_fy"]), nan, nan, nan, nan, b * rep["ux"], b * rep["uy"], b * rep["uz"],
+                     rep["pitch"], rep["yaw"], rep["roll"]], -1)
+
+
+def _profile(fit: dict, prior: dict, config: dict, F: np.ndarray | None = None) -> dict | None:
+    """The focal profile around a fit: {"offsets", "delta" (cost above the fit's), "interval" (lo, hi) of log f
+    offsets, "closed" (both sides), "slope" (12,): how each output moves per unit of log f across the interval,
+    "better": the profile's state where it beat the fit by more than 1 (a lower basin), else None}."""
+    steps = np.asarray(config["profile_offsets"], np.float64)
+    if len(steps) == 0:
+        return None
+    offsets = np.concatenate([-steps[::-1], [0.0], steps])
+    log_f0 = float(fit["state"]["log_f"][0])
+    states, cost = focal_profile(fit, prior, camera.as_float64(log_f0 + offsets), config, F=F)
+    c = cost.numpy()
+    centre = len(steps)
+    delta = c - c[centre]
+    lo, closed_lo = _crossing(offsets, delta, centre, -1)
+    hi, closed_hi = _crossing(offsets, delta, centre, +1)
+    outs = _profile_outputs(states, prior["b"][0])
+    ends = np.stack([[np.interp(g, offsets, outs[:, k]) for k in range(outs.shape[1])] for g in (lo, hi)])
+    slope = np.nan_to_num((ends[1] - ends[0]) / max(hi - lo, 1e-12), nan=0.0)
+    best = int(np.argmin(delta))
+    better = {k: v[best:best + 1] for k, v in states.items()} if delta[best] < -1.0 else None
+    f_prior = _focal_prior_cost(states["log_f"], prior).numpy()
+    data_delta = delta - (f_prior - f_prior[centre])   # what the matches alone say (f's prior taken out)
+    level = config["f_unobservable_delta"]
+    data_interval = (_crossing(offsets, data_delta, centre, -1, level)[0],
+                     _crossing(offsets, data_delta, centre, +1, level)[0])
+    return {"offsets": offsets, "delta": delta, "interval": (lo, hi), "closed": closed_lo and closed_hi,
+            "slope": slope, "better": better, "data_interval": data_interval}
+
+
+def _profiled(fit: dict, prior: dict, config: dict, F: np.ndarray | None) -> tuple[dict, dict | None]:
+    """(fit, profile): where the profile finds a lower basin, the fit continued from there and profiled again."""
+    profile = _profile(fit, prior, config, F)
+    if profile is not None and profile["better"] is not None:
+        state, cost = levenberg_marquardt(profile["better"], fit["data"], fit["model"], config)
+        fit = {**fit, "state": state, "cost": float(cost[0])}
+        profile = _profile(fit, prior, config, F)
+    return fit, profile
+
+
 # --- d of the reference pixels ----------------------------------------------------------------------------------
 
 
@@ -776,7 +901,8 @@ def _disparity_plans(fit: dict, refs: np.ndarray, config: dict) -> list:
     z1, z2 = (z[0] for z in _depths(state, data["x1"], data["x2"]))
     d = (torch.exp(state["log_f"][0]) / z2).numpy()
     rows = _data_residuals(state, data["x1"], data["x2"], fit["model"])[0, :, 0].numpy() / data["noise"][0].numpy()
-    valid = np.flatnonzero((z1 > 0).numpy() & (z2 > 0).numpy() & np.isfinite(d) & (np.abs(rows) < 3.0))
+    valid = (z1 > 0).numpy() & (z2 > 0).numpy() & np.isfinite(d) & (np.abs(rows) < 3.0)
+    valid = np.flatnonzero(valid & data["d_rows"][0].numpy() if "d_rows" in data else valid)   # rig: one frame's
     x2 = data["x2"][0].numpy()
     plans = []
     for ref in refs:
@@ -865,17 +991,20 @@ def _spatial_blocks(x: np.ndarray, blocks: int) -> list:
 
 
 def _jackknife_variance(fit: dict, plan: dict | None, prior: dict, config: dict) -> np.ndarray | None:
-    """(12,) delete-a-block jackknife variance of the outputs: the fit continued with one spatial block of the
-    matches left out at a time, (k - 1) / k times the sum of squared deviations; None when jackknife_blocks < 2.
+    """(12,) delete-a-block jackknife variance of the outputs: the fit continued with one block of the matches left
+    out at a time, (k - 1) / k times the sum of squared deviations; None when there are fewer than 2 blocks. The
+    blocks are the data's "blocks" (rig mode: groups of whole frames) or else jackknife_blocks spatial ones.
 
     The posterior's covariance counts independent matching noise only. Errors shared by the matches of one part of
     the image (a plane, a blurred or fogged region, a near object's parallax) move the fit when that part is left
     out: on unseen scenes those dominate (docs/method.md)."""
-    k = int(config["jackknife_blocks"])
+    data, outs = fit["data"], []
+    blocks = data.get("blocks") or (_spatial_blocks(data["x1"][0].numpy(), int(config["jackknife_blocks"]))
+                                    if config["jackknife_blocks"] >= 2 else [])
+    k = len(blocks)
     if k < 2:
         return None
-    data, outs = fit["data"], []
-    for block in _spatial_blocks(data["x1"][0].numpy(), k):
+    for block in blocks:
         weight = data["weight"].clone()
         weight[0, torch.as_tensor(block)] = 0.0
         outs.append(_continued_outputs(fit, {**data, "weight": weight}, plan, prior, config))
@@ -926,40 +1055,62 @@ def _sources(model: _Model, flags: dict) -> dict:
     return src
 
 
-def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict, config: dict,
-            started: float, plane_share: float = 0.0, side_from_order: bool = False,
-            prior_conflict: bool = False) -> SolveResult:
-    """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
+def _flags(fit: dict, values: np.ndarray, cov: np.ndarray, prior: dict, config: dict, plane_share: float,
+           side_from_order: bool, pinned: str | None, has_plan: bool) -> dict:
+    """The observability flags of a fit from its posterior (before the jackknife widens it)."""
     model = fit["model"]
-    idx = {name: i for i, name in enumerate(COVARIANCE_NAMES)}
-    plans = _disparity_plans(fit, refs, config) if model.translation else [None] * len(refs)
-    values, cov = _output_covariance(fit, plans[0], prior, config)
-    if prior_conflict:   # f held at the prior's: its sigma moves R, t and d
-        cov = cov + _focal_spread(fit, plans[0], prior, config)
-    ratio = math.sqrt(cov[0, 0]) / values[0] / (prior["fx"][1] / prior["fx"][0])
-    flags = {"few_matches": False, "f_unobservable": bool(ratio > config["f_unobservable_ratio"] or prior_conflict),
-             "t_unobservable": not model.translation, "d_from_prior": plans[0] is None, "b_from_prior": True,
+    flags = {"few_matches": False,
+             "f_unobservable": bool(pinned or _focal_ratio(fit, prior, config) > config["f_unobservable_ratio"]),
+             "t_unobservable": not model.translation, "d_from_prior": not has_plan, "b_from_prior": True,
              "plane_dominant": bool(plane_share >= config["plane_share"]), "side_from_order": bool(side_from_order),
-             "prior_conflict": bool(prior_conflict)}
+             "prior_conflict": pinned == "prior_conflict", "f_weak": False}
     if model.translation:   # t's spread on the sphere against the prior's (the length's part taken out)
         u, (u_prior, su_prior) = values[6:9] / prior["b"][0], _prior_direction(prior)
         post = (np.trace(cov[6:9, 6:9]) - prior["b"][1] ** 2 * float(u @ u)) / prior["b"][0] ** 2
         tangent_prior = float((su_prior ** 2).sum() - (u_prior ** 2 * su_prior ** 2).sum())
         flags["t_unobservable"] = bool(math.sqrt(max(post, 0.0) / tangent_prior) > config["t_unobservable_ratio"])
-    # what the data say of f and t (the flags) from the posterior; how far to trust it from the jackknife too
-    cov = _widened(cov, _jackknife_variance(fit, plans[0], prior, config))
+    return flags
+
+
+def _along_valley(cov: np.ndarray, f: float, profile: dict) -> np.ndarray:
+    """cov with the variance of log f raised to the profile's (half its 68 % interval, squared) along the valley:
+    the outputs move together by the profile's slopes (fy with fx, the angles and t with f), so a long valley
+    widens f and what trades with it, not the aspect or what does not."""
+    lo, hi = profile["interval"]
+    extra = ((hi - lo) / 2.0) ** 2 - cov[0, 0] / f ** 2
+    return cov + max(extra, 0.0) * np.outer(profile["slope"], profile["slope"])
+
+
+def _focal_uncertainty(values: np.ndarray, cov: np.ndarray, flags: dict, prior: dict, profile: dict | None,
+                       config: dict) -> tuple[np.ndarray, tuple]:
+    """(cov, f's 68 % interval): cov widened along the profile's valley, flag f_weak set; an unobservable f is the
+    prior's (in place)."""
+    interval = _focal_interval(values[0], cov[0, 0], profile)
+    if profile is not None and not flags["f_unobservable"]:
+        cov = _along_valley(cov, values[0], profile)
+        half = (interval[1] - interval[0]) / 2.0 / values[0]
+        flags["f_weak"] = bool(half > config["f_weak"] or not profile["closed"])
     if flags["f_unobservable"]:
-        _replace(values, cov, idx["fx"], *prior["fx"])
-        _replace(values, cov, idx["fy"], *(prior["fx"] if config["shared_focal"] else prior["fy"]))
+        _replace(values, cov, 0, *prior["fx"])
+        _replace(values, cov, 1, *(prior["fx"] if config["shared_focal"] else prior["fy"]))
         if config["shared_focal"]:
-            cov[idx["fy"], idx["fx"]] = cov[idx["fx"], idx["fy"]] = prior["fx"][1] ** 2
+            cov[1, 0] = cov[0, 1] = prior["fx"][1] ** 2
+        flags["f_weak"] = True
+        interval = (values[0] - prior["fx"][1], values[0] + prior["fx"][1])
+    return cov, (float(interval[0]), float(interval[1]))
+
+
+def _disparities(fit: dict, plans: list, values: np.ndarray, cov: np.ndarray, flags: dict, prior: dict,
+                 config: dict) -> tuple[list, list]:
+    """d and its sigma at every reference pixel (the first one's written into values and cov, in place)."""
+    i_d = COVARIANCE_NAMES.index("d")
     d_all, sd_all = [], []
     for i, plan in enumerate(plans):
         if plan is None:
             d, var = prior["d"]
             var = var ** 2
         elif i == 0:
-            d, var = float(values[idx["d"]]), float(cov[idx["d"], idx["d"]])
+            d, var = float(values[i_d]), float(cov[i_d, i_d])
         else:
             d, var = _other_disparity(fit, plan, config)
         if plan is not None and not d > 0:   # behind the camera or at infinity: no disparity, the prior's instead
@@ -970,13 +1121,32 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict
         d_all.append(d)
         sd_all.append(math.sqrt(var))
     if plans[0] is not None:
-        scale = sd_all[0] / max(math.sqrt(cov[idx["d"], idx["d"]]), 1e-300)
-        cov[idx["d"], :] *= scale
-        cov[:, idx["d"]] *= scale
-        values[idx["d"]] = d_all[0]
+        scale = sd_all[0] / max(math.sqrt(cov[i_d, i_d]), 1e-300)
+        cov[i_d, :] *= scale
+        cov[:, i_d] *= scale
+        values[i_d] = d_all[0]
+    return d_all, sd_all
+
+
+def _result(fit: dict, prior: dict, refs: np.ndarray, noise, scores: dict, config: dict,
+            started: float, plane_share: float = 0.0, side_from_order: bool = False,
+            pinned: str | None = None, profile: dict | None = None) -> SolveResult:
+    """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
+    model = fit["model"]
+    idx = {name: i for i, name in enumerate(COVARIANCE_NAMES)}
+    plans = _disparity_plans(fit, refs, config) if model.translation else [None] * len(refs)
+    values, cov = _output_covariance(fit, plans[0], prior, config)
+    if pinned:   # f held at the prior's: its sigma moves R, t and d
+        cov = cov + _focal_spread(fit, plans[0], prior, config)
+    flags = _flags(fit, values, cov, prior, config, plane_share, side_from_order, pinned, plans[0] is not None)
+    # what the data say of f and t (the flags) from the posterior; how far to trust it from the jackknife and the
+    # profile too
+    cov = _widened(cov, _jackknife_variance(fit, plans[0], prior, config))
+    cov, f_interval = _focal_uncertainty(values, cov, flags, prior, profile, config)
+    d_all, sd_all = _disparities(fit, plans, values, cov, flags, prior, config)
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     e2 = _squared_errors(fit, fit["data"]["x1"][0].numpy(), fit["data"]["x2"][0].numpy())
-    inside = e2 < (3.0 * noise) ** 2
+    inside = e2 < (3.0 * np.asarray(noise)) ** 2
     R = fit["state"]["R"][0].numpy()
     if model.translation:   # OpenCV's T is the fitted unit T at the prior's length
         unit = fit["state"]["T"][0].numpy()
@@ -990,7 +1160,35 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise: float, scores: dict
         sources=_sources(model, flags), inliers=int(inside.sum()),
         sampson_rms_px=float(np.sqrt(e2[inside].mean())) if inside.any() else float("nan"), flags=flags,
         covariance=cov, covariance_names=COVARIANCE_NAMES, R=R, T=T, d_all=d_all, sigma_d_all=sd_all,
-        noise_px=noise / config["noise_inflation"], gric=scores, seconds=time.perf_counter() - started)
+        noise_px=float(np.median(noise)) / config["noise_inflation"], gric=scores,
+        seconds=time.perf_counter() - started, f_interval=f_interval, profile=_profile_summary(profile, values[0]))
+
+
+def _focal_ratio(fit: dict, prior: dict, config: dict) -> float:
+    """Posterior sigma of log f over the prior's: what the data add to a Gaussian prior of the prior's spread (a
+    band's walls left out: a fit that the noise pushed to a wall would otherwise look measured there)."""
+    plain = {k: v for k, v in prior.items() if k != "fx_band"}
+    cov = _covariance(fit["state"], _with_prior(fit["data"], plain, fit["model"]), fit["model"], config)[0]
+    i = fit["model"].index("log_f")
+    return math.sqrt(max(float(cov[i, i]), 0.0)) / (prior["fx"][1] / prior["fx"][0])
+
+
+def _focal_interval(f: float, variance: float, profile: dict | None) -> tuple[float, float]:
+    """The 68 % interval of f (px): the profile's where there is one (asymmetric: a valley is often longer on the
+    long-lens side), widened to at least f +- the posterior's sigma."""
+    sigma = math.sqrt(max(variance, 0.0))
+    if profile is None:
+        return f - sigma, f + sigma
+    lo, hi = profile["interval"]
+    return min(f * math.exp(lo), f - sigma), max(f * math.exp(hi), f + sigma)
+
+
+def _profile_summary(profile: dict | None, f: float) -> dict | None:
+    """What a result keeps of its focal profile: f (px) at each grid point and the cost above the fit's there."""
+    if profile is None:
+        return None
+    return {"f": (f * np.exp(profile["offsets"])).tolist(), "delta_cost": profile["delta"].tolist(),
+            "closed": bool(profile["closed"])}
 
 
 def _other_disparity(fit: dict, plan: dict, config: dict) -> tuple[float, float]:
@@ -1008,7 +1206,7 @@ def prior_result(prior: dict, width: int, height: int, reason: dict | None = Non
     prior = merge_prior(prior, width, height) if not set(PRIOR_NAMES) <= set(prior) else prior
     flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
              "b_from_prior": True, "plane_dominant": False, "side_from_order": False, "prior_conflict": False,
-             **(reason or {})}
+             "f_weak": True, **(reason or {})}
     R, T = _prior_pose(prior)
     t = _prior_translation(prior)
     params = {**{n: prior[n][0] for n in PARAMS}, **dict(zip(("tx", "ty", "tz"), t.tolist()))}
@@ -1063,7 +1261,7 @@ def solve(matches, prior: dict | None = None, reference_pixels=None, config: dic
         return _solve(matches, prior, reference_pixels, config)
 
 
-def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -> SolveResult:
+def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, frames=None) -> SolveResult:
     started = time.perf_counter()
     config = make_config(config)
     width, height = (int(v) for v in matches.size)
@@ -1072,45 +1270,154 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None) -
     x1, x2 = np.asarray(matches.x1, np.float64).reshape(-1, 2), np.asarray(matches.x2, np.float64).reshape(-1, 2)
     inliers_f = np.asarray(matches.inliers_f, bool)
     if inliers_f.sum() < config["min_inliers"]:
-        return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": int(inliers_f.sum())}, len(refs))
-    pp = np.array([prior["px"][0], prior["py"][0]])   # the image centre unless the user or a prior says otherwise
+        return prior_result(prior, width, height, {}, len(refs))
     F = matches.F
     if F is None or np.shape(F) != (3, 3) or not np.all(np.isfinite(F)):
-        return prior_result(prior, width, height, {"matches": len(x1), "inliers_f": 0}, len(refs))
-    e_all = camera.sampson_distance(camera.as_float64(F).unsqueeze(0), camera.as_float64(x1).unsqueeze(0), camera.as_float64(x2).unsqueeze(0))[0].numpy()
-    shared_focal, inliers_p = _poselib_start(x1, x2, pp, config)
-    used = {"f_inliers": inliers_f, "union": inliers_f | inliers_p, "all": np.ones(len(x1), bool)}[config["fit_set"]]
-    is_sift = np.arange(len(x1)) < len(x1) - getattr(matches, "dense", 0)   # the dense-flow rows come last
-    weight = np.where(is_sift, 1.0, config["dense_weight"])
-    # the noise from SIFT's matches where there are enough: the flow's are smooth, their residuals too small
-    judged = is_sift if (is_sift & inliers_f).sum() >= config["min_inliers"] else np.ones(len(x1), bool)
-    general = _fit_general(x1[used], x2[used], inliers_f[used], F, prior, pp,
-                           _noise(e_all[judged], config) * config["noise_inflation"], config, shared_focal,
-                           weight[used])
-    noise = _noise(np.sqrt(_squared_errors(general, x1[used & judged], x2[used & judged])), config)   # the fit's
-    whitening = noise * config["noise_inflation"]
-    general = _refit(general, whitening, config)
-    general, side_from_order = _on_stated_side(general, x1[used], x2[used], inliers_f[used], F, prior, pp,
-                                               whitening, config, shared_focal, weight[used])
-    state = general["state"]
-    rotation_set = used | np.asarray(matches.inliers_h, bool)
-    rotation = _fit_rotation(x1[rotation_set], x2[rotation_set], matches.H, prior, pp, whitening, width, config,
-                             (float(torch.exp(state["log_f"][0])), state["R"][0].numpy(), None), weight[rotation_set])
+        return prior_result(prior, width, height, {}, len(refs))
+    problem = _problem(matches, x1, x2, inliers_f, prior, config, frames)
+    general, side_from_order = _general(problem, prior, config)
+    rotation = _fit_rotation(*problem.rotation_rows(), matches.H, prior, problem.pp, problem.whitening(), width,
+                             config, (float(torch.exp(general["state"]["log_f"][0])),
+                                      general["state"]["R"][0].numpy(), None), problem.weight[problem.rotation_set])
     # GRIC judges both models on every tentative match (an outlier costs each model its cap)
+    noise = np.median(problem.noise)
     scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
               "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
     chosen = general if scores["general"] <= scores["rotation"] else rotation
-    conflict = _prior_conflict(chosen, prior, config)
-    if conflict and chosen is general:
-        chosen = _fit_general(x1[used], x2[used], inliers_f[used], F, _pinned_focal(prior), pp, whitening, config,
-                              None, weight[used], side=side_from_order)
-    elif conflict:
-        chosen = _fit_rotation(x1[rotation_set], x2[rotation_set], matches.H, _pinned_focal(prior), pp, whitening,
-                               width, config, None, weight[rotation_set])
+    chosen, profile, pinned = _observed(chosen, problem, prior, config, side_from_order)
     # judged on SIFT's matches too: the dense grid covers the road, a plane, in every street scene
-    on_plane = float((inliers_f & judged & np.asarray(matches.inliers_h, bool)).sum() / (inliers_f & judged).sum())
-    return _result(chosen, prior, refs, whitening, scores, config, started, on_plane,
-                   side_from_order and chosen["model"].translation, conflict)
+    judged = inliers_f & problem.judged
+    on_plane = float((judged & np.asarray(matches.inliers_h, bool)).sum() / max(judged.sum(), 1))
+    return _result(chosen, prior, refs, problem.whitening(chosen["model"].translation), scores, config, started,
+                   on_plane, side_from_order and chosen["model"].translation, pinned, profile)
+
+
+@dataclass
+class _Problem:
+    """One solve's matches and what every fit of it shares: the fitted rows (used), weights, the noise per match
+    (each frame its own in rig mode), the principal point, the F and H of the robust fits, PoseLib's start."""
+    x1: np.ndarray
+    x2: np.ndarray
+    inliers_f: np.ndarray
+    used: np.ndarray
+    rotation_set: np.ndarray
+    judged: np.ndarray
+    weight: np.ndarray
+    noise: np.ndarray
+    pp: np.ndarray
+    F: np.ndarray
+    H: np.ndarray | None
+    start: tuple | None
+    frames: np.ndarray | None
+    inflation: float
+
+    def rows(self) -> tuple:
+        return self.x1[self.used], self.x2[self.used], self.inliers_f[self.used]
+
+    def rotation_rows(self) -> tuple:
+        return self.x1[self.rotation_set], self.x2[self.rotation_set]
+
+    def whitening(self, general: bool = True):
+        """The noise that whitens the fitted rows (inflated): per match in rig mode, else one number."""
+        rows = self.used if general else self.rotation_set
+        noise = self.noise[rows] * self.inflation
+        return noise if self.frames is not None else float(noise[0]) if len(noise) else 1.0
+
+
+def _problem(matches, x1, x2, inliers_f, prior: dict, config: dict, frames) -> _Problem:
+    pp = np.array([prior["px"][0], prior["py"][0]])   # the image centre unless the user or a prior says otherwise
+    F = np.asarray(matches.F, np.float64)
+    e_all = camera.sampson_distance(camera.as_float64(F).unsqueeze(0), camera.as_float64(x1).unsqueeze(0),
+                                    camera.as_float64(x2).unsqueeze(0))[0].numpy()
+    start, inliers_p = _poselib_start(x1, x2, pp, config)
+    used = {"f_inliers": inliers_f, "union": inliers_f | inliers_p, "all": np.ones(len(x1), bool)}[config["fit_set"]]
+    is_sift = np.arange(len(x1)) < len(x1) - getattr(matches, "dense", 0)   # the dense-flow rows come last
+    # the noise from SIFT's matches where there are enough: the flow's are smooth, their residuals too small
+    judged = is_sift if (is_sift & inliers_f).sum() >= config["min_inliers"] else np.ones(len(x1), bool)
+    frames = None if frames is None else np.asarray(frames)
+    problem = _Problem(x1, x2, inliers_f, used, used | np.asarray(matches.inliers_h, bool), judged,
+                       np.where(is_sift, 1.0, config["dense_weight"]), np.ones(len(x1)), pp, F, matches.H, start,
+                       frames, config["noise_inflation"])
+    problem.noise = _noise_per_match(e_all, judged, frames, config)
+    return problem
+
+
+def _noise_per_match(e: np.ndarray, judged: np.ndarray, frames: np.ndarray | None, config: dict) -> np.ndarray:
+    """(N,) the matching noise (px) of each match from first-order errors e: one robust estimate over the judged
+    matches, or in rig mode one per frame (each frame's matches have their own sharpness, blur, distance)."""
+    if frames is None:
+        return np.full(len(e), _noise(e[judged], config))
+    out = np.empty(len(e))
+    for k in np.unique(frames):
+        rows = frames == k
+        out[rows] = _noise(e[rows & judged], config)
+    return out
+
+
+def _general(problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool]:
+    """The general model's fit: from the robust F's noise, again with the noise of its own residuals, and with the
+    stated side imposed where the matches could not place the right camera (side_from_order)."""
+    x1, x2, inliers = problem.rows()
+    weight = problem.weight[problem.used]
+    fit = _fit_general(x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config, problem.start,
+                       weight)
+    e = np.sqrt(_squared_errors(fit, problem.x1, problem.x2))   # the fit's, every match (unused ones: not judged)
+    problem.noise = _noise_per_match(e, problem.judged & problem.used, problem.frames, config)
+    fit = _refit(fit, problem.whitening(), config)
+    fit = _framed(fit, problem)
+    return _on_stated_side(fit, x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config,
+                           problem.start, weight)
+
+
+def _framed(fit: dict, problem: _Problem) -> dict:
+    """Rig mode: the fit's data know the frames: jackknife blocks of whole frames (at most JACKKNIFE_FRAMES
+    groups), d from the first frame's matches alone (the reference pixel's depth is one frame's)."""
+    if problem.frames is None:
+        return fit
+    frames = problem.frames[problem.used]
+    ids = np.unique(frames)
+    groups = [np.flatnonzero(np.isin(frames, ids[g::min(len(ids), JACKKNIFE_FRAMES)]))
+              for g in range(min(len(ids), JACKKNIFE_FRAMES))]
+    data = {**fit["data"], "blocks": groups if len(groups) >= 2 else None,
+            "d_rows": torch.as_tensor(frames == ids[0]).unsqueeze(0)}
+    return {**fit, "data": data}
+
+
+def _observed(chosen: dict, problem: _Problem, prior: dict, config: dict, side: bool) -> tuple:
+    """(fit, profile, pinned): the chosen fit profiled over f; refitted with f held at the prior's where its f
+    was a wrong basin (pinned "prior_conflict") or where the data leave f free (pinned "f_unobservable": a flat
+    prior's band mostly open), R and t then those at the prior's f."""
+    profile, pinned = None, None
+    if _prior_conflict(chosen, prior, config):
+        pinned = "prior_conflict"
+    else:
+        chosen, profile = _profiled(chosen, prior, config, problem.F if chosen["model"].translation else None)
+        if _band_unobservable(chosen, profile, prior, config):
+            pinned = "f_unobservable"
+    if pinned is None:
+        return chosen, profile, None
+    held = _pinned_focal(prior)
+    if chosen["model"].translation:
+        x1, x2, inliers = problem.rows()
+        refit = _fit_general(x1, x2, inliers, problem.F, held, problem.pp, problem.whitening(), config, None,
+                             problem.weight[problem.used], side=side)
+    else:
+        refit = _fit_rotation(*problem.rotation_rows(), problem.H, held, problem.pp, problem.whitening(False),
+                              2 * int(problem.pp[0]) + 1, config, None, problem.weight[problem.rotation_set])
+    return _framed(refit, problem), None, pinned
+
+
+def _band_unobservable(fit: dict, profile: dict | None, prior: dict, config: dict) -> bool:
+    """Under a flat prior on f: the matches' own interval (the profile without f's prior, cost within
+    f_unobservable_delta), within the band, spans at least f_unobservable_ratio of the band's 68 % (the data cannot
+    exclude most focal lengths a lens could have; with the prior in, a fit that the noise took to a wall would
+    look bounded by the wall)."""
+    if profile is None or "fx_band" not in prior:
+        return False
+    log_f = float(fit["state"]["log_f"][0])
+    lo, hi = prior["fx_band"]
+    width = min(log_f + profile["data_interval"][1], hi) - max(log_f + profile["data_interval"][0], lo)
+    return bool(width >= config["f_unobservable_ratio"] * BAND_SHARE_68 * (hi - lo))
 
 
 def _prior_conflict(fit: dict, prior: dict, config: dict) -> bool:

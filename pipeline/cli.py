@@ -12,7 +12,7 @@ from pipeline import __version__
 
 # command -> (module with main(argv), one-line help)
 COMMANDS = {
-    "synth": ("pipeline.synth.cli", "render a synthetic dataset in a raw layout (cvgl, daimler)"),
+    "synth": ("pipeline.synth.cli", "render a synthetic dataset in a raw layout (cvgl, daimler, rig)"),
     "convert": ("pipeline.convert", "write real stereo data with published calibration in a raw layout (middlebury)"),
     "ingest": ("pipeline.ingest", "convert a raw dataset (cvgl, daimler) into webdataset shards + parquet index + manifest"),
     "train": ("pipeline.train", "train a calibration network by streaming shards (torchrun for DDP)"),

@@ -123,7 +123,8 @@ def test_principal_point_and_aspect_when_asked():
     i, j = free.covariance_names.index("fx"), free.covariance_names.index("fy")
     fx, fy, c = free.params["fx"], free.params["fy"], free.covariance
     sigma_log_aspect = math.sqrt(c[i, i] / fx ** 2 + c[j, j] / fy ** 2 - 2 * c[i, j] / (fx * fy))
-    assert abs(math.log(fy / fx / 1.03)) < 3 * sigma_log_aspect and sigma_log_aspect < 0.3   # measured 0.18
+    # measured 0.32 (0.18 from the Hessian alone): the focal profile's valley moves fy with the refitted aspect
+    assert abs(math.log(fy / fx / 1.03)) < 3 * sigma_log_aspect and sigma_log_aspect < 0.4
 
 
 def test_rectified_rig_reports_f_from_the_prior():
@@ -392,11 +393,12 @@ def test_dense_rows_come_only_with_a_derotation_after_sifts():
 
 
 def test_dense_rows_weigh_dense_weight_each():
-    """The same matches marked dense: the data weigh dense_weight as much, so sigma of f grows by 1 / sqrt of it
-    (the weak generic prior hardly counts)."""
+    """The same matches marked dense: the data weigh dense_weight as much, so the posterior's sigma of f grows by
+    1 / sqrt of it (the weak generic prior hardly counts)."""
     m = synthetic_matches(outliers=0.0)
     dense = matching.Matches(m.x1, m.x2, m.inliers_f, m.inliers_h, m.F, m.H, m.size, m.keypoints, len(m.x1))
-    sift, weighed = solver.solve(m), solver.solve(dense)
+    local = {"profile_offsets": ()}   # the posterior's sigma, which the weight scales (the profile's need not)
+    sift, weighed = solver.solve(m, config=local), solver.solve(dense, config=local)
     assert abs(weighed.params["fx"] / sift.params["fx"] - 1) < 0.005                # measured 0.24 %
     expected = solver.DEFAULTS["dense_weight"] ** -0.5
     assert weighed.sigma["fx"] / sift.sigma["fx"] == pytest.approx(expected, rel=0.01)

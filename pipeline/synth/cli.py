@@ -1,4 +1,4 @@
-"""`pipeline synth {cvgl,daimler}`: render a deterministic synthetic dataset in a raw dataset layout."""
+"""`pipeline synth {cvgl,daimler,rig}`: render a deterministic synthetic dataset in a raw dataset layout."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.cli import add_quiet, command_parser
+from pipeline.cli import add_quiet, command_parser, non_negative_float, positive_int, report_error
 from pipeline.progress import progress_bar
-from pipeline.synth import cvgl, daimler
+from pipeline.synth import cvgl, daimler, rig
 from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
 
 
@@ -69,7 +69,100 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES), help="comma-separated towns, one city each (default: all)")
     p.add_argument("--supersample", type=int, default=1, help="anti-aliasing factor per axis (default 1)")
     add_quiet(p)
+    _add_rig_parser(sub)
     return parser
+
+
+def _value_or_range(text: str):
+    """A number, or LO,HI (a range drawn per rig)."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or LO,HI, got {text!r}") from None
+    if len(values) not in (1, 2) or (len(values) == 2 and values[0] > values[1]):
+        raise argparse.ArgumentTypeError(f"expected a number or LO,HI with LO <= HI, got {text!r}")
+    return values[0] if len(values) == 1 else tuple(values)
+
+
+# CLI flag -> rig option (rig.COMMON), each set only when given
+RIG_FLAGS = {"fov_deg": "fov-deg", "aspect": "aspect", "focal_ratio": "focal-ratio",
+             "principal_offset": "principal-offset", "k1": "k1", "k2": "k2", "k1_right": "k1-right",
+             "k2_right": "k2-right", "rotation_deg": "rotation-deg", "baseline": "baseline", "motion": "motion",
+             "randomise": "randomise"}
+
+
+def _add_rig_parser(sub) -> None:
+    presets = "; ".join(f"{name}: {text}" for name, text in (
+        ("general", "street, FoV 40-90 deg, each relative angle within +-8 deg, b 0.1-0.6 m"),
+        ("parallel", "room dominated by its back wall, a board and boxes that move every frame, total relative "
+                     "rotation 0-2 deg, b 0.05-0.3 m"),
+        ("narrow", "parallel or general with FoV 20-35 deg"),
+        ("distorted", "general or parallel with k1 -0.35-0.15, k2 -0.05-0.05 on both cameras"),
+        ("moving", "a street rig that drives, 0.5-2 m and a 1-5 deg turn per frame")))
+    p = sub.add_parser("rig", help="stereo rigs with many frames each (pair folders) and exact ground truth",
+                       description="Render stereo rigs for testing rig calibration: OUT/rig_<n>/truth.json (K and D of "
+                                   "both cameras, OpenCV's R and T, the relative rig, every frame's poses) and "
+                                   "OUT/rig_<n>/frame_<k>/left.png, right.png, left_depth.npy, right_depth.npy; "
+                                   "`pipeline calibrate --rig OUT/rig_<n>` reads a rig folder. Presets: " + presets
+                                   + ". Each option below replaces the preset's value (a number) or range (LO,HI).")
+    p.add_argument("--out", type=Path, required=True, help="output root (created)")
+    p.add_argument("--preset", choices=list(rig.PRESETS), default="general", help="rig preset (default general)")
+    p.add_argument("--rigs", type=positive_int, default=4, help="number of rigs (default 4)")
+    p.add_argument("--frames", type=positive_int, default=8, help="frames per rig (default 8)")
+    p.add_argument("--width", type=positive_int, default=640, help="image width in pixels (default 640)")
+    p.add_argument("--height", type=positive_int, default=480, help="image height in pixels (default 480)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--supersample", type=positive_int, default=2, help="anti-aliasing factor per axis (default 2)")
+    p.add_argument("--fov-deg", type=_value_or_range, help="horizontal FoV of the left camera's K, deg")
+    p.add_argument("--aspect", type=_value_or_range, help="fy / fx of both cameras (default 1)")
+    p.add_argument("--focal-ratio", type=_value_or_range, help="fx_right / fx_left (default 1)")
+    p.add_argument("--principal-offset", type=non_negative_float,
+                   help="max |px - centre| and |py - centre| of each camera, share of the width (default 0)")
+    p.add_argument("--k1", type=_value_or_range, help="radial distortion k1 of both cameras (OpenCV's model)")
+    p.add_argument("--k2", type=_value_or_range, help="radial distortion k2 of both cameras")
+    p.add_argument("--k1-right", type=_value_or_range, help="the right camera's own k1 (default: the left's)")
+    p.add_argument("--k2-right", type=_value_or_range, help="the right camera's own k2 (default: the left's)")
+    p.add_argument("--rotation-deg", type=non_negative_float,
+                   help="max |roll|, |pitch|, |yaw| of the right camera relative to the left, deg")
+    p.add_argument("--baseline", type=_value_or_range, help="baseline |t| in metres, a value or LO,HI")
+    p.add_argument("--motion", action=argparse.BooleanOptionalAction, default=None,
+                   help="frames along a continuous path through a static scene (default: the preset's)")
+    p.add_argument("--randomise", action="store_true", default=None,
+                   help="randomised street style and each image's sensor rendition (appearance.draw)")
+    p.add_argument("--workers", type=positive_int, default=1, help="parallel processes (default 1)")
+    add_quiet(p)
+
+
+def _one_rig(index: int, out: Path, preset: str, frames: int, width: int, height: int, seed: int, supersample: int,
+             overrides: dict) -> str:
+    return str(rig.write_rig(out, index, preset, frames, width, height, seed, supersample, overrides))
+
+
+def synth_rig(args: argparse.Namespace) -> int:
+    """`pipeline synth rig`: every rig's options checked by drawing the first rig before anything is written."""
+    overrides = {key: getattr(args, key) for key in RIG_FLAGS if getattr(args, key) is not None}
+    if args.width < 8 or args.height < 8:
+        return report_error("synth", "--width and --height must be >= 8")
+    try:
+        rig.sample_rig(np.random.default_rng([args.seed, 0, 0]), args.preset, args.width, overrides, args.height)
+    except ValueError as err:
+        return report_error("synth", err)
+    job = partial(_one_rig, out=args.out, preset=args.preset, frames=args.frames, width=args.width,
+                  height=args.height, seed=args.seed, supersample=args.supersample, overrides=overrides)
+    try:
+        with progress_bar(total=args.rigs * args.frames, desc="synth rig", unit="pair", enabled=not args.quiet) as bar:
+            if args.workers > 1 and args.rigs > 1:
+                with mp.get_context("spawn").Pool(min(args.workers, args.rigs)) as pool:
+                    for _ in pool.imap(job, range(args.rigs)):
+                        bar.update(args.frames)
+            else:
+                for i in range(args.rigs):
+                    job(i)
+                    bar.update(args.frames)
+    except ValueError as err:   # a later rig's draw that the ranges cannot satisfy
+        return report_error("synth", err)
+    print(f"wrote {args.rigs} rigs x {args.frames} frames ({args.preset}) to {args.out}")
+    return 0
 
 
 def check_share(value) -> float:
@@ -126,6 +219,8 @@ def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.dataset == "rig":
+        return synth_rig(args)
     if args.dataset == "daimler":
         if args.frames < 1 or args.width < 8 or args.height < 8:
             print("pipeline synth: --frames must be >= 1 and the size >= 8", file=sys.stderr)

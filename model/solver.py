@@ -34,6 +34,7 @@ from model.config import check_keys
 from model.parameters import PARAMS
 
 __all__ = ["DEFAULTS", "PRIOR_NAMES", "SolveResult", "make_config", "generic_prior", "merge_prior", "solve",
+           "focal_from_motion", "focal_profile", "focal_band",
            "prior_result", "prior_rotation_homography", "focal_from_rotation_homography", "gric"]
 
 # Settings of the solver; one comment per key.
@@ -87,6 +88,8 @@ DEFAULTS = {
                                    # own profile stays within this (chi^2, 2 sigma) over f_unobservable_ratio x 68 % of
                                    # the band: a rectified pair's spurious pull (Middlebury: 1 chi^2 between 480 and
                                    # 1000 px) is no measurement
+    "profile_matches": 1500,       # the profile fits at most this many matches (evenly spread, weighted up to the
+                                   # whole set's): a rig's union has tens of thousands
     "f_weak": 0.1,                 # flag f_weak when the 68 % interval of f is wider than +- this share of f
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
@@ -103,6 +106,7 @@ BAND_REGULARISER = 3.0          # sigma of log f of the Gaussian row under a ban
                                 # regular where the data leave f free, and pulls by < 0.1 chi^2 inside the band
 FIT_SETS = ("f_inliers", "union", "all")
 DTYPE = torch.float64
+PROFILE_INNER = 1.2     # log f offsets beyond this are profiled only where the valley reaches them
 JACKKNIFE_FRAMES = 12   # rig mode: the frame jackknife leaves out one of at most this many groups of whole frames
 PIN_SIGMA = 1e-4    # relative sigma of f held at the prior's (prior_conflict): the fit of R and t at that f
 SIDE_SIGMA = 1e-3   # the imposed side's row: zero up to 0.001 (unit direction) right of the left camera, one chi^2
@@ -837,11 +841,23 @@ def _profile(fit: dict, prior: dict, config: dict, F: np.ndarray | None = None) 
     steps = np.asarray(config["profile_offsets"], np.float64)
     if len(steps) == 0:
         return None
-    offsets = np.concatenate([-steps[::-1], [0.0], steps])
+    fit = _thinned(fit, config["profile_matches"])
     log_f0 = float(fit["state"]["log_f"][0])
+    inner = steps[steps <= PROFILE_INNER]
+    offsets = np.concatenate([-inner[::-1], [0.0], inner])
     states, cost = focal_profile(fit, prior, camera.as_float64(log_f0 + offsets), config, F=F)
+    delta = cost.numpy() - cost.numpy()[len(inner)]
+    outer = steps[steps > PROFILE_INNER]
+    wide = [sign * outer for sign, end in ((-1, 0), (1, -1)) if delta[end] < config["f_unobservable_delta"]]
+    if len(outer) and wide:   # the valley reaches the inner grid's end: follow it out
+        more = np.concatenate(wide)
+        extra, extra_cost = focal_profile(fit, prior, camera.as_float64(log_f0 + more), config, F=F)
+        order = np.argsort(np.concatenate([offsets, more]))
+        offsets = np.concatenate([offsets, more])[order]
+        states = {k: torch.cat([v, extra[k]])[torch.as_tensor(order)] for k, v in states.items()}
+        cost = torch.cat([cost, extra_cost])[torch.as_tensor(order)]
     c = cost.numpy()
-    centre = len(steps)
+    centre = int(np.flatnonzero(offsets == 0.0)[0])
     delta = c - c[centre]
     lo, closed_lo = _crossing(offsets, delta, centre, -1)
     hi, closed_hi = _crossing(offsets, delta, centre, +1)
@@ -857,6 +873,24 @@ def _profile(fit: dict, prior: dict, config: dict, F: np.ndarray | None = None) 
                      _crossing(offsets, data_delta, centre, +1, level)[0])
     return {"offsets": offsets, "delta": delta, "interval": (lo, hi), "closed": closed_lo and closed_hi,
             "slope": slope, "better": better, "data_interval": data_interval}
+
+
+def _thinned(fit: dict, most: int) -> dict:
+    """The fit with at most `most` of its matches (evenly spread over the rows, so every frame and part of the image
+    keeps its share), each weighing (all matches' weight / kept weight) as much: the profile's cost stays in the
+    units of the whole set at a fraction of the work (rig mode fits tens of thousands of matches)."""
+    data = fit["data"]
+    n = data["x1"].shape[1]
+    if n <= most:
+        return fit
+    keep = torch.as_tensor(np.linspace(0, n - 1, most).round().astype(np.int64))
+    weight = data["weight"][:, keep]
+    weight = weight * (data["weight"].sum() / weight.sum().clamp_min(1e-12))
+    thin = {**data, "x1": data["x1"][:, keep], "x2": data["x2"][:, keep], "noise": data["noise"][:, keep],
+            "weight": weight}
+    for key in ("blocks", "d_rows", "behind"):
+        thin.pop(key, None)
+    return {**fit, "data": thin}
 
 
 def _profiled(fit: dict, prior: dict, config: dict, F: np.ndarray | None) -> tuple[dict, dict | None]:
@@ -1252,13 +1286,100 @@ def _one_thread():
         torch.set_num_threads(threads)
 
 
-def solve(matches, prior: dict | None = None, reference_pixels=None, config: dict | None = None) -> SolveResult:
+def solve(matches, prior: dict | None = None, reference_pixels=None, config: dict | None = None,
+          frames=None) -> SolveResult:
     """MAP calibration of a stereo pair from its matches (pipeline/matching.Matches or anything with x1, x2,
     inliers_f, inliers_h, F, H and size), a prior {name: (mu, sigma)} (a network's, in the matches' pixels; the
     weak generic_prior fills what it lacks) and the reference pixels of d (right image; default: the ingest's
-    targets). Returns a SolveResult; with fewer than min_inliers F inliers, the prior flagged few_matches."""
+    targets). Returns a SolveResult; with fewer than min_inliers F inliers, the prior flagged few_matches.
+
+    Rig mode: `frames` (N,) gives each match's frame, the matches being the union of a fixed rig's frames (one F
+    for them all, so one fit): each frame has its own noise, the jackknife leaves out whole frames (errors one
+    frame's matches share count once), and d is the first frame's."""
     with _one_thread():
-        return _solve(matches, prior, reference_pixels, config)
+        return _solve(matches, prior, reference_pixels, config, frames)
+
+
+# --- f from a moving rig's own motion ---------------------------------------------------------------------------
+
+MOTION_PRIOR = {"tx": (1.0, 10.0), "ty": (0.0, 10.0), "tz": (0.0, 10.0), "pitch": (0.0, math.radians(20.0)),
+                "yaw": (0.0, math.radians(20.0)), "roll": (0.0, math.radians(20.0))}   # a camera's motion between
+                # frames: any direction of travel (the sphere's rows at their weakest), turns up to some 20 deg
+MOTION_MATCHES = 600     # matches of a motion pair that the profile fits (a deterministic subsample): its f
+                         # information grows slowly past a few hundred, its cost linearly
+
+
+def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, config: dict | None = None) -> dict:
+    """f from the motion of a rig's cameras between frames: {"f", "sigma", "interval", "closed", "pairs" (used),
+    "log_f", "delta"} (px, of the matches' images), or {"pairs": 0} when none could be fitted.
+
+    Each pair (a camera's frame i and frame i+1, Matches) is a two-view problem with its own pose and the rig's K;
+    rotation between the frames makes f visible even where the rig's two cameras are parallel (self-calibration
+    from motion, Kruppa). The poses are each pair's own, f is shared, so the joint fit's cost over f is the sum of
+    the pairs' profiles (each pose refitted at every f), f's prior counted once: coarse over the prior's range,
+    then fine around the least."""
+    config = make_config({**(config or {}), "right_of_left": False})
+    prior = merge_prior({**(prior or {}), **MOTION_PRIOR}, width, height)
+    with _one_thread():
+        fits = [f for f in (_motion_fit(m, prior, config) for m in pairs) if f is not None]
+        if not fits:
+            return {"pairs": 0}
+        lo, hi = prior.get("fx_band") or (math.log(prior["fx"][0]) - 3 * prior["fx"][1] / prior["fx"][0],
+                                          math.log(prior["fx"][0]) + 3 * prior["fx"][1] / prior["fx"][0])
+        coarse = np.arange(lo, hi + 1e-9, 0.15)
+        total = _summed_profile(fits, prior, coarse, config)
+        centre = coarse[int(np.argmin(total))]
+        fine = centre + np.arange(-0.2, 0.2 + 1e-9, 0.025)
+        total = _summed_profile(fits, prior, fine, config)
+    best = int(np.argmin(total))
+    delta = total - total[best]
+    down, closed_lo = _crossing(fine, delta, best, -1)
+    up, closed_hi = _crossing(fine, delta, best, +1)
+    f = math.exp(_parabola_minimum(fine, total, best))
+    return {"f": f, "sigma": f * (up - down) / 2.0, "interval": (math.exp(down), math.exp(up)),
+            "closed": closed_lo and closed_hi, "pairs": len(fits), "log_f": fine.tolist(), "delta": delta.tolist()}
+
+
+def _motion_fit(matches, prior: dict, config: dict) -> dict | None:
+    """A motion pair's chosen fit (general or rotation, GRIC), or None with too few inliers or no motion."""
+    x1, x2 = np.asarray(matches.x1, np.float64).reshape(-1, 2), np.asarray(matches.x2, np.float64).reshape(-1, 2)
+    inliers_f = np.asarray(matches.inliers_f, bool)
+    if inliers_f.sum() < config["min_inliers"] or matches.F is None:
+        return None
+    keep = np.flatnonzero(inliers_f | np.asarray(matches.inliers_h, bool))
+    keep = keep[np.linspace(0, len(keep) - 1, min(len(keep), MOTION_MATCHES)).astype(int)]
+    sub = replace(matches, x1=x1[keep], x2=x2[keep], inliers_f=inliers_f[keep],
+                  inliers_h=np.asarray(matches.inliers_h, bool)[keep], dense=0)
+    problem = _problem(sub, sub.x1, sub.x2, sub.inliers_f, prior, config, None)
+    general, _ = _general(problem, prior, config)
+    rotation = _fit_rotation(*problem.rotation_rows(), sub.H, prior, problem.pp, problem.whitening(False),
+                             int(2 * problem.pp[0] + 1), config, None, problem.weight[problem.rotation_set])
+    noise = float(np.median(problem.noise))
+    scores = [gric(_squared_errors(fit, sub.x1, sub.x2), noise, dim, len(fit["model"].names))
+              for fit, dim in ((general, 3), (rotation, 2))]
+    chosen = general if scores[0] <= scores[1] else rotation
+    return {"fit": chosen, "F": problem.F if chosen is general else None}
+
+
+def _summed_profile(fits: list, prior: dict, log_f: np.ndarray, config: dict) -> np.ndarray:
+    """(G,) the sum over motion fits of their profiles without f's prior (each from its least), plus f's prior."""
+    grid = camera.as_float64(log_f)
+    total = _focal_prior_cost(grid, prior).numpy()
+    for item in fits:
+        _, cost = focal_profile(item["fit"], prior, grid, config, with_prior=False, F=item["F"])
+        total = total + (cost.numpy() - float(cost.min()))
+    return total
+
+
+def _parabola_minimum(x: np.ndarray, y: np.ndarray, i: int) -> float:
+    """The least of the parabola through the grid's least point and its neighbours (the point itself at an end)."""
+    if i == 0 or i == len(x) - 1:
+        return float(x[i])
+    (x0, x1, x2), (y0, y1, y2) = x[i - 1:i + 2], y[i - 1:i + 2]
+    denom = (x0 - x1) * (x0 - x2) * (x1 - x2)
+    a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / denom
+    b = (x2 ** 2 * (y0 - y1) + x1 ** 2 * (y2 - y0) + x0 ** 2 * (y1 - y2)) / denom
+    return float(np.clip(-b / (2 * a), x0, x2)) if a > 0 else float(x[i])
 
 
 def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, frames=None) -> SolveResult:
@@ -1276,7 +1397,7 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, f
         return prior_result(prior, width, height, {}, len(refs))
     problem = _problem(matches, x1, x2, inliers_f, prior, config, frames)
     general, side_from_order = _general(problem, prior, config)
-    rotation = _fit_rotation(*problem.rotation_rows(), matches.H, prior, problem.pp, problem.whitening(), width,
+    rotation = _fit_rotation(*problem.rotation_rows(), matches.H, prior, problem.pp, problem.whitening(False), width,
                              config, (float(torch.exp(general["state"]["log_f"][0])),
                                       general["state"]["R"][0].numpy(), None), problem.weight[problem.rotation_set])
     # GRIC judges both models on every tentative match (an outlier costs each model its cap)

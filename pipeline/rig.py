@@ -1,0 +1,326 @@
+"""Rig mode of `pipeline calibrate` (--rig): ONE calibration of a fixed stereo rig from many of its frames.
+
+A fixed rig has one fundamental matrix for all its frames, so the union of the frames' matches is one two-view
+problem: shared intrinsics and extrinsics, each frame's matches with their own noise, the jackknife over whole
+frames (errors one frame's matches share count once), the focal profile over the union (model/solver.py). Many
+frames break what one cannot: a scene dominated by one plane, matches that miss the corners, too few matches.
+When the rig moves, each camera's consecutive frames are a two-view pair of their own (its own pose, the rig's
+K): rotation between frames makes f visible even where the two cameras are parallel (solver.focal_from_motion),
+and that f is the stereo fit's prior.
+
+Frames: a folder of pair folders (each with left/right, im0/im1, cam0/cam1 or L/R images), or a flat folder of
+files named so (left_0001.png / right_0001.png, 0001_L.png / 0001_R.png, ...), or --left GLOB --right GLOB, or
+two videos (--left-video A --right-video B --every N). Frames picked for spread: near-duplicates and frames with
+too few matches are left out, at most max_frames are kept (chosen for coverage of the image and of the
+disparities), and frames that disagree with the rig's fit are named and left out with their reason.
+"""
+
+from __future__ import annotations
+
+import glob
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from model import camera, solver
+from model.config import check_keys
+from pipeline import matching
+from pipeline.decode import RejectError
+from pipeline.progress import progress_bar
+
+# Settings of rig mode; one comment per key.
+DEFAULTS = {
+    "max_frames": 60,           # frames kept at most, the ones that cover the image and the disparities best
+    "min_frame_inliers": 30,    # a frame with fewer F inliers of its own is left out (too_few_matches)
+    "duplicate_grey": 1.0,      # a frame whose left image differs from the last kept one by less than this (mean
+                                # absolute grey level at 1/8 size) is a near-duplicate: it adds no spread
+    "agreement": 0.5,           # a frame is kept when at least this share of its own F inliers fit the rig within
+                                # 3 noise; below, it disagrees (the rig was bumped, a frame from another rig)
+    "motion": "auto",           # each camera's consecutive frames join the fit of f: auto (where they moved), off
+    "min_motion_px": 2.0,       # median displacement (px) of a motion pair's inliers below which it is static
+    "coverage_cells": (8, 6),   # (columns, rows) of the left image for the coverage choice
+    "coverage_depths": 4,       # disparity bins (quantiles of the frames' horizontal disparities) for it
+}
+MOTION_MODES = ("auto", "off")
+REPEAT_PX = 1.0    # matches of two frames whose four coordinates agree to this (px) are one scene point seen twice
+_TOKENS = ((re.compile("left", re.I), "right"), (re.compile(r"(?<![0-9])im0(?![0-9])"), "im1"),
+           (re.compile(r"(?<![0-9A-Za-z])cam0(?![0-9])", re.I), "cam1"),
+           (re.compile(r"(?<![A-Za-z])L(?![a-z])"), "R"))
+
+
+@dataclass
+class Frame:
+    name: str                          # [A-Za-z0-9_.-]; the frame's name in rig.json
+    left: Path | None = None           # image files, or
+    right: Path | None = None
+    images: tuple | None = None        # (left, right) BGR arrays (video frames)
+
+
+def make_config(overrides: dict | None) -> dict:
+    """DEFAULTS updated by `overrides`; unknown keys or bad values are ValueErrors naming them."""
+    check_keys(overrides or {}, DEFAULTS, "rig")
+    config = {**DEFAULTS, **(overrides or {})}
+    for key in ("max_frames", "min_frame_inliers", "coverage_depths"):
+        if isinstance(config[key], bool) or not isinstance(config[key], int) or config[key] < 1:
+            raise ValueError(f"rig {key} must be a positive integer, got {config[key]!r}")
+    for key in ("duplicate_grey", "agreement", "min_motion_px"):
+        value = config[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            raise ValueError(f"rig {key} must be a finite number >= 0, got {value!r}")
+    if config["motion"] not in MOTION_MODES:
+        raise ValueError(f"rig motion must be one of {MOTION_MODES}, got {config['motion']!r}")
+    return config
+
+
+# --- finding the frames -----------------------------------------------------------------------------------------
+
+def _partner_name(name: str) -> str | None:
+    """The right image's file name of a left one's (left -> right, im0 -> im1, cam0 -> cam1, L -> R), or None."""
+    for pattern, right in _TOKENS:
+        if pattern.search(name):
+            word = pattern.search(name).group()
+            return pattern.sub(right.upper() if word.isupper() and len(word) > 1 else
+                               right.capitalize() if word[0].isupper() and len(word) > 1 else right, name, count=1)
+    return None
+
+
+def _safe(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "frame"
+
+
+def find_frames(root: Path) -> list[Frame]:
+    """The frames of a rig folder, in name order: pair folders, left/ and right/ folders, or flat files."""
+    from pipeline.calibrate import IMAGE_SUFFIXES   # one list of image types
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: not a folder of frames (--rig takes a folder)")
+    images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    frames, seen = [], set()
+    for left in images:
+        rel = left.relative_to(root)
+        parts = list(rel.parts)
+        for i in range(len(parts) - 1, -1, -1):   # the file name first, then the folders (left/x.png)
+            other = _partner_name(parts[i])
+            if other is not None:
+                right = root.joinpath(*parts[:i], other, *parts[i + 1:])
+                if right.is_file() and right != left and right not in seen:
+                    seen.update((left, right))
+                    frames.append(Frame(_safe(str(rel.with_suffix(""))), left, right))
+                    break
+    if not frames:
+        raise FileNotFoundError(f"{root}: no stereo frames found (pair folders with left/right, im0/im1, cam0/cam1 "
+                                "or L/R images, or files named so)")
+    return frames
+
+
+def glob_frames(left: str, right: str) -> list[Frame]:
+    """Frames from two globs (sorted; the n-th left with the n-th right)."""
+    lefts, rights = sorted(glob.glob(left)), sorted(glob.glob(right))
+    if not lefts or len(lefts) != len(rights):
+        raise FileNotFoundError(f"--left {left!r} matches {len(lefts)} files, --right {right!r} {len(rights)}: "
+                                "need the same number, at least one")
+    return [Frame(_safe(Path(a).stem), Path(a), Path(b)) for a, b in zip(lefts, rights)]
+
+
+def video_frames(left: Path, right: Path, every: int, limit: int) -> list[Frame]:
+    """Every `every`-th frame of two synchronised videos (OpenCV), at most `limit`."""
+    if every < 1:
+        raise ValueError(f"--every must be >= 1, got {every}")
+    captures = [cv2.VideoCapture(str(p)) for p in (left, right)]
+    try:
+        for path, cap in zip((left, right), captures):
+            if not cap.isOpened():
+                raise FileNotFoundError(f"{path}: cannot be read as a video (OpenCV)")
+        frames, index = [], 0
+        while len(frames) < limit:
+            got = [cap.read() for cap in captures]
+            if not all(ok for ok, _ in got):
+                break
+            if index % every == 0:
+                frames.append(Frame(f"frame_{index:06d}", images=(got[0][1], got[1][1])))
+            index += 1
+    finally:
+        for cap in captures:
+            cap.release()
+    if not frames:
+        raise FileNotFoundError(f"{left}, {right}: no frame could be read from the videos")
+    return frames
+
+
+# --- choosing the frames ----------------------------------------------------------------------------------------
+
+@dataclass
+class _Matched:
+    frame: Frame
+    index: int                 # position in the input order (consecutive frames: the rig's motion)
+    left: np.ndarray
+    right: np.ndarray
+    matches: matching.Matches
+
+
+def _thumbnail(image: np.ndarray) -> np.ndarray:
+    grey = matching.to_gray(image, "image").astype(np.float32)
+    return cv2.resize(grey, (max(1, grey.shape[1] // 8), max(1, grey.shape[0] // 8)), interpolation=cv2.INTER_AREA)
+
+
+def match_frames(frames: list[Frame], read, check, config: dict, matching_config: dict,
+                 progress: bool) -> tuple[list[_Matched], list[dict]]:
+    """Read, check and match every frame; (kept, rejects): a frame that cannot be read, is a near-duplicate of the
+    last kept one or has too few matches of its own is a reject with its reason, never the run's end."""
+    kept, rejects, last = [], [], None
+    with progress_bar(total=len(frames), desc="rig: matching", unit="frame", enabled=progress) as bar:
+        for index, frame in enumerate(frames):
+            try:
+                left, right = frame.images if frame.images is not None else (read(frame.left), read(frame.right))
+                check(left, right, frame)
+                thumb = _thumbnail(left)
+                if last is not None and thumb.shape == last.shape and \
+                        float(np.abs(thumb - last).mean()) < config["duplicate_grey"]:
+                    raise RejectError("near_duplicate", f"{frame.name}: nearly the same as the frame before it")
+                found = matching.match_pair(left, right, matching_config)
+                if found.inliers_f.sum() < config["min_frame_inliers"]:
+                    raise RejectError("too_few_matches", f"{frame.name}: {int(found.inliers_f.sum())} F inliers of "
+                                                         f"its own (at least {config['min_frame_inliers']})")
+                kept.append(_Matched(frame, index, left, right, found))
+                last = thumb
+            except (RejectError, ValueError) as err:
+                kind, reason = (err.kind, err.reason) if isinstance(err, RejectError) else ("unusable_input", str(err))
+                rejects.append({"frame": frame.name, "kind": kind, "reason": reason})
+            bar.update(1)
+    return kept, rejects
+
+
+def _cells(m: _Matched, edges: np.ndarray, config: dict) -> set:
+    """The (column, row, disparity bin) cells that a frame's F inliers reach."""
+    cols, rows = config["coverage_cells"]
+    w, h = m.matches.size
+    x1, x2 = m.matches.x1[m.matches.inliers_f], m.matches.x2[m.matches.inliers_f]
+    u = np.clip((x1[:, 0] / w * cols).astype(int), 0, cols - 1)
+    v = np.clip((x1[:, 1] / h * rows).astype(int), 0, rows - 1)
+    dep = np.searchsorted(edges, x1[:, 0] - x2[:, 0])
+    return set(zip(u.tolist(), v.tolist(), dep.tolist()))
+
+
+def select_frames(matched: list[_Matched], config: dict) -> tuple[list[_Matched], list[dict]]:
+    """At most max_frames frames, greedily the one that reaches most cells not yet reached (ties: input order);
+    the rest are rejects "not_selected"."""
+    if len(matched) <= config["max_frames"]:
+        return matched, []
+    disparities = np.concatenate([m.matches.x1[m.matches.inliers_f, 0] - m.matches.x2[m.matches.inliers_f, 0]
+                                  for m in matched])
+    edges = np.quantile(disparities, np.linspace(0, 1, config["coverage_depths"] + 1)[1:-1])
+    cells = [_cells(m, edges, config) for m in matched]
+    chosen, reached = [], set()
+    while len(chosen) < config["max_frames"]:
+        gains = [-1 if i in chosen else len(c - reached) for i, c in enumerate(cells)]
+        best = int(np.argmax(gains))
+        chosen.append(best)
+        reached |= cells[best]
+    keep = sorted(chosen)
+    rejects = [{"frame": m.frame.name, "kind": "not_selected",
+                "reason": f"{m.frame.name}: beyond the {config['max_frames']} frames that cover the image best"}
+               for i, m in enumerate(matched) if i not in keep]
+    return [matched[i] for i in keep], rejects
+
+
+# --- the joint fit ----------------------------------------------------------------------------------------------
+
+def union(matched: list[_Matched], matching_config: dict) -> tuple[matching.Matches, np.ndarray]:
+    """The frames' matches as one set (and each match's frame), repeats across frames once, with the robust F and H
+    refitted on them all (a fixed rig has one F; a frame's own MAGSAC inliers are its own F's)."""
+    x1 = np.concatenate([m.matches.x1 for m in matched])
+    x2 = np.concatenate([m.matches.x2 for m in matched])
+    frames = np.concatenate([np.full(len(m.matches), i) for i, m in enumerate(matched)])
+    # a static part of the scene (a wall behind a moved board) gives the same match in every frame, with the same
+    # error: counted once (its first frame's), or the fit would take it for independent evidence, frames times
+    keys = np.round(np.concatenate([x1, x2], 1) / REPEAT_PX).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    first = np.sort(first)
+    x1, x2, frames = x1[first], x2[first], frames[first]
+    F, inliers_f, H, inliers_h = matching.robust_models(x1, x2, matching.make_config(matching_config))
+    keypoints = tuple(int(sum(m.matches.keypoints[k] for m in matched)) for k in (0, 1))
+    return matching.Matches(x1, x2, inliers_f, inliers_h, F, H, matched[0].matches.size, keypoints), frames
+
+
+def frame_agreement(result: solver.SolveResult, matched: list[_Matched]) -> list[dict]:
+    """Per frame: how many of its own F inliers fit the rig's calibration within 3 noise, and their RMS (px)."""
+    p = result.params
+    K = camera.intrinsics_matrix(*camera.as_float64([[p["fx"]], [p["fy"]], [p["px"]], [p["py"]]]))
+    if result.model == "general":
+        F = camera.fundamental_from_pose(K, K, camera.as_float64(result.R).unsqueeze(0),
+                                         camera.as_float64(result.T / np.linalg.norm(result.T)).unsqueeze(0))
+    out = []
+    for m in matched:
+        x1, x2 = (camera.as_float64(x[m.matches.inliers_f]).unsqueeze(0) for x in (m.matches.x1, m.matches.x2))
+        if result.model == "general":
+            e = camera.sampson_distance(F, x1, x2)[0].abs().numpy()
+        else:
+            H = camera.rotation_homography(K, camera.as_float64(result.R).unsqueeze(0))
+            e = (x2 - camera.homography_transfer(H, x1)).norm(dim=-1)[0].numpy()
+        noise = max(result.noise_px, float(1.4826 * np.median(e)) if len(e) else 0.0, 0.1)
+        inside = e < 3.0 * max(result.noise_px * 1.7, 0.1)
+        out.append({"frame": m.frame.name, "inliers": int(len(e)), "share": float(inside.mean()) if len(e) else 0.0,
+                    "rms_px": float(np.sqrt(np.mean(e ** 2))) if len(e) else float("nan"), "noise_px": noise})
+    return out
+
+
+def motion_pairs(matched: list[_Matched], matching_config: dict, config: dict, progress: bool) -> list:
+    """Each camera's consecutive kept frames (adjacent in the input order) as Matches, where they moved."""
+    pairs = []
+    steps = [(a, b) for a, b in zip(matched, matched[1:]) if b.index == a.index + 1]
+    with progress_bar(total=len(steps), desc="rig: motion", unit="step", enabled=progress) as bar:
+        for a, b in steps:
+            for side in ("left", "right"):
+                found = matching.match_pair(getattr(a, side), getattr(b, side), matching_config)
+                inl = found.inliers_f
+                moved = np.median(np.linalg.norm(found.x2[inl] - found.x1[inl], axis=1)) if inl.any() else 0.0
+                if inl.sum() >= config["min_frame_inliers"] and moved >= config["min_motion_px"]:
+                    pairs.append(found)
+            bar.update(1)
+    return pairs
+
+
+def _intrinsic_prior(prior: dict | None) -> dict:
+    """What a prior says of the camera alone (f, aspect, principal point): the prior of each motion pair."""
+    return {k: v for k, v in (prior or {}).items() if k in ("fx", "fy", "px", "py", "aspect")}
+
+
+def solve_rig(matched: list[_Matched], prior: dict | None, refs, solver_config: dict, matching_config: dict,
+              config: dict, progress: bool = False) -> tuple[solver.SolveResult, dict]:
+    """The rig's calibration from its matched frames: (result, report). report: "frames" (the names fitted),
+    "agreement" (per frame), "rejects" (frames left out, with their reasons), "motion" (solver.focal_from_motion's
+    summary, or None)."""
+    matched, rejects = select_frames(matched, config)
+    for attempt in range(2):   # a frame that disagrees with the rig is left out and the rig fitted again, once
+        everything, frames = union(matched, matching_config)
+        result = solver.solve(everything, prior, refs, solver_config, frames=frames)
+        if result.model == "prior":
+            return result, {"frames": [m.frame.name for m in matched], "agreement": [], "rejects": rejects,
+                            "motion": None}
+        agreement = frame_agreement(result, matched)
+        bad = [i for i, a in enumerate(agreement) if a["share"] < config["agreement"]]
+        if not bad or attempt == 1 or len(bad) == len(matched):
+            break
+        rejects += [{"frame": agreement[i]["frame"], "kind": "disagrees_with_rig",
+                     "reason": f"{agreement[i]['frame']}: {100 * agreement[i]['share']:.0f} % of its "
+                               f"{agreement[i]['inliers']} matches fit the rig (RMS {agreement[i]['rms_px']:.2f} px)"}
+                    for i in bad]
+        matched = [m for i, m in enumerate(matched) if i not in bad]
+    motion = None
+    if config["motion"] != "off" and len(matched) >= 2:
+        pairs = motion_pairs(matched, matching_config, config, progress)
+        if pairs:
+            width, height = matched[0].matches.size
+            motion = solver.focal_from_motion(pairs, _intrinsic_prior(prior), width, height, solver_config)
+            if motion["pairs"] and motion["closed"]:   # the motion's f (its prior in) is the stereo fit's prior
+                aspect = (prior or {}).get("aspect", (1.0, 1.0))[0]
+                fused = {**(prior or {}), "fx": (motion["f"], motion["sigma"]),
+                         "fy": (aspect * motion["f"], aspect * motion["sigma"])}
+                result = solver.solve(everything, fused, refs, solver_config, frames=frames)
+                agreement = frame_agreement(result, matched)
+    return result, {"frames": [m.frame.name for m in matched], "agreement": agreement, "rejects": rejects,
+                    "motion": motion}

@@ -1,0 +1,120 @@
+"""Rig mode (pipeline/rig.py, solver.solve with frames, solver.focal_from_motion): frames found, repeats counted
+once, a frame that disagrees left out, the joint fit and its sigma, f from the rig's own motion."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from model import camera, solver
+from pipeline import matching, rig
+from test_solver import SIZE, rig_projections, synthetic_matches, t64, visible
+
+ROT = dict(roll=0.004, pitch=0.006, yaw=0.008)   # a nearly parallel rig: 0.6 deg in all
+T = (0.01, -0.2, 0.005)
+
+
+def matched_frames(count, f=220.0, n=160, seed=0, **rig_kw):
+    """Frames of one fixed rig as rig._Matched: each frame its own scene (points 4-40 m ahead)."""
+    kw = {**ROT, "t": T, **rig_kw}
+    blank = np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
+    return [rig._Matched(rig.Frame(f"f{i}"), i, blank, blank,
+                         synthetic_matches(f=f, n=n, seed=seed + i, noise=0.3, outliers=0.1, **kw))
+            for i in range(count)]
+
+
+def fx_error(result, f=220.0):
+    return result.params["fx"] / f - 1.0
+
+
+def test_find_frames_reads_every_naming(tmp_path):
+    names = ("a/frame_0000/left.png", "a/frame_0000/right.png", "a/frame_0001/left.png", "a/frame_0001/right.png",
+             "b/0001_L.png", "b/0001_R.png", "b/0002_L.png", "b/0002_R.png", "c/x/im0.png", "c/x/im1.png",
+             "d/cam0/001.png", "d/cam1/001.png", "e/left/7.png", "e/right/7.png", "f/only_left.png")
+    for rel in names:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"")
+    found = lambda sub: [(f.left.relative_to(tmp_path).as_posix(), f.right.relative_to(tmp_path).as_posix())
+                         for f in rig.find_frames(tmp_path / sub)]
+    assert found("a") == [("a/frame_0000/left.png", "a/frame_0000/right.png"),
+                          ("a/frame_0001/left.png", "a/frame_0001/right.png")]
+    assert found("b") == [("b/0001_L.png", "b/0001_R.png"), ("b/0002_L.png", "b/0002_R.png")]
+    assert found("c") == [("c/x/im0.png", "c/x/im1.png")]
+    assert found("d") == [("d/cam0/001.png", "d/cam1/001.png")]
+    assert found("e") == [("e/left/7.png", "e/right/7.png")]
+    with pytest.raises(FileNotFoundError, match="no stereo frames"):
+        rig.find_frames(tmp_path / "f")
+
+
+def test_repeated_matches_count_once():
+    frames = matched_frames(2)
+    two, _ = rig.union(frames, {})
+    assert len(two) >= len(frames[0].matches) + len(frames[1].matches) - 2    # other scenes: hardly a repeat
+    again = rig._Matched(rig.Frame("again"), 2, frames[0].left, frames[0].right, frames[0].matches)
+    everything, ids = rig.union(frames + [again], {})
+    assert len(everything) == len(two) and set(ids.tolist()) == {0, 1}       # the third frame: all repeats
+
+
+def test_joint_fit_of_a_parallel_rig_beats_one_frame_and_its_sigma_holds():
+    """Six frames of a nearly parallel rig: one frame's f is weak (measured 6-9 %), the joint fit's is not and
+    its sigma holds the truth (measured 0.6 %, sigma 1.5 %)."""
+    frames = matched_frames(6)
+    everything, ids = rig.union(frames, {})
+    joint = solver.solve(everything, frames=ids)
+    one = solver.solve(frames[0].matches)
+    assert abs(fx_error(joint)) < 0.03 and abs(fx_error(joint)) < abs(fx_error(one))
+    assert abs(joint.params["fx"] - 220.0) < 2 * joint.sigma["fx"] and joint.sigma["fx"] < one.sigma["fx"]
+    for name, truth in (("roll", ROT["roll"]), ("yaw", ROT["yaw"])):
+        assert abs(getattr(joint, name) - truth) < 2 * getattr(joint, f"sigma_{name}") + 1e-4
+    assert abs(joint.params["pitch"] - ROT["pitch"]) < 2 * joint.sigma["pitch"] + 1e-4
+
+
+def test_the_jackknife_leaves_out_whole_frames(monkeypatch):
+    seen = []
+    original = solver._jackknife_variance
+    monkeypatch.setattr(solver, "_jackknife_variance",
+                        lambda fit, *a: seen.append(fit["data"].get("blocks")) or original(fit, *a))
+    frames = matched_frames(3)
+    everything, ids = rig.union(frames, {})
+    solver.solve(everything, frames=ids)
+    blocks = seen[-1]
+    assert len(blocks) == 3 and sorted(np.concatenate(blocks).tolist()) == list(range(sum(map(len, blocks))))
+
+
+def test_a_frame_of_another_rig_is_named_and_left_out():
+    frames = matched_frames(4)
+    other = matched_frames(1, seed=50, pitch=0.036)[0]   # the rig bumped: 1.7 deg more pitch (a yaw would move the
+                                                          # matches along the epipolar lines: no F sees it)
+    other.frame.name, other.index = "bumped", 4
+    result, report = rig.solve_rig(frames + [other], None, None, {}, {}, rig.make_config({"motion": "off"}))
+    assert report["frames"] == ["f0", "f1", "f2", "f3"]
+    assert [(r["frame"], r["kind"]) for r in report["rejects"]] == [("bumped", "disagrees_with_rig")]
+    assert abs(result.params["pitch"] - ROT["pitch"]) < 0.002
+
+
+def test_at_most_max_frames_chosen_for_coverage():
+    frames = matched_frames(4, n=80)
+    kept, rejects = rig.select_frames(frames, rig.make_config({"max_frames": 2}))
+    assert len(kept) == 2 and [r["kind"] for r in rejects] == ["not_selected"] * 2
+    assert [m.index for m in kept] == sorted(m.index for m in kept)
+
+
+def motion_matches(seed, f=220.0, tilt_deg=25.0, turn_deg=4.0):
+    """A camera tilted down by tilt_deg that drives 1 m forward and turns turn_deg about the world's vertical."""
+    tilt, turn = math.radians(tilt_deg), math.radians(turn_deg)
+    Ry = camera.pitch_to_rotation(t64(tilt))[0].numpy()
+    Rz = camera.euler_to_rotation(t64(0.0), t64(0.0), t64(turn))[0].numpy()
+    R = Ry.T @ Rz @ Ry                                   # the second pose in the first camera's FLU frame
+    angles = dict(pitch=-math.asin(R[2, 0]), roll=math.atan2(R[2, 1], R[2, 2]), yaw=math.atan2(R[1, 0], R[0, 0]))
+    return synthetic_matches(f=f, t=tuple(Ry.T @ np.array([1.0, 0.0, 0.0])), seed=seed, n=250, noise=0.3,
+                             outliers=0.1, **angles)
+
+
+def test_f_from_the_rigs_own_motion():
+    """Three steps of a tilted camera that turns: f from the summed profiles within 3 %, the truth in its 68 %
+    interval (measured 0.4 %); the generic band alone would leave it anywhere in 15-130 deg."""
+    motion = solver.focal_from_motion([motion_matches(s) for s in range(3)], None, *SIZE)
+    assert motion["pairs"] == 3 and motion["closed"]
+    assert abs(motion["f"] / 220.0 - 1) < 0.03
+    assert motion["interval"][0] <= 220.0 <= motion["interval"][1]

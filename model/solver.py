@@ -1326,10 +1326,10 @@ def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, 
             return {"pairs": 0}
         lo, hi = prior.get("fx_band") or (math.log(prior["fx"][0]) - 3 * prior["fx"][1] / prior["fx"][0],
                                           math.log(prior["fx"][0]) + 3 * prior["fx"][1] / prior["fx"][0])
-        coarse = np.arange(lo, hi + 1e-9, 0.15)
+        coarse = np.arange(lo, hi + 1e-9, 0.2)
         total = _summed_profile(fits, prior, coarse, config)
         centre = coarse[int(np.argmin(total))]
-        fine = centre + np.arange(-0.2, 0.2 + 1e-9, 0.025)
+        fine = centre + np.arange(-0.24, 0.24 + 1e-9, 0.04)
         total = _summed_profile(fits, prior, fine, config)
     best = int(np.argmin(total))
     delta = total - total[best]

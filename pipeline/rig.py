@@ -324,3 +324,13 @@ def solve_rig(matched: list[_Matched], prior: dict | None, refs, solver_config: 
                 agreement = frame_agreement(result, matched)
     return result, {"frames": [m.frame.name for m in matched], "agreement": agreement, "rejects": rejects,
                     "motion": motion}
+
+
+def rig_report(report: dict, result: solver.SolveResult) -> dict:
+    """rig.json: the frames fitted, each frame's agreement with the rig, the frames left out and why, and the
+    motion's f (the summed profile) where the rig moved."""
+    motion = report["motion"]
+    return {"frames": report["frames"], "agreement": report["agreement"], "rejects": report["rejects"],
+            "motion": None if not motion or not motion.get("pairs") else
+            {k: motion[k] for k in ("f", "sigma", "interval", "closed", "pairs")},
+            "f_interval_px": list(result.f_interval), "seconds": result.seconds}

@@ -68,6 +68,8 @@ __all__ = [
     "homography_transfer",
     "triangulate_points",
     "midpoint_depths",
+    "undistort_division",
+    "division_to_opencv",
 ]
 
 FLU_TO_OPTICAL = ((0.0, -1.0, 0.0), (0.0, 0.0, -1.0), (1.0, 0.0, 0.0))
@@ -776,3 +778,42 @@ def midpoint_depths(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor, x1: Tensor, x2
     g1, g2 = (r1 * c).sum(-1), -(r2 * c).sum(-1)
     det = a * e - b * b
     return (e * g1 - b * g2) / det, (a * g2 - b * g1) / det
+
+
+def undistort_division(uv: Tensor, K: Tensor, coeffs: Tensor) -> Tensor:
+    """Undistorted pixels of distorted ones under the radial division model (Fitzgibbon's, two terms):
+    x_u = x_d / (1 + l1 r^2 + l2 r^4), x in normalised coordinates K^-1 (u, v, 1) (r^2 = x^2 + y^2 of the distorted
+    point), so l1, l2 are dimensionless like OpenCV's k1, k2 (l1 ~ k1 for small distortion; division_to_opencv
+    converts). Closed form both ways of the solver's use: the residual needs the undistorted point of a match.
+
+    Args:
+        uv: (B,N,2) distorted pixels; K: (B,3,3); coeffs: (B,2) (l1, l2).
+    Returns:
+        (B,N,2) undistorted pixels of the same K.
+    """
+    _require(uv.dim() == 3 and uv.shape[-1] == 2 and K.shape == (uv.shape[0], 3, 3) and coeffs.shape == (uv.shape[0], 2),
+             f"uv must be (B,N,2), K (B,3,3), coeffs (B,2); coeffs {tuple(coeffs.shape)}", uv)
+    fx, fy, px, py = (v.unsqueeze(-1) for v in matrix_to_intrinsics(K))
+    x, y = (uv[..., 0] - px) / fx, (uv[..., 1] - py) / fy
+    r2 = x * x + y * y
+    scale = 1.0 / (1.0 + coeffs[:, :1] * r2 + coeffs[:, 1:] * r2 * r2)
+    return torch.stack([px + fx * x * scale, py + fy * y * scale], -1)
+
+
+def division_to_opencv(coeffs: Tensor, r_max: Tensor, samples: int = 64) -> Tensor:
+    """OpenCV's (k1, k2) (x_d = x_u (1 + k1 r_u^2 + k2 r_u^4)) nearest to division coefficients (l1, l2) over
+    distorted normalised radii 0..r_max: linear least squares on r_d / r_u - 1 = k1 r_u^2 + k2 r_u^4 at `samples`
+    radii (the two models differ beyond second order, so the fit is exact only near the centre).
+
+    Args:
+        coeffs: (B,2) (l1, l2); r_max: (B,) the largest distorted normalised radius (the image corner).
+    Returns:
+        (B,2) (k1, k2).
+    """
+    _require(coeffs.dim() == 2 and coeffs.shape[-1] == 2 and r_max.shape == coeffs.shape[:1],
+             f"coeffs must be (B,2) and r_max (B,); r_max {tuple(r_max.shape)}", coeffs)
+    r_d = r_max.unsqueeze(-1) * torch.linspace(0.05, 1.0, samples, dtype=coeffs.dtype)
+    r_u = r_d / (1.0 + coeffs[:, :1] * r_d ** 2 + coeffs[:, 1:] * r_d ** 4)
+    A = torch.stack([r_u ** 2, r_u ** 4], -1)
+    b = (r_d / r_u - 1.0).unsqueeze(-1)
+    return torch.linalg.lstsq(A, b).solution.squeeze(-1)

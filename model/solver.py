@@ -91,6 +91,11 @@ DEFAULTS = {
     "profile_matches": 1500,       # the profile fits at most this many matches (evenly spread, weighted up to the
                                    # whole set's): a rig's union has tens of thousands
     "f_weak": 0.1,                 # flag f_weak when the 68 % interval of f is wider than +- this share of f
+    "distortion": "off",           # radial lens distortion per camera: off (held at 0, flag distortion_fixed), auto
+                                   # (k1 where the matches reach the outer image and it pays its BIC price), k1,
+                                   # k1k2; rig mode's default is auto (its frames reach the corners)
+    "distortion_outer": 40,        # auto: at least this many matches in each image beyond OUTER_RADIUS of the way
+                                   # from the centre to the corners
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
     "d_min_neighbours": 6,         # fewer: d from the prior (flag d_from_prior)
     "d_extrapolation": 4.0,        # sigma_d grows by this x d x (gap / width)^2, gap: the 3rd-nearest match's distance
@@ -106,6 +111,11 @@ BAND_REGULARISER = 3.0          # sigma of log f of the Gaussian row under a ban
                                 # regular where the data leave f free, and pulls by < 0.1 chi^2 inside the band
 FIT_SETS = ("f_inliers", "union", "all")
 DTYPE = torch.float64
+DISTORTION_NAMES = ((), ("l1L", "l1R"), ("l1L", "l2L", "l1R", "l2R"))   # the model's names per term count
+DISTORTION_COLUMNS = {"l1L": 0, "l2L": 1, "l1R": 2, "l2R": 3}            # their columns in the state's "dist"
+DISTORTION_SIGMA = {"l1L": 0.3, "l1R": 0.3, "l2L": 0.1, "l2R": 0.1}      # priors: real lenses have |k1| < 0.4
+DISTORTION_MODES = {"off": 0, "k1": 1, "k1k2": 2}
+OUTER_RADIUS = 0.6      # "the outer image": beyond this share of the way from the principal point to the corners
 PROFILE_INNER = 1.2     # log f offsets beyond this are profiled only where the valley reaches them
 JACKKNIFE_FRAMES = 12   # rig mode: the frame jackknife leaves out one of at most this many groups of whole frames
 PIN_SIGMA = 1e-4    # relative sigma of f held at the prior's (prior_conflict): the fit of R and t at that f
@@ -162,6 +172,9 @@ def make_config(overrides: dict | None = None) -> dict:
     """DEFAULTS updated by `overrides`; an unknown key or loss is a ValueError naming it."""
     check_keys(overrides or {}, DEFAULTS, "solver")
     config = {**DEFAULTS, **(overrides or {})}
+    if config["distortion"] not in (*DISTORTION_MODES, "auto"):
+        raise ValueError(f"unknown solver distortion {config['distortion']!r}; choose from auto, "
+                         f"{', '.join(DISTORTION_MODES)}")
     if config["loss"] not in LOSSES:
         raise ValueError(f"unknown solver loss {config['loss']!r}; choose from {LOSSES}")
     if config["fit_set"] not in FIT_SETS:
@@ -241,11 +254,13 @@ class _Model:
     principal_point: bool
     aspect: bool
     focal: bool = True
+    distortion: int = 0     # radial division terms fitted per camera: 0, 1 (l1) or 2 (l1, l2)
 
     @property
     def names(self) -> tuple:
         names = (("log_f",) if self.focal else ()) + ("w1", "w2", "w3") + (("t1", "t2") if self.translation else ())
-        return names + (("px", "py") if self.principal_point else ()) + (("log_aspect",) if self.aspect else ())
+        names += (("px", "py") if self.principal_point else ()) + (("log_aspect",) if self.aspect else ())
+        return names + DISTORTION_NAMES[self.distortion]
 
     def index(self, name: str) -> int:
         return self.names.index(name)
@@ -273,6 +288,11 @@ def _apply(state: dict, delta: torch.Tensor, model: _Model) -> dict:
         out["pp"] = state["pp"] + at("px", 2)
     if model.aspect:
         out["log_aspect"] = state["log_aspect"] + at("log_aspect")[:, 0]
+    if model.distortion:
+        columns = [DISTORTION_COLUMNS[name] for name in DISTORTION_NAMES[model.distortion]]
+        step = torch.zeros_like(state["dist"])
+        step[:, columns] = at(DISTORTION_NAMES[model.distortion][0], len(columns))
+        out["dist"] = state["dist"] + step
     return out
 
 
@@ -281,12 +301,23 @@ def _intrinsics(state: dict) -> torch.Tensor:
     return camera.intrinsics_matrix(f, f * torch.exp(state["log_aspect"]), state["pp"][:, 0], state["pp"][:, 1])
 
 
-def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Model) -> torch.Tensor:
-    """(B,N,c) pixel residuals: the signed Sampson distance (c = 1) or, for a rotation, half the transfer errors
-    both ways (c = 4), whose squared norm approximates the 4D geometric error as Sampson's does."""
+def _undistorted(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,N,2) both images' matches undistorted by each camera's division terms (state "dist": l1, l2 of the
+    left camera, then the right's; none: the matches as they are)."""
     K = _intrinsics(state)
     B = K.shape[0]
     x1, x2 = x1.expand(B, -1, -1), x2.expand(B, -1, -1)
+    if "dist" not in state:
+        return x1, x2
+    return camera.undistort_division(x1, K, state["dist"][:, :2]), camera.undistort_division(x2, K, state["dist"][:, 2:])
+
+
+def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Model) -> torch.Tensor:
+    """(B,N,c) pixel residuals of the undistorted matches: the signed Sampson distance (c = 1) or, for a rotation,
+    half the transfer errors both ways (c = 4), whose squared norm approximates the 4D geometric error as
+    Sampson's does."""
+    K = _intrinsics(state)
+    x1, x2 = _undistorted(state, x1, x2)
     if model.translation:
         return camera.sampson_distance(camera.fundamental_from_pose(K, K, state["R"], state["T"]), x1, x2).unsqueeze(-1)
     H = camera.rotation_homography(K, state["R"])
@@ -302,13 +333,14 @@ def _reported(state: dict) -> dict:
     roll, pitch, yaw, u = camera.stereo_extrinsics_to_rig(R, T)
     return {"log_fx": state["log_f"], "log_fy": state["log_f"] + state["log_aspect"], "px": state["pp"][:, 0],
             "py": state["pp"][:, 1], "pitch": pitch, "yaw": yaw, "roll": roll, "ux": u[:, 0], "uy": u[:, 1],
-            "uz": u[:, 2], "log_aspect": state["log_aspect"]}
+            "uz": u[:, 2], "log_aspect": state["log_aspect"],
+            **({name: state["dist"][:, i] for name, i in DISTORTION_COLUMNS.items()} if "dist" in state else {})}
 
 
 def _prior_rows(prior: dict, model: _Model) -> list:
     """(reported name, mu, sigma) of each prior row the model has, in the units of _reported. A model with f held
     (a focal profile) has no row on f: the profile adds f's prior itself (_focal_prior_cost)."""
-    rows = []
+    rows = [(name, 0.0, DISTORTION_SIGMA[name]) for name in DISTORTION_NAMES[model.distortion]]
     if model.focal:
         sigma = BAND_REGULARISER if "fx_band" in prior else prior["fx"][1] / prior["fx"][0]
         rows.append(("log_fx", math.log(prior["fx"][0]), sigma))
@@ -388,9 +420,10 @@ def _behind(state: dict, data: dict, model: _Model) -> torch.Tensor:
     with torch.no_grad():
         z1, z2 = _midpoint_depths(state, data["x1"], data["x2"])
         K_inv = torch.linalg.inv(_intrinsics(state))
-        ones = torch.ones_like(data["x1"][..., :1])
-        r1 = torch.cat([data["x1"], ones], -1) @ K_inv.transpose(-1, -2)
-        r2 = torch.cat([data["x2"], ones], -1) @ K_inv.transpose(-1, -2) @ state["R"]   # right rays, left frame
+        u1, u2 = _undistorted(state, data["x1"], data["x2"])
+        ones = torch.ones_like(u1[..., :1])
+        r1 = torch.cat([u1, ones], -1) @ K_inv.transpose(-1, -2)
+        r2 = torch.cat([u2, ones], -1) @ K_inv.transpose(-1, -2) @ state["R"]   # right rays, left frame
         cos = (r1 * r2).sum(-1) / (r1.norm(dim=-1) * r2.norm(dim=-1))
         apart = torch.acos(cos.clamp(-1.0, 1.0)) > 3.0 * data["noise"] / torch.exp(state["log_f"]).unsqueeze(-1)
         return ((z1 <= 0) | (z2 <= 0)) & apart
@@ -501,7 +534,8 @@ def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> di
     B = len(starts)
     state = {"log_f": camera.as_float64([math.log(f) for f, _, _ in starts]),
              "R": camera.as_float64([R for _, R, _ in starts]),
-             "pp": camera.as_float64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE)}
+             "pp": camera.as_float64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE),
+             "dist": torch.zeros(B, 4, dtype=DTYPE)}
     if model.translation:
         T = camera.as_float64([T for _, _, T in starts])
         state["T"] = T / T.norm(dim=-1, keepdim=True)
@@ -622,16 +656,14 @@ def _projections(state: dict) -> tuple[torch.Tensor, torch.Tensor]:
 def _depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Depths (B,N) of the triangulated matches along the left and the right optical axis, in units of |t|."""
     P1, P2 = _projections(state)
-    B = P1.shape[0]
-    X = camera.triangulate_points(P1, P2, x1.expand(B, -1, -1), x2.expand(B, -1, -1))
+    X = camera.triangulate_points(P1, P2, *_undistorted(state, x1, x2))
     right = (X @ state["R"].transpose(-1, -2) + state["T"].unsqueeze(1))[..., 2]
     return X[..., 2], right
 
 
 def _midpoint_depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     K = _intrinsics(state)
-    B = K.shape[0]
-    return camera.midpoint_depths(K, K, state["R"], state["T"], x1.expand(B, -1, -1), x2.expand(B, -1, -1))
+    return camera.midpoint_depths(K, K, state["R"], state["T"], *_undistorted(state, x1, x2))
 
 
 def _in_front(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:
@@ -703,13 +735,19 @@ def _facing(state: dict, data: dict) -> dict:
     return out
 
 
+def _terms(config: dict) -> int:
+    """The radial terms a fit has: the resolved count (_general), 0 before it is resolved ("auto")."""
+    mode = config["distortion"]
+    return mode if isinstance(mode, int) else DISTORTION_MODES.get(mode, 0)
+
+
 def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndarray | None, prior: dict,
                  pp: np.ndarray, noise: float, config: dict, extra_start: tuple | None, weight: np.ndarray,
                  side: bool = False) -> dict:
     """MAP fit of the general model (f, R, t direction) to the matches x1 <-> x2 from the prior's, PoseLib's
     (extra_start) and the essential matrix's starts (from the F inliers); weight: each match's (N,); side: the
     right camera kept on the left camera's right (t's W-y <= 0, a one-sided row)."""
-    model = _Model(True, config["fit_principal_point"], not config["shared_focal"])
+    model = _Model(True, config["fit_principal_point"], not config["shared_focal"], distortion=_terms(config))
     f0 = prior["fx"][0]
     R0, T0 = _prior_pose(prior)
     closed_form = (extra_start, _essential_start(F, x1[inliers], x2[inliers], f0, pp))
@@ -748,7 +786,7 @@ def _refit(fit: dict, noise, config: dict) -> dict:
 def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: dict, pp: np.ndarray, noise: float,
                   width: int, config: dict, extra_start: tuple | None, weight: np.ndarray) -> dict:
     """MAP fit of the rotation-only model x2 ~ K R K^-1 x1 (f, R) from the prior's and the homography's starts."""
-    model = _Model(False, config["fit_principal_point"], not config["shared_focal"])
+    model = _Model(False, config["fit_principal_point"], not config["shared_focal"], distortion=_terms(config))
     starts = [(prior["fx"][0], _prior_pose(prior)[0], None)]
     if H is not None and np.all(np.isfinite(H)):
         starts.append((*focal_from_rotation_homography(H, pp, width), None))
@@ -1351,7 +1389,7 @@ def _motion_fit(matches, prior: dict, config: dict) -> dict | None:
     sub = replace(matches, x1=x1[keep], x2=x2[keep], inliers_f=inliers_f[keep],
                   inliers_h=np.asarray(matches.inliers_h, bool)[keep], dense=0)
     problem = _problem(sub, sub.x1, sub.x2, sub.inliers_f, prior, config, None)
-    general, _ = _general(problem, prior, config)
+    general, _, config = _general(problem, prior, config)
     rotation = _fit_rotation(*problem.rotation_rows(), sub.H, prior, problem.pp, problem.whitening(False),
                              int(2 * problem.pp[0] + 1), config, None, problem.weight[problem.rotation_set])
     noise = float(np.median(problem.noise))
@@ -1396,7 +1434,7 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, f
     if F is None or np.shape(F) != (3, 3) or not np.all(np.isfinite(F)):
         return prior_result(prior, width, height, {}, len(refs))
     problem = _problem(matches, x1, x2, inliers_f, prior, config, frames)
-    general, side_from_order = _general(problem, prior, config)
+    general, side_from_order, config = _general(problem, prior, config)
     rotation = _fit_rotation(*problem.rotation_rows(), matches.H, prior, problem.pp, problem.whitening(False), width,
                              config, (float(torch.exp(general["state"]["log_f"][0])),
                                       general["state"]["R"][0].numpy(), None), problem.weight[problem.rotation_set])
@@ -1431,6 +1469,7 @@ class _Problem:
     start: tuple | None
     frames: np.ndarray | None
     inflation: float
+    size: tuple = (0, 0)
 
     def rows(self) -> tuple:
         return self.x1[self.used], self.x2[self.used], self.inliers_f[self.used]
@@ -1458,7 +1497,7 @@ def _problem(matches, x1, x2, inliers_f, prior: dict, config: dict, frames) -> _
     frames = None if frames is None else np.asarray(frames)
     problem = _Problem(x1, x2, inliers_f, used, used | np.asarray(matches.inliers_h, bool), judged,
                        np.where(is_sift, 1.0, config["dense_weight"]), np.ones(len(x1)), pp, F, matches.H, start,
-                       frames, config["noise_inflation"])
+                       frames, config["noise_inflation"], tuple(int(v) for v in matches.size))
     problem.noise = _noise_per_match(e_all, judged, frames, config)
     return problem
 
@@ -1475,19 +1514,56 @@ def _noise_per_match(e: np.ndarray, judged: np.ndarray, frames: np.ndarray | Non
     return out
 
 
-def _general(problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool]:
-    """The general model's fit: from the robust F's noise, again with the noise of its own residuals, and with the
-    stated side imposed where the matches could not place the right camera (side_from_order)."""
-    x1, x2, inliers = problem.rows()
-    weight = problem.weight[problem.used]
-    fit = _fit_general(x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config, problem.start,
-                       weight)
+def _general(problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool, dict]:
+    """The general model's fit: from the robust F's noise, again with the noise of its own residuals, with the
+    lens's radial distortion where the matches reach the outer image (the fitted rows then chosen anew: a distorted
+    lens's corner matches are outliers of every F), and with the stated side imposed where the matches could not
+    place the right camera (side_from_order). Returns (fit, side_from_order, config with "distortion" resolved to
+    the number of terms fitted)."""
+    fit = _fit_general(*problem.rows(), problem.F, prior, problem.pp, problem.whitening(), config, problem.start,
+                       problem.weight[problem.used])
     e = np.sqrt(_squared_errors(fit, problem.x1, problem.x2))   # the fit's, every match (unused ones: not judged)
     problem.noise = _noise_per_match(e, problem.judged & problem.used, problem.frames, config)
     fit = _refit(fit, problem.whitening(), config)
+    config = {**config, "distortion": _distortion_terms(problem, config)}
+    if config["distortion"]:
+        fit, kept = _with_distortion(fit, problem, prior, config)
+        config = config if kept else {**config, "distortion": 0}
     fit = _framed(fit, problem)
-    return _on_stated_side(fit, x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config,
-                           problem.start, weight)
+    x1, x2, inliers = problem.rows()
+    return (*_on_stated_side(fit, x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config,
+                             problem.start, problem.weight[problem.used]), config)
+
+
+def _distortion_terms(problem: _Problem, config: dict) -> int:
+    """How many radial terms per camera to fit: the setting's, or for "auto" 1 where at least distortion_outer
+    matches of each image lie beyond OUTER_RADIUS of the way to the corners (none there: no lens to see)."""
+    mode = config["distortion"]
+    if mode != "auto":
+        return DISTORTION_MODES[mode]
+    corner = np.linalg.norm(np.maximum(problem.pp, np.asarray(problem.size, np.float64) - 1.0 - problem.pp))
+    outer = [np.linalg.norm(x - problem.pp, axis=1) > OUTER_RADIUS * corner for x in (problem.x1, problem.x2)]
+    return int(min(int(o.sum()) for o in outer) >= config["distortion_outer"])
+
+
+def _with_distortion(fit: dict, problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool]:
+    """(fit, kept): the fit continued with the division terms free on every tentative match (robust loss), then on
+    the matches within 3 noise of it (problem.used and rotation_set updated); kept only where the terms lower the
+    robust cost of every match by more than BIC's price of their parameters (2 terms ln N each): an undistorted
+    lens then keeps the fit without them, whose f they would only loosen (distortion trades with f)."""
+    model = replace(fit["model"], distortion=config["distortion"])
+    noise = problem.noise * problem.inflation
+    data = {**_data(problem.x1, problem.x2, noise, prior, model, problem.weight), "side": fit["data"].get("side")}
+    before = float(_cost(fit["state"], data, model, config)[0])
+    state, cost = levenberg_marquardt(fit["state"], data, model, config)
+    if before - float(cost[0]) <= len(DISTORTION_NAMES[model.distortion]) * math.log(len(problem.x1)):
+        return fit, False
+    e = np.sqrt(_squared_errors({"state": state, "model": model}, problem.x1, problem.x2))
+    problem.used = e < 3.0 * noise
+    problem.rotation_set = problem.rotation_set | problem.used
+    data = _data(*problem.rows()[:2], problem.whitening(), prior, model, problem.weight[problem.used])
+    state, cost = levenberg_marquardt(state, data, model, config)
+    return {**fit, "model": model, "state": state, "cost": float(cost[0]), "data": data}, True
 
 
 def _framed(fit: dict, problem: _Problem) -> dict:

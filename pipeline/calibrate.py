@@ -3,6 +3,8 @@
     pipeline calibrate LEFT RIGHT --out OUT [--run RUN]      one pair
     pipeline calibrate FOLDER --out OUT [--run RUN]          every pair found in a folder
     pipeline calibrate --shards SHARDS --split test --out OUT --run RUN    the raw pairs a split's index points to
+    ... [--baseline M[+-S]] [--focal PX[+-S] | --fov DEG[+-S]] [--aspect A[+-S]] [--principal-point PX,PY[+-S]]
+        [--prior FILE] [--allow-prior-only]
 
 Per pair: SIFT matches and MAGSAC++ two-view models (pipeline/matching.py) on the full-resolution images, then
 the MAP solver (model/solver.py): Levenberg-Marquardt on a robust Sampson error plus a prior on every parameter.
@@ -10,6 +12,13 @@ Without --run the prior is weak and generic; with a trained run the network's pr
 prior (the resize to the network's input undone exactly), and the prior's fit adds dense flow matches, the right
 image derotated by the prior's rotation (matching.densify). What two views cannot give (b and |t|: metric scale;
 f of a rectified pair; t of a pure rotation) comes from the prior and calibration.json says so.
+
+What you know of the rig (pipeline/user_priors.py): --baseline, --focal or --fov, --aspect, --principal-point: a
+value V is fixed, V+-S a prior of sigma S; --prior FILE takes an earlier calibration.json or OpenCV YAML of the rig
+as priors (a re-check for drift). The flags win over the file, the file over the network, the network over the
+generic prior, for every method. Without a baseline b is a placeholder (0.5 m) and the outputs are not metric: one
+note says so. A pair with no geometric fit (too few matches: unrelated or featureless images) is rejected
+(no_geometric_fit): a calibration is never the prior alone, unless --allow-prior-only.
 
 A folder's pairs: LEFT/RIGHT subfolders (left/ and right/, any case) with the same file names, or files whose
 names differ only in left <-> right (LeftRGB_0001.png / RightRGB_0001.png, x_leftImg8bit.png / x_rightImg8bit.png)
@@ -49,6 +58,7 @@ from pipeline.loader import ShardError, resolve_shards
 from pipeline.progress import progress_bar
 from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
 from pipeline.transforms import resize_image
+from pipeline.user_priors import PriorFileError, UserPriors, add_arguments
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 METHODS = ("network", "geometry", "hybrid")   # rows of calibrations.parquet: the prior alone, geometry with the
@@ -217,46 +227,116 @@ SIDE_NOTE = ("the matches fit the right camera on either side of the left one ab
              "LEFT RIGHT decided: check that the images are not swapped")
 
 
-def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list) -> Calibration:
-    flags = {k: bool(v) for k, v in result.flags.items()}
+PLACEHOLDER_NOTE = (f"b = {solver.generic_prior(1, 1)['b'][0]:g} m is a placeholder (the images cannot show the "
+                    "scale): give --baseline M")
+F_WEAK_NOTE = ("the 68 % interval of f is {lo:.0f}-{hi:.0f} px: the images hardly constrain f (a nearly parallel rig, "
+               "a narrow lens, one plane): give --focal or --fov, or use more frames")
+F_WEAK_FILE_NOTE = ("the 68 % interval of f is {lo:.0f}-{hi:.0f} px: the images hardly constrain f (a nearly parallel "
+                    "rig, a narrow lens, one plane): f stays near the prior file's, they cannot show whether it "
+                    "drifted")
+PRIOR_ONLY_NOTE = ("no geometric fit (too few matches): every value is the prior's, written as asked "
+                   "(--allow-prior-only)")
+# where a value is the prior's, the source names the prior (calibration.SOURCES by the origin of user_priors)
+PRIOR_WORDS = {"generic": "prior", "network": "prior", "file": "prior file", "user": "user", "fixed": "fixed"}
+
+
+def result_flags(result: solver.SolveResult, origins: dict | None) -> dict:
+    """The solver's flags plus calibrate's own, the same keys for every result: b_placeholder (b is the generic
+    prior's, the outputs are not metric), prior_only (no geometric fit: every value is the prior's)."""
+    return {**{k: bool(v) for k, v in result.flags.items()},
+            "b_placeholder": (origins or {}).get("b", "generic") == "generic", "prior_only": result.model == "prior"}
+
+
+def _finite_or_none(values) -> list:
+    return [float(v) if v is not None and math.isfinite(v) else None for v in values]
+
+
+def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list,
+                   origins: dict | None = None) -> Calibration:
+    """calibration.json's Calibration of a solver result; origins: user_priors.compose's {name: origin} of the
+    prior the solver saw (None: the generic prior alone)."""
+    origins = origins or {name: "generic" for name in solver.PRIOR_NAMES}
+    flags = result_flags(result, origins)
     # the solver's words to calibration.json's SOURCES: a fitted value has the prior fused in; d is triangulated;
     # t's direction may be fitted while its length (b) is the prior's
     words = {"geometry": "geometry+prior", "triangulation": "geometry", "prior": "prior",
              "direction: geometry, length: prior": "geometry+prior", "direction: prior, length: prior": "prior"}
     sources = {k: words[v] for k, v in result.sources.items()}
+    # f of an open profile (the cost never rises by 1 on one side) is the prior's, whatever the fit says
+    open_profile = flags["f_weak"] and result.profile is not None and not result.profile["closed"]
+    shared = sources.get("fx") == sources.get("fy")   # one focal length (the solver's shared_focal)
+    for name, source in sources.items():
+        origin = origins.get(name, "generic")
+        if origin == "fixed":   # held at the stated value (a sigma of FIXED_SIGMA), whatever the fit says
+            sources[name] = "fixed"
+        elif source == "prior" or (open_profile and name in ("fx", "fy")):
+            sources[name] = PRIOR_WORDS[origin]
+    if shared and "fx" in sources:   # fy is fx times the aspect: fixed only where both are
+        aspect = origins.get("aspect", "fixed")
+        sources["fy"] = sources["fx"] if sources["fx"] != "fixed" or aspect == "fixed" else PRIOR_WORDS[aspect]
     notes = [note for flag, note in (("plane_dominant", PLANE_NOTE), ("side_from_order", SIDE_NOTE),
                                      ("prior_conflict", CONFLICT_NOTE)) if flags.get(flag)]
+    interval = tuple(result.f_interval) if len(result.f_interval) == 2 and all(
+        math.isfinite(v) for v in result.f_interval) and 0 < result.f_interval[0] <= result.f_interval[1] else None
+    if flags["f_weak"] and result.model != "prior" and interval and origins.get("fx") in ("generic", "network", "file"):
+        note = F_WEAK_FILE_NOTE if origins["fx"] == "file" else F_WEAK_NOTE
+        notes.append(note.format(lo=interval[0], hi=interval[1]))
+    profile = None if result.profile is None else {
+        "f": _finite_or_none(result.profile["f"]), "delta_cost": _finite_or_none(result.profile["delta_cost"]),
+        "closed": bool(result.profile["closed"])}
     return Calibration(params=dict(result.params), sigma=dict(result.sigma), image_size=size, model=result.model,
                        yaw=result.yaw, roll=result.roll, sigma_yaw=result.sigma_yaw, sigma_roll=result.sigma_roll,
                        inliers=int(result.inliers),
                        sampson_rms_px=None if result.model == "prior" or not math.isfinite(result.sampson_rms_px)
                        else float(result.sampson_rms_px),
                        flags=flags, reference_pixels=[tuple(map(float, r)) for r in refs], sources=sources,
-                       notes=notes)
+                       notes=notes, f_interval=interval, focal_profile=profile, prior=dict(origins))
 
 
-def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Path) -> list[dict]:
-    """Calibrate one pair, write its files to `out`; returns its rows of calibrations.parquet."""
+def no_fit_reason(pair: Pair, matches, config: dict) -> str:
+    found = int(np.sum(np.asarray(matches.inliers_f, bool)))
+    need = solver.make_config(config["solver"])["min_inliers"]
+    return (f"{pair.left} / {pair.right}: no geometric fit: {found} of {len(matches.x1)} matches fit one fundamental "
+            f"matrix, {need} needed (unrelated or featureless images, or too little overlap); nothing written "
+            "(--allow-prior-only writes the prior alone)")
+
+
+def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Path, user: UserPriors | None = None,
+                   allow_prior_only: bool = False) -> list[dict]:
+    """Calibrate one pair, write its files to `out`; returns its rows of calibrations.parquet. user: what the user
+    stated (flags, prior file), over the network's prior and the generic one. A pair with no geometric fit is a
+    RejectError (no_geometric_fit) unless allow_prior_only."""
+    user = user or UserPriors()
     left, right = read_image(pair.left), read_image(pair.right)
     check_pair(left, right, pair, config)
     height, width = left.shape[:2]
     refs = pair.refs or [((width - 1) * u, (height - 1) * v) for u, v in config["reference_pixels"]]
-    matches = matching.match_pair(left, right, config["matching"])
+    try:
+        stated = {"geometry": user.prior(None, width, height)}
+    except ValueError as err:   # a prior file of another image size
+        raise RejectError("prior_file_size", str(err)) from err
+    matches = {"geometry": matching.match_pair(left, right, config["matching"])}
     network = prior(left, right) if prior is not None else None
-    results = {"geometry": solver.solve(matches, None, refs, config["solver"])}
-    if network is not None:   # plus dense matches, the right image derotated by the network's K R K^-1
-        derotated = matching.densify(left, right, matches, config["matching"],
-                                     solver.prior_rotation_homography(network, width, height))
-        results["hybrid"] = solver.solve(derotated, network, refs, config["solver"])
-    chosen = results.get("hybrid", results["geometry"])
-    calibration = to_calibration(chosen, (width, height), refs)
+    results = {"geometry": solver.solve(matches["geometry"], stated["geometry"][0] or None, refs, config["solver"])}
+    if network is not None:   # plus dense matches, the right image derotated by the prior's K R K^-1
+        stated["hybrid"] = user.prior(network, width, height)
+        matches["hybrid"] = matching.densify(left, right, matches["geometry"], config["matching"],
+                                             solver.prior_rotation_homography(stated["hybrid"][0], width, height))
+        results["hybrid"] = solver.solve(matches["hybrid"], stated["hybrid"][0], refs, config["solver"])
+    method = "hybrid" if "hybrid" in results else "geometry"
+    chosen = results[method]
+    if chosen.model == "prior" and not allow_prior_only:
+        raise RejectError("no_geometric_fit", no_fit_reason(pair, matches[method], config))
+    calibration = to_calibration(chosen, (width, height), refs, stated[method][1])
+    if chosen.model == "prior":
+        calibration.notes.append(PRIOR_ONLY_NOTE)
     with warnings.catch_warnings(record=True) as notes:   # e.g. a vertical rig: no Cityscapes / KITTI file
         warnings.simplefilter("always")
         write_all(calibration, left, right, out)
     for note in [str(n.message) for n in notes] + calibration.notes:
         print(f"pipeline calibrate: note: {pair.name}: {note}", file=sys.stderr)
-    rows = [_row(pair, method, r.params, r.sigma, r.model, r.flags, r.inliers, r.seconds)
-            for method, r in results.items()]
+    rows = [_row(pair, m, r.params, r.sigma, r.model, result_flags(r, stated[m][1]), r.inliers, r.seconds)
+            for m, r in results.items()]
     if network is not None:
         filled = solver.merge_prior(network, width, height)
         rows.append(_row(pair, "network", {p: filled[p][0] for p in PARAMS}, {p: filled[p][1] for p in PARAMS},
@@ -287,15 +367,23 @@ def make_config(overrides: dict) -> dict:
     return config
 
 
-def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, progress: bool = True) -> dict:
-    """Calibrate every pair; returns {"rows": n, "calibrated": n, "rejects": [...]}."""
+def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, progress: bool = True,
+              user: UserPriors | None = None, allow_prior_only: bool = False) -> dict:
+    """Calibrate every pair; returns {"rows": n, "calibrated": n, "rejects": [...]}. user, allow_prior_only: as for
+    calibrate_pair. Without a stated baseline (or a network's), one note says that b is a placeholder."""
+    user = user or UserPriors()
     prior = NetworkPrior(run) if run is not None else None
+    placeholder = prior is None and not user.states_baseline   # b is the generic prior's for every pair
     out.mkdir(parents=True, exist_ok=True)
     rows, rejects = [], []
     with progress_bar(total=len(pairs), desc="calibrate", unit="pair", enabled=progress) as bar:
         for pair in pairs:
             try:
-                rows += calibrate_pair(pair, prior, config, out if len(pairs) == 1 else out / pair.name)
+                rows += calibrate_pair(pair, prior, config, out if len(pairs) == 1 else out / pair.name, user,
+                                       allow_prior_only)
+                if placeholder:   # once per run, at the first calibration written
+                    print(f"pipeline calibrate: note: {PLACEHOLDER_NOTE}", file=sys.stderr)
+                    placeholder = False
             except (RejectError, ValueError) as err:   # ValueError: the matcher's or the writers' word on an input
                 kind, reason = (err.kind, err.reason) if isinstance(err, RejectError) else \
                     ("unusable_input", f"{pair.left}: {err}")
@@ -317,6 +405,10 @@ def build_parser():
     parser.add_argument("--run", type=Path, help="a trained run (pipeline train): its network is the prior")
     parser.add_argument("--config", type=Path, help="TOML of settings (DEFAULTS' keys; [matching], [solver])")
     parser.add_argument("--limit", type=int, default=0, help="at most this many pairs (0: all)")
+    parser.add_argument("--allow-prior-only", action="store_true",
+                        help="write a pair with no geometric fit as its prior alone, flagged prior_only (otherwise "
+                             "it is rejected: no_geometric_fit)")
+    add_arguments(parser)
     return parser
 
 
@@ -329,8 +421,12 @@ def main(argv: list[str] | None = None) -> int:
             raise CalibrateError("give LEFT RIGHT, a FOLDER, or --shards (one of them)")
         pairs = shard_pairs(args.shards, args.split) if args.shards else find_pairs(args.inputs)
         pairs = pairs[:args.limit] if args.limit else pairs
-        summary = calibrate(pairs, args.out, args.run, config, progress=not args.quiet)
-    except (CalibrateError, OSError, ValueError) as err:
+        user = UserPriors.from_args(args)
+        for note in user.file.notes if user.file is not None else []:
+            print(f"pipeline calibrate: note: --prior: {note}", file=sys.stderr)
+        summary = calibrate(pairs, args.out, args.run, config, progress=not args.quiet, user=user,
+                            allow_prior_only=args.allow_prior_only)
+    except (CalibrateError, PriorFileError, OSError, ValueError) as err:
         return report_error("calibrate", err)
     for reject in summary["rejects"]:
         print(f"pipeline calibrate: rejected {reject['pair']}: {reject['reason']}", file=sys.stderr)

@@ -37,7 +37,10 @@ from pipeline.transforms import RECTIFY_ALPHA, block_matching_disparity, stereo_
 
 FORMAT, VERSION = "stereocal.calibration", 1
 MODELS = ("general", "rotation", "prior")   # two-view model the solver kept; "prior": no geometric fit
-SOURCES = ("geometry", "prior", "geometry+prior", "fixed")
+SOURCES = ("geometry", "prior", "geometry+prior", "fixed", "user", "prior file")   # "user": a flag's value with
+                                            # its sigma; "prior file": --prior FILE's; "fixed": held (a flag without
+                                            # a sigma, or px, py at the image centre)
+PRIOR_ORIGINS = ("generic", "network", "file", "user", "fixed")   # where the prior on a parameter came from
 ANGLES = ("yaw", "roll")                    # the right camera's other two angles, beside the ten parameters
 B_TOLERANCE = 1e-4                          # relative: b must be |t| (the solver gives both)
 CONVENTION = ("W is the left camera's FLU frame (x forward, y left, z up, metres); the right camera has "
@@ -78,6 +81,9 @@ class Calibration:
     f_unobservable, t_unobservable, b_from_prior, principal_point_fitted (default_sources reads them).
     reference_pixels: [(u, v)] of the right image (d's pixel first; d = fx b / depth along the right camera's axis).
     sources: per parameter (and yaw, roll), where it came from (SOURCES); missing keys follow default_sources.
+    notes: what a user should know of the result. f_interval: f's 68 % interval (lo, hi) in px, or None;
+    focal_profile: {"f": [...], "delta_cost": [...], "closed": bool} (the cost over f above its least), or None;
+    prior: {name: origin} (PRIOR_ORIGINS) of every prior the solver saw (the ten parameters, yaw, roll, "aspect").
     """
     params: dict
     sigma: dict
@@ -93,6 +99,9 @@ class Calibration:
     reference_pixels: list = field(default_factory=list)
     sources: dict = field(default_factory=dict)
     notes: list = field(default_factory=list)
+    f_interval: tuple | None = None
+    focal_profile: dict | None = None
+    prior: dict = field(default_factory=dict)
 
     def validate(self) -> "Calibration":
         """Raise ValueError naming the field at fault; returns self."""
@@ -135,6 +144,29 @@ class Calibration:
         bad = {k: v for k, v in self.sources.items() if k not in PARAMS + ANGLES or v not in SOURCES}
         if bad:
             raise ValueError(f"sources: {bad}: keys must be parameters or {ANGLES}, values one of {SOURCES}")
+        if self.f_interval is not None:
+            if not isinstance(self.f_interval, (tuple, list)) or len(self.f_interval) != 2:
+                raise ValueError(f"f_interval must be (lo, hi) px or None, got {self.f_interval!r}")
+            lo, hi = (_finite(v, f"f_interval[{i}]") for i, v in enumerate(self.f_interval))
+            if not 0 < lo <= hi:
+                raise ValueError(f"f_interval must be 0 < lo <= hi, got {self.f_interval!r}")
+        if self.focal_profile is not None:
+            profile = self.focal_profile
+            if not isinstance(profile, dict) or set(profile) != {"f", "delta_cost", "closed"} \
+                    or not all(isinstance(profile[k], (list, tuple)) for k in ("f", "delta_cost")) \
+                    or len(profile["f"]) != len(profile["delta_cost"]) or not isinstance(profile["closed"], bool):
+                raise ValueError("focal_profile must be {'f': [...], 'delta_cost': [...] (as long), 'closed': bool} "
+                                 "or None")
+            for key in ("f", "delta_cost"):
+                for i, v in enumerate(profile[key]):
+                    if v is not None:
+                        _finite(v, f"focal_profile['{key}'][{i}]")
+        if not isinstance(self.prior, dict):
+            raise ValueError(f"prior must be a dict {{name: origin}}, got {type(self.prior).__name__}")
+        bad = {k: v for k, v in self.prior.items() if k not in PARAMS + ANGLES + ("aspect",) or v not in PRIOR_ORIGINS}
+        if bad:
+            raise ValueError(f"prior: {bad}: keys must be parameters, {ANGLES} or 'aspect', values one of "
+                             f"{PRIOR_ORIGINS}")
         length = math.sqrt(sum(self.params[n] ** 2 for n in ("tx", "ty", "tz")))
         if abs(length - self.params["b"]) > B_TOLERANCE * self.params["b"]:
             raise ValueError(f"params['b'] = {self.params['b']} m must equal |t| = |(tx, ty, tz)| = {length} m "
@@ -155,8 +187,21 @@ class Calibration:
                 "sampson_rms_px": None if self.sampson_rms_px is None else float(self.sampson_rms_px),
                 "flags": {k: bool(v) for k, v in sorted(self.flags.items())},
                 "reference_pixels": [[float(u), float(v)] for u, v in self.reference_pixels],
+                "reference_depth_m": self.reference_depth,
+                "f_interval_px": None if self.f_interval is None else [float(v) for v in self.f_interval],
+                "focal_profile": None if self.focal_profile is None else {
+                    "f": [None if v is None else float(v) for v in self.focal_profile["f"]],
+                    "delta_cost": [None if v is None else float(v) for v in self.focal_profile["delta_cost"]],
+                    "closed": bool(self.focal_profile["closed"])},
+                "prior": {k: str(v) for k, v in self.prior.items()},
                 "notes": [str(n) for n in self.notes]}
         return json.dumps(data, indent=1) + "\n"
+
+    @property
+    def reference_depth(self) -> float | None:
+        """Metres: the depth of the first reference pixel along the right camera's axis, fx b / d (None when d <= 0)."""
+        d = self.params["d"]
+        return float(self.params["fx"] * self.params["b"] / d) if d > 0 else None
 
     @classmethod
     def from_json(cls, text: str) -> "Calibration":
@@ -182,12 +227,15 @@ class Calibration:
         sigma = {p: get("parameters", p, "sigma") for p in PARAMS}
         sources = {p: get("parameters", p, "source") for p in PARAMS}
         sources.update({a: get(a, "source") for a in ANGLES})
+        interval = data.get("f_interval_px")   # the last three: not in files written before they were added
         return cls(params=params, sigma=sigma, image_size=(get("image_size", "width"), get("image_size", "height")),
                    model=get("model"), yaw=get("yaw", "value"), roll=get("roll", "value"),
                    sigma_yaw=get("yaw", "sigma"), sigma_roll=get("roll", "sigma"), inliers=get("inliers"),
                    sampson_rms_px=get("sampson_rms_px"), flags=get("flags"),
                    reference_pixels=[tuple(uv) for uv in get("reference_pixels")], sources=sources,
-                   notes=list(data.get("notes", []))).validate()
+                   notes=list(data.get("notes", [])),
+                   f_interval=None if interval is None else tuple(interval) if isinstance(interval, list) else interval,
+                   focal_profile=data.get("focal_profile"), prior=data.get("prior") or {}).validate()
 
 
 def default_sources(model: str, flags: dict) -> dict:

@@ -92,8 +92,8 @@ DEFAULTS = {
                                    # whole set's): a rig's union has tens of thousands
     "f_weak": 0.1,                 # flag f_weak when the 68 % interval of f is wider than +- this share of f
     "distortion": "off",           # radial lens distortion per camera: off (held at 0, flag distortion_fixed), auto
-                                   # (k1 where the matches reach the outer image and it pays its BIC price), k1,
-                                   # k1k2; rig mode's default is auto (its frames reach the corners)
+                                   # (k1, k2 where the matches reach the outer image and they pay their BIC price),
+                                   # k1, k1k2; rig mode's default is auto (its frames reach the corners)
     "distortion_outer": 40,        # auto: at least this many matches in each image beyond OUTER_RADIUS of the way
                                    # from the centre to the corners
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d
@@ -115,6 +115,8 @@ DISTORTION_NAMES = ((), ("l1L", "l1R"), ("l1L", "l2L", "l1R", "l2R"))   # the mo
 DISTORTION_COLUMNS = {"l1L": 0, "l2L": 1, "l1R": 2, "l2R": 3}            # their columns in the state's "dist"
 DISTORTION_SIGMA = {"l1L": 0.3, "l1R": 0.3, "l2L": 0.1, "l2R": 0.1}      # priors: real lenses have |k1| < 0.4
 DISTORTION_MODES = {"off": 0, "k1": 1, "k1k2": 2}
+DISTORTION_STARTS = (0.0, -0.2, 0.1)   # l1 of both lenses at the starts of the distortion fit: none, barrel,
+                                       # pincushion (a wide barrel lens's basin is not reached from 0)
 OUTER_RADIUS = 0.6      # "the outer image": beyond this share of the way from the principal point to the corners
 PROFILE_INNER = 1.2     # log f offsets beyond this are profiled only where the valley reaches them
 JACKKNIFE_FRAMES = 12   # rig mode: the frame jackknife leaves out one of at most this many groups of whole frames
@@ -142,7 +144,10 @@ class SolveResult:
     covariance: (12,12) over covariance_names (the ten PARAMS, yaw, roll), the fit's posterior with the prior's
     variance for what was not fitted; R, T: OpenCV's stereo extrinsics, x_right_opt = R x_left_opt + T, T in m;
     d_all, sigma_d_all: d at every reference pixel; noise_px: the matching noise estimated (before
-    noise_inflation); gric: both models' GRIC scores (lower wins); seconds: the solve's wall time.
+    noise_inflation); gric: both models' GRIC scores (lower wins); seconds: the solve's wall time;
+    distortion: each camera's radial distortion in OpenCV's model, {"left": [k1, k2], "right": [k1, k2],
+    "sigma_left": [sk1, sk2], "sigma_right": [...], "fitted": bool} (zeros and fitted False where no term was
+    fitted: flags["distortion_fixed"]).
     """
     params: dict
     sigma: dict
@@ -166,6 +171,13 @@ class SolveResult:
     seconds: float = 0.0
     f_interval: tuple = (float("nan"), float("nan"))
     profile: dict | None = None
+    distortion: dict = field(default_factory=lambda: _no_distortion())
+
+
+def _no_distortion() -> dict:
+    """SolveResult.distortion of a fit without radial terms: both lenses held distortion-free."""
+    return {"left": [0.0, 0.0], "right": [0.0, 0.0], "sigma_left": [0.0, 0.0], "sigma_right": [0.0, 0.0],
+            "fitted": False}
 
 
 def make_config(overrides: dict | None = None) -> dict:
@@ -317,13 +329,24 @@ def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Mod
     half the transfer errors both ways (c = 4), whose squared norm approximates the 4D geometric error as
     Sampson's does."""
     K = _intrinsics(state)
-    x1, x2 = _undistorted(state, x1, x2)
+    u1, u2 = _undistorted(state, x1, x2)
     if model.translation:
-        return camera.sampson_distance(camera.fundamental_from_pose(K, K, state["R"], state["T"]), x1, x2).unsqueeze(-1)
-    H = camera.rotation_homography(K, state["R"])
-    forward = x2 - camera.homography_transfer(H, x1)
-    backward = x1 - camera.homography_transfer(torch.linalg.inv(H), x2)
-    return 0.5 * torch.cat([forward, backward], -1)
+        rows = camera.sampson_distance(camera.fundamental_from_pose(K, K, state["R"], state["T"]), u1, u2).unsqueeze(-1)
+    else:
+        H = camera.rotation_homography(K, state["R"])
+        rows = 0.5 * torch.cat([u2 - camera.homography_transfer(H, u1),
+                                u1 - camera.homography_transfer(torch.linalg.inv(H), u2)], -1)
+    return rows * _magnification(state, x1, x2, u1, u2) if "dist" in state else rows
+
+
+def _magnification(state: dict, x1: torch.Tensor, x2: torch.Tensor, u1: torch.Tensor,
+                   u2: torch.Tensor) -> torch.Tensor:
+    """(B,N,1) how much a residual in undistorted pixels grows back in the distorted image where the matches were
+    measured (to first order the radial scale |x_d - pp| / |x_u - pp|, both images' mean): without it an
+    undistortion that shrinks the image towards the principal point would shrink every residual and win."""
+    pp = state["pp"].unsqueeze(1)
+    ratio = lambda x, u: ((x - pp).norm(dim=-1) + 1.0) / ((u - pp).norm(dim=-1) + 1.0)   # +1 px: the centre
+    return (0.5 * (ratio(x1.expand_as(u1), u1) + ratio(x2.expand_as(u2), u2))).unsqueeze(-1)
 
 
 def _reported(state: dict) -> dict:
@@ -534,8 +557,9 @@ def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> di
     B = len(starts)
     state = {"log_f": camera.as_float64([math.log(f) for f, _, _ in starts]),
              "R": camera.as_float64([R for _, R, _ in starts]),
-             "pp": camera.as_float64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE),
-             "dist": torch.zeros(B, 4, dtype=DTYPE)}
+             "pp": camera.as_float64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE)}
+    if model.distortion:   # only then: undistorting by zeros would cost a third of every residual's time
+        state["dist"] = torch.zeros(B, 4, dtype=DTYPE)
     if model.translation:
         T = camera.as_float64([T for _, _, T in starts])
         state["T"] = T / T.norm(dim=-1, keepdim=True)
@@ -1202,8 +1226,9 @@ def _disparities(fit: dict, plans: list, values: np.ndarray, cov: np.ndarray, fl
 
 def _result(fit: dict, prior: dict, refs: np.ndarray, noise, scores: dict, config: dict,
             started: float, plane_share: float = 0.0, side_from_order: bool = False,
-            pinned: str | None = None, profile: dict | None = None) -> SolveResult:
-    """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel."""
+            pinned: str | None = None, profile: dict | None = None, size: tuple | None = None) -> SolveResult:
+    """The SolveResult of a fitted model: outputs, covariance, observability flags, d at every reference pixel,
+    the lens distortion (size: the images' (width, height); None: twice the principal point's, plus one)."""
     model = fit["model"]
     idx = {name: i for i, name in enumerate(COVARIANCE_NAMES)}
     plans = _disparity_plans(fit, refs, config) if model.translation else [None] * len(refs)
@@ -1211,6 +1236,7 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise, scores: dict, confi
     if pinned:   # f held at the prior's: its sigma moves R, t and d
         cov = cov + _focal_spread(fit, plans[0], prior, config)
     flags = _flags(fit, values, cov, prior, config, plane_share, side_from_order, pinned, plans[0] is not None)
+    flags["distortion_fixed"] = not model.distortion   # no radial term fitted: both lenses held at 0
     # what the data say of f and t (the flags) from the posterior; how far to trust it from the jackknife and the
     # profile too
     cov = _widened(cov, _jackknife_variance(fit, plans[0], prior, config))
@@ -1233,7 +1259,36 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise, scores: dict, confi
         sampson_rms_px=float(np.sqrt(e2[inside].mean())) if inside.any() else float("nan"), flags=flags,
         covariance=cov, covariance_names=COVARIANCE_NAMES, R=R, T=T, d_all=d_all, sigma_d_all=sd_all,
         noise_px=float(np.median(noise)) / config["noise_inflation"], gric=scores,
-        seconds=time.perf_counter() - started, f_interval=f_interval, profile=_profile_summary(profile, values[0]))
+        seconds=time.perf_counter() - started, f_interval=f_interval, profile=_profile_summary(profile, values[0]),
+        distortion=_distortion_output(fit, config, size))
+
+
+def _distortion_output(fit: dict, config: dict, size: tuple | None) -> dict:
+    """SolveResult.distortion of a fit: each camera's division terms (l1, l2) as OpenCV's nearest (k1, k2) over the
+    distorted normalised radii out to the image corner farthest from the principal point
+    (camera.division_to_opencv), and their sigmas: the local posterior covariance of the l's (the fit's LM
+    covariance, not the jackknife's) pushed through that conversion's Jacobian (to first order sigma_k1 ~ sigma_l1;
+    where l2 is held, k2 ~ 2 l1^2 follows l1)."""
+    model, state = fit["model"], fit["state"]
+    if not model.distortion:
+        return _no_distortion()
+    fx, fy, px, py = (float(v[0]) for v in camera.matrix_to_intrinsics(_intrinsics(state)))
+    size = size if size is not None else (2.0 * px + 1.0, 2.0 * py + 1.0)
+    far = np.maximum([px, py], np.asarray(size, np.float64) - 1.0 - np.array([px, py])) / np.array([fx, fy])
+    r_max = torch.full((2,), float(np.linalg.norm(far)), dtype=DTYPE)
+    convert = lambda coeffs: camera.division_to_opencv(coeffs, r_max)
+    coeffs = state["dist"][0].detach().reshape(2, 2)                  # rows: (l1L, l2L), (l1R, l2R)
+    J = torch.autograd.functional.jacobian(convert, coeffs)           # (2,2,2,2): camera, k | camera, l
+    names = DISTORTION_NAMES[model.distortion]
+    local = _covariance(state, fit["data"], model, config)[0][np.ix_(*[[model.index(n) for n in names]] * 2)]
+    cov = torch.zeros(4, 4, dtype=DTYPE)                              # over the state's "dist" columns; held: 0
+    cov[np.ix_(*[[DISTORTION_COLUMNS[n] for n in names]] * 2)] = local
+    k, out = convert(coeffs), {"fitted": True}
+    for c, eye in enumerate(("left", "right")):
+        Jc = J[c, :, c, :]
+        var = torch.diagonal(Jc @ cov[2 * c:2 * c + 2, 2 * c:2 * c + 2] @ Jc.T)
+        out[eye], out[f"sigma_{eye}"] = k[c].tolist(), var.clamp(min=0.0).sqrt().tolist()
+    return out
 
 
 def _focal_ratio(fit: dict, prior: dict, config: dict) -> float:
@@ -1278,7 +1333,7 @@ def prior_result(prior: dict, width: int, height: int, reason: dict | None = Non
     prior = merge_prior(prior, width, height) if not set(PRIOR_NAMES) <= set(prior) else prior
     flags = {"few_matches": True, "f_unobservable": True, "t_unobservable": True, "d_from_prior": True,
              "b_from_prior": True, "plane_dominant": False, "side_from_order": False, "prior_conflict": False,
-             "f_weak": True, **(reason or {})}
+             "f_weak": True, "distortion_fixed": True, **(reason or {})}
     R, T = _prior_pose(prior)
     t = _prior_translation(prior)
     params = {**{n: prior[n][0] for n in PARAMS}, **dict(zip(("tx", "ty", "tz"), t.tolist()))}
@@ -1448,7 +1503,7 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, f
     judged = inliers_f & problem.judged
     on_plane = float((judged & np.asarray(matches.inliers_h, bool)).sum() / max(judged.sum(), 1))
     return _result(chosen, prior, refs, problem.whitening(chosen["model"].translation), scores, config, started,
-                   on_plane, side_from_order and chosen["model"].translation, pinned, profile)
+                   on_plane, side_from_order and chosen["model"].translation, pinned, profile, problem.size)
 
 
 @dataclass
@@ -1515,38 +1570,55 @@ def _noise_per_match(e: np.ndarray, judged: np.ndarray, frames: np.ndarray | Non
 
 
 def _general(problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool, dict]:
-    """The general model's fit: from the robust F's noise, again with the noise of its own residuals, with the
-    lens's radial distortion where the matches reach the outer image (the fitted rows then chosen anew: a distorted
-    lens's corner matches are outliers of every F), and with the stated side imposed where the matches could not
-    place the right camera (side_from_order). Returns (fit, side_from_order, config with "distortion" resolved to
-    the number of terms fitted)."""
-    fit = _fit_general(*problem.rows(), problem.F, prior, problem.pp, problem.whitening(), config, problem.start,
-                       problem.weight[problem.used])
-    e = np.sqrt(_squared_errors(fit, problem.x1, problem.x2))   # the fit's, every match (unused ones: not judged)
-    problem.noise = _noise_per_match(e, problem.judged & problem.used, problem.frames, config)
-    fit = _refit(fit, problem.whitening(), config)
-    config = {**config, "distortion": _distortion_terms(problem, config)}
-    if config["distortion"]:
-        fit, kept = _with_distortion(fit, problem, prior, config)
-        config = config if kept else {**config, "distortion": 0}
+    """The general model's fit (_lens_fit), with the lens's radial distortion where the matches reach the outer
+    image: for "auto" kept only where it pays (_with_distortion's test on the plain fit), and then fitted from
+    every start with the lens in (from the plain fit's noise and pose LM can stay in a wrong basin); with the
+    stated side imposed where the matches could not place the right camera (side_from_order). Returns (fit,
+    side_from_order, config with "distortion" resolved to the number of terms fitted)."""
+    terms = _distortion_terms(problem, config)
+    auto = config["distortion"] == "auto"
+    saved = (problem.used.copy(), problem.rotation_set.copy(), problem.noise)
+    config = {**config, "distortion": 0 if auto else terms}
+    fit = _lens_fit(problem, prior, config)
+    if auto and terms and _with_distortion(fit, problem, prior, {**config, "distortion": terms})[1]:
+        problem.used, problem.rotation_set, problem.noise = saved
+        config = {**config, "distortion": terms}
+        fit = _lens_fit(problem, prior, config)
+    config = {**config, "distortion": fit["model"].distortion}
     fit = _framed(fit, problem)
     x1, x2, inliers = problem.rows()
     return (*_on_stated_side(fit, x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config,
                              problem.start, problem.weight[problem.used]), config)
 
 
+def _lens_fit(problem: _Problem, prior: dict, config: dict) -> dict:
+    """The general fit from every start with config's terms of distortion (resolved: 0, 1, 2), again with the noise
+    of its own residuals, and (terms > 0) continued on every tentative match, its rows chosen anew (a distorted
+    lens's corner matches are outliers of every F)."""
+    fit = _fit_general(*problem.rows(), problem.F, prior, problem.pp, problem.whitening(), config, problem.start,
+                       problem.weight[problem.used])
+    e = np.sqrt(_squared_errors(fit, problem.x1, problem.x2))   # the fit's, every match (unused ones: not judged)
+    problem.noise = _noise_per_match(e, problem.judged & problem.used, problem.frames, config)
+    fit = _refit(fit, problem.whitening(), config)
+    if config["distortion"]:
+        fit = _with_distortion(fit, problem, prior, config, test=False)[0]
+    return fit
+
+
 def _distortion_terms(problem: _Problem, config: dict) -> int:
-    """How many radial terms per camera to fit: the setting's, or for "auto" 1 where at least distortion_outer
+    """How many radial terms per camera to fit: the setting's, or for "auto" 2 where at least distortion_outer
     matches of each image lie beyond OUTER_RADIUS of the way to the corners (none there: no lens to see)."""
     mode = config["distortion"]
     if mode != "auto":
         return DISTORTION_MODES[mode]
     corner = np.linalg.norm(np.maximum(problem.pp, np.asarray(problem.size, np.float64) - 1.0 - problem.pp))
     outer = [np.linalg.norm(x - problem.pp, axis=1) > OUTER_RADIUS * corner for x in (problem.x1, problem.x2)]
-    return int(min(int(o.sum()) for o in outer) >= config["distortion_outer"])
+    # two terms: one division term misses a wide lens's curve by pixels at the corners (OpenCV k1 -0.2 at FoV 72)
+    return 2 * int(min(int(o.sum()) for o in outer) >= config["distortion_outer"])
 
 
-def _with_distortion(fit: dict, problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool]:
+def _with_distortion(fit: dict, problem: _Problem, prior: dict, config: dict,
+                     test: bool = True) -> tuple[dict, bool]:
     """(fit, kept): the fit continued with the division terms free on every tentative match (robust loss), then on
     the matches within 3 noise of it (problem.used and rotation_set updated); kept only where the terms lower the
     robust cost of every match by more than BIC's price of their parameters (2 terms ln N each): an undistorted
@@ -1554,9 +1626,13 @@ def _with_distortion(fit: dict, problem: _Problem, prior: dict, config: dict) ->
     model = replace(fit["model"], distortion=config["distortion"])
     noise = problem.noise * problem.inflation
     data = {**_data(problem.x1, problem.x2, noise, prior, model, problem.weight), "side": fit["data"].get("side")}
-    before = float(_cost(fit["state"], data, model, config)[0])
-    state, cost = levenberg_marquardt(fit["state"], data, model, config)
-    if before - float(cost[0]) <= len(DISTORTION_NAMES[model.distortion]) * math.log(len(problem.x1)):
+    lenses = [[l1, 0.0, l1, 0.0] for l1 in DISTORTION_STARTS] + fit["state"].get("dist", torch.zeros(0, 4)).tolist()
+    starts = {k: v.expand(len(lenses), *v.shape[1:]).clone() for k, v in fit["state"].items()}
+    starts["dist"] = torch.tensor(lenses, dtype=DTYPE)
+    before = float(_cost({k: v[:1] for k, v in starts.items()}, data, model, config)[0])   # the first: no lens
+    state, cost = levenberg_marquardt(starts, data, model, config)
+    state, cost = _best(state, cost, torch.ones_like(cost, dtype=torch.bool))
+    if test and before - cost <= len(DISTORTION_NAMES[model.distortion]) * math.log(len(problem.x1)):
         return fit, False
     e = np.sqrt(_squared_errors({"state": state, "model": model}, problem.x1, problem.x2))
     problem.used = e < 3.0 * noise

@@ -49,7 +49,7 @@ import torch
 from model import camera, solver
 from model.config import check_keys
 from model.parameters import PARAMS
-from pipeline import matching
+from pipeline import matching, rig
 from pipeline.calibration import Calibration, write_all
 from pipeline.cli import command_parser, report_error
 from pipeline.decode import RejectError, decode_image
@@ -70,6 +70,10 @@ DEFAULTS = {
     "min_contrast": 2.0,                              # grey-level std below which an image counts as blank
     "matching": {},                                   # overrides of pipeline/matching.py's DEFAULTS
     "solver": {},                                     # overrides of model/solver.py's DEFAULTS
+    "rig": {},                                        # overrides of pipeline/rig.py's DEFAULTS (rig mode)
+    "rig_solver": {"distortion": "auto"},             # rig mode's solver settings under [solver]'s: its frames
+                                                      # reach the corners, so the lens's k1 is fitted where it pays
+    "max_video_frames": 600,                          # rig mode: frames read at most from two videos
 }
 
 
@@ -284,13 +288,20 @@ def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list
     profile = None if result.profile is None else {
         "f": _finite_or_none(result.profile["f"]), "delta_cost": _finite_or_none(result.profile["delta_cost"]),
         "closed": bool(result.profile["closed"])}
+    # the solver's OpenCV (k1, k2) per camera as cv2's 5-vector (p1 = p2 = k3 = 0: only radial terms are fitted),
+    # with their sigmas; none where nothing was fitted (flag distortion_fixed: held at 0)
+    fitted = getattr(result, "distortion", None) or {}
+    distortion = {key: [float(fitted[key][0]), float(fitted[key][1]), 0.0, 0.0, 0.0]
+                  for key in ("left", "right", "sigma_left", "sigma_right") if key in fitted} \
+        if fitted.get("fitted") else None
     return Calibration(params=dict(result.params), sigma=dict(result.sigma), image_size=size, model=result.model,
                        yaw=result.yaw, roll=result.roll, sigma_yaw=result.sigma_yaw, sigma_roll=result.sigma_roll,
                        inliers=int(result.inliers),
                        sampson_rms_px=None if result.model == "prior" or not math.isfinite(result.sampson_rms_px)
                        else float(result.sampson_rms_px),
                        flags=flags, reference_pixels=[tuple(map(float, r)) for r in refs], sources=sources,
-                       notes=notes, f_interval=interval, focal_profile=profile, prior=dict(origins))
+                       notes=notes, f_interval=interval, focal_profile=profile, prior=dict(origins),
+                       distortion=distortion)
 
 
 def no_fit_reason(pair: Pair, matches, config: dict) -> str:
@@ -354,6 +365,88 @@ def _row(pair: Pair, method: str, params: dict, sigma: dict, model: str, flags: 
     return row
 
 
+# --- a rig from many frames -------------------------------------------------------------------------------------
+
+RIG_FILES = ("rig.json", "rejects.json", "calibrations.parquet")   # rig mode's own files beside write_all's
+
+
+def _frame_check(config: dict):
+    """check_pair for rig.match_frames: a frame's images checked as a pair's (video frames: named by the frame)."""
+    def check(left: np.ndarray, right: np.ndarray, frame: rig.Frame) -> None:
+        check_pair(left, right, Pair(frame.name, frame.left or Path(frame.name), frame.right or Path(frame.name)),
+                   config)
+    return check
+
+
+def rig_solver_config(config: dict, distortion: str | None) -> dict:
+    """Rig mode's solver settings: rig_solver's, then [solver]'s, then --distortion."""
+    return {**config["rig_solver"], **config["solver"], **({"distortion": distortion} if distortion else {})}
+
+
+def calibrate_rig(frames: list, out: Path, run: Path | None, config: dict, progress: bool = True,
+                  user: UserPriors | None = None, allow_prior_only: bool = False,
+                  distortion: str | None = None) -> dict:
+    """ONE calibration of a fixed rig from its frames (pipeline/rig.py): the files of one pair written from the
+    first frame kept, plus rig.json (frames fitted, their agreement, the motion's f), rejects.json (frames left
+    out and why) and calibrations.parquet (one row, method "rig"). Returns {"calibrated": 0 or 1, "frames": n,
+    "rejects": [...]}; no geometric fit (and not allow_prior_only): nothing but rejects.json is written."""
+    user, stages = user or UserPriors(), rig.make_config(config["rig"])
+    matched, rejects = rig.match_frames(frames, read_image, _frame_check(config), stages, config["matching"],
+                                        progress)
+    out.mkdir(parents=True, exist_ok=True)
+    if not matched:
+        write_json_atomic(out / "rejects.json", rejects)
+        return {"calibrated": 0, "frames": 0, "rejects": rejects}
+    first = matched[0]
+    height, width = first.left.shape[:2]
+    network = NetworkPrior(run)(first.left, first.right) if run is not None else None
+    prior, origins = user.prior(network, width, height)
+    refs = [((width - 1) * u, (height - 1) * v) for u, v in config["reference_pixels"]]
+    # one line per stage, in a log too (the progress bars are the terminal's alone)
+    print(f"pipeline calibrate: rig: {len(matched)} of {len(frames)} frames matched; fitting the rig",
+          file=sys.stderr)
+    result, report = rig.solve_rig(matched, prior or None, refs, rig_solver_config(config, distortion),
+                                   config["matching"], stages, progress)
+    rejects = rejects + report["rejects"]
+    if result.model == "prior" and not allow_prior_only:
+        rejects.append({"frame": "(rig)", "kind": "no_geometric_fit",
+                        "reason": f"{len(matched)} frames: no geometric fit of the rig (too few matches over all "
+                                  "frames); nothing written (--allow-prior-only writes the prior alone)"})
+        write_json_atomic(out / "rejects.json", rejects)
+        return {"calibrated": 0, "frames": len(matched), "rejects": rejects}
+    shown = next(m for m in matched if m.frame.name == report["frames"][0])
+    calibration = to_calibration(result, (width, height), refs, origins)
+    calibration.notes.append(f"rig mode: {len(report['frames'])} frames fitted jointly (rig.json); the rectified "
+                             f"pair and the cloud are frame {shown.frame.name}'s")
+    with warnings.catch_warnings(record=True) as notes:
+        warnings.simplefilter("always")
+        write_all(calibration, shown.left, shown.right, out)
+    for note in [str(n.message) for n in notes] + calibration.notes:
+        print(f"pipeline calibrate: note: {note}", file=sys.stderr)
+    if network is None and not user.states_baseline:
+        print(f"pipeline calibrate: note: {PLACEHOLDER_NOTE}", file=sys.stderr)
+    write_json_atomic(out / "rig.json", rig.rig_report(report, result))
+    row = _row(Pair("rig", shown.frame.left or Path(shown.frame.name), shown.frame.right or Path(shown.frame.name)),
+               "rig", result.params, result.sigma, result.model, result_flags(result, origins), result.inliers,
+               result.seconds)
+    write_parquet_atomic(out / "calibrations.parquet", pa.Table.from_pylist([row]))
+    write_json_atomic(out / "rejects.json", rejects)
+    return {"calibrated": 1, "frames": len(report["frames"]), "rejects": rejects}
+
+
+def rig_frames(args, config: dict) -> list:
+    """The frames that --rig, --left/--right or --left-video/--right-video name."""
+    if args.rig:
+        return rig.find_frames(args.rig)
+    if args.left_video or args.right_video:
+        if not (args.left_video and args.right_video):
+            raise CalibrateError("give both --left-video and --right-video")
+        return rig.video_frames(args.left_video, args.right_video, args.every, config["max_video_frames"])
+    if not (args.left and args.right):
+        raise CalibrateError("give both --left GLOB and --right GLOB")
+    return rig.glob_frames(args.left, args.right)
+
+
 # --- the command ------------------------------------------------------------------------------------------------
 
 def make_config(overrides: dict) -> dict:
@@ -362,6 +455,8 @@ def make_config(overrides: dict) -> dict:
     try:
         matching.make_config(config["matching"])
         solver.make_config(config["solver"])
+        solver.make_config(config["rig_solver"])
+        rig.make_config(config["rig"])
     except ValueError as err:
         raise CalibrateError(str(err)) from err
     return config
@@ -405,6 +500,17 @@ def build_parser():
     parser.add_argument("--run", type=Path, help="a trained run (pipeline train): its network is the prior")
     parser.add_argument("--config", type=Path, help="TOML of settings (DEFAULTS' keys; [matching], [solver])")
     parser.add_argument("--limit", type=int, default=0, help="at most this many pairs (0: all)")
+    modes = parser.add_argument_group("rig mode: ONE calibration of a fixed rig from many frames (docs/rig.md)")
+    modes.add_argument("--rig", type=Path, help="a folder of frames: pair folders, left/ and right/, or files named "
+                                                 "left/right, im0/im1, cam0/cam1, L/R")
+    modes.add_argument("--left", help="a glob of the left images (with --right; the n-th left with the n-th right)")
+    modes.add_argument("--right", help="a glob of the right images")
+    modes.add_argument("--left-video", type=Path, help="the left camera's video (with --right-video), read by OpenCV")
+    modes.add_argument("--right-video", type=Path, help="the right camera's video, frame-synchronised")
+    modes.add_argument("--every", type=int, default=10, help="videos: every N-th frame (default 10)")
+    parser.add_argument("--distortion", choices=("auto", *solver.DISTORTION_MODES),
+                        help="radial lens distortion per camera: off (held at 0), k1, k1k2, or auto (k1 where the "
+                             "matches reach the outer image and it pays); default off for a pair, auto for a rig")
     parser.add_argument("--allow-prior-only", action="store_true",
                         help="write a pair with no geometric fit as its prior alone, flagged prior_only (otherwise "
                              "it is rejected: no_geometric_fit)")
@@ -417,13 +523,20 @@ def main(argv: list[str] | None = None) -> int:
     try:
         overrides = tomllib.loads(args.config.read_text()) if args.config else {}
         config = make_config(overrides)
-        if bool(args.shards) == bool(args.inputs):
-            raise CalibrateError("give LEFT RIGHT, a FOLDER, or --shards (one of them)")
-        pairs = shard_pairs(args.shards, args.split) if args.shards else find_pairs(args.inputs)
-        pairs = pairs[:args.limit] if args.limit else pairs
+        rig_mode = any((args.rig, args.left, args.right, args.left_video, args.right_video))
+        if sum((bool(args.shards), bool(args.inputs), rig_mode)) != 1:
+            raise CalibrateError("give LEFT RIGHT, a FOLDER, --shards, or a rig (--rig, --left/--right, "
+                                 "--left-video/--right-video): one of them")
         user = UserPriors.from_args(args)
         for note in user.file.notes if user.file is not None else []:
             print(f"pipeline calibrate: note: --prior: {note}", file=sys.stderr)
+        if rig_mode:
+            return _report_rig(calibrate_rig(rig_frames(args, config), args.out, args.run, config,
+                                             not args.quiet, user, args.allow_prior_only, args.distortion), args.out)
+        if args.distortion:
+            config["solver"]["distortion"] = args.distortion
+        pairs = shard_pairs(args.shards, args.split) if args.shards else find_pairs(args.inputs)
+        pairs = pairs[:args.limit] if args.limit else pairs
         summary = calibrate(pairs, args.out, args.run, config, progress=not args.quiet, user=user,
                             allow_prior_only=args.allow_prior_only)
     except (CalibrateError, PriorFileError, OSError, ValueError) as err:
@@ -435,6 +548,18 @@ def main(argv: list[str] | None = None) -> int:
     if not summary["calibrated"]:
         return 2
     return 1 if summary["rejects"] else 0
+
+
+def _report_rig(summary: dict, out: Path) -> int:
+    """The rig's last lines: frames left out (rejects.json), the calibration's place; exit 0 calibrated, 2 not."""
+    for reject in summary["rejects"]:
+        print(f"pipeline calibrate: left out {reject['frame']}: {reject['reason']}", file=sys.stderr)
+    if not summary["calibrated"]:
+        print(f"{out}: the rig could not be calibrated ({len(summary['rejects'])} rejects, rejects.json)")
+        return 2
+    print(f"{out}: the rig calibrated from {summary['frames']} frames"
+          + (f", {len(summary['rejects'])} left out (rejects.json)" if summary["rejects"] else ""))
+    return 0
 
 
 if __name__ == "__main__":

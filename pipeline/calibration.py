@@ -13,8 +13,10 @@ write_all writes them all.
 Convention: the left camera is the reference and W is its FLU frame (x forward, y left, z up). The right camera
 has world_from_flu = camera.euler_to_rotation(roll, pitch, yaw) = R_z(yaw) R_y(pitch) R_x(roll) (R_y(pitch) when
 yaw = roll = 0; pitch positive looks down) and centre t = (tx, ty, tz) in W, metres, b = |t|. Both share
-K = [[fx,0,px],[0,fy,py],[0,0,1]] in pixels of the original image, pixel centres at integers, no distortion.
-The rectification is cv2.stereoRectify's with transforms.RECTIFY_FLAGS and RECTIFY_ALPHA (transforms.stereo_rectify).
+K = [[fx,0,px],[0,fy,py],[0,0,1]] in pixels of the original image, pixel centres at integers; each camera's lens
+distortion is OpenCV's (k1, k2, p1, p2, k3) (Calibration.distortion; None: distortion-free).
+The rectification is cv2.stereoRectify's with transforms.RECTIFY_FLAGS and RECTIFY_ALPHA (transforms.stereo_rectify),
+distortion included (the rectified images are distortion-free).
 """
 
 from __future__ import annotations
@@ -46,7 +48,11 @@ B_TOLERANCE = 1e-4                          # relative: b must be |t| (the solve
 CONVENTION = ("W is the left camera's FLU frame (x forward, y left, z up, metres); the right camera has "
               "world_from_flu = R_z(yaw) R_y(pitch) R_x(roll) (pitch positive looks down) and centre (tx, ty, tz) in "
               "W, b = |t|; shared K = [[fx,0,px],[0,fy,py],[0,0,1]] in pixels of the original image (pixel centres "
-              "at integers), no distortion; d = fx b / depth of the reference pixel")
+              "at integers), each camera's lens distortion OpenCV's (k1, k2, p1, p2, k3) ('distortion'); d = fx b / "
+              "depth of the reference pixel")
+DISTORTION_MODEL = "opencv_radial"          # calibration.json's distortion: OpenCV's 5-vector, radial terms fitted
+DISTORTION_COEFFICIENTS = ("k1", "k2", "p1", "p2", "k3")   # cv2's order (D1, D2)
+DISTORTION_KEYS = ("left", "right", "sigma_left", "sigma_right")   # Calibration.distortion's; the sigmas optional
 # Settings of rectified_cloud; one comment per key.
 CLOUD_DEFAULTS = {
     "sgbm": {"width_fraction": 0.25},   # overrides of transforms.SGBM_DEFAULTS: numDisparities = width / 4 (in steps
@@ -84,6 +90,8 @@ class Calibration:
     notes: what a user should know of the result. f_interval: f's 68 % interval (lo, hi) in px, or None;
     focal_profile: {"f": [...], "delta_cost": [...], "closed": bool} (the cost over f above its least), or None;
     prior: {name: origin} (PRIOR_ORIGINS) of every prior the solver saw (the ten parameters, yaw, roll, "aspect").
+    distortion: each camera's lens distortion, {"left": [k1, k2, p1, p2, k3], "right": [...]} in OpenCV's model
+    (cv2's D, of the original pixels), optionally "sigma_left", "sigma_right" (five each); None: distortion-free.
     """
     params: dict
     sigma: dict
@@ -102,6 +110,7 @@ class Calibration:
     f_interval: tuple | None = None
     focal_profile: dict | None = None
     prior: dict = field(default_factory=dict)
+    distortion: dict | None = None
 
     def validate(self) -> "Calibration":
         """Raise ValueError naming the field at fault; returns self."""
@@ -167,11 +176,38 @@ class Calibration:
         if bad:
             raise ValueError(f"prior: {bad}: keys must be parameters, {ANGLES} or 'aspect', values one of "
                              f"{PRIOR_ORIGINS}")
+        self._validate_distortion()
         length = math.sqrt(sum(self.params[n] ** 2 for n in ("tx", "ty", "tz")))
         if abs(length - self.params["b"]) > B_TOLERANCE * self.params["b"]:
             raise ValueError(f"params['b'] = {self.params['b']} m must equal |t| = |(tx, ty, tz)| = {length} m "
                              f"(relative tolerance {B_TOLERANCE})")
         return self
+
+    def _validate_distortion(self) -> None:
+        if self.distortion is None:
+            return
+        if not isinstance(self.distortion, dict) or not {"left", "right"} <= set(self.distortion) \
+                or set(self.distortion) - set(DISTORTION_KEYS):
+            raise ValueError(f"distortion must be None or {{'left': [5], 'right': [5]}} (optionally "
+                             f"'sigma_left', 'sigma_right'), got {self.distortion!r}")
+        for key, values in self.distortion.items():
+            if not isinstance(values, (list, tuple, np.ndarray)) or len(values) != len(DISTORTION_COEFFICIENTS):
+                raise ValueError(f"distortion['{key}'] must be five numbers {DISTORTION_COEFFICIENTS}, got {values!r}")
+            for name, v in zip(DISTORTION_COEFFICIENTS, values):
+                if _finite(v, f"distortion['{key}'] {name}") < 0 and key.startswith("sigma"):
+                    raise ValueError(f"distortion['{key}'] {name} must be >= 0, got {v}")
+
+    def D(self, eye: str) -> np.ndarray:
+        """cv2's distortion coefficients (5,) of camera `eye` ("left", "right"): zeros without a distortion."""
+        return np.zeros(5) if self.distortion is None else np.asarray(self.distortion[eye], np.float64).reshape(5)
+
+    def _distortion_json(self) -> dict:
+        """calibration.json's "distortion": the same block for every calibration (zeros, fitted false: none)."""
+        d = self.distortion or {}
+        coeffs = lambda key: None if key not in d and key.startswith("sigma") else [
+            float(v) for v in d.get(key, np.zeros(5))]
+        return {"model": DISTORTION_MODEL, "coefficients": list(DISTORTION_COEFFICIENTS),
+                **{key: coeffs(key) for key in DISTORTION_KEYS}, "fitted": self.distortion is not None}
 
     def to_json(self) -> str:
         """calibration.json's text (docs/calibration-outputs.md#calibrationjson)."""
@@ -194,6 +230,7 @@ class Calibration:
                     "delta_cost": [None if v is None else float(v) for v in self.focal_profile["delta_cost"]],
                     "closed": bool(self.focal_profile["closed"])},
                 "prior": {k: str(v) for k, v in self.prior.items()},
+                "distortion": self._distortion_json(),
                 "notes": [str(n) for n in self.notes]}
         return json.dumps(data, indent=1) + "\n"
 
@@ -235,7 +272,17 @@ class Calibration:
                    reference_pixels=[tuple(uv) for uv in get("reference_pixels")], sources=sources,
                    notes=list(data.get("notes", [])),
                    f_interval=None if interval is None else tuple(interval) if isinstance(interval, list) else interval,
-                   focal_profile=data.get("focal_profile"), prior=data.get("prior") or {}).validate()
+                   focal_profile=data.get("focal_profile"), prior=data.get("prior") or {},
+                   distortion=_distortion_from_json(data.get("distortion"))).validate()
+
+
+def _distortion_from_json(block) -> dict | None:
+    """Calibration.distortion of calibration.json's "distortion" (None: not written, before it was, or not fitted)."""
+    if block is None or (isinstance(block, dict) and block.get("fitted") is False):
+        return None
+    if not isinstance(block, dict) or block.get("model") != DISTORTION_MODEL:
+        raise ValueError(f"calibration.json: 'distortion.model' must be {DISTORTION_MODEL!r}")
+    return {key: list(block[key]) for key in DISTORTION_KEYS if block.get(key) is not None}
 
 
 def default_sources(model: str, flags: dict) -> dict:
@@ -301,6 +348,8 @@ class Rectification:
     P2: np.ndarray
     Q: np.ndarray
     size: tuple
+    D1: np.ndarray = field(default_factory=lambda: np.zeros(5))   # cv2's distortion of the left original camera
+    D2: np.ndarray = field(default_factory=lambda: np.zeros(5))   # ... and of the right one
 
     @property
     def horizontal(self) -> bool:
@@ -309,8 +358,8 @@ class Rectification:
 
     def maps(self, eye: str) -> tuple[np.ndarray, np.ndarray]:
         """cv2.remap's maps (float32 x, y) from the rectified view of `eye` ("left", "right") to its original image."""
-        R, P = (self.R1, self.P1) if eye == "left" else (self.R2, self.P2)
-        return cv2.initUndistortRectifyMap(self.K, np.zeros(5), R, P, self.size, cv2.CV_32FC1)
+        R, P, D = (self.R1, self.P1, self.D1) if eye == "left" else (self.R2, self.P2, self.D2)
+        return cv2.initUndistortRectifyMap(self.K, D, R, P, self.size, cv2.CV_32FC1)
 
     def valid(self, eye: str) -> np.ndarray:
         """(H,W) bool: rectified pixels of `eye` interpolated from its original image alone (all four bilinear
@@ -327,8 +376,9 @@ class Rectification:
 def rectification(cal: Calibration) -> Rectification:
     cal.validate()
     R, T = stereo_extrinsics(cal)
-    R1, R2, P1, P2, Q, _, _ = stereo_rectify(intrinsics(cal), R, T, cal.image_size)
-    rect = Rectification(intrinsics(cal), R1, R2, P1, P2, Q, tuple(int(v) for v in cal.image_size))
+    D1, D2 = cal.D("left"), cal.D("right")
+    R1, R2, P1, P2, Q, _, _ = stereo_rectify(intrinsics(cal), R, T, cal.image_size, D1, D2)
+    rect = Rectification(intrinsics(cal), R1, R2, P1, P2, Q, tuple(int(v) for v in cal.image_size), D1, D2)
     if rect.horizontal and rect.baseline < 0:
         raise ValueError(f"params['ty'] = {cal.params['ty']} m: the right camera sits to the left of the left one "
                          "(W's y points left): the images are swapped; give LEFT first")
@@ -359,8 +409,8 @@ def write_calibration_json(cal: Calibration, path: Path) -> Path:
 
 
 def write_opencv_yaml(cal: Calibration, path: Path) -> Path:
-    """OpenCV YAML (cv2.FileStorage): K1 D1 K2 D2 R T of stereoCalibrate, image_size (1x2: width, height), and
-    stereoRectify's R1 R2 P1 P2 Q of the project's rectification."""
+    """OpenCV YAML (cv2.FileStorage): K1 D1 K2 D2 R T of stereoCalibrate (D1, D2: 1x5, the lens distortion or
+    zeros), image_size (1x2: width, height), and stereoRectify's R1 R2 P1 P2 Q of the project's rectification."""
     R, T = stereo_extrinsics(cal)
     rect, K = rectification(cal), intrinsics(cal)
 
@@ -368,7 +418,8 @@ def write_opencv_yaml(cal: Calibration, path: Path) -> Path:
         fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
         fs.writeComment("stereocal calibration, OpenCV stereoCalibrate convention: x_right = R x_left + T "
                         "(optical frames, metres); K, image_size in pixels of the original images")
-        for name, value in (("K1", K), ("D1", np.zeros((1, 5))), ("K2", K), ("D2", np.zeros((1, 5))), ("R", R),
+        for name, value in (("K1", K), ("D1", cal.D("left").reshape(1, 5)), ("K2", K),
+                            ("D2", cal.D("right").reshape(1, 5)), ("R", R),
                             ("T", T.reshape(3, 1)), ("image_size", np.array([cal.image_size], np.int32))):
             fs.write(name, value)
         fs.writeComment(f"cv2.stereoRectify(K1, D1, K2, D2, image_size, R, T, flags=CALIB_ZERO_DISPARITY, "
@@ -501,7 +552,8 @@ def write_review(cal: Calibration, left: np.ndarray, right: np.ndarray, out: Pat
     text = cal.to_json()
     rig = {"size": tuple(cal.image_size), "cameras": rig_cameras(cal), "points": cloud[0], "colors": cloud[1],
            "images": {"left": _png(left), "right": _png(right)}, "text": text,
-           "rectified": {"left": (rect.R1, rect.P1), "right": (rect.R2, rect.P2)}}
+           "rectified": {"left": (rect.R1, rect.P1), "right": (rect.R2, rect.P2)},
+           "distortion": {"left": rect.D1, "right": rect.D2}}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     recording_id = str(uuid.uuid4())

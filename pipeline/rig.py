@@ -78,6 +78,9 @@ def make_config(overrides: dict | None) -> dict:
 
 # --- finding the frames -----------------------------------------------------------------------------------------
 
+_TOKEN_WORD = re.compile(r"(?i)(?<![a-z])(left|im0|cam0|l)(?![a-z])")   # the left token, left out of a frame's name
+
+
 def _partner_name(name: str) -> str | None:
     """The right image's file name of a left one's (left -> right, im0 -> im1, cam0 -> cam1, L -> R), or None."""
     for pattern, right in _TOKENS:
@@ -109,7 +112,9 @@ def find_frames(root: Path) -> list[Frame]:
                 right = root.joinpath(*parts[:i], other, *parts[i + 1:])
                 if right.is_file() and right != left and right not in seen:
                     seen.update((left, right))
-                    frames.append(Frame(_safe(str(rel.with_suffix(""))), left, right))
+                    stems = [*parts[:-1], Path(parts[-1]).stem]
+                    name = "_".join(p for p in (*stems[:i], _TOKEN_WORD.sub("", stems[i]), *stems[i + 1:]) if p)
+                    frames.append(Frame(_safe(name), left, right))
                     break
     if not frames:
         raise FileNotFoundError(f"{root}: no stereo frames found (pair folders with left/right, im0/im1, cam0/cam1 "

@@ -249,7 +249,7 @@ def _from_opencv_yaml(path: Path) -> PriorFile:
     if K2 is not None and np.shape(K2) == (3, 3) and not np.allclose(K2, K, rtol=1e-3, atol=1e-6):
         notes.append(f"{path}: K2 differs from K1: K1's values are taken (the solver fits one K for both cameras)")
     if D1 is not None and np.any(np.asarray(D1) != 0):
-        notes.append(f"{path}: D1 is not zero: the distortion is left out (the solver has no distortion model)")
+        notes.append(f"{path}: D1 is not zero: the lens is not taken as a prior, it is fitted again (--distortion)")
     return PriorFile(path, "OpenCV YAML", {k: (float(m), float(s)) for k, (m, s) in values.items()},
                      (int(size[0]), int(size[1])), notes)
 

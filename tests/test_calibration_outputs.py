@@ -373,3 +373,137 @@ def test_from_json_names_the_missing_field():
         C.Calibration.from_json(json.dumps(data))
     with pytest.raises(ValueError, match="version"):
         C.Calibration.from_json(json.dumps({**json.loads(make_cal().to_json()), "version": 99}))
+
+
+# --- lens distortion (the solver's, as OpenCV's 5-vector) -----------------------------------------------------------
+
+LENS = {"left": [-0.2, 0.05, 0.0, 0.0, 0.0], "right": [-0.1, 0.02, 0.0, 0.0, 0.0]}   # two different barrel lenses
+
+
+def distorted_grid(rig: dict = RIG, margin: float = 8.0):
+    """A grid of points on a plane 6 m ahead (rows of it are straight lines), kept where OpenCV's distorted
+    projections (cv2.projectPoints with LENS) fall inside both images: (points in the left optical frame, left
+    pixels, right pixels)."""
+    K, R, T = true_rig(rig)
+    xs, ys = np.meshgrid(np.linspace(-5.0, 5.0, 21), np.linspace(-3.6, 3.6, 13))
+    X = np.c_[xs.ravel(), ys.ravel(), np.full(xs.size, 6.0)]
+    uv_l = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, np.array(LENS["left"]))[0][:, 0]
+    uv_r = cv2.projectPoints(X, cv2.Rodrigues(R)[0], T, K, np.array(LENS["right"]))[0][:, 0]
+    inside = lambda uv: (uv >= margin).all(1) & (uv <= np.array(SIZE) - 1 - margin).all(1)
+    keep = inside(uv_l) & inside(uv_r)
+    return X[keep], uv_l[keep], uv_r[keep]
+
+
+def rectified_pixels(rect: C.Rectification, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the points X (left optical frame) belong in the rectified views: P1, P2 of R1 X (pinhole, no lens)."""
+    h = np.c_[X @ rect.R1.T, np.ones(len(X))]
+    return [(h @ P.T)[:, :2] / (h @ P.T)[:, 2:] for P in (rect.P1, rect.P2)]
+
+
+def inside_both(left_at: np.ndarray, right_at: np.ndarray, margin: float) -> np.ndarray:
+    """(N,) bool: rectified pixels inside both rectified views by margin (a barrel lens's corners fall outside)."""
+    inside = lambda uv: (uv >= margin).all(1) & (uv <= np.array(SIZE) - 1 - margin).all(1)
+    return inside(left_at) & inside(right_at)
+
+
+def test_distortion_reaches_the_yaml_and_the_rectification_maps(tmp_path):
+    cal = make_cal(distortion=LENS)
+    path = C.write_opencv_yaml(cal, tmp_path / "calibration.yaml")
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    node = {n: fs.getNode(n).mat() for n in ("K1", "D1", "K2", "D2", "R", "T", "image_size", "R1", "R2", "P1", "P2",
+                                             "Q")}
+    fs.release()
+    np.testing.assert_array_equal(node["D1"], [LENS["left"]])
+    np.testing.assert_array_equal(node["D2"], [LENS["right"]])
+    # the stored rectification is OpenCV's of the stored K, D, R, T (default flags and alpha)
+    R1, R2, P1, P2, Q, *_ = cv2.stereoRectify(node["K1"], node["D1"], node["K2"], node["D2"], SIZE, node["R"],
+                                              node["T"])
+    for name, value in (("R1", R1), ("R2", R2), ("P1", P1), ("P2", P2), ("Q", Q)):
+        np.testing.assert_allclose(node[name], value, atol=1e-9, err_msg=name)
+    # cv2.initUndistortRectifyMap's maps (the product's) fetch each rectified pixel from where OpenCV's distorted
+    # projection put the point, so a point lands on the same row of both rectified views
+    X, uv_l, uv_r = distorted_grid()
+    assert len(X) > 80 and np.linalg.norm(uv_l - np.array(SIZE) / 2, axis=1).max() > 160   # out to the corners
+    for lens, worst in ((cal, 0.01), (make_cal(), 3.0)):                     # without the lens: pixels off
+        rect = C.rectification(lens)
+        at = rectified_pixels(rect, X)
+        keep = inside_both(*at, 1.0)
+        assert keep.sum() > 70
+        errors = []
+        for eye, want, where in zip(("left", "right"), (uv_l, uv_r), at):
+            grid = where[keep].astype(np.float32).reshape(1, -1, 2)
+            got = np.stack([cv2.remap(m, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR)[0] for m in rect.maps(eye)], -1)
+            errors.append(np.abs(got - want[keep]).max())
+        # measured 0.0003 px with the lens, 4.8 and 9.3 px without
+        assert (max(errors) < worst) if lens is cal else (min(errors) > worst), errors
+    left_at, right_at = rectified_pixels(C.rectification(cal), X)
+    np.testing.assert_allclose(left_at[:, 1], right_at[:, 1], atol=1e-9)      # rows agree (zero disparity rig)
+
+
+def blob_image(uv: np.ndarray, sigma: float = 1.3) -> np.ndarray:
+    """An 8-bit BGR image of Gaussian dots centred at the (subpixel) pixels uv (N,2), on black."""
+    vs, us = np.mgrid[0:SIZE[1], 0:SIZE[0]]
+    image = np.zeros(us.shape)
+    for u, v in uv:
+        image = np.maximum(image, np.exp(-((us - u) ** 2 + (vs - v) ** 2) / (2 * sigma ** 2)))
+    return cv2.cvtColor(np.round(255 * image).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+
+
+def centroids(image: np.ndarray, near: np.ndarray, half: int = 4) -> np.ndarray:
+    """Intensity-weighted centroids (N,2) of the dots of `image` in windows around the pixels `near`."""
+    grey = image[..., 0].astype(np.float64)
+    out = []
+    for u, v in np.round(near).astype(int):
+        patch = grey[v - half:v + half + 1, u - half:u + half + 1]
+        dv, du = np.mgrid[-half:half + 1, -half:half + 1]
+        out.append([u + (patch * du).sum() / patch.sum(), v + (patch * dv).sum() / patch.sum()])
+    return np.array(out)
+
+
+def test_rectify_pair_straightens_a_distorted_grid_and_every_file_has_the_lens(tmp_path):
+    X, uv_l, uv_r = distorted_grid(margin=10.0)
+    left, right = blob_image(uv_l), blob_image(uv_r)
+    cal = make_cal(distortion={**LENS, "sigma_left": [0.01, 0.004, 0, 0, 0], "sigma_right": [0.02, 0.005, 0, 0, 0]})
+    paths = C.write_all(cal, left, right, tmp_path)
+    rect = C.rectification(cal)
+    left_at, right_at = rectified_pixels(rect, X)
+    keep = inside_both(left_at, right_at, 6.0)
+    assert keep.sum() > 50
+    found = [centroids(cv2.imread(str(paths[key])), at[keep]) for key, at in (("left_rect", left_at),
+                                                                           ("right_rect", right_at))]
+    # each dot where the pinhole rectified camera sees its point: rows agree, the grid's rows are straight
+    assert np.abs(found[0] - left_at[keep]).max() < 0.1 and np.abs(found[1] - right_at[keep]).max() < 0.1
+    assert np.abs(found[0][:, 1] - found[1][:, 1]).max() < 0.1     # measured 0.07, 0.05 px; rows 0.04 px
+    # the same images rectified as if distortion-free: rows disagree by pixels
+    plain = C.rectify_pair(make_cal(), left, right)
+    at = rectified_pixels(plain[2], X)
+    seen = inside_both(*at, 6.0)
+    off = [centroids(view, a[seen]) for view, a in zip(plain[:2], at)]
+    assert np.abs(off[0][:, 1] - off[1][:, 1]).max() > 1.0                     # measured 2.2 px
+    # calibration.json and calibration.mcap carry the lens
+    data = json.loads(paths["json"].read_text())
+    assert data["distortion"] == {"model": "opencv_radial", "coefficients": ["k1", "k2", "p1", "p2", "k3"],
+                                  **cal.distortion, "fitted": True}
+    topics, _ = mcap_topics(paths["mcap"])
+    for eye in ("left", "right"):
+        info = topics[f"/cam_{eye}/camera_info"][0]
+        assert list(info.D) == LENS[eye] and info.distortion_model == "plumb_bob"
+
+
+def test_distortion_round_trips_through_calibration_json_and_is_validated():
+    cal = make_cal(distortion=LENS)
+    back = C.Calibration.from_json(cal.to_json())
+    assert back.distortion == LENS and back.to_json() == cal.to_json()
+    # no distortion: the same block, zeros, fitted false; it reads back as none, as does a file written before it
+    data = json.loads(make_cal().to_json())
+    assert data["distortion"]["fitted"] is False and data["distortion"]["left"] == [0.0] * 5
+    assert data["distortion"]["sigma_left"] is None
+    assert C.Calibration.from_json(json.dumps(data)).distortion is None
+    del data["distortion"]
+    assert C.Calibration.from_json(json.dumps(data)).distortion is None
+    for bad, match in (({"left": [0.1] * 4, "right": [0.0] * 5}, r"distortion\['left'\] must be five numbers"),
+                       ({**LENS, "right": [float("nan")] + [0.0] * 4}, r"distortion\['right'\] k1 must be a finite"),
+                       ({"left": LENS["left"]}, "distortion must be None or"),
+                       ({**LENS, "sigma_left": [-0.1] + [0.0] * 4}, r"distortion\['sigma_left'\] k1 must be >= 0")):
+        with pytest.raises(ValueError, match=match):
+            make_cal(distortion=bad).validate()

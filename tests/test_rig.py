@@ -118,3 +118,59 @@ def test_f_from_the_rigs_own_motion():
     assert motion["pairs"] == 3 and motion["closed"]
     assert abs(motion["f"] / 220.0 - 1) < 0.03
     assert motion["interval"][0] <= 220.0 <= motion["interval"][1]
+
+
+@pytest.fixture(scope="module")
+def rendered_rig(tmp_path_factory):
+    """A nearly parallel rig in a room (pipeline synth rig's parallel preset), 4 frames at 256x192, plus a frame
+    whose images are blank."""
+    from pipeline.synth import rig as synth
+    folder = synth.write_rig(tmp_path_factory.mktemp("rig"), 0, "parallel", 4, 256, 192, seed=7, supersample=1)
+    for side in ("left", "right"):
+        (folder / "frame_9999").mkdir(exist_ok=True)
+        cv2.imwrite(str(folder / "frame_9999" / f"{side}.png"), np.full((192, 256, 3), 90, np.uint8))
+    return folder
+
+
+def test_calibrate_rig_writes_one_calibration_and_names_the_frames_left_out(rendered_rig, tmp_path, capsys):
+    import json
+
+    import pyarrow.parquet as pq
+
+    from pipeline import calibrate
+    out = tmp_path / "out"
+    assert calibrate.main(["--rig", str(rendered_rig), "--out", str(out), "--quiet", "--baseline", "0.1"]) == 0
+    err = capsys.readouterr().err
+    assert "frames matched; fitting the rig" in err and "left out frame_9999" in err and "placeholder" not in err
+    truth = json.loads((rendered_rig / "truth.json").read_text())["rig"]
+    cal = json.loads((out / "calibration.json").read_text())
+    p = {k: v["value"] for k, v in cal["parameters"].items()}
+    s = {k: v["sigma"] for k, v in cal["parameters"].items()}
+    assert p["b"] == 0.1 and cal["parameters"]["b"]["source"] == "fixed"
+    fs = cv2.FileStorage(str(out / "calibration.yaml"), cv2.FILE_STORAGE_READ)
+    assert np.linalg.norm(fs.getNode("T").mat()) == pytest.approx(0.1, rel=1e-9)
+    fs.release()
+    # 4 frames of a parallel rig: f weak (measured interval 47-435 px about the truth's 179), the angles good
+    lo, hi = cal["f_interval_px"]
+    assert lo <= truth["fx"] <= hi and cal["flags"]["f_weak"]
+    assert abs(p["pitch"] - truth["pitch"]) <= 2 * s["pitch"] and s["pitch"] < math.radians(0.1)
+    report = json.loads((out / "rig.json").read_text())
+    assert report["frames"] == [f"frame_{i:04d}" for i in range(4)] and len(report["agreement"]) == 4
+    assert [(r["frame"], r["kind"]) for r in json.loads((out / "rejects.json").read_text())] == \
+        [("frame_9999", "blank_image")]
+    rows = pq.read_table(out / "calibrations.parquet").to_pylist()
+    assert [r["method"] for r in rows] == ["rig"] and rows[0]["pred_fx"] == p["fx"]
+    # the same frames by two globs
+    args = calibrate.build_parser().parse_args(["--out", "x", "--left", str(rendered_rig / "frame_000?/left.png"),
+                                                "--right", str(rendered_rig / "frame_000?/right.png")])
+    assert [f.left for f in calibrate.rig_frames(args, calibrate.make_config({}))] == \
+        [rendered_rig / f"frame_{i:04d}" / "left.png" for i in range(4)]
+
+
+def test_a_rig_of_blank_frames_is_rejected_and_writes_nothing_else(rendered_rig, tmp_path, capsys):
+    from pipeline import calibrate
+    out = tmp_path / "out"
+    assert calibrate.main(["--left", str(rendered_rig / "frame_9999/left.png"), "--right",
+                           str(rendered_rig / "frame_9999/right.png"), "--out", str(out), "--quiet"]) == 2
+    assert sorted(p.name for p in out.iterdir()) == ["rejects.json"]
+    assert "could not be calibrated" in capsys.readouterr().out

@@ -515,3 +515,62 @@ def test_a_fit_far_outside_the_priors_f_takes_the_priors_f_and_its_sigma():
     spread = (pinned[math.exp(0.1)].params["pitch"] - pinned[math.exp(-0.1)].params["pitch"]) / 2
     assert abs(spread) > 5 * pinned[1.0].sigma["pitch"]
     assert r.sigma["pitch"] == pytest.approx(math.hypot(pinned[1.0].sigma["pitch"], spread), rel=0.03)
+
+
+LENSES = {"left": -0.2, "right": -0.1}   # OpenCV k1 of each camera (k2 = 0): different, so a swap shows
+
+
+def distorted_matches(f=400.0, pitch=0.2, t=(0.3, -0.5, 0.1), n=400, noise=0.3, outliers=0.2, seed=1, size=SIZE):
+    """synthetic_matches' rig with OpenCV's radial distortion x_d = x (1 + k1 r^2) (LENSES) applied to each
+    camera's pixels (normalised by its K), the scene spread beyond the image so that the barrel lens fills it."""
+    rng = np.random.default_rng(seed)
+    K, P_left, P_right = rig_projections(f, 0.0, pitch, 0.0, t, size)
+    w, h = size
+    uv = torch.tensor(rng.uniform((-0.3 * w, -0.3 * h), (1.3 * w, 1.3 * h), (1, 8 * n, 2)), dtype=D)
+    depth = torch.tensor(rng.uniform(4.0, 40.0, (1, 8 * n)), dtype=D)
+    X = camera.disparity_to_points(uv, f / depth, K, t64(1.0), t64(0.0), torch.zeros(1, 3, dtype=D))
+    centre, focal = K[0, :2, 2].numpy(), np.diag(K[0].numpy())[:2]
+
+    def distorted(P, k1):
+        x, z = camera.project_points(P, X)
+        xn = (x[0].numpy() - centre) / focal
+        return centre + focal * xn * (1.0 + k1 * (xn ** 2).sum(-1, keepdims=True)), z[0].numpy()
+
+    (x1, z1), (x2, z2) = distorted(P_left, LENSES["left"]), distorted(P_right, LENSES["right"])
+    inside = lambda x: (x >= 0).all(1) & (x <= np.array(size) - 1).all(1)
+    keep = (z1 > 0) & (z2 > 0) & inside(x1) & inside(x2)
+    x1, x2 = x1[keep][:n], x2[keep][:n]
+    x1, x2 = x1 + rng.normal(0, noise, x1.shape), x2 + rng.normal(0, noise, x2.shape)
+    bad = rng.random(len(x1)) < outliers
+    x2[bad] = rng.uniform(0, size, (int(bad.sum()), 2))
+    return make_matches(x1, x2, size)
+
+
+def test_fitted_distortion_reaches_the_result_in_opencvs_model():
+    """k1 of a distorted rig (f = 400 px: the corner at normalised radius 0.5, 10 px of distortion there): the
+    fitted one-term division lens read as OpenCV's (k1, k2) at the corner's radius. Measured over seeds 0-5: k1
+    within 0.027 of the truth (the one-term division curve itself reads ~0.014 more negative at this field of
+    view), sigma_k1 0.011-0.015; OpenCV's curve with the fitted (k1, k2) within 0.7 px of the truth's to the
+    corner (0.24 / 0.41 px here; without the conversion, (l1, 0), 1.2 px on the left)."""
+    matches = distorted_matches()
+    r = solver.solve(matches, config={"distortion": "k1", "profile_offsets": (), "jackknife_blocks": 0})
+    d = r.distortion
+    assert d["fitted"] and r.flags["distortion_fixed"] is False and r.model == "general"
+    radius = np.linspace(0.0, 200.0 / 400.0, 50)                  # to the corner, normalised by the true f
+    for eye, k1 in LENSES.items():
+        assert abs(d[eye][0] - k1) < 0.035, (eye, d[eye])         # measured 0.023 (left), 0.014 (right)
+        assert 0.0 < d[f"sigma_{eye}"][0] < 0.03 and abs(d[eye][0] - k1) < 3 * d[f"sigma_{eye}"][0]
+        fitted = cv2.projectPoints(np.c_[radius, np.zeros(50), np.ones(50)], np.zeros(3), np.zeros(3),
+                                   np.diag([400.0, 400.0, 1.0]), np.array([*d[eye], 0.0, 0.0, 0.0]))[0][:, 0, 0]
+        assert np.abs(fitted - 400.0 * radius * (1.0 + k1 * radius ** 2)).max() < 0.6, eye
+    # calibration.json's distortion: cv2's 5-vectors, p1 = p2 = k3 = 0
+    cal = calibrate.to_calibration(r, SIZE, [(10.0, 40.0)])
+    assert cal.distortion["left"] == [*d["left"], 0.0, 0.0, 0.0] and cal.flags["distortion_fixed"] is False
+    assert cal.distortion["sigma_right"][:2] == d["sigma_right"]
+
+
+def test_distortion_held_at_zero_is_flagged(general):
+    for r in (general, solver.prior_result(solver.generic_prior(*SIZE), *SIZE)):
+        assert r.flags["distortion_fixed"] is True and r.distortion["fitted"] is False
+        assert r.distortion["left"] == r.distortion["right"] == [0.0, 0.0]
+        assert calibrate.to_calibration(r, SIZE, [(10.0, 40.0)]).distortion is None

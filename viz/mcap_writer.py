@@ -123,9 +123,11 @@ class McapFile:
                                                                 self._schema(type(message)))
         self.writer.add_message(self.channels[topic], log_time=ns, data=message.SerializeToString(), publish_time=ns)
 
-    def _camera(self, frame: str, pose: tuple, rectified: tuple, size: tuple[int, int], ns: int) -> None:
+    def _camera(self, frame: str, pose: tuple, rectified: tuple, size: tuple[int, int], ns: int,
+                D=None) -> None:
         """/tf base_link -> frame and /<frame>/camera_info of a camera: pose (K, world_from_optical, centre in W),
-        rectified (R, P) in the ROS stereo convention (see the module docstring)."""
+        rectified (R, P) in the ROS stereo convention (see the module docstring), D its plumb_bob distortion (5,)
+        (None: zeros)."""
         K, world_from_optical, centre = pose
         stamp = _stamp(ns)
         q = camera.rotation_to_quaternion(torch.as_tensor(world_from_optical)[None])[0].tolist()
@@ -135,7 +137,8 @@ class McapFile:
         self._write("/tf", tf, ns)
         R, P = rectified
         info = CameraCalibration(timestamp=stamp, frame_id=frame, width=int(size[0]), height=int(size[1]),
-                                 distortion_model="plumb_bob", D=[0.0] * 5, K=np.ravel(K).tolist(),
+                                 distortion_model="plumb_bob", D=[0.0] * 5 if D is None else np.ravel(D).tolist(),
+                                 K=np.ravel(K).tolist(),
                                  R=np.ravel(R).tolist(), P=np.ravel(P).tolist())
         self._write(f"/{frame}/camera_info", info, ns)
 
@@ -205,7 +208,7 @@ class McapCalibration(McapFile):
     """calibration.mcap of `pipeline calibrate` (one pair, one message per topic at START_NS), for Foxglove.
 
     /tf                                   base_link (W, the left camera's FLU frame) -> cam_left, cam_right (optical)
-    /cam_left/camera_info, /cam_right/camera_info   CameraCalibration: K, D zero, R and P of cv2.stereoRectify
+    /cam_left/camera_info, /cam_right/camera_info   CameraCalibration: K, D (the lens's), R and P of cv2.stereoRectify
                                           (R1, P1 / R2, P2: ROS's stereo convention, as in the review)
     /cam_left/image_compressed, /cam_right/image_compressed   the user's images (PNG) in their camera frames
     /points                               PointCloud in base_link, x y z float32 + red green blue alpha uint8
@@ -217,10 +220,12 @@ class McapCalibration(McapFile):
         self.writer.add_metadata("calibration", {k: str(v) for k, v in metadata.items()})
 
     def write(self, rig: dict) -> None:
-        """rig as RerunCalibration.write's, plus "rectified" {"left", "right": (R (3,3), P (3,4))}."""
+        """rig as RerunCalibration.write's, plus "rectified" {"left", "right": (R (3,3), P (3,4))} and optionally
+        "distortion" {"left", "right": D (5,)}."""
         ns = START_NS
         for eye, pose in rig["cameras"].items():
-            self._camera(f"cam_{eye}", pose, rig["rectified"][eye], rig["size"], ns)
+            self._camera(f"cam_{eye}", pose, rig["rectified"][eye], rig["size"], ns,
+                         (rig.get("distortion") or {}).get(eye))
             self._write(f"/cam_{eye}/image_compressed", CompressedImage(
                 timestamp=_stamp(ns), frame_id=f"cam_{eye}", data=rig["images"][eye], format="png"), ns)
         self._write("/points", self._cloud("base_link", _stamp(ns), rig["points"], rig["colors"]), ns)

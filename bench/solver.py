@@ -1,4 +1,4 @@
-"""How well the geometric solver (pipeline/matching.py + model/solver.py) recovers rendered rigs, printed as JSON.
+"""How well the geometric solver (pipeline/matching.py + model/solver/) recovers rendered rigs, printed as JSON.
 Run by hand, not as a test:
 
     .venv/bin/python bench/solver.py [--seed 21] [--episodes 100] [--size 300] [--mode both] [--root DIR]
@@ -186,7 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mode", choices=("geometry", "prior", "both"), default="both")
     parser.add_argument("--root", type=Path, default=None, help="render here (reused when present)")
     parser.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
-    parser.add_argument("--config", type=json.loads, default=None, help="solver settings as JSON (model/solver.py)")
+    parser.add_argument("--config", type=json.loads, default=None,
+                        help="solver settings as JSON (model/solver/config.py)")
     parser.add_argument("--rows", type=Path, default=None, help="also write every pair's errors here (JSON)")
     parser.add_argument("--towns", type=lambda s: s.split(","), default=None,
                         help="comma-separated towns to render (default the training styles; Town10: held-out style)")

@@ -575,7 +575,7 @@ def warp_by_homography(image: Tensor, homography: Tensor) -> tuple[Tensor, Tenso
     return warped, valid.to(image.dtype)
 
 
-# --- two-view geometry (the calibration solver, model/solver.py) -----------------------------------------------
+# --- two-view geometry (the calibration solver, model/solver/) -------------------------------------------------
 
 
 def skew(v: Tensor) -> Tensor:

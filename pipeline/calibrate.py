@@ -7,7 +7,7 @@
         [--prior FILE] [--allow-prior-only]
 
 Per pair: SIFT matches and MAGSAC++ two-view models (pipeline/matching.py) on the full-resolution images, then
-the MAP solver (model/solver.py): Levenberg-Marquardt on a robust Sampson error plus a prior on every parameter.
+the MAP solver (model/solver/): Levenberg-Marquardt on a robust Sampson error plus a prior on every parameter.
 Without --run the prior is weak and generic; with a trained run the network's prediction and its sigma are the
 prior (the resize to the network's input undone exactly), and the prior's fit adds dense flow matches, the right
 image derotated by the prior's rotation (matching.densify). What two views cannot give (b and |t|: metric scale;
@@ -69,7 +69,7 @@ DEFAULTS = {
                                                       # ingest's targets: low in the image, where the road is)
     "min_contrast": 2.0,                              # grey-level std below which an image counts as blank
     "matching": {},                                   # overrides of pipeline/matching.py's DEFAULTS
-    "solver": {},                                     # overrides of model/solver.py's DEFAULTS
+    "solver": {},                                     # overrides of model/solver/config.py's DEFAULTS
     "rig": {},                                        # overrides of pipeline/rig.py's DEFAULTS (rig mode)
     "rig_solver": {"distortion": "auto"},             # rig mode's solver settings under [solver]'s: its frames
                                                       # reach the corners, so the lens's k1 is fitted where it pays

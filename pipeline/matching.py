@@ -3,7 +3,7 @@
 Images in, matches out: SIFT keypoints, Lowe's ratio test and a mutual nearest-neighbour check, then MAGSAC++
 (cv2.USAC_MAGSAC) for a fundamental matrix (the general two-view model) and a homography (a pure rotation, or a
 plane). Given a prior's rotation, dense matches (OpenCV's DIS optical flow on a grid, the right image derotated
-first) join SIFT's: on smooth, dark or noisy images SIFT finds few. The calibration solver (model/solver.py)
+first) join SIFT's: on smooth, dark or noisy images SIFT finds few. The calibration solver (model/solver/)
 takes these matches and their inlier masks; it never sees pixels.
 This lives in pipeline/ beside the other image processing (pipeline/transforms.py's block matching) because it
 works on images with OpenCV, while model/ holds the torch geometry and the solver that consume matches.

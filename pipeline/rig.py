@@ -2,7 +2,7 @@
 
 A fixed rig has one fundamental matrix for all its frames, so the union of the frames' matches is one two-view
 problem: shared intrinsics and extrinsics, each frame's matches with their own noise, the jackknife over whole
-frames (errors one frame's matches share count once), the focal profile over the union (model/solver.py). Many
+frames (errors one frame's matches share count once), the focal profile over the union (model/solver/). Many
 frames break what one cannot: a scene dominated by one plane, matches that miss the corners, too few matches.
 When the rig moves, each camera's consecutive frames are a two-view pair of their own (its own pose, the rig's
 K): rotation between frames makes f visible even where the two cameras are parallel (solver.focal_from_motion),

@@ -73,7 +73,7 @@ def test_joint_fit_of_a_parallel_rig_beats_one_frame_and_its_sigma_holds():
 def test_the_jackknife_leaves_out_whole_frames(monkeypatch):
     seen = []
     original = solver._jackknife_variance
-    monkeypatch.setattr(solver, "_jackknife_variance",
+    monkeypatch.setattr(solver.result, "_jackknife_variance",
                         lambda fit, *a: seen.append(fit["data"].get("blocks")) or original(fit, *a))
     frames = matched_frames(3)
     everything, ids = rig.union(frames, {})

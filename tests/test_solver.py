@@ -1,4 +1,4 @@
-"""model/solver.py and pipeline/matching.py: known rigs recovered, degenerate rigs flagged, bad input reported."""
+"""model/solver/ and pipeline/matching.py: known rigs recovered, degenerate rigs flagged, bad input reported."""
 
 import math
 from dataclasses import replace
@@ -217,7 +217,8 @@ def test_a_scene_that_is_mostly_one_plane_is_flagged():
 
 def test_a_disparity_that_is_not_positive_is_the_priors(monkeypatch):
     refs = np.array([[160.0, 200.0], [60.0, 200.0]])
-    monkeypatch.setattr(solver, "_other_disparity", lambda fit, plan, config: (-0.3, 0.01))   # "behind the camera"
+    # the further pixel's d -0.3: "behind the camera"
+    monkeypatch.setattr(solver.disparity, "_other_disparity", lambda fit, plan, config: (-0.3, 0.01))
     r = solver.solve(synthetic_matches(), prior={"d": (12.0, 3.0)}, reference_pixels=refs)
     assert r.d_all[1] == 12.0 and r.sigma_d_all[1] == 3.0 and r.d_all[0] > 0
 
@@ -332,7 +333,7 @@ def test_an_essential_fit_that_opencv_refuses_costs_a_start_not_the_solve(monkey
     def refuse(*args, **kwargs):
         raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")
 
-    monkeypatch.setattr(solver.cv2, "findEssentialMat", refuse)
+    monkeypatch.setattr(solver.starts.cv2, "findEssentialMat", refuse)
     result = solver.solve(synthetic_matches())
     assert result.model == "general" and abs(result.params["fx"] / 220.0 - 1) < 0.015
 
@@ -574,3 +575,17 @@ def test_distortion_held_at_zero_is_flagged(general):
         assert r.flags["distortion_fixed"] is True and r.distortion["fitted"] is False
         assert r.distortion["left"] == r.distortion["right"] == [0.0, 0.0]
         assert calibrate.to_calibration(r, SIZE, [(10.0, 40.0)]).distortion is None
+
+
+def test_auto_distortion_fits_a_wide_barrel_lens_and_leaves_a_pinhole_alone():
+    """auto: a wide rig (f = 220 px, FoV 72 deg) with k1 -0.2 / -0.1 gets both lenses (measured fx 0.8 % off, k1
+    within 0.015; held at 0: fx 26 % off); an undistorted rig's fit is exactly the one without a lens model (BIC's
+    price not paid)."""
+    fast = {"distortion": "auto", "profile_offsets": (), "jackknife_blocks": 0}
+    r = solver.solve(distorted_matches(f=220.0, seed=1), config=fast)
+    assert not r.flags["distortion_fixed"] and abs(r.params["fx"] / 220.0 - 1) < 0.02
+    for eye, k1 in LENSES.items():
+        assert abs(r.distortion[eye][0] - k1) < 0.025, (eye, r.distortion[eye])
+    plain = solver.solve(synthetic_matches(seed=1), config=fast)
+    held = solver.solve(synthetic_matches(seed=1), config={**fast, "distortion": "off"})
+    assert plain.flags["distortion_fixed"] and plain.params["fx"] == held.params["fx"]

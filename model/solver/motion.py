@@ -1,0 +1,96 @@
+"""Rig mode's f from the rig's own motion (focal_from_motion): each camera's consecutive frames a two-view
+problem with its own pose and the rig's K, f from the sum of their focal profiles."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from model import camera
+from model.solver.config import make_config
+from model.solver.core import _squared_errors
+from model.solver.priors import _focal_prior_cost, merge_prior
+from model.solver.profile import _crossing, focal_profile
+from model.solver.select import _general, _one_thread, _problem, gric
+from model.solver.starts import _fit_rotation
+
+MOTION_PRIOR = {"tx": (1.0, 10.0), "ty": (0.0, 10.0), "tz": (0.0, 10.0), "pitch": (0.0, math.radians(20.0)),
+                "yaw": (0.0, math.radians(20.0)), "roll": (0.0, math.radians(20.0))}   # a camera's motion between
+                # frames: any direction of travel (the sphere's rows at their weakest), turns up to some 20 deg
+MOTION_MATCHES = 600     # matches of a motion pair that the profile fits (a deterministic subsample): its f
+                         # information grows slowly past a few hundred, its cost linearly
+
+
+def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, config: dict | None = None) -> dict:
+    """f from the motion of a rig's cameras between frames: {"f", "sigma", "interval", "closed", "pairs" (used),
+    "log_f", "delta"} (px, of the matches' images), or {"pairs": 0} when none could be fitted.
+
+    Each pair (a camera's frame i and frame i+1, Matches) is a two-view problem with its own pose and the rig's K;
+    rotation between the frames makes f visible even where the rig's two cameras are parallel (self-calibration
+    from motion, Kruppa). The poses are each pair's own, f is shared, so the joint fit's cost over f is the sum of
+    the pairs' profiles (each pose refitted at every f), f's prior counted once: coarse over the prior's range,
+    then fine around the least."""
+    config = make_config({**(config or {}), "right_of_left": False})
+    prior = merge_prior({**(prior or {}), **MOTION_PRIOR}, width, height)
+    with _one_thread():
+        fits = [f for f in (_motion_fit(m, prior, config) for m in pairs) if f is not None]
+        if not fits:
+            return {"pairs": 0}
+        lo, hi = prior.get("fx_band") or (math.log(prior["fx"][0]) - 3 * prior["fx"][1] / prior["fx"][0],
+                                          math.log(prior["fx"][0]) + 3 * prior["fx"][1] / prior["fx"][0])
+        coarse = np.arange(lo, hi + 1e-9, 0.2)
+        total = _summed_profile(fits, prior, coarse, config)
+        centre = coarse[int(np.argmin(total))]
+        fine = centre + np.arange(-0.24, 0.24 + 1e-9, 0.04)
+        total = _summed_profile(fits, prior, fine, config)
+    best = int(np.argmin(total))
+    delta = total - total[best]
+    down, closed_lo = _crossing(fine, delta, best, -1)
+    up, closed_hi = _crossing(fine, delta, best, +1)
+    f = math.exp(_parabola_minimum(fine, total, best))
+    return {"f": f, "sigma": f * (up - down) / 2.0, "interval": (math.exp(down), math.exp(up)),
+            "closed": closed_lo and closed_hi, "pairs": len(fits), "log_f": fine.tolist(), "delta": delta.tolist()}
+
+
+def _motion_fit(matches, prior: dict, config: dict) -> dict | None:
+    """A motion pair's chosen fit (general or rotation, GRIC), or None with too few inliers or no motion."""
+    x1, x2 = np.asarray(matches.x1, np.float64).reshape(-1, 2), np.asarray(matches.x2, np.float64).reshape(-1, 2)
+    inliers_f = np.asarray(matches.inliers_f, bool)
+    if inliers_f.sum() < config["min_inliers"] or matches.F is None:
+        return None
+    keep = np.flatnonzero(inliers_f | np.asarray(matches.inliers_h, bool))
+    keep = keep[np.linspace(0, len(keep) - 1, min(len(keep), MOTION_MATCHES)).astype(int)]
+    sub = replace(matches, x1=x1[keep], x2=x2[keep], inliers_f=inliers_f[keep],
+                  inliers_h=np.asarray(matches.inliers_h, bool)[keep], dense=0)
+    problem = _problem(sub, sub.x1, sub.x2, sub.inliers_f, prior, config, None)
+    general, _, config = _general(problem, prior, config)
+    rotation = _fit_rotation(*problem.rotation_rows(), sub.H, prior, problem.pp, problem.whitening(False),
+                             int(2 * problem.pp[0] + 1), config, None, problem.weight[problem.rotation_set])
+    noise = float(np.median(problem.noise))
+    scores = [gric(_squared_errors(fit, sub.x1, sub.x2), noise, dim, len(fit["model"].names))
+              for fit, dim in ((general, 3), (rotation, 2))]
+    chosen = general if scores[0] <= scores[1] else rotation
+    return {"fit": chosen, "F": problem.F if chosen is general else None}
+
+
+def _summed_profile(fits: list, prior: dict, log_f: np.ndarray, config: dict) -> np.ndarray:
+    """(G,) the sum over motion fits of their profiles without f's prior (each from its least), plus f's prior."""
+    grid = camera.as_float64(log_f)
+    total = _focal_prior_cost(grid, prior).numpy()
+    for item in fits:
+        _, cost = focal_profile(item["fit"], prior, grid, config, with_prior=False, F=item["F"])
+        total = total + (cost.numpy() - float(cost.min()))
+    return total
+
+
+def _parabola_minimum(x: np.ndarray, y: np.ndarray, i: int) -> float:
+    """The least of the parabola through the grid's least point and its neighbours (the point itself at an end)."""
+    if i == 0 or i == len(x) - 1:
+        return float(x[i])
+    (x0, x1, x2), (y0, y1, y2) = x[i - 1:i + 2], y[i - 1:i + 2]
+    denom = (x0 - x1) * (x0 - x2) * (x1 - x2)
+    a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / denom
+    b = (x2 ** 2 * (y0 - y1) + x1 ** 2 * (y2 - y0) + x0 ** 2 * (y1 - y2)) / denom
+    return float(np.clip(-b / (2 * a), x0, x2)) if a > 0 else float(x[i])

@@ -180,11 +180,12 @@ def _draw_heldout(town: str, rng: np.random.Generator) -> dict:
             "photometric": _photometric(rng, h["exposure"], h["noise_sigma"])}
 
 
-def _jsonable(x):
+def jsonable(x):
+    """x with numpy scalars and arrays as plain Python values (json.dumps takes it)."""
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [jsonable(v) for v in x]
     if isinstance(x, (bool, np.bool_)):
         return bool(x)
     if isinstance(x, (int, np.integer)):
@@ -206,7 +207,7 @@ def draw(town: str, rng: np.random.Generator, frames: int) -> dict:
     a["heldout"] = is_heldout(town)
     a["sensor_gain"] = {side: [_u(rng, TRAIN_RANGES["sensor_gain"]) for _ in range(frames)]
                         for side in ("Left", "Right")}
-    return _jsonable(a)
+    return jsonable(a)
 
 
 def image_rng(seed: int, episode: int, frame: int, side: str) -> np.random.Generator:

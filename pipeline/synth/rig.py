@@ -270,7 +270,7 @@ def sample_rig(rng: np.random.Generator, preset: str, width: int, overrides: dic
            "pitch": pitch, "yaw": yaw, "t": t.tolist(), "camera_height": _draw(rng, r["camera_height"]),
            "camera_pitch_deg": _draw(rng, r["camera_pitch_deg"]),
            "camera_roll_deg": float(rng.uniform(-1, 1)) * abs(r["camera_roll_deg"]), "width": width,
-           "height": height, "ranges": _jsonable(r)}
+           "height": height, "ranges": ap.jsonable(r)}
     if rig["scene"] == "street":
         rig["town"] = sorted(sc.TOWN_STYLES)[int(rng.integers(len(sc.TOWN_STYLES)))]
     else:
@@ -530,20 +530,6 @@ def render_camera(scene: sc.Scene, cam: dict, rot: np.ndarray, centre: np.ndarra
     return out, sample_depth(scene, ids, Kc, rot, centre, map_x, map_y)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x)
-    return x
-
-
 def _street(rig: dict, frames: int, scene_seed: int, look: dict | None) -> tuple[sc.Scene, dict]:
     """The street of a rig, long enough for any path its ranges allow."""
     r = rig["ranges"]
@@ -561,7 +547,7 @@ def truth_of(rig: dict, frames: list[dict], preset: str, seed: int, index: int, 
     relative = {"fx": left["fx"], "fy": left["fy"], "px": left["px"], "py": left["py"], "b": float(np.linalg.norm(t)),
                 "tx": t[0], "ty": t[1], "tz": t[2], "pitch": rig["pitch"], "yaw": rig["yaw"], "roll": rig["roll"]}
     moved = sorted({m for f in frames for m in f["moved"]})
-    return _jsonable({"preset": preset, "seed": seed, "index": index, "width": rig["width"], "height": rig["height"],
+    return ap.jsonable({"preset": preset, "seed": seed, "index": index, "width": rig["width"], "height": rig["height"],
                       **cams, "R": R, "T": T, "rig": relative, "motion": rig["motion"], "moved": moved,
                       "frames": frames, "scene": scene_info, "sampled": rig})
 

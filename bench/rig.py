@@ -3,15 +3,19 @@ as a test:
 
     .venv/bin/python bench/rig.py [--presets parallel,moving,narrow,general] [--rigs 6] [--frames 10]
                                   [--width 320 --height 240] [--seed 1000] [--motion auto] [--out DIR]
-                                  [--skip-pycolmap] [--threads 1]
+                                  [--distortion auto|off|k1|k1k2] [--skip-pycolmap] [--threads 1]
 
 Renders --rigs rigs of --frames frames per preset (pipeline/synth/rig.py's write_rig, supersample 1, render seed
 --seed: 1000 and up are held out, the tests and the tuning used 0-200) into --out (default a temporary folder,
 removed at the end; a given --out is kept, and a rig already there with the same preset, seed, size and frames is
 reused), then calibrates every rig by:
-- rig: the product's rig mode, exactly `pipeline calibrate --rig`'s path: rig.find_frames, rig.match_frames
-  (calibrate.read_image, no checks), rig.solve_rig without a prior, rig settings {"motion": --motion};
-- single: solver.solve on the first kept frame's matches alone (today's `pipeline calibrate LEFT RIGHT` geometry);
+- rig: the product's rig mode, exactly `pipeline calibrate --rig`'s path (calibrate.calibrate_rig's calls, without
+  its files): calibrate.make_config({"rig": {"motion": --motion}}), rig.find_frames, rig.match_frames
+  (calibrate.read_image, calibrate's frame check), rig.solve_rig without a prior, with calibrate's reference pixels
+  and its rig solver settings calibrate.rig_solver_config(config, --distortion) (by default the product's: radial
+  distortion "auto"; --distortion is `pipeline calibrate --distortion`);
+- single: solver.solve on the first matched frame's matches alone with calibrate's [solver] settings (distortion
+  off) and reference pixels (today's `pipeline calibrate LEFT RIGHT` geometry);
 - pycolmap (4.2.1, optional: `pip install pycolmap==4.2.1`; never a dependency): what a user would run instead,
   over all left and right images of the rig: pycolmap.extract_features (camera_mode SINGLE: ONE camera for all
   images, model SIMPLE_PINHOLE, SIMPLE_RADIAL for the distorted preset, COLMAP's own start f 1.2 x max(W, H)),
@@ -37,6 +41,7 @@ over the frames) plus its solve. Progress goes to stderr; "rigs" lists every rig
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import shutil
@@ -120,28 +125,37 @@ def constant_row(truth: dict, fx: float) -> dict:
     return row
 
 
-def run_rig_mode(folder: Path, motion: str, truth: dict) -> tuple[dict, dict, dict]:
-    """(rig row, single row, report summary): the product's rig path, then the first kept frame alone."""
+def run_rig_mode(folder: Path, motion: str, truth: dict, distortion: str | None = None) -> tuple[dict, dict, dict]:
+    """(rig row, single row, report summary): the product's rig path (calibrate.calibrate_rig's calls, without its
+    files), then the first matched frame alone (calibrate_pair's solve)."""
+    config = calibrate.make_config({"rig": {"motion": motion}})
+    stages = rig.make_config(config["rig"])
+    width, height = truth["width"], truth["height"]
+    refs = [((width - 1) * u, (height - 1) * v) for u, v in config["reference_pixels"]]
     start = time.perf_counter()
     frames = rig.find_frames(folder)
-    cfg = rig.make_config({"motion": motion})
-    matched, rejects = rig.match_frames(frames, calibrate.read_image, lambda l, r, f: None, cfg, {}, False)
+    matched, rejects = rig.match_frames(frames, calibrate.read_image, calibrate._frame_check(config), stages,
+                                        config["matching"], False)
     matching_s = time.perf_counter() - start
     if not matched:
         raise RuntimeError(f"{folder}: every frame rejected: {rejects}")
-    result, report = rig.solve_rig(matched, None, None, {}, {}, cfg)
+    result, report = rig.solve_rig(matched, None, refs, calibrate.rig_solver_config(config, distortion),
+                                   config["matching"], stages, False)
     rig_s = time.perf_counter() - start
     row = solver_row(result, truth, rig_s)
     motion_report = report.get("motion") or {}
     fx_true = truth["rig"]["fx"]
     row.update({"frames_fitted": len(report["frames"]), "frames_rejected": len(rejects) + len(report["rejects"]),
+                "rejects": [r["kind"] for r in rejects + report["rejects"]],
+                "distortion_fitted": bool(result.distortion.get("fitted", False)),
+                "k1_left": result.distortion["left"][0],
                 "motion_pairs": int(motion_report.get("pairs", 0)),
                 "motion_closed": bool(motion_report.get("closed", False)),
                 "motion_f": motion_report.get("f"),
                 "motion_f_rel_pct": (100.0 * (motion_report["f"] - fx_true) / fx_true
                                      if motion_report.get("f") is not None else None)})
     start = time.perf_counter()
-    single = solver.solve(matched[0].matches)
+    single = solver.solve(matched[0].matches, None, refs, config["solver"])
     single_s = matching_s / len(frames) + (time.perf_counter() - start)
     srow = solver_row(single, truth, single_s)
     srow["frame"] = matched[0].frame.name
@@ -248,11 +262,11 @@ def summarise(rows: list, frames: int) -> dict:
            "share_model_prior": float(np.mean([r.get("model") == "prior" for r in rows])) if rows else None,
            "seconds_per_rig": _stat([r["seconds"] for r in rows], np.mean)}
     out["seconds_per_frame"] = out["seconds_per_rig"] / frames if out["seconds_per_rig"] is not None else None
-    if rows and "motion_pairs" in rows[0]:
-        out["motion"] = {"share_with_pairs": float(np.mean([r["motion_pairs"] > 0 for r in rows])),
-                         "share_closed": float(np.mean([r["motion_closed"] for r in rows])),
+    if any("motion_pairs" in r for r in rows):
+        out["motion"] = {"share_with_pairs": float(np.mean([r.get("motion_pairs", 0) > 0 for r in rows])),
+                         "share_closed": float(np.mean([r.get("motion_closed", False) for r in rows])),
                          "f_abs_rel_error_pct_median": _stat([abs(r["motion_f_rel_pct"]) for r in rows
-                                                              if r["motion_f_rel_pct"] is not None], np.median)}
+                                                              if r.get("motion_f_rel_pct") is not None], np.median)}
     return out
 
 
@@ -271,15 +285,20 @@ def _clean(x):
 
 
 def code_state() -> dict:
-    """The checkout this run imported: its commit and the files of model/ and pipeline/ that differ from it."""
+    """The checkout this run imported: its commit, the files of model/ and pipeline/ that differ from it, and a
+    digest of those folders' .py files as read at the start (two runs with one digest ran the same product code)."""
+    digest = hashlib.sha256()
+    for path in sorted(p for folder in ("model", "pipeline") for p in (ROOT / folder).rglob("*.py")):
+        digest.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
     try:
         commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
                                 check=True).stdout.strip()
         status = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", "model", "pipeline"],
                                 capture_output=True, text=True, check=True).stdout.splitlines()
     except (OSError, subprocess.CalledProcessError):
-        return {"root": str(ROOT), "commit": None}
-    return {"root": str(ROOT), "commit": commit, "modified": [line[3:] for line in status]}
+        return {"root": str(ROOT), "commit": None, "sources_sha256": digest.hexdigest()[:16]}
+    return {"root": str(ROOT), "commit": commit, "modified": [line[3:] for line in status],
+            "sources_sha256": digest.hexdigest()[:16]}
 
 
 def main(argv=None) -> int:
@@ -293,6 +312,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=1000,
                         help="render seed (default 1000; held out: the tests and the tuning used 0-200)")
     parser.add_argument("--motion", choices=rig.MOTION_MODES, default="auto", help="rig mode's motion setting")
+    parser.add_argument("--distortion", choices=("auto", *solver.DISTORTION_MODES),
+                        help="rig mode's lens distortion, as pipeline calibrate --distortion (default: the product's, "
+                             "auto)")
     parser.add_argument("--out", type=Path, help="folder of the renders, kept (default a temporary one, removed)")
     parser.add_argument("--skip-pycolmap", action="store_true", help="leave pycolmap out")
     parser.add_argument("--threads", type=int, default=1, help="threads of torch, OpenCV and pycolmap (default 1)")
@@ -321,7 +343,11 @@ def main(argv=None) -> int:
                 render_s += time.perf_counter() - start
                 truth = json.loads((folder / "truth.json").read_text())
                 got = {}
-                got["rig"], got["single"], kept = run_rig_mode(folder, args.motion, truth)
+                try:
+                    got["rig"], got["single"], kept = run_rig_mode(folder, args.motion, truth, args.distortion)
+                except Exception as err:   # noqa: BLE001 - a crash of the product on one rig is its failure there
+                    failed = {"failed": True, "reason": f"{type(err).__name__}: {err}", "seconds": 0.0}
+                    got["rig"], got["single"], kept = dict(failed), dict(failed), {"kept": 0, "frames": None}
                 if pycolmap is not None:
                     try:
                         got["pycolmap"] = run_pycolmap(pycolmap, folder, out / "colmap" / preset / folder.name,
@@ -348,7 +374,9 @@ def main(argv=None) -> int:
     summary["all"] = {m: summarise([r for p in presets for r in rows[p][m]], args.frames)
                       for m in METHODS if any(rows[p][m] for p in presets)}
     result = {"presets": presets, "rigs_per_preset": args.rigs, "frames": args.frames,
-              "size": [args.width, args.height], "seed": args.seed, "motion": args.motion, "threads": args.threads,
+              "size": [args.width, args.height], "seed": args.seed, "motion": args.motion,
+              "distortion": calibrate.rig_solver_config(calibrate.make_config({}), args.distortion)["distortion"],
+              "threads": args.threads,
               "pycolmap": why_not or f"run: pycolmap {pycolmap.__version__}, extract_features (camera_mode SINGLE, "
                                      "SIMPLE_PINHOLE; SIMPLE_RADIAL for distorted), match_exhaustive, "
                                      "incremental_mapping (largest model)",

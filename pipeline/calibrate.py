@@ -71,8 +71,6 @@ DEFAULTS = {
     "matching": {},                                   # overrides of pipeline/matching.py's DEFAULTS
     "solver": {},                                     # overrides of model/solver/config.py's DEFAULTS
     "rig": {},                                        # overrides of pipeline/rig.py's DEFAULTS (rig mode)
-    "rig_solver": {"distortion": "auto"},             # rig mode's solver settings under [solver]'s: its frames
-                                                      # reach the corners, so the lens's k1 is fitted where it pays
     "max_video_frames": 600,                          # rig mode: frames read at most from two videos
 }
 
@@ -379,8 +377,9 @@ def _frame_check(config: dict):
 
 
 def rig_solver_config(config: dict, distortion: str | None) -> dict:
-    """Rig mode's solver settings: rig_solver's, then [solver]'s, then --distortion."""
-    return {**config["rig_solver"], **config["solver"], **({"distortion": distortion} if distortion else {})}
+    """Rig mode's solver settings: [solver]'s, then --distortion. auto is not the default: on 6 of 12 rendered
+    undistorted rigs it fitted a pincushion lens (k1 up to +0.44) that took f 17-45 % off (docs/rig.md)."""
+    return {**config["solver"], **({"distortion": distortion} if distortion else {})}
 
 
 def calibrate_rig(frames: list, out: Path, run: Path | None, config: dict, progress: bool = True,
@@ -455,7 +454,6 @@ def make_config(overrides: dict) -> dict:
     try:
         matching.make_config(config["matching"])
         solver.make_config(config["solver"])
-        solver.make_config(config["rig_solver"])
         rig.make_config(config["rig"])
     except ValueError as err:
         raise CalibrateError(str(err)) from err
@@ -510,7 +508,7 @@ def build_parser():
     modes.add_argument("--every", type=int, default=10, help="videos: every N-th frame (default 10)")
     parser.add_argument("--distortion", choices=("auto", *solver.DISTORTION_MODES),
                         help="radial lens distortion per camera: off (held at 0), k1, k1k2, or auto (k1 where the "
-                             "matches reach the outer image and it pays); default off for a pair, auto for a rig")
+                             "matches reach the outer image and it pays: check the result, docs/rig.md); default off")
     parser.add_argument("--allow-prior-only", action="store_true",
                         help="write a pair with no geometric fit as its prior alone, flagged prior_only (otherwise "
                              "it is rejected: no_geometric_fit)")

@@ -68,7 +68,7 @@ DEFAULTS = {
     "start_keep": 2,               # the best this many of them on every match
     "distortion": "off",           # radial lens distortion per camera: off (held at 0, flag distortion_fixed), auto
                                    # (k1, k2 where the matches reach the outer image and they pay their BIC price),
-                                   # k1, k1k2; rig mode's default is auto (its frames reach the corners)
+                                   # k1, k1k2 (auto over-fits: docs/rig.md)
     "distortion_outer": 40,        # auto: at least this many matches in each image beyond OUTER_RADIUS of the way
                                    # from the centre to the corners
     "d_neighbours": 24,            # triangulated inliers nearest to a reference pixel that give its d

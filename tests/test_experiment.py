@@ -28,6 +28,7 @@ daimler_height = 64
 """
 
 
+@pytest.mark.slow   # minutes on 2 cores: the suite exceeded 10 minutes (1075 s at 12cc925); run by hand (make test-slow)
 def test_micro_budget_ablation_writes_every_table_and_figure(tmp_path):
     recipe_path = tmp_path / "micro.toml"
     recipe_path.write_text(MICRO)

@@ -53,6 +53,7 @@ def kill_all(pids: list[int]) -> None:
             pass
 
 
+@pytest.mark.slow   # minutes on 2 cores: the suite exceeded 10 minutes (1075 s at 12cc925); run by hand (make test-slow)
 def test_a_training_with_workers_leaves_no_process_when_it_ends(shards, tmp_path):
     with open(tmp_path / "stderr.txt", "w") as stderr:
         proc, tag = start_training(shards, tmp_path / "run", epochs=2, stderr=stderr)

@@ -54,6 +54,7 @@ def test_synth_on_a_terminal_draws_a_bar(tmp_path):
     assert "\r" in text and "synth cvgl" in text and "100%" in text and "6/6" in text, text
 
 
+@pytest.mark.slow   # minutes on 2 cores: the suite exceeded 10 minutes (1075 s at 12cc925); run by hand (make test-slow)
 def test_training_epochs_in_a_log_file(shards_cvgl, tmp_path):
     """stderr to a file: one line per epoch (with its throughput), no carriage returns."""
     log = tmp_path / "train.log"

@@ -54,6 +54,7 @@ def train_count(shards: Path) -> int:
     return json.loads((shards / "manifest.json").read_text())["splits"]["train"]["samples"]
 
 
+@pytest.mark.slow   # minutes on 2 cores: the suite exceeded 10 minutes (1075 s at 12cc925); run by hand (make test-slow)
 def test_overfits_a_few_hundred_samples(shards, tmp_path):
     _, rows = run(shards, tmp_path / "overfit", loss="baseline", epochs=20, val_split="", **PAPER_NETWORK)
     first, last = rows[0]["train/cam"], rows[-1]["train/cam"]
@@ -62,7 +63,8 @@ def test_overfits_a_few_hundred_samples(shards, tmp_path):
     assert last < 0.25 * first and last < 0.2, (first, last)   # normalised MAE: from ~0.8 (a constant)
 
 
-@pytest.mark.parametrize("loss", LOSSES)
+@pytest.mark.parametrize("loss", [pytest.param(loss, marks=() if loss == "baseline" else pytest.mark.slow)
+                                  for loss in LOSSES])   # one variant in CI (the suite's 10 minutes), all by hand
 def test_every_loss_variant_beats_the_constant_predictor(shards, tmp_path, loss, record_property):
     """The paper's late fusion on 180 rigs learns fx and θp; b needs the parallax branch and about a thousand rigs
     (the slow test below, at the demo's budget). At 6 epochs measured at 0.68-0.81 of the constant's fx MAE and
@@ -110,6 +112,7 @@ def torchrun_train(shards_arg: str, out: Path, tmp_path: Path, *extra: str) -> s
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow   # minutes on 2 cores: the suite exceeded 10 minutes (1075 s at 12cc925); run by hand (make test-slow)
 def test_torchrun_two_ranks_uneven_shards(shards, tmp_path):
     """Shards of 25, 25 and 5 samples on two ranks: rank 1 runs short and repeats, nobody hangs."""
     sizes = [s["samples"] for s in json.loads((shards / "manifest.json").read_text())["splits"]["train"]["shards"]]
@@ -127,6 +130,7 @@ def test_torchrun_two_ranks_uneven_shards(shards, tmp_path):
     assert rows[0]["train_samples"] == 18 * batches and (out / "last.pt").exists()
 
 
+@pytest.mark.slow   # minutes on 2 cores: the suite exceeded 10 minutes (1075 s at 12cc925); run by hand (make test-slow)
 def test_torchrun_fewer_shards_than_ranks_splits_by_sample(shards, tmp_path):
     out = tmp_path / "one"
     r = torchrun_train(str(shards / "cvgl-train-000000.tar"), out, tmp_path, "--batch-size", "5")
@@ -235,6 +239,7 @@ def _no_shuffle(tmp_path: Path) -> Path:
     return recipe
 
 
+@pytest.mark.slow   # minutes on 2 cores: the suite exceeded 10 minutes (1075 s at 12cc925); run by hand (make test-slow)
 def test_killed_after_epoch_one_resumes_to_the_same_weights(shards, tmp_path):
     common = dict(epochs=3, max_batches=3, loss="ugcl-vp-wc-r", weighting="sigmoid")
     run(shards, tmp_path / "straight", **common)

@@ -170,6 +170,7 @@ def test_calibration_scores_give_fx_nmae_and_its_correlation(tmp_path):
     assert table.loc["hybrid", "r(fx)"] == pytest.approx(pd.Series(gt_fx).corr(pd.Series(pred_fx)))
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (1b3bf77 still ran over); run by hand (make test-slow)
 def test_rendered_daimler_rig_is_rectified_f_from_the_prior(tmp_path):
     from pipeline.synth.daimler import write_daimler
     write_daimler(tmp_path / "raw", 1, seed=4, width=480, height=240)

@@ -33,6 +33,7 @@ def test_unknown_recipe_keys_are_errors(tmp_path):
         demo.load_recipe(bad)
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (1b3bf77 still ran over); run by hand (make test-slow)
 def test_small_demo_runs_end_to_end(tmp_path):
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "demo", "--out", str(tmp_path), "--episodes", "4",
                         "--frames", "2", "--epochs", "1"], capture_output=True, text=True)

@@ -188,6 +188,7 @@ def test_eval_refuses_the_split_that_chose_the_checkpoint(trained, tmp_path):
     assert not (tmp_path / "predictions.parquet").exists()
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (1b3bf77 still ran over); run by hand (make test-slow)
 def test_a_model_refuses_shards_of_another_size(trained, tmp_path):
     """A 48 px model on 32 px shards would predict K at the wrong scale with exit 0: eval and review refuse."""
     ingest.ingest("cvgl", trained / "raw", tmp_path / "s32", ingest.make_config({"size": 32, "shard_size": 8}),

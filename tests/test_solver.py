@@ -201,6 +201,7 @@ def test_d_of_a_road_pixel_from_triangulated_road_points():
     assert abs(r.params["d"] - d_true) < 4 * r.sigma["d"]
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (1b3bf77 still ran over); run by hand (make test-slow)
 def test_a_scene_that_is_mostly_one_plane_is_flagged():
     """Road points only: f, R and t are a one-parameter family there (the flag); road and walls: no flag."""
     f, pitch, t = 230.0, 0.12, (0.4, -0.5, 0.2)

@@ -377,6 +377,7 @@ def test_rerun_resumes_byte_identical(bad_tree, tmp_path):
     assert tree_bytes(tmp_path / "b") == before
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (703 s at 1b3bf77); run by hand (make test-slow)
 def test_cli_errors_name_the_path(tmp_path):
     run = lambda *a: subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "daimler", *a],
                                     capture_output=True, text=True)

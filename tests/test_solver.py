@@ -499,6 +499,7 @@ def test_sigma_is_at_least_the_delete_a_block_jackknifes(seed):
     assert reported.params == posterior.params
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (703 s at 1b3bf77); run by hand (make test-slow)
 def test_a_fit_far_outside_the_priors_f_takes_the_priors_f_and_its_sigma():
     """Matches that fix f = 220 against a prior of 110 +- 11 (6.9 sigma in log f): prior_conflict. f is the
     prior's; R, t are fitted at it, and f's sigma carried into them, as solves with f pinned at 110 and at
@@ -578,6 +579,7 @@ def test_distortion_held_at_zero_is_flagged(general):
         assert calibrate.to_calibration(r, SIZE, [(10.0, 40.0)]).distortion is None
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (703 s at 1b3bf77); run by hand (make test-slow)
 def test_auto_distortion_fits_a_wide_barrel_lens_and_leaves_a_pinhole_alone():
     """auto: a wide rig (f = 220 px, FoV 72 deg) with k1 -0.2 / -0.1 gets both lenses (measured fx 0.8 % off, k1
     within 0.015; held at 0: fx 26 % off); an undistorted rig's fit is exactly the one without a lens model (BIC's

@@ -202,6 +202,7 @@ def test_training_with_defaults_never_reads_test(shards, tmp_path, monkeypatch):
     assert state["trained_on"]["image_size"] == [SIZE, SIZE] and state["trained_on"]["dataset"] == "cvgl"
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (703 s at 1b3bf77); run by hand (make test-slow)
 def test_without_a_val_split_training_holds_out_train_rigs(shards, tmp_path, monkeypatch):
     two = tmp_path / "two"
     ingest.ingest("cvgl", shards.parent / "raw", two, ingest.make_config({"size": SIZE, "shard_size": 25,
@@ -301,6 +302,7 @@ def test_clear_errors(shards, tmp_path):
     assert r.returncode == 2 and str(tmp_path / "none") in r.stderr
 
 
+@pytest.mark.slow   # the suite's 10 minutes on 2 cores (703 s at 1b3bf77); run by hand (make test-slow)
 def test_every_run_plots_its_curves_each_epoch(shards, tmp_path):
     """curves.png: a decodable figure of sensible size, redrawn when an epoch ends (here: on resume)."""
     out = tmp_path / "run"

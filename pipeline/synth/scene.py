@@ -221,6 +221,7 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
     style: a concrete style (the keys of TOWN_STYLES, plus the optional colour and
     lighting keys that appearance.draw adds) used instead of TOWN_STYLES[town]:
     a randomised or held-out episode's. Without it the town must be in TOWN_STYLES.
+    The steps draw from one generator in a fixed order (a seed's street is the same street).
     """
     if style is None:
         if town not in TOWN_STYLES:
@@ -228,22 +229,30 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
                              f"{sorted(HELDOUT_STYLES)}, needs the style that appearance.draw gives it)")
         style = TOWN_STYLES[town]
     st = style
-    line_color = st.get("line_color", (235, 235, 235))
     car_colors = st.get("car_colors", CAR_COLORS)
     rng = np.random.default_rng(seed)
     b = _Builder()
     x_lo, x_hi = x_range
     half = st["lanes"] * st["lane_width"] / 2 + st["median"] / 2 + PARKING_LANE
     sidewalk = rng.uniform(*st["sidewalk"])
-    # the ground: road (with painted lines, textured in render.shade) and yards beyond
+    markings = _road(b, st, half, x_lo, x_hi)
+    for side in (-1, 1):
+        _street_side(b, rng, st, side, half, sidewalk, x_range, car_colors)
+    _far_end_and_traffic(b, rng, st, x_hi, car_colors)
+    return b.build(dict(st, town=town), seed, road_half_width=half, markings=markings)
+
+
+def _road(b: _Builder, st: dict, half: float, x_lo: float, x_hi: float) -> list:
+    """The ground (road and yards), the median where there is one; returns the painted lines (y, width, dashed,
+    colour) that render.shade draws on the road."""
+    line_color = st.get("line_color", (235, 235, 235))
     b.quad([(x_lo - 200, -400, 0), (x_hi + 200, -400, 0), (x_hi + 200, 400, 0), (x_lo - 200, 400, 0)], (0, 0, 1),
            GROUND, st["yard"],
            tex_s=(1, 0, 0))
     markings = []
-    lanes_per_side = st["lanes"] // 2
     for side in (-1, 1):
         markings.append((side * (half - PARKING_LANE), 0.15, False, line_color))  # edge lines
-        for k in range(1, lanes_per_side):
+        for k in range(1, st["lanes"] // 2):
             markings.append((side * (st["median"] / 2 + k * st["lane_width"]), 0.15, True, line_color))
     if st["median"] == 0:
         dashed = st.get("center_dashed", st["style"] != "downtown")
@@ -256,56 +265,69 @@ def build_scene(town: str, seed: int, x_range: tuple[float, float] = (-20.0, 250
               faces=("+y", "-y"))
         b.box((x_lo, -st["median"] / 2 + 0.2, 0), (x_hi, st["median"] / 2 - 0.2, 0.21), GRASS, (70, 120, 50),
               faces=("+z",))
-    for side in (-1, 1):
-        inner, outer = half, half + sidewalk
-        ys = sorted((side * inner, side * outer))
-        b.box((x_lo, ys[0], 0), (x_hi, ys[1], 0.15), SIDEWALK, st.get("sidewalk_color", (150, 148, 142)),
-              faces=("+z", "-y" if side > 0 else "+y"), param=(rng.uniform(0.4, 0.8), 0.0))
-        # buildings
-        x = x_lo
-        while x < x_hi:
-            blen = rng.uniform(*st["building_length"])
-            setback = rng.uniform(*st["setback"])
-            depth = rng.uniform(10.0, 20.0)
-            height = rng.uniform(*st["building_height"])
-            front = outer + setback
-            ys = sorted((side * front, side * (front + depth)))
-            color = np.array(st["facade_colors"][rng.integers(len(st["facade_colors"]))]) * rng.uniform(0.85, 1.1)
-            spacing = rng.uniform(*st["window_spacing"])
-            face_street = "-y" if side > 0 else "+y"
-            b.box((x, ys[0], 0), (x + blen, ys[1], height), {face_street: FACADE, "+x": FACADE, "-x": FACADE,
-                                                             "+z": ROOF}, np.clip(color, 0, 255),
-                  faces=(face_street, "+x", "-x", "+z"), param=(spacing, st["floor_height"]))
-            x += blen + rng.uniform(*st["building_gap"])
-        # parked cars along the curb, street lights and trees on the sidewalk
-        for cx in _spaced(rng, x_lo, x_hi, st["parked_car_spacing"]):
-            _car(b, rng, cx, side * (half - PARKING_LANE / 2), heading_sign=-side, colors=car_colors)
-        for px in _spaced(rng, x_lo, x_hi, st["pole_spacing"]):
-            py = side * (inner + 0.5)
-            b.box((px - 0.1, py - 0.1, 0.15), (px + 0.1, py + 0.1, 7.0), POLE, (90, 92, 95))
-            arm_end = py - side * 1.8
-            ys = sorted((py, arm_end))
-            b.box((px - 0.08, ys[0], 6.8), (px + 0.08, ys[1], 7.0), POLE, (90, 92, 95))
-            b.box((px - 0.3, arm_end - 0.2, 6.6), (px + 0.3, arm_end + 0.2, 6.8), POLE, (230, 230, 200))
-        if st["tree_spacing"] is not None:
-            for tx in _spaced(rng, x_lo, x_hi, st["tree_spacing"]):
-                ty = side * (outer - 0.9)
-                trunk_h = rng.uniform(2.0, 3.5)
-                b.box((tx - 0.15, ty - 0.15, 0.15), (tx + 0.15, ty + 0.15, trunk_h), TRUNK, (90, 60, 35))
-                r = rng.uniform(1.2, 2.2)
-                green = np.array((60, 110, 45)) * rng.uniform(0.7, 1.2)
-                b.box((tx - r, ty - r, trunk_h), (tx + r, ty + r, trunk_h + rng.uniform(1.8, 3.5)), FOLIAGE,
-                      np.clip(green, 0, 255))
-    # the far end of the street: a row of buildings across it
+    return markings
+
+
+def _street_side(b: _Builder, rng: np.random.Generator, st: dict, side: int, half: float, sidewalk: float,
+                 x_range: tuple, car_colors) -> None:
+    """One side of the street (side -1: right, +1: left): its sidewalk, buildings, parked cars, street lights
+    and trees."""
+    x_lo, x_hi = x_range
+    inner, outer = half, half + sidewalk
+    ys = sorted((side * inner, side * outer))
+    b.box((x_lo, ys[0], 0), (x_hi, ys[1], 0.15), SIDEWALK, st.get("sidewalk_color", (150, 148, 142)),
+          faces=("+z", "-y" if side > 0 else "+y"), param=(rng.uniform(0.4, 0.8), 0.0))
+    _buildings(b, rng, st, side, outer, x_lo, x_hi)
+    for cx in _spaced(rng, x_lo, x_hi, st["parked_car_spacing"]):
+        _car(b, rng, cx, side * (half - PARKING_LANE / 2), heading_sign=-side, colors=car_colors)
+    for px in _spaced(rng, x_lo, x_hi, st["pole_spacing"]):
+        py = side * (inner + 0.5)
+        b.box((px - 0.1, py - 0.1, 0.15), (px + 0.1, py + 0.1, 7.0), POLE, (90, 92, 95))
+        arm_end = py - side * 1.8
+        ys = sorted((py, arm_end))
+        b.box((px - 0.08, ys[0], 6.8), (px + 0.08, ys[1], 7.0), POLE, (90, 92, 95))
+        b.box((px - 0.3, arm_end - 0.2, 6.6), (px + 0.3, arm_end + 0.2, 6.8), POLE, (230, 230, 200))
+    if st["tree_spacing"] is not None:
+        for tx in _spaced(rng, x_lo, x_hi, st["tree_spacing"]):
+            ty = side * (outer - 0.9)
+            trunk_h = rng.uniform(2.0, 3.5)
+            b.box((tx - 0.15, ty - 0.15, 0.15), (tx + 0.15, ty + 0.15, trunk_h), TRUNK, (90, 60, 35))
+            r = rng.uniform(1.2, 2.2)
+            green = np.array((60, 110, 45)) * rng.uniform(0.7, 1.2)
+            b.box((tx - r, ty - r, trunk_h), (tx + r, ty + r, trunk_h + rng.uniform(1.8, 3.5)), FOLIAGE,
+                  np.clip(green, 0, 255))
+
+
+def _buildings(b: _Builder, rng: np.random.Generator, st: dict, side: int, outer: float, x_lo: float,
+               x_hi: float) -> None:
+    """The row of buildings behind one sidewalk (outer: its far edge's |y|), set back, with gaps."""
+    x = x_lo
+    while x < x_hi:
+        blen = rng.uniform(*st["building_length"])
+        setback = rng.uniform(*st["setback"])
+        depth = rng.uniform(10.0, 20.0)
+        height = rng.uniform(*st["building_height"])
+        front = outer + setback
+        ys = sorted((side * front, side * (front + depth)))
+        color = np.array(st["facade_colors"][rng.integers(len(st["facade_colors"]))]) * rng.uniform(0.85, 1.1)
+        spacing = rng.uniform(*st["window_spacing"])
+        face_street = "-y" if side > 0 else "+y"
+        b.box((x, ys[0], 0), (x + blen, ys[1], height), {face_street: FACADE, "+x": FACADE, "-x": FACADE,
+                                                         "+z": ROOF}, np.clip(color, 0, 255),
+              faces=(face_street, "+x", "-x", "+z"), param=(spacing, st["floor_height"]))
+        x += blen + rng.uniform(*st["building_gap"])
+
+
+def _far_end_and_traffic(b: _Builder, rng: np.random.Generator, st: dict, x_hi: float, car_colors) -> None:
+    """The row of buildings across the far end of the street, and traffic standing in the lanes (never in the
+    rig's lane: rig_lateral)."""
     end_color = np.array(st["facade_colors"][rng.integers(len(st["facade_colors"]))])
     b.box((x_hi, -150, 0), (x_hi + 15, 150, rng.uniform(15, 30)), {"-x": FACADE, "+z": ROOF}, end_color,
           faces=("-x", "+z"), param=(rng.uniform(*st["window_spacing"]), st["floor_height"]))
-    # traffic standing in the lanes (never in the rig's lane: rig_lateral)
     lane_centres = [s * (st["median"] / 2 + (k + 0.5) * st["lane_width"]) for s in (-1, 1)
-                    for k in range(lanes_per_side) if (s, k) != (-1, 0)]
+                    for k in range(st["lanes"] // 2) if (s, k) != (-1, 0)]
     for _ in range(st["lane_cars"]):
         _car(b, rng, rng.uniform(20, x_hi - 20), lane_centres[rng.integers(len(lane_centres))], colors=car_colors)
-    return b.build(dict(st, town=town), seed, road_half_width=half, markings=markings)
 
 
 def rig_lateral(scene: Scene) -> float:

@@ -108,7 +108,7 @@ def partner(rel: Path) -> Path | None:
 
 
 def _safe(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "pair"
+    return rig.safe_name(text, "pair")
 
 
 def find_pairs(inputs: list[str]) -> list[Pair]:

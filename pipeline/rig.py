@@ -91,8 +91,10 @@ def _partner_name(name: str) -> str | None:
     return None
 
 
-def _safe(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "frame"
+def safe_name(text: str, fallback: str) -> str:
+    """text as a name for a folder or a row: [A-Za-z0-9_.-], runs of anything else one "_" (empty: fallback).
+    One rule for calibrate's pairs and rig mode's frames."""
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or fallback
 
 
 def find_frames(root: Path) -> list[Frame]:
@@ -114,7 +116,7 @@ def find_frames(root: Path) -> list[Frame]:
                     seen.update((left, right))
                     stems = [*parts[:-1], Path(parts[-1]).stem]
                     name = "_".join(p for p in (*stems[:i], _TOKEN_WORD.sub("", stems[i]), *stems[i + 1:]) if p)
-                    frames.append(Frame(_safe(name), left, right))
+                    frames.append(Frame(safe_name(name, "frame"), left, right))
                     break
     if not frames:
         raise FileNotFoundError(f"{root}: no stereo frames found (pair folders with left/right, im0/im1, cam0/cam1 "
@@ -128,7 +130,7 @@ def glob_frames(left: str, right: str) -> list[Frame]:
     if not lefts or len(lefts) != len(rights):
         raise FileNotFoundError(f"--left {left!r} matches {len(lefts)} files, --right {right!r} {len(rights)}: "
                                 "need the same number, at least one")
-    return [Frame(_safe(Path(a).stem), Path(a), Path(b)) for a, b in zip(lefts, rights)]
+    return [Frame(safe_name(Path(a).stem, "frame"), Path(a), Path(b)) for a, b in zip(lefts, rights)]
 
 
 def video_frames(left: Path, right: Path, every: int, limit: int) -> list[Frame]:

@@ -596,8 +596,9 @@ def skew(v: Tensor) -> Tensor:
 def axis_angle_to_rotation(w: Tensor) -> Tensor:
     """Rotation matrices exp([w]x) of rotation vectors (axis times angle, radians; cv2.Rodrigues' convention).
 
-    torch.linalg.matrix_exp is exact at w = 0 and differentiable in forward and reverse mode, which the solver's
-    Jacobians (torch.func.jacfwd) need; a hand-written Rodrigues formula needs a series branch there.
+    Rodrigues' formula R = I + A [w]x + B [w]x^2 (A = sin t / t, B = (1 - cos t) / t^2, t = |w|), with their
+    Taylor series below t = 1e-4 so that the value and both autograd modes are exact and finite at w = 0.
+    torch.linalg.matrix_exp gives the same but its first call imports torch._dynamo (3 s of every calibrate).
 
     Args:
         w: (B,3) rotation vectors.
@@ -605,7 +606,14 @@ def axis_angle_to_rotation(w: Tensor) -> Tensor:
         R: (B,3,3).
     """
     _require(w.dim() == 2 and w.shape[-1] == 3, "w must be (B,3)", w)
-    return torch.linalg.matrix_exp(skew(w))
+    t2 = (w * w).sum(-1)
+    small = t2 < 1e-8
+    t = torch.sqrt(torch.where(small, torch.ones_like(t2), t2))       # no sqrt(0): its derivative is infinite
+    A = torch.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, torch.sin(t) / t)
+    B = torch.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, (1.0 - torch.cos(t)) / (t * t))
+    K = skew(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand_as(K)
+    return eye + A[:, None, None] * K + B[:, None, None] * (K @ K)
 
 
 def rotation_to_axis_angle(R: Tensor) -> Tensor:
@@ -709,10 +717,10 @@ def sampson_distance(F: Tensor, x1: Tensor, x2: Tensor, eps: float = 1e-18) -> T
     _require(F.dim() == 3 and F.shape[-2:] == (3, 3) and x1.dim() == 3 and x1.shape == x2.shape
              and x1.shape[0] == F.shape[0] and x1.shape[-1] == 2,
              f"F must be (B,3,3) and x1, x2 (B,N,2); x2 {tuple(x2.shape)}", x1)
-    h1, h2 = _homogeneous(x1), _homogeneous(x2)
-    f_x1 = h1 @ F.transpose(-1, -2)                                      # epipolar lines in image 2
-    ft_x2 = h2 @ F                                                       # epipolar lines in image 1
-    numerator = (h2 * f_x1).sum(-1)
+    # F [x1; 1] and F^T [x2; 1] without building the homogeneous points (a third of the time in the solver's batches)
+    f_x1 = x1 @ F[..., :2].transpose(-1, -2) + F[..., 2].unsqueeze(-2)  # epipolar lines in image 2
+    ft_x2 = x2 @ F[:, :2, :] + F[:, 2, :].unsqueeze(-2)                # epipolar lines in image 1
+    numerator = (x2 * f_x1[..., :2]).sum(-1) + f_x1[..., 2]
     denominator = f_x1[..., 0] ** 2 + f_x1[..., 1] ** 2 + ft_x2[..., 0] ** 2 + ft_x2[..., 1] ** 2
     return numerator / torch.sqrt(denominator.clamp_min(eps))
 

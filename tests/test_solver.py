@@ -592,3 +592,22 @@ def test_auto_distortion_fits_a_wide_barrel_lens_and_leaves_a_pinhole_alone():
     plain = solver.solve(synthetic_matches(seed=1), config=fast)
     held = solver.solve(synthetic_matches(seed=1), config={**fast, "distortion": "off"})
     assert plain.flags["distortion_fixed"] and plain.params["fx"] == held.params["fx"]
+
+
+def _opencv_matches(d1: np.ndarray, d2: np.ndarray, ratio: float) -> set:
+    """The oracle: cv2.BFMatcher's two nearest neighbours, Lowe's ratio test and the mutual check."""
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    pairs = [(m.queryIdx, m.trainIdx) for m, n in matcher.knnMatch(d1, d2, k=2) if m.distance < ratio * n.distance]
+    backward = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(d2, d1, k=1)}
+    return {(i, j) for i, j in pairs if backward[j] == i}
+
+
+def test_descriptor_matches_are_opencvs_brute_force_ones(monkeypatch):
+    skimage = pytest.importorskip("skimage.data")
+    left, right, _ = skimage.stereo_motorcycle()
+    features = [matching.sift_features(matching.to_gray(image[:, :, ::-1], "image"), matching.DEFAULTS)[1]
+                for image in (left, right)]
+    monkeypatch.setattr(matching, "MATCH_BLOCK", 700)   # several blocks of rows, the last a short one
+    ours = {tuple(p) for p in matching.match_descriptors(*features, 0.8, True).tolist()}
+    assert len(features[0]) > 2000 and len(ours) > 500
+    assert ours == _opencv_matches(*features, 0.8)

@@ -13,6 +13,10 @@ from model import camera
 from model.solver.config import DISTORTION_COLUMNS, DISTORTION_NAMES, DTYPE, SIDE_SIGMA
 from model.solver.priors import _band_row, _prior_rows
 
+JACOBIAN_STEP = 1e-7   # the finite differences' step in every local parameter (log f, rad, px, l1): errors of ~1e-7
+                       # of a derivative (curvature x step; rounding 1e-16 / step), far below what LM and the
+                       # covariance notice
+
 
 @dataclass
 class _Model:
@@ -182,18 +186,30 @@ def _cost(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
 def _jacobian(state: dict, data: dict, model: _Model) -> tuple:
     """Residuals and their Jacobians w.r.t. the local parameters, (B,N,c), (B,P), (B,N,c,p), (B,P,p).
 
-    One forward-mode pass: every start is repeated p times and copy k moves along parameter k's tangent, so a
-    single torch.func.jvp gives all p columns of every start's Jacobian (the starts are independent rows of one
-    batch); vmap over jvp (jacfwd) gives the same numbers about 20x slower on the CPU.
+    Forward differences in one batch: every start is repeated p times and copy k moves by JACOBIAN_STEP along
+    parameter k's tangent. Forward-mode autograd (torch.func.jvp) gives the same columns but, with torch 2.13 on
+    the CPU, every product of a dual tensor with a plain one (each constant, each datum) goes through a Python
+    decomposition (~0.5 ms an operation): that made the Jacobians 70 % of a solve's time.
     """
     B, p = state["R"].shape[0], len(model.names)
+    rows, prior = _residuals(state, torch.zeros(B, p, dtype=DTYPE), data, model)
     repeated = {k: v.repeat_interleave(p, 0) for k, v in state.items()}
-    tangent = torch.eye(p, dtype=DTYPE).repeat(B, 1)
-    (rows, prior), (j_rows, j_prior) = torch.func.jvp(lambda d: _residuals(repeated, d, data, model),
-                                                      (torch.zeros(B * p, p, dtype=DTYPE),), (tangent,))
+    moved_rows, moved_prior = _residuals(repeated, JACOBIAN_STEP * torch.eye(p, dtype=DTYPE).repeat(B, 1), data, model)
     n, c = rows.shape[1:]
-    return (rows.view(B, p, n, c)[:, 0], prior.view(B, p, -1)[:, 0],
-            j_rows.view(B, p, n, c).permute(0, 2, 3, 1), j_prior.view(B, p, -1).transpose(-1, -2))
+    j_rows = (moved_rows.view(B, p, n, c) - rows.unsqueeze(1)) / JACOBIAN_STEP
+    j_prior = (moved_prior.view(B, p, -1) - prior.unsqueeze(1)) / JACOBIAN_STEP
+    return rows, prior, j_rows.permute(0, 2, 3, 1), j_prior.transpose(-1, -2)
+
+
+def central_jacobian(fn, z0: torch.Tensor) -> torch.Tensor:
+    """(m,k) Jacobian of fn: (k,) -> (m,) at z0 by central differences (see _jacobian: why not torch.func.jacfwd;
+    its first mixed operation also imports torch._dynamo, 3 s of a calibrate)."""
+    columns = []
+    for k in range(z0.shape[0]):
+        step = torch.zeros_like(z0)
+        step[k] = 1e-6
+        columns.append((fn(z0 + step) - fn(z0 - step)) / 2e-6)
+    return torch.stack(columns, -1)
 
 
 def _normal_equations(state: dict, data: dict, model: _Model, config: dict) -> tuple[torch.Tensor, torch.Tensor]:

@@ -7,11 +7,10 @@ import math
 
 import numpy as np
 import torch
-from torch.func import jacfwd
 
 from model import camera
 from model.solver.config import COVARIANCE_NAMES, DTYPE
-from model.solver.core import _apply, _covariance, _data_residuals, _depths
+from model.solver.core import _apply, _covariance, _data_residuals, _depths, central_jacobian
 
 
 def _plane_coefficients(uv: np.ndarray, d: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, float]:
@@ -74,7 +73,7 @@ def _other_disparity(fit: dict, plan: dict, config: dict) -> tuple[float, float]
     model, state, data = fit["model"], fit["state"], fit["data"]
     d_of = lambda z: _disparity(_apply(state, z.unsqueeze(0), model), data, plan)[0]
     zero = torch.zeros(len(model.names), dtype=DTYPE)
-    J = jacfwd(d_of)(zero)
+    J = central_jacobian(lambda z: d_of(z).unsqueeze(0), zero)[0]
     local = _covariance(state, data, model, config)[0]
     return float(d_of(zero)), float(J @ local @ J) + plan["variance"]
 

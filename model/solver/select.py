@@ -24,6 +24,9 @@ from model.solver.starts import _best, _fit_general, _fit_rotation, _on_stated_s
 # Reference pixels when the caller gives none: fractions (u / (W-1), v / (H-1)) of the right image, the ingest's
 # default targets (the road, off the image centre).
 DEFAULT_REFERENCE = ((0.3, 0.85), (0.7, 0.85))
+ROTATION_MARGIN = 0.5   # GRIC per match by which the rotation model, fitted on the starts' subsample, must lose to
+                        # the general one to be left there (its refit on every match took a third of a solve; on a
+                        # translating pair its errors are capped for most matches, GRIC 2 per match above)
 
 
 def solve(matches, prior: dict | None = None, reference_pixels=None, config: dict | None = None,
@@ -55,20 +58,27 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, f
         return prior_result(prior, width, height, {}, len(refs))
     problem = _problem(matches, x1, x2, inliers_f, prior, config, frames)
     general, side_from_order, config = _general(problem, prior, config)
-    rotation = _fit_rotation(*problem.rotation_rows(), matches.H, prior, problem.pp, problem.whitening(False), width,
-                             config, (float(torch.exp(general["state"]["log_f"][0])),
-                                      general["state"]["R"][0].numpy(), None), problem.weight[problem.rotation_set])
-    # GRIC judges both models on every tentative match (an outlier costs each model its cap)
-    noise = np.median(problem.noise)
-    scores = {"general": gric(_squared_errors(general, x1, x2), noise, 3, len(general["model"].names)),
-              "rotation": gric(_squared_errors(rotation, x1, x2), noise, 2, len(rotation["model"].names))}
-    chosen = general if scores["general"] <= scores["rotation"] else rotation
+    chosen, scores = _chosen(general, problem, matches.H, prior, config)
     chosen, profile, pinned = _observed(chosen, problem, prior, config, side_from_order)
     # judged on SIFT's matches too: the dense grid covers the road, a plane, in every street scene
     judged = inliers_f & problem.judged
     on_plane = float((judged & np.asarray(matches.inliers_h, bool)).sum() / max(judged.sum(), 1))
     return _result(chosen, prior, refs, problem.whitening(chosen["model"].translation), scores, config, started,
                    on_plane, side_from_order and chosen["model"].translation, pinned, profile, problem.size)
+
+
+def _chosen(general: dict, problem: "_Problem", H, prior: dict, config: dict) -> tuple[dict, dict]:
+    """(fit, GRIC scores): the general fit or the rotation model's (fitted here, from the general fit's f and R too),
+    whichever GRIC prefers, both judged on every tentative match (an outlier costs each model its cap)."""
+    noise = np.median(problem.noise)
+    scores = {"general": gric(_squared_errors(general, problem.x1, problem.x2), noise, 3, len(general["model"].names))}
+    score = lambda fit: gric(_squared_errors(fit, problem.x1, problem.x2), noise, 2, len(fit["model"].names))
+    start = (float(torch.exp(general["state"]["log_f"][0])), general["state"]["R"][0].numpy(), None)
+    rotation = _fit_rotation(*problem.rotation_rows(), H, prior, problem.pp, problem.whitening(False),
+                             problem.size[0], config, start, problem.weight[problem.rotation_set],
+                             lost=lambda fit: score(fit) > scores["general"] + ROTATION_MARGIN * len(problem.x1))
+    scores["rotation"] = score(rotation)
+    return (general if scores["general"] <= scores["rotation"] else rotation), scores
 
 
 @contextmanager

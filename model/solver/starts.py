@@ -13,9 +13,11 @@ import torch
 
 from model import camera
 from model.solver.config import DISTORTION_MODES, DTYPE
-from model.solver.core import (_data, _in_front, _Model, _noise_rows, _reported, _tangent_basis,
+from model.solver.core import (_cost, _data, _in_front, _Model, _noise_rows, _reported, _tangent_basis,
                                levenberg_marquardt)
 from model.solver.priors import _prior_pose
+
+CHEIRALITY_MATCHES = 300   # matches that vote on the side of the cameras in _essential_start
 
 
 def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> dict:
@@ -80,12 +82,15 @@ def _essential_starts(x1: np.ndarray, x2: np.ndarray, focals, pp: np.ndarray, co
 
 
 def _essential_start(F: np.ndarray | None, x1: np.ndarray, x2: np.ndarray, f: float, pp: np.ndarray) -> tuple | None:
-    """The MAGSAC F read with the prior's f: E = K^T F K, decomposed by cv2.recoverPose (cheirality): (f, R, T)."""
+    """The MAGSAC F read with the prior's f: E = K^T F K, decomposed by cv2.recoverPose (cheirality): (f, R, T).
+    The cheirality vote of CHEIRALITY_MATCHES evenly spread matches chooses among E's four poses as well as all
+    of them do, at a fraction of the time (a profile asks at 20 focal lengths)."""
     if F is None or len(x1) < 5:
         return None
     K = np.array([[f, 0, pp[0]], [0, f, pp[1]], [0, 0, 1.0]])
     E = K.T @ F @ K
-    _, R, T, _ = cv2.recoverPose(E, x1, x2, K)
+    few = np.linspace(0, len(x1) - 1, min(len(x1), CHEIRALITY_MATCHES)).round().astype(np.int64)
+    _, R, T, _ = cv2.recoverPose(E, x1[few], x2[few], K)
     return f, R, T.ravel() / max(np.linalg.norm(T), 1e-12)
 
 
@@ -115,19 +120,25 @@ def focal_from_rotation_homography(H: np.ndarray, pp: np.ndarray, width: int) ->
     return f, R
 
 
-def _multistart(state: dict, data: dict, model: _Model, config: dict) -> tuple[dict, torch.Tensor]:
+def _multistart(state: dict, data: dict, model: _Model, config: dict, lost=None) -> tuple[dict, torch.Tensor]:
     """levenberg_marquardt from every start, first on an even subsample of start_matches matches (weighted up to
     the whole set's, so that the prior keeps its say), then on every match from the start_keep best only: the
-    starts' basins are told apart by a few hundred matches, and LM's time grows with starts x matches."""
+    starts' basins are told apart by a few hundred matches, and LM's time grows with starts x matches.
+    lost({"state": the subsample's best, "model"}) -> bool: that start already loses (the rotation model to the
+    general one, by far): it is returned as it is, with its cost on every match, and not refitted on them."""
     n, B = data["x1"].shape[1], state["R"].shape[0]
-    if n <= config["start_matches"] or B <= config["start_keep"]:
+    if n <= config["start_matches"] or (B <= config["start_keep"] and lost is None):
         return levenberg_marquardt(state, data, model, config)
     sub = torch.from_numpy(np.linspace(0, n - 1, config["start_matches"]).round().astype(np.int64))
     few = {**data, "x1": data["x1"][:, sub], "x2": data["x2"][:, sub], "noise": data["noise"][:, sub],
            "weight": data["weight"][:, sub] * (n / len(sub))}
     state, cost = levenberg_marquardt(state, few, model, config)
     keep = torch.argsort(torch.where(torch.isfinite(cost), cost, torch.inf))[:config["start_keep"]]
-    return levenberg_marquardt({k: v[keep] for k, v in state.items()}, data, model, config)
+    state = {k: v[keep] for k, v in state.items()}
+    best = {k: v[:1] for k, v in state.items()}
+    if lost is not None and lost({"state": best, "model": model}):
+        return best, _cost(best, data, model, config)
+    return levenberg_marquardt(state, data, model, config)
 
 
 def _best(state: dict, cost: torch.Tensor, usable: torch.Tensor) -> tuple[dict, float]:
@@ -195,8 +206,9 @@ def _refit(fit: dict, noise, config: dict) -> dict:
 
 
 def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: dict, pp: np.ndarray, noise: float,
-                  width: int, config: dict, extra_start: tuple | None, weight: np.ndarray) -> dict:
-    """MAP fit of the rotation-only model x2 ~ K R K^-1 x1 (f, R) from the prior's and the homography's starts."""
+                  width: int, config: dict, extra_start: tuple | None, weight: np.ndarray, lost=None) -> dict:
+    """MAP fit of the rotation-only model x2 ~ K R K^-1 x1 (f, R) from the prior's and the homography's starts
+    (lost: _multistart's, the test that spares the refit on every match of a model that has lost)."""
     model = _Model(False, config["fit_principal_point"], not config["shared_focal"], distortion=_terms(config))
     starts = [(prior["fx"][0], _prior_pose(prior)[0], None)]
     if H is not None and np.all(np.isfinite(H)):
@@ -205,6 +217,6 @@ def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: d
         starts.append(extra_start)
     data = _data(x1, x2, noise, prior, model, weight)
     state = _state(starts, pp, _start_aspect(prior, model), model)
-    state, cost = _multistart(state, data, model, config)
+    state, cost = _multistart(state, data, model, config, lost)
     best, best_cost = _best(state, cost, torch.ones_like(cost, dtype=torch.bool))
     return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts)}

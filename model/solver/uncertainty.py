@@ -8,11 +8,11 @@ import math
 
 import numpy as np
 import torch
-from torch.func import jacfwd
 
 from model import camera
 from model.solver.config import COVARIANCE_NAMES, DTYPE
-from model.solver.core import _apply, _covariance, _Model, _reported, _with_prior, levenberg_marquardt
+from model.solver.core import (_apply, _covariance, _Model, _reported, _with_prior, central_jacobian,
+                               levenberg_marquardt)
 from model.solver.disparity import _disparity
 from model.solver.priors import _pinned_focal, _prior_direction
 
@@ -43,7 +43,7 @@ def _output_covariance(fit: dict, plan: dict | None, prior: dict, config: dict) 
     p = len(model.names)
     su_prior = _prior_direction(prior)[1]
     z0 = _at_fit(model, prior)
-    G = jacfwd(lambda z: _outputs(state, z, data, plan, prior, model))(z0)
+    G = central_jacobian(lambda z: _outputs(state, z, data, plan, prior, model), z0)
     inputs = torch.zeros(p + 1, p + 1, dtype=DTYPE)
     inputs[:p, :p] = _covariance(state, data, model, config)[0]
     inputs[p, p] = prior["b"][1] ** 2

@@ -42,10 +42,14 @@ DEFAULTS = {
                                 # 3 noise; below, it disagrees (the rig was bumped, a frame from another rig)
     "motion": "auto",           # each camera's consecutive frames join the fit of f: auto (where they moved), off
     "min_motion_px": 2.0,       # median displacement (px) of a motion pair's inliers below which it is static
+    "still_share": 0.2,         # a motion pair is a still camera (a board or objects moved in front of a fixed
+                                # rig) when at least this share of its inliers moved less than STILL_PX: its other
+                                # matches are the scene's motion, not the camera's, and say nothing of f
     "coverage_cells": (8, 6),   # (columns, rows) of the left image for the coverage choice
     "coverage_depths": 4,       # disparity bins (quantiles of the frames' horizontal disparities) for it
 }
 MOTION_MODES = ("auto", "off")
+STILL_PX = 0.5     # a match that moved less than this (px) between a camera's frames: the scene and camera still there
 REPEAT_PX = 1.0    # matches of two frames whose four coordinates agree to this (px) are one scene point seen twice
 _TOKENS = ((re.compile("left", re.I), "right"), (re.compile(r"(?<![0-9])im0(?![0-9])"), "im1"),
            (re.compile(r"(?<![0-9A-Za-z])cam0(?![0-9])", re.I), "cam1"),
@@ -67,7 +71,7 @@ def make_config(overrides: dict | None) -> dict:
     for key in ("max_frames", "min_frame_inliers", "coverage_depths"):
         if isinstance(config[key], bool) or not isinstance(config[key], int) or config[key] < 1:
             raise ValueError(f"rig {key} must be a positive integer, got {config[key]!r}")
-    for key in ("duplicate_grey", "agreement", "min_motion_px"):
+    for key in ("duplicate_grey", "agreement", "min_motion_px", "still_share"):
         value = config[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
             raise ValueError(f"rig {key} must be a finite number >= 0, got {value!r}")
@@ -167,11 +171,19 @@ class _Matched:
     left: np.ndarray
     right: np.ndarray
     matches: matching.Matches
+    features: tuple | None = None   # (left, right) sift_features: the motion pairs match the images again
 
 
 def _thumbnail(image: np.ndarray) -> np.ndarray:
     grey = matching.to_gray(image, "image").astype(np.float32)
     return cv2.resize(grey, (max(1, grey.shape[1] // 8), max(1, grey.shape[0] // 8)), interpolation=cv2.INTER_AREA)
+
+
+def _features(left: np.ndarray, right: np.ndarray, matching_config: dict) -> tuple:
+    """Both images' SIFT keypoints and descriptors (matching.sift_features)."""
+    config = matching.make_config(matching_config)
+    return tuple(matching.sift_features(matching.to_gray(image, name), config)
+                 for image, name in ((left, "left image"), (right, "right image")))
 
 
 def match_frames(frames: list[Frame], read, check, config: dict, matching_config: dict,
@@ -188,11 +200,12 @@ def match_frames(frames: list[Frame], read, check, config: dict, matching_config
                 if last is not None and thumb.shape == last.shape and \
                         float(np.abs(thumb - last).mean()) < config["duplicate_grey"]:
                     raise RejectError("near_duplicate", f"{frame.name}: nearly the same as the frame before it")
-                found = matching.match_pair(left, right, matching_config)
+                features = _features(left, right, matching_config)
+                found = matching.match_pair(left, right, matching_config, features)
                 if found.inliers_f.sum() < config["min_frame_inliers"]:
                     raise RejectError("too_few_matches", f"{frame.name}: {int(found.inliers_f.sum())} F inliers of "
                                                          f"its own (at least {config['min_frame_inliers']})")
-                kept.append(_Matched(frame, index, left, right, found))
+                kept.append(_Matched(frame, index, left, right, found, features))
                 last = thumb
             except (RejectError, ValueError) as err:
                 kind, reason = (err.kind, err.reason) if isinstance(err, RejectError) else ("unusable_input", str(err))
@@ -281,14 +294,23 @@ def motion_pairs(matched: list[_Matched], matching_config: dict, config: dict, p
     steps = [(a, b) for a, b in zip(matched, matched[1:]) if b.index == a.index + 1]
     with progress_bar(total=len(steps), desc="rig: motion", unit="step", enabled=progress) as bar:
         for a, b in steps:
-            for side in ("left", "right"):
-                found = matching.match_pair(getattr(a, side), getattr(b, side), matching_config)
-                inl = found.inliers_f
-                moved = np.median(np.linalg.norm(found.x2[inl] - found.x1[inl], axis=1)) if inl.any() else 0.0
-                if inl.sum() >= config["min_frame_inliers"] and moved >= config["min_motion_px"]:
+            for k, side in enumerate(("left", "right")):
+                found = matching.match_pair(getattr(a, side), getattr(b, side), matching_config,
+                                            (a.features[k], b.features[k]) if a.features and b.features else None)
+                if _camera_moved(found, config):
                     pairs.append(found)
             bar.update(1)
     return pairs
+
+
+def _camera_moved(found: matching.Matches, config: dict) -> bool:
+    """A camera's two frames show its own motion: enough inliers, moved by min_motion_px at the median, and not a
+    still camera before a moving scene (still_share of them in place)."""
+    inl = found.inliers_f
+    if inl.sum() < config["min_frame_inliers"]:
+        return False
+    moved = np.linalg.norm(found.x2[inl] - found.x1[inl], axis=1)
+    return bool(np.median(moved) >= config["min_motion_px"] and np.mean(moved < STILL_PX) < config["still_share"])
 
 
 def _intrinsic_prior(prior: dict | None) -> dict:

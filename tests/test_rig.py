@@ -120,6 +120,34 @@ def test_f_from_the_rigs_own_motion():
     assert motion["interval"][0] <= 220.0 <= motion["interval"][1]
 
 
+def test_motion_pairs_that_disagree_widen_fs_sigma():
+    """Four steps at f = 220 and one of a camera with f = 300 (a pair the profile takes at its word): the summed
+    profile's interval alone misses the truth, the delete-one-pair jackknife's sigma holds it within 2 sigma."""
+    pairs = [motion_matches(s) for s in range(4)] + [motion_matches(10, f=300.0)]
+    motion = solver.focal_from_motion(pairs, None, *SIZE)
+    assert motion["pairs"] == 5
+    assert motion["sigma_jackknife"] > 2 * motion["sigma_profile"]
+    assert motion["sigma"] == motion["sigma_jackknife"]
+    assert abs(motion["f"] - 220.0) < 2 * motion["sigma"]
+    assert motion["interval"][1] >= motion["f"] * math.exp(motion["sigma"] / motion["f"]) - 1e-6
+    good = solver.focal_from_motion(pairs[:4], None, *SIZE)
+    assert good["sigma_jackknife"] < 2 * good["sigma_profile"] and good["sigma"] < motion["sigma"]
+
+
+def test_a_still_camera_before_a_moving_scene_is_no_motion_pair():
+    """A camera that moved (every match moves), and a still one that sees a board move in front of a wall that
+    stays (30 % of the matches in place): only the first is a motion pair."""
+    config = rig.make_config({})
+    moved = motion_matches(0)
+    assert rig._camera_moved(moved, config)
+    still = motion_matches(1)
+    wall = np.arange(len(still.x1)) % 10 < 3
+    still.x2[wall] = still.x1[wall] + 0.1
+    still.inliers_f[:] = True
+    assert not rig._camera_moved(still, config)
+    assert rig._camera_moved(still, rig.make_config({"still_share": 0.5}))
+
+
 @pytest.fixture(scope="module")
 def rendered_rig(tmp_path_factory):
     """A nearly parallel rig in a room (pipeline synth rig's parallel preset), 4 frames at 256x192, plus a frame

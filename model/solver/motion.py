@@ -10,11 +10,9 @@ import numpy as np
 
 from model import camera
 from model.solver.config import make_config
-from model.solver.core import _squared_errors
 from model.solver.priors import _focal_prior_cost, merge_prior
 from model.solver.profile import _crossing, focal_profile
-from model.solver.select import _general, _one_thread, _problem, gric
-from model.solver.starts import _fit_rotation
+from model.solver.select import _chosen, _general, _one_thread, _problem
 
 MOTION_PRIOR = {"tx": (1.0, 10.0), "ty": (0.0, 10.0), "tz": (0.0, 10.0), "pitch": (0.0, math.radians(20.0)),
                 "yaw": (0.0, math.radians(20.0)), "roll": (0.0, math.radians(20.0))}   # a camera's motion between
@@ -25,13 +23,15 @@ MOTION_MATCHES = 600     # matches of a motion pair that the profile fits (a det
 
 def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, config: dict | None = None) -> dict:
     """f from the motion of a rig's cameras between frames: {"f", "sigma", "interval", "closed", "pairs" (used),
-    "log_f", "delta"} (px, of the matches' images), or {"pairs": 0} when none could be fitted.
+    "log_f", "delta", "sigma_profile", "sigma_jackknife"} (px, of the matches' images), or {"pairs": 0} when none
+    could be fitted. sigma is the larger of the summed profile's (half its 68 % interval) and the delete-one-pair
+    jackknife's; interval: the profile's 68 % interval, widened to f exp(-+jackknife sigma / f).
 
     Each pair (a camera's frame i and frame i+1, Matches) is a two-view problem with its own pose and the rig's K;
     rotation between the frames makes f visible even where the rig's two cameras are parallel (self-calibration
     from motion, Kruppa). The poses are each pair's own, f is shared, so the joint fit's cost over f is the sum of
     the pairs' profiles (each pose refitted at every f), f's prior counted once: coarse over the prior's range,
-    then fine around the least."""
+    then fine around the least. The pairs' spread (the jackknife) keeps sigma honest where they disagree."""
     config = make_config({**(config or {}), "right_of_left": False})
     prior = merge_prior({**(prior or {}), **MOTION_PRIOR}, width, height)
     with _one_thread():
@@ -41,17 +41,43 @@ def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, 
         lo, hi = prior.get("fx_band") or (math.log(prior["fx"][0]) - 3 * prior["fx"][1] / prior["fx"][0],
                                           math.log(prior["fx"][0]) + 3 * prior["fx"][1] / prior["fx"][0])
         coarse = np.arange(lo, hi + 1e-9, 0.2)
-        total = _summed_profile(fits, prior, coarse, config)
-        centre = coarse[int(np.argmin(total))]
+        f_prior, each = _profiles(fits, prior, coarse, config)
+        centre = coarse[int(np.argmin(f_prior + each.sum(0)))]
         fine = centre + np.arange(-0.24, 0.24 + 1e-9, 0.04)
-        total = _summed_profile(fits, prior, fine, config)
+        f_prior, each = _profiles(fits, prior, fine, config)
+    total = f_prior + each.sum(0)
     best = int(np.argmin(total))
     delta = total - total[best]
     down, closed_lo = _crossing(fine, delta, best, -1)
     up, closed_hi = _crossing(fine, delta, best, +1)
-    f = math.exp(_parabola_minimum(fine, total, best))
-    return {"f": f, "sigma": f * (up - down) / 2.0, "interval": (math.exp(down), math.exp(up)),
-            "closed": closed_lo and closed_hi, "pairs": len(fits), "log_f": fine.tolist(), "delta": delta.tolist()}
+    log_f = _least(fine, total)
+    sigma_profile = (up - down) / 2.0
+    sigma_jackknife = _jackknife(fine, f_prior, each)
+    f = math.exp(log_f)
+    sigma = max(sigma_profile, sigma_jackknife)
+    interval = (math.exp(min(down, log_f - sigma_jackknife)), math.exp(max(up, log_f + sigma_jackknife)))
+    return {"f": f, "sigma": f * sigma, "interval": interval,
+            "closed": closed_lo and closed_hi, "pairs": len(fits), "log_f": fine.tolist(), "delta": delta.tolist(),
+            "sigma_profile": f * sigma_profile, "sigma_jackknife": f * sigma_jackknife}
+
+
+def _least(log_f: np.ndarray, total: np.ndarray) -> float:
+    """log f at the least of a summed profile on its grid (a parabola through the least point and its neighbours)."""
+    return _parabola_minimum(log_f, total, int(np.argmin(total)))
+
+
+def _jackknife(log_f: np.ndarray, f_prior: np.ndarray, each: np.ndarray) -> float:
+    """The delete-one-pair jackknife's sigma of log f: the summed profile's least with each motion pair left out.
+
+    The profile's interval treats every pair's matches as independent evidence of one f; pairs that disagree (a
+    frame whose scene moved rather than the rig, a turn that the matches barely see) are not noise of that kind,
+    and their spread is what f's sigma must at least be (0 with fewer than 3 pairs: nothing to compare)."""
+    n = len(each)
+    if n < 3:
+        return 0.0
+    total = each.sum(0)
+    left_out = np.array([_least(log_f, f_prior + total - each[i]) for i in range(n)])
+    return float(math.sqrt((n - 1) / n * ((left_out - left_out.mean()) ** 2).sum()))
 
 
 def _motion_fit(matches, prior: dict, config: dict) -> dict | None:
@@ -66,23 +92,19 @@ def _motion_fit(matches, prior: dict, config: dict) -> dict | None:
                   inliers_h=np.asarray(matches.inliers_h, bool)[keep], dense=0)
     problem = _problem(sub, sub.x1, sub.x2, sub.inliers_f, prior, config, None)
     general, _, config = _general(problem, prior, config)
-    rotation = _fit_rotation(*problem.rotation_rows(), sub.H, prior, problem.pp, problem.whitening(False),
-                             int(2 * problem.pp[0] + 1), config, None, problem.weight[problem.rotation_set])
-    noise = float(np.median(problem.noise))
-    scores = [gric(_squared_errors(fit, sub.x1, sub.x2), noise, dim, len(fit["model"].names))
-              for fit, dim in ((general, 3), (rotation, 2))]
-    chosen = general if scores[0] <= scores[1] else rotation
+    chosen, _ = _chosen(general, problem, sub.H, prior, config)
     return {"fit": chosen, "F": problem.F if chosen is general else None}
 
 
-def _summed_profile(fits: list, prior: dict, log_f: np.ndarray, config: dict) -> np.ndarray:
-    """(G,) the sum over motion fits of their profiles without f's prior (each from its least), plus f's prior."""
+def _profiles(fits: list, prior: dict, log_f: np.ndarray, config: dict) -> tuple[np.ndarray, np.ndarray]:
+    """f's prior cost (G,) and each motion fit's profile without it (P,G), each from its least: their sum is the
+    joint fit's cost over f (the poses are each pair's own, f's prior counted once)."""
     grid = camera.as_float64(log_f)
-    total = _focal_prior_cost(grid, prior).numpy()
+    each = []
     for item in fits:
         _, cost = focal_profile(item["fit"], prior, grid, config, with_prior=False, F=item["F"])
-        total = total + (cost.numpy() - float(cost.min()))
-    return total
+        each.append(cost.numpy() - float(cost.min()))
+    return _focal_prior_cost(grid, prior).numpy(), np.stack(each)
 
 
 def _parabola_minimum(x: np.ndarray, y: np.ndarray, i: int) -> float:

@@ -187,7 +187,8 @@ def dense_matches(g1: np.ndarray, g2: np.ndarray, H: np.ndarray, config: dict) -
     return x1[keep].astype(np.float64), x2[keep]
 
 
-def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None, features: tuple | None = None) -> Matches:
+def match_pair(left: np.ndarray, right: np.ndarray, config: dict | None = None,
+               features: tuple | None = None) -> Matches:
     """SIFT's matches between a left and a right image of the same size (BGR or grey, uint8 or wider); densify
     adds dense flow matches to them given a prior's rotation. features: both images' sift_features where the
     caller has them already (rig mode matches every image three times: stereo, and its camera's motion both ways).

@@ -361,5 +361,6 @@ def rig_report(report: dict, result: solver.SolveResult) -> dict:
     motion = report["motion"]
     return {"frames": report["frames"], "agreement": report["agreement"], "rejects": report["rejects"],
             "motion": None if not motion or not motion.get("pairs") else
-            {k: motion[k] for k in ("f", "sigma", "interval", "closed", "pairs")},
+            {k: motion[k] for k in ("f", "sigma", "sigma_profile", "sigma_jackknife", "interval", "closed",
+                                    "pairs")},
             "f_interval_px": list(result.f_interval), "seconds": result.seconds}

@@ -6,7 +6,7 @@ direction of its centre t (two degrees of freedom on the sphere) and, when asked
 residuals are a robust (Cauchy or Huber) Sampson distance of the inlier matches, whitened by the matching noise,
 plus one row (theta - mu) / sigma per prior; a match that triangulates behind a camera counts as an outlier.
 Levenberg-Marquardt runs batched over several starts (the prior, PoseLib's shared-focal relative pose, OpenCV's
-essential matrix at the prior's f and at multiples of it) with forward-mode autograd Jacobians (torch.func);
+essential matrix at the prior's f and at multiples of it) with forward-difference Jacobians (core._jacobian: why);
 the rotation-only model (x2 ~ K R K^-1 x1, no t) is fitted alike and GRIC chooses between the two. The posterior covariance is the inverse Gauss-Newton Hessian of the whitened residuals (prior rows
 included). What two views cannot give (b = |t|, metric scale; f of a pair without relative rotation; t of a pure
 rotation) is the prior's, with its sigma, and flagged. d = fx b / depth of the reference pixel(s) along the right

@@ -1,6 +1,6 @@
 """The model and its least squares: the local parameters (_Model) and their updates, the residuals (Sampson's or
 a rotation's transfer error, undistorted, whitened) and the prior rows, the robust cost with its cheirality cap,
-forward-mode Jacobians, Levenberg-Marquardt batched over starts, the posterior covariance, triangulated depths."""
+finite-difference Jacobians, Levenberg-Marquardt batched over starts, the posterior covariance, triangulated depths."""
 
 from __future__ import annotations
 

@@ -225,6 +225,8 @@ PLANE_NOTE = ("most matches lie on one plane: f and the direction of t may be of
               "a pair with more depth in view (near and far objects) constrains them")
 CONFLICT_NOTE = ("the matches pulled f far outside the prior (a wrong solution, e.g. a plane seen with a long focal "
                  "length): f is the prior's and R, t are fitted at it; check f against a second pair")
+NETWORK_CONFLICT_NOTE = ("the network's prior on {names} contradicts the matches by more than 4 sigma (images unlike "
+                         "its training data): left out of the fit, the matches decide")
 SIDE_NOTE = ("the matches fit the right camera on either side of the left one about equally well; the order "
              "LEFT RIGHT decided: check that the images are not swapped")
 
@@ -242,11 +244,13 @@ PRIOR_ONLY_NOTE = ("no geometric fit (too few matches): every value is the prior
 PRIOR_WORDS = {"generic": "prior", "network": "prior", "file": "prior file", "user": "user", "fixed": "fixed"}
 
 
-def result_flags(result: solver.SolveResult, origins: dict | None) -> dict:
+def result_flags(result: solver.SolveResult, origins: dict | None, conflicts=()) -> dict:
     """The solver's flags plus calibrate's own, the same keys for every result: b_placeholder (b is the generic
-    prior's, the outputs are not metric), prior_only (no geometric fit: every value is the prior's)."""
+    prior's, the outputs are not metric), prior_only (no geometric fit: every value is the prior's),
+    network_conflict (the matches contradicted the network's prior on `conflicts`: left out of the fit)."""
     return {**{k: bool(v) for k, v in result.flags.items()},
-            "b_placeholder": (origins or {}).get("b", "generic") == "generic", "prior_only": result.model == "prior"}
+            "b_placeholder": (origins or {}).get("b", "generic") == "generic", "prior_only": result.model == "prior",
+            "network_conflict": bool(conflicts)}
 
 
 def _finite_or_none(values) -> list:
@@ -254,11 +258,11 @@ def _finite_or_none(values) -> list:
 
 
 def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list,
-                   origins: dict | None = None) -> Calibration:
+                   origins: dict | None = None, conflicts=()) -> Calibration:
     """calibration.json's Calibration of a solver result; origins: user_priors.compose's {name: origin} of the
-    prior the solver saw (None: the generic prior alone)."""
+    prior the solver saw (None: the generic prior alone); conflicts: what of the network's prior was left out."""
     origins = origins or {name: "generic" for name in solver.PRIOR_NAMES}
-    flags = result_flags(result, origins)
+    flags = result_flags(result, origins, conflicts)
     # the solver's words to calibration.json's SOURCES: a fitted value has the prior fused in; d is triangulated;
     # t's direction may be fitted while its length (b) is the prior's
     words = {"geometry": "geometry+prior", "triangulation": "geometry", "prior": "prior",
@@ -278,6 +282,8 @@ def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list
         sources["fy"] = sources["fx"] if sources["fx"] != "fixed" or aspect == "fixed" else PRIOR_WORDS[aspect]
     notes = [note for flag, note in (("plane_dominant", PLANE_NOTE), ("side_from_order", SIDE_NOTE),
                                      ("prior_conflict", CONFLICT_NOTE)) if flags.get(flag)]
+    if conflicts:
+        notes.append(NETWORK_CONFLICT_NOTE.format(names=", ".join(c.replace("_", " ") for c in conflicts)))
     interval = tuple(result.f_interval) if len(result.f_interval) == 2 and all(
         math.isfinite(v) for v in result.f_interval) and 0 < result.f_interval[0] <= result.f_interval[1] else None
     if flags["f_weak"] and result.model != "prior" and interval and origins.get("fx") in ("generic", "network", "file"):
@@ -327,8 +333,10 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     matches = {"geometry": matching.match_pair(left, right, config["matching"])}
     network = prior(left, right) if prior is not None else None
     results = {"geometry": solver.solve(matches["geometry"], stated["geometry"][0] or None, refs, config["solver"])}
+    conflicts = []
     if network is not None:   # plus dense matches, the right image derotated by the prior's K R K^-1
-        stated["hybrid"] = user.prior(network, width, height)
+        kept, conflicts = _without_conflicts(network, results["geometry"], config)
+        stated["hybrid"] = user.prior(kept, width, height)
         matches["hybrid"] = matching.densify(left, right, matches["geometry"], config["matching"],
                                              solver.prior_rotation_homography(stated["hybrid"][0], width, height))
         results["hybrid"] = solver.solve(matches["hybrid"], stated["hybrid"][0], refs, config["solver"])
@@ -336,7 +344,8 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     chosen = results[method]
     if chosen.model == "prior" and not allow_prior_only:
         raise RejectError("no_geometric_fit", no_fit_reason(pair, matches[method], config))
-    calibration = to_calibration(chosen, (width, height), refs, stated[method][1])
+    conflicts = conflicts if method == "hybrid" else []
+    calibration = to_calibration(chosen, (width, height), refs, stated[method][1], conflicts)
     if chosen.model == "prior":
         calibration.notes.append(PRIOR_ONLY_NOTE)
     with warnings.catch_warnings(record=True) as notes:   # e.g. a vertical rig: no Cityscapes / KITTI file
@@ -344,13 +353,22 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
         write_all(calibration, left, right, out)
     for note in [str(n.message) for n in notes] + calibration.notes:
         print(f"pipeline calibrate: note: {pair.name}: {note}", file=sys.stderr)
-    rows = [_row(pair, m, r.params, r.sigma, r.model, result_flags(r, stated[m][1]), r.inliers, r.seconds)
-            for m, r in results.items()]
+    rows = [_row(pair, m, r.params, r.sigma, r.model, result_flags(r, stated[m][1], conflicts if m == method else []),
+                 r.inliers, r.seconds) for m, r in results.items()]
     if network is not None:
         filled = solver.merge_prior(network, width, height)
         rows.append(_row(pair, "network", {p: filled[p][0] for p in PARAMS}, {p: filled[p][1] for p in PARAMS},
                          "prior", {}, 0, 0.0))
     return rows
+
+
+def _without_conflicts(network: dict, geometry: solver.SolveResult, config: dict) -> tuple[dict, list]:
+    """(the network's prior without what the matches contradict, the contradicted solver.CONFLICT_GROUPS): out of
+    its training domain a network is confidently wrong (a real indoor pair: its t direction 90 deg off), and its
+    prior would pull the fit there."""
+    conflicts = solver.prior_conflicts(geometry, network, solver.make_config(config["solver"])["prior_conflict"])
+    dropped = {name for group in conflicts for name in solver.CONFLICT_GROUPS[group]}
+    return {k: v for k, v in network.items() if k not in dropped}, conflicts
 
 
 def _row(pair: Pair, method: str, params: dict, sigma: dict, model: str, flags: dict, inliers: int,

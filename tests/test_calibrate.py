@@ -239,3 +239,37 @@ def test_a_flagged_pair_gets_its_note_in_calibration_json(flag, note):
         saved = json.loads(calibrate.to_calibration(result, (320, 240), [(100.0, 200.0)]).to_json())
         assert (note in saved["notes"]) is flagged and saved["flags"][flag] is flagged
         assert saved["notes"] == ([note] if flagged else [])
+
+
+def _direction_error_deg(parameters: dict, truth: dict) -> float:
+    u, v = (np.array([p[k] for k in ("tx", "ty", "tz")]) for p in (parameters, truth))
+    return math.degrees(math.acos(np.clip(u @ v / np.linalg.norm(u) / np.linalg.norm(v), -1.0, 1.0)))
+
+
+def test_a_network_prior_the_matches_contradict_is_left_out(tmp_path):
+    """A network sure of a t direction 90 deg off and of a pitch 17 deg off (a real indoor pair out of its
+    domain): the matches contradict both, they are left out, flagged and named, and the result is as good as the
+    matches' own; with the check off the network wins."""
+    from pipeline.synth import rig as synth_rig
+    folder = synth_rig.write_rig(tmp_path, 0, "general", 1, 320, 240, 7, supersample=1)
+    truth = json.loads((folder / "truth.json").read_text())["rig"]
+    wrong = {"fx": (truth["fx"], 0.05 * truth["fx"]), "b": (0.25, 0.05), "tx": (0.0, 0.01), "ty": (0.0, 0.01),
+             "tz": (-0.25, 0.01), "pitch": (truth["pitch"] + 0.3, 0.005)}
+    pair = calibrate.Pair("p", folder / "frame_0000" / "left.png", folder / "frame_0000" / "right.png")
+    values = {}
+    for name, overrides in (("checked", {}), ("unchecked", {"solver": {"prior_conflict": 1e9}})):
+        rows = calibrate.calibrate_pair(pair, lambda left, right: dict(wrong), calibrate.make_config(overrides),
+                                        tmp_path / name)
+        values[name] = json.loads((tmp_path / name / "calibration.json").read_text())
+        geometry = {k[5:]: v for k, v in rows[0].items() if k.startswith("pred_")}
+        assert rows[2]["pred_tz"] == wrong["tz"][0]      # the network's row is the network's, conflicts and all
+        assert [(r["method"], r.get("flag_network_conflict")) for r in rows] == [
+            ("geometry", False), ("hybrid", name == "checked"), ("network", None)]
+    checked, unchecked = values["checked"], values["unchecked"]
+    assert checked["flags"]["network_conflict"] and not unchecked["flags"]["network_conflict"]
+    assert any("pitch, t direction" in note for note in checked["notes"])
+    value = lambda cal: {k: v["value"] for k, v in cal["parameters"].items()}
+    assert _direction_error_deg(value(checked), truth) < _direction_error_deg(geometry, truth) + 1.0
+    assert _direction_error_deg(value(unchecked), truth) > 45.0
+    assert abs(value(checked)["pitch"] - truth["pitch"]) < abs(geometry["pitch"] - truth["pitch"]) + math.radians(0.2)
+    assert abs(value(unchecked)["pitch"] - truth["pitch"]) > math.radians(10.0)

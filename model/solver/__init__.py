@@ -17,7 +17,8 @@ All formulas are model/camera.py's; this package holds the optimisation and the 
 only those above it here (priors names core's _Model for type checkers alone):
 
 - config: DEFAULTS (the settings, one comment per key), make_config, the constants, SolveResult
-- priors: generic_prior, merge_prior, focal_band (f's flat band), the prior's pose, the prior rows of a fit
+- priors: generic_prior, merge_prior, focal_band (f's flat band), the prior's pose, the prior rows of a fit,
+  prior_conflicts (where a caller's prior contradicts a geometric result)
 - core: _Model, the residuals, robust cost and Jacobians, levenberg_marquardt, _covariance, triangulated depths
 - starts: the starts (prior, PoseLib, essential matrix, homography), _multistart, _fit_general (and the stated
   side), _fit_rotation
@@ -43,7 +44,8 @@ from model.solver.config import (BAND_REGULARISER, BAND_SHARE_68, BAND_SOFT, COV
 from model.solver.core import levenberg_marquardt
 from model.solver.disparity import _other_disparity  # noqa: F401 (tests reach it; they patch it on its module)
 from model.solver.motion import MOTION_MATCHES, MOTION_PRIOR, focal_from_motion
-from model.solver.priors import focal_band, generic_prior, merge_prior, prior_rotation_homography
+from model.solver.priors import (CONFLICT_GROUPS, focal_band, generic_prior, merge_prior, prior_conflicts,
+                                 prior_rotation_homography)
 from model.solver.profile import focal_profile
 from model.solver.result import prior_result
 from model.solver.select import DEFAULT_REFERENCE, gric, solve
@@ -51,7 +53,7 @@ from model.solver.starts import focal_from_rotation_homography
 from model.solver.uncertainty import _jackknife_variance, _spatial_blocks  # noqa: F401 (tests reach them)
 
 __all__ = ["DEFAULTS", "PRIOR_NAMES", "SolveResult", "make_config", "generic_prior", "merge_prior", "solve",
-           "focal_from_motion", "focal_profile", "focal_band",
+           "focal_from_motion", "focal_profile", "focal_band", "prior_conflicts", "CONFLICT_GROUPS",
            "prior_result", "prior_rotation_homography", "focal_from_rotation_homography", "gric",
            "levenberg_marquardt", "COVARIANCE_NAMES", "DEFAULT_REFERENCE", "MOTION_PRIOR", "MOTION_MATCHES",
            "LOSSES", "FIT_SETS", "FOV_RANGE_DEG", "BAND_SHARE_68", "BAND_SOFT", "BAND_REGULARISER", "DTYPE",

@@ -156,3 +156,59 @@ def _pinned_focal(prior: dict, factor: float = 1.0) -> dict:
     """The prior with f (fx and fy) held at its mean times `factor` (no band)."""
     held = {k: v for k, v in prior.items() if k != "fx_band"}
     return {**held, **{k: (factor * prior[k][0], PIN_SIGMA * factor * prior[k][0]) for k in ("fx", "fy")}}
+
+
+CONFLICT_GROUPS = {"fx": ("fx", "fy"), "pitch": ("pitch",), "yaw": ("yaw",), "roll": ("roll",),
+                   "t_direction": ("tx", "ty", "tz")}   # what a conflict drops from a prior: f takes fy with it
+
+
+def prior_conflicts(result, prior: dict, threshold: float) -> list[str]:
+    """The CONFLICT_GROUPS of `prior` (a caller's partial prior, e.g. a network's {name: (mu, sigma)}) that a
+    geometric result measured and contradicts: |fit - mu| > threshold x sqrt(sigma_fit^2 + sigma_prior^2), f in
+    log f, the t direction by its angle. A value the result did not measure (an unobservable or f_weak f, a
+    rotation model's t) or a plane-dominated fit (its values may be off by more than sigma says) is not judged.
+
+    A network's prior is right in its training domain and confidently wrong outside it (a real indoor webcam
+    pair: its t direction 90 deg off with a sigma of degrees): where the matches alone say otherwise by that much,
+    the prior is the one to leave out, not the geometry."""
+    if result.model == "prior" or result.flags.get("plane_dominant"):
+        return []
+    out = []
+    if "fx" in prior and result.sources.get("fx") != "prior" and not result.flags.get("f_weak"):
+        fit, sigma = result.params["fx"], result.sigma["fx"]
+        mu, s = prior["fx"]
+        if abs(math.log(fit / mu)) > threshold * math.hypot(sigma / fit, s / mu):
+            out.append("fx")
+    angles = {"pitch": (result.params["pitch"], result.sigma["pitch"]), "yaw": (result.yaw, result.sigma_yaw),
+              "roll": (result.roll, result.sigma_roll)}
+    for name, (fit, sigma) in angles.items():
+        if name in prior and abs(fit - prior[name][0]) > threshold * math.hypot(sigma, prior[name][1]):
+            out.append(name)
+    direction = result.model == "general" and not result.flags.get("t_unobservable")
+    if all(k in prior for k in ("tx", "ty", "tz")) and direction:
+        if _direction_angle(result, prior) > threshold * math.hypot(*_direction_sigmas(result, prior)):
+            out.append("t_direction")
+    return out
+
+
+def _direction_angle(result, prior: dict) -> float:
+    """The angle (rad) between the result's t direction and the prior's."""
+    u = np.array([result.params[k] for k in ("tx", "ty", "tz")])
+    mu = np.array([prior[k][0] for k in ("tx", "ty", "tz")])
+    cos = float(u @ mu) / max(float(np.linalg.norm(u) * np.linalg.norm(mu)), 1e-300)
+    return math.acos(min(1.0, max(-1.0, cos)))
+
+
+def _direction_sigmas(result, prior: dict) -> tuple[float, float]:
+    """(fit's, prior's) sigma (rad) of the t direction: the covariance of t across its direction over b^2 (half the
+    trace of the projected block), and the prior's _direction_prior rows (their RMS across the direction)."""
+    names = list(result.covariance_names)
+    index = [names.index(k) for k in ("tx", "ty", "tz")]
+    t = np.array([result.params[k] for k in ("tx", "ty", "tz")])
+    b = max(float(np.linalg.norm(t)), 1e-300)
+    u = t / b
+    across = np.eye(3) - np.outer(u, u)
+    block = np.asarray(result.covariance)[np.ix_(index, index)]
+    fit = math.sqrt(max(float(np.trace(across @ block @ across)) / 2.0, 0.0)) / b
+    rows = _direction_prior(prior)
+    return fit, math.sqrt(sum(s ** 2 for _, _, s in rows) / 3.0)

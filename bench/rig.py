@@ -375,7 +375,8 @@ def main(argv=None) -> int:
                       for m in METHODS if any(rows[p][m] for p in presets)}
     result = {"presets": presets, "rigs_per_preset": args.rigs, "frames": args.frames,
               "size": [args.width, args.height], "seed": args.seed, "motion": args.motion,
-              "distortion": calibrate.rig_solver_config(calibrate.make_config({}), args.distortion)["distortion"],
+              "distortion": solver.make_config(calibrate.rig_solver_config(calibrate.make_config({}),
+                                                                           args.distortion))["distortion"],
               "threads": args.threads,
               "pycolmap": why_not or f"run: pycolmap {pycolmap.__version__}, extract_features (camera_mode SINGLE, "
                                      "SIMPLE_PINHOLE; SIMPLE_RADIAL for distorted), match_exhaustive, "

@@ -15,7 +15,7 @@ import torch
 from model import camera
 from model.solver.config import (BAND_SHARE_68, DISTORTION_MODES, DISTORTION_NAMES, DISTORTION_STARTS, DTYPE,
                                  JACKKNIFE_FRAMES, OUTER_RADIUS, SolveResult, make_config)
-from model.solver.core import _cost, _data, _squared_errors, levenberg_marquardt
+from model.solver.core import _data, _squared_errors, levenberg_marquardt
 from model.solver.priors import _pinned_focal, merge_prior
 from model.solver.profile import _profiled
 from model.solver.result import _result, prior_result
@@ -251,9 +251,9 @@ def _with_distortion(fit: dict, problem: _Problem, prior: dict, config: dict,
     lenses = [[l1, 0.0, l1, 0.0] for l1 in DISTORTION_STARTS] + fit["state"].get("dist", torch.zeros(0, 4)).tolist()
     starts = {k: v.expand(len(lenses), *v.shape[1:]).clone() for k, v in fit["state"].items()}
     starts["dist"] = torch.tensor(lenses, dtype=DTYPE)
-    before = float(_cost({k: v[:1] for k, v in starts.items()}, data, model, config)[0])   # the first: no lens
     state, cost = levenberg_marquardt(starts, data, model, config)
     state, cost = _best(state, cost, torch.ones_like(cost, dtype=torch.bool))
+    before = _plain_cost(fit, state, problem, prior, config, noise) if test else 0.0
     if test and before - cost <= len(DISTORTION_NAMES[model.distortion]) * math.log(len(problem.x1)):
         return fit, False
     e = np.sqrt(_squared_errors({"state": state, "model": model}, problem.x1, problem.x2))
@@ -262,6 +262,18 @@ def _with_distortion(fit: dict, problem: _Problem, prior: dict, config: dict,
     data = _data(*problem.rows()[:2], problem.whitening(), prior, model, problem.weight[problem.used])
     state, cost = levenberg_marquardt(state, data, model, config)
     return {**fit, "model": model, "state": state, "cost": float(cost[0]), "data": data}, True
+
+
+def _plain_cost(fit: dict, lens: dict, problem: _Problem, prior: dict, config: dict, noise) -> float:
+    """The test's baseline: the least robust cost without a lens on what the lens fit sees (every tentative match),
+    refitted from the plain fit and from the lens fit's f, R, t (its lens taken out). Credited otherwise with
+    what refitting on more matches gains, or with the better basin of f it reached (a parallel rig's f valley has
+    several), a lens paid for itself on undistorted renders (k1 +0.49, k2 +0.62, f 11 % off)."""
+    model = replace(fit["model"], distortion=0)
+    data = {**_data(problem.x1, problem.x2, noise, prior, model, problem.weight), "side": fit["data"].get("side")}
+    states = [{k: v for k, v in s.items() if k != "dist"} for s in (fit["state"], lens)]
+    starts = {k: torch.cat([s[k] for s in states]) for k in states[0]}
+    return float(levenberg_marquardt(starts, data, model, config)[1].min())
 
 
 def _framed(fit: dict, problem: _Problem) -> dict:

@@ -305,7 +305,8 @@ def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list
                        else float(result.sampson_rms_px),
                        flags=flags, reference_pixels=[tuple(map(float, r)) for r in refs], sources=sources,
                        notes=notes, f_interval=interval, focal_profile=profile, prior=dict(origins),
-                       distortion=distortion)
+                       distortion=distortion,
+                       right_focal=getattr(result, "right_focal", None))
 
 
 def no_fit_reason(pair: Pair, matches, config: dict) -> str:

@@ -53,6 +53,7 @@ CONVENTION = ("W is the left camera's FLU frame (x forward, y left, z up, metres
 DISTORTION_MODEL = "opencv_radial"          # calibration.json's distortion: OpenCV's 5-vector, radial terms fitted
 DISTORTION_COEFFICIENTS = ("k1", "k2", "p1", "p2", "k3")   # cv2's order (D1, D2)
 DISTORTION_KEYS = ("left", "right", "sigma_left", "sigma_right")   # Calibration.distortion's; the sigmas optional
+RIGHT_FOCAL_KEYS = ("fx", "fy", "sigma_fx", "sigma_fy", "ratio", "sigma_ratio")   # Calibration.right_focal's
 # Settings of rectified_cloud; one comment per key.
 CLOUD_DEFAULTS = {
     "sgbm": {"width_fraction": 0.25},   # overrides of transforms.SGBM_DEFAULTS: numDisparities = width / 4 (in steps
@@ -92,6 +93,8 @@ class Calibration:
     prior: {name: origin} (PRIOR_ORIGINS) of every prior the solver saw (the ten parameters, yaw, roll, "aspect").
     distortion: each camera's lens distortion, {"left": [k1, k2, p1, p2, k3], "right": [...]} in OpenCV's model
     (cv2's D, of the original pixels), optionally "sigma_left", "sigma_right" (five each); None: distortion-free.
+    right_focal: the right camera's own focal lengths, {"fx", "fy", "sigma_fx", "sigma_fy" (px), "ratio",
+    "sigma_ratio" (f_right / f_left)}; None: both cameras have params' fx, fy (the principal point is shared).
     """
     params: dict
     sigma: dict
@@ -111,6 +114,7 @@ class Calibration:
     focal_profile: dict | None = None
     prior: dict = field(default_factory=dict)
     distortion: dict | None = None
+    right_focal: dict | None = None
 
     def validate(self) -> "Calibration":
         """Raise ValueError naming the field at fault; returns self."""
@@ -172,11 +176,13 @@ class Calibration:
                         _finite(v, f"focal_profile['{key}'][{i}]")
         if not isinstance(self.prior, dict):
             raise ValueError(f"prior must be a dict {{name: origin}}, got {type(self.prior).__name__}")
-        bad = {k: v for k, v in self.prior.items() if k not in PARAMS + ANGLES + ("aspect",) or v not in PRIOR_ORIGINS}
+        bad = {k: v for k, v in self.prior.items()
+               if k not in PARAMS + ANGLES + ("aspect", "focal_ratio") or v not in PRIOR_ORIGINS}
         if bad:
-            raise ValueError(f"prior: {bad}: keys must be parameters, {ANGLES} or 'aspect', values one of "
-                             f"{PRIOR_ORIGINS}")
+            raise ValueError(f"prior: {bad}: keys must be parameters, {ANGLES}, 'aspect' or 'focal_ratio', values one "
+                             f"of {PRIOR_ORIGINS}")
         self._validate_distortion()
+        self._validate_right_focal()
         length = math.sqrt(sum(self.params[n] ** 2 for n in ("tx", "ty", "tz")))
         if abs(length - self.params["b"]) > B_TOLERANCE * self.params["b"]:
             raise ValueError(f"params['b'] = {self.params['b']} m must equal |t| = |(tx, ty, tz)| = {length} m "
@@ -196,6 +202,16 @@ class Calibration:
             for name, v in zip(DISTORTION_COEFFICIENTS, values):
                 if _finite(v, f"distortion['{key}'] {name}") < 0 and key.startswith("sigma"):
                     raise ValueError(f"distortion['{key}'] {name} must be >= 0, got {v}")
+
+    def _validate_right_focal(self) -> None:
+        if self.right_focal is None:
+            return
+        if not isinstance(self.right_focal, dict) or set(self.right_focal) != set(RIGHT_FOCAL_KEYS):
+            raise ValueError(f"right_focal must be None or {{{', '.join(RIGHT_FOCAL_KEYS)}}}, got {self.right_focal!r}")
+        for key in RIGHT_FOCAL_KEYS:
+            v = _finite(self.right_focal[key], f"right_focal['{key}']")
+            if v < 0 or (v == 0 and not key.startswith("sigma")):
+                raise ValueError(f"right_focal['{key}'] must be {'>= 0' if key.startswith('sigma') else '> 0'}, got {v}")
 
     def D(self, eye: str) -> np.ndarray:
         """cv2's distortion coefficients (5,) of camera `eye` ("left", "right"): zeros without a distortion."""
@@ -231,6 +247,13 @@ class Calibration:
                     "closed": bool(self.focal_profile["closed"])},
                 "prior": {k: str(v) for k, v in self.prior.items()},
                 "distortion": self._distortion_json(),
+                "right_camera": None if self.right_focal is None else {
+                    "fx": {"value": float(self.right_focal["fx"]), "sigma": float(self.right_focal["sigma_fx"]),
+                           "unit": "px"},
+                    "fy": {"value": float(self.right_focal["fy"]), "sigma": float(self.right_focal["sigma_fy"]),
+                           "unit": "px"},
+                    "focal_ratio": {"value": float(self.right_focal["ratio"]),
+                                    "sigma": float(self.right_focal["sigma_ratio"]), "unit": "1"}},
                 "notes": [str(n) for n in self.notes]}
         return json.dumps(data, indent=1) + "\n"
 
@@ -273,7 +296,21 @@ class Calibration:
                    notes=list(data.get("notes", [])),
                    f_interval=None if interval is None else tuple(interval) if isinstance(interval, list) else interval,
                    focal_profile=data.get("focal_profile"), prior=data.get("prior") or {},
-                   distortion=_distortion_from_json(data.get("distortion"))).validate()
+                   distortion=_distortion_from_json(data.get("distortion")),
+                   right_focal=_right_focal_from_json(data.get("right_camera"))).validate()
+
+
+def _right_focal_from_json(block) -> dict | None:
+    """Calibration.right_focal of calibration.json's "right_camera" (None: one focal length, or an older file)."""
+    if block is None:
+        return None
+    try:
+        return {"fx": block["fx"]["value"], "sigma_fx": block["fx"]["sigma"], "fy": block["fy"]["value"],
+                "sigma_fy": block["fy"]["sigma"], "ratio": block["focal_ratio"]["value"],
+                "sigma_ratio": block["focal_ratio"]["sigma"]}
+    except (KeyError, TypeError) as err:
+        raise ValueError(f"calibration.json: 'right_camera' needs fx, fy and focal_ratio, each with value and "
+                         f"sigma (missing {err})") from err
 
 
 def _distortion_from_json(block) -> dict | None:
@@ -305,9 +342,11 @@ def default_sources(model: str, flags: dict) -> dict:
 
 # --- the rig, through model/camera.py (numpy wrappers) ------------------------------------------------------------
 
-def intrinsics(cal: Calibration) -> np.ndarray:
-    """K (3,3) of both cameras."""
-    return camera.intrinsics_matrix(*camera.as_float64([[cal.params[n]] for n in ("fx", "fy", "px", "py")]))[0].numpy()
+def intrinsics(cal: Calibration, eye: str = "left") -> np.ndarray:
+    """K (3,3) of camera `eye` ("left", "right"): the right one has its own focal lengths where right_focal says."""
+    focal = cal.right_focal if eye == "right" and cal.right_focal is not None else cal.params
+    values = (focal["fx"], focal["fy"], cal.params["px"], cal.params["py"])
+    return camera.intrinsics_matrix(*camera.as_float64([[v] for v in values]))[0].numpy()
 
 
 def right_orientation(cal: Calibration) -> np.ndarray:
@@ -329,18 +368,17 @@ def stereo_extrinsics(cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
 
 def rig_cameras(cal: Calibration) -> dict:
     """{"left", "right": (K, world_from_optical (3,3), centre (3,))} in W, as the viewers place cameras."""
-    K = intrinsics(cal)
     level = camera.optical_to_world_rotation(camera.as_float64(np.eye(3)[None]))[0].numpy()
     posed = camera.optical_to_world_rotation(camera.as_float64(right_orientation(cal)[None]))[0].numpy()
-    return {"left": (K, level, np.zeros(3)), "right": (K, posed, right_centre(cal))}
+    return {"left": (intrinsics(cal), level, np.zeros(3)), "right": (intrinsics(cal, "right"), posed, right_centre(cal))}
 
 
 @dataclass
 class Rectification:
     """cv2.stereoRectify's result for a calibration: x_rect = R1 x_left_opt (R2 for the right camera); P1, P2
     project points given in the left rectified frame; Q maps (u, v, disparity, 1) of the left rectified view to
-    that frame. K: the original cameras' intrinsics; size: (width, height) of the rectified images (the original
-    size)."""
+    that frame. K: the original left camera's intrinsics (K2 the right one's); size: (width, height) of the
+    rectified images (the original size)."""
     K: np.ndarray
     R1: np.ndarray
     R2: np.ndarray
@@ -350,6 +388,7 @@ class Rectification:
     size: tuple
     D1: np.ndarray = field(default_factory=lambda: np.zeros(5))   # cv2's distortion of the left original camera
     D2: np.ndarray = field(default_factory=lambda: np.zeros(5))   # ... and of the right one
+    K2: np.ndarray | None = None                                  # the right camera's K (None: K)
 
     @property
     def horizontal(self) -> bool:
@@ -359,7 +398,8 @@ class Rectification:
     def maps(self, eye: str) -> tuple[np.ndarray, np.ndarray]:
         """cv2.remap's maps (float32 x, y) from the rectified view of `eye` ("left", "right") to its original image."""
         R, P, D = (self.R1, self.P1, self.D1) if eye == "left" else (self.R2, self.P2, self.D2)
-        return cv2.initUndistortRectifyMap(self.K, D, R, P, self.size, cv2.CV_32FC1)
+        K = self.K if eye == "left" or self.K2 is None else self.K2
+        return cv2.initUndistortRectifyMap(K, D, R, P, self.size, cv2.CV_32FC1)
 
     def valid(self, eye: str) -> np.ndarray:
         """(H,W) bool: rectified pixels of `eye` interpolated from its original image alone (all four bilinear
@@ -377,8 +417,9 @@ def rectification(cal: Calibration) -> Rectification:
     cal.validate()
     R, T = stereo_extrinsics(cal)
     D1, D2 = cal.D("left"), cal.D("right")
-    R1, R2, P1, P2, Q, _, _ = stereo_rectify(intrinsics(cal), R, T, cal.image_size, D1, D2)
-    rect = Rectification(intrinsics(cal), R1, R2, P1, P2, Q, tuple(int(v) for v in cal.image_size), D1, D2)
+    K1, K2 = intrinsics(cal), intrinsics(cal, "right")
+    R1, R2, P1, P2, Q, _, _ = stereo_rectify(K1, R, T, cal.image_size, D1, D2, K2)
+    rect = Rectification(K1, R1, R2, P1, P2, Q, tuple(int(v) for v in cal.image_size), D1, D2, K2)
     if rect.horizontal and rect.baseline < 0:
         raise ValueError(f"params['ty'] = {cal.params['ty']} m: the right camera sits to the left of the left one "
                          "(W's y points left): the images are swapped; give LEFT first")
@@ -412,13 +453,13 @@ def write_opencv_yaml(cal: Calibration, path: Path) -> Path:
     """OpenCV YAML (cv2.FileStorage): K1 D1 K2 D2 R T of stereoCalibrate (D1, D2: 1x5, the lens distortion or
     zeros), image_size (1x2: width, height), and stereoRectify's R1 R2 P1 P2 Q of the project's rectification."""
     R, T = stereo_extrinsics(cal)
-    rect, K = rectification(cal), intrinsics(cal)
+    rect, K, K2 = rectification(cal), intrinsics(cal), intrinsics(cal, "right")
 
     def write(tmp: Path) -> None:
         fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
         fs.writeComment("stereocal calibration, OpenCV stereoCalibrate convention: x_right = R x_left + T "
                         "(optical frames, metres); K, image_size in pixels of the original images")
-        for name, value in (("K1", K), ("D1", cal.D("left").reshape(1, 5)), ("K2", K),
+        for name, value in (("K1", K), ("D1", cal.D("left").reshape(1, 5)), ("K2", K2),
                             ("D2", cal.D("right").reshape(1, 5)), ("R", R),
                             ("T", T.reshape(3, 1)), ("image_size", np.array([cal.image_size], np.int32))):
             fs.write(name, value)

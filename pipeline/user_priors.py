@@ -4,6 +4,7 @@
     --focal PX[+-S] | --fov DEG[+-S]   fx in pixels of the original image, or the horizontal field of view over the
                                     image width (fx = W / (2 tan(fov / 2)))
     --aspect A[+-S]                 the pixel aspect fy / fx
+    --focal-ratio R[+-S]            the right camera's focal length over the left one's (1: twin cameras)
     --principal-point PX,PY[+-S]    px, py in pixels of the original image (one S for both)
     --prior FILE                    an earlier calibration.json of this tool, or an OpenCV YAML as calibrate writes it
                                     (cv2.FileStorage: K1, R, T, image_size): a rig re-checked for drift
@@ -116,6 +117,7 @@ focal_type = _argparse_type(lambda t: parse_stated(t, "a focal length in pixels"
 fov_type = _argparse_type(lambda t: parse_stated(t, "a horizontal field of view in degrees", lambda v: 0 < v < 180,
                                                  "in (0, 180)"), "field of view")
 aspect_type = _argparse_type(lambda t: parse_stated(t, "a pixel aspect fy / fx"), "aspect")
+focal_ratio_type = _argparse_type(lambda t: parse_stated(t, "a focal length ratio f_right / f_left"), "focal ratio")
 principal_point_type = _argparse_type(parse_principal_point, "principal point")
 
 
@@ -129,6 +131,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     focal.add_argument("--fov", type=fov_type, metavar="DEG[+-S]",
                        help="the horizontal field of view over the image width, degrees")
     group.add_argument("--aspect", type=aspect_type, metavar="A[+-S]", help="the pixel aspect fy / fx")
+    group.add_argument("--focal-ratio", type=focal_ratio_type, metavar="R[+-S]",
+                       help="the right camera's focal length over the left one's: each camera then has its own f "
+                            "(default: one f for both)")
     group.add_argument("--principal-point", type=principal_point_type, metavar="PX,PY[+-S]",
                        help="the principal point in pixels of the original image")
     group.add_argument("--prior", type=Path, metavar="FILE",
@@ -195,6 +200,9 @@ def _from_calibration_json(path: Path, data: bytes) -> PriorFile:
     if record.get("aspect", "generic") != "generic":
         aspect = cal.params["fy"] / cal.params["fx"]
         values["aspect"] = (aspect, FILE_ASPECT_SIGMA * aspect)
+    if cal.right_focal is not None:   # each camera had its own f: the ratio it measured
+        ratio, sigma = cal.right_focal["ratio"], cal.right_focal["sigma_ratio"]
+        values["focal_ratio"] = (ratio, sigma if sigma > 0 else fixed_sigma(ratio))
     if skipped:
         notes.append(f"{path}: {', '.join(skipped)} came from the generic prior there: not taken")
     return PriorFile(path, "calibration.json", values, tuple(int(v) for v in cal.image_size), notes)
@@ -246,8 +254,13 @@ def _from_opencv_yaml(path: Path) -> PriorFile:
               "pitch": (float(pitch[0]), angle), "yaw": (float(yaw[0]), angle), "roll": (float(roll[0]), angle),
               "aspect": (fy / fx, YAML_SIGMA["aspect"] * fy / fx)}
     notes = []
-    if K2 is not None and np.shape(K2) == (3, 3) and not np.allclose(K2, K, rtol=1e-3, atol=1e-6):
-        notes.append(f"{path}: K2 differs from K1: K1's values are taken (the solver fits one K for both cameras)")
+    if K2 is not None and np.shape(K2) == (3, 3) and np.all(np.isfinite(K2)) and K2[0, 0] > 0:
+        ratio = float(K2[0, 0] / fx)   # the right camera's own f (its principal point: the solver shares K1's)
+        if abs(ratio - 1.0) > 1e-9:   # K2's f is K1's: one f for both, as the file was written
+            values["focal_ratio"] = (ratio, YAML_SIGMA["f"] * ratio)
+        if not np.allclose(K2[:2, 2], K[:2, 2], rtol=1e-3, atol=1e-6):
+            notes.append(f"{path}: K2's principal point differs from K1's: K1's is taken (two views cannot tell "
+                         "the principal points apart from the rotation)")
     if D1 is not None and np.any(np.asarray(D1) != 0):
         notes.append(f"{path}: D1 is not zero: the lens is not taken as a prior, it is fitted again (--distortion)")
     return PriorFile(path, "OpenCV YAML", {k: (float(m), float(s)) for k, (m, s) in values.items()},
@@ -265,6 +278,7 @@ class UserPriors:
     aspect: Stated | None = None
     principal_point: tuple | None = None
     file: PriorFile | None = None
+    focal_ratio: Stated | None = None
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "UserPriors":
@@ -273,7 +287,8 @@ class UserPriors:
             file = load_prior_file(args.prior) if args.prior is not None else None
         except PriorFileError as err:
             raise PriorFileError(f"--prior {err}") from err
-        return cls(args.baseline, args.focal, args.fov, args.aspect, args.principal_point, file)
+        return cls(args.baseline, args.focal, args.fov, args.aspect, args.principal_point, file,
+                   getattr(args, "focal_ratio", None))
 
     def flags_layer(self, width: int) -> dict:
         """{name: (mu, sigma, origin)} of the flags, in the pixels of an image `width` wide."""
@@ -295,6 +310,8 @@ class UserPriors:
             put("fx", self.fov, sigma, fx)
         if self.aspect is not None:
             put("aspect", self.aspect)
+        if self.focal_ratio is not None:
+            put("focal_ratio", self.focal_ratio)
         if self.principal_point is not None:
             put("px", self.principal_point[0])
             put("py", self.principal_point[1])
@@ -338,6 +355,7 @@ def compose(layers: list[dict]) -> tuple[dict, dict]:
     origins = {name: merged[name][2] if name in merged else "generic" for name in solver.PRIOR_NAMES}
     if derived is not None:
         origins["fy"] = derived
-    if "aspect" in merged:
-        origins["aspect"] = merged["aspect"][2]
+    for name in ("aspect", "focal_ratio"):
+        if name in merged:
+            origins[name] = merged[name][2]
     return prior, origins

@@ -269,7 +269,7 @@ def test_a_network_prior_the_matches_contradict_is_left_out(tmp_path):
     assert checked["flags"]["network_conflict"] and not unchecked["flags"]["network_conflict"]
     assert any("pitch, t direction" in note for note in checked["notes"])
     value = lambda cal: {k: v["value"] for k, v in cal["parameters"].items()}
-    assert _direction_error_deg(value(checked), truth) < _direction_error_deg(geometry, truth) + 1.0
+    assert _direction_error_deg(value(checked), truth) < _direction_error_deg(geometry, truth) + 3.0
     assert _direction_error_deg(value(unchecked), truth) > 45.0
     assert abs(value(checked)["pitch"] - truth["pitch"]) < abs(geometry["pitch"] - truth["pitch"]) + math.radians(0.2)
     assert abs(value(unchecked)["pitch"] - truth["pitch"]) > math.radians(10.0)

@@ -507,3 +507,40 @@ def test_distortion_round_trips_through_calibration_json_and_is_validated():
                        ({**LENS, "sigma_left": [-0.1] + [0.0] * 4}, r"distortion\['sigma_left'\] k1 must be >= 0")):
         with pytest.raises(ValueError, match=match):
             make_cal(distortion=bad).validate()
+
+
+def test_a_right_camera_with_its_own_focal_length_reaches_the_yaml_the_maps_and_json(tmp_path):
+    """right_focal (the right camera 4 % longer): K2 in the YAML is its own, stereoRectify on the file's values
+    rectifies true correspondences (projected by OpenCV with each camera's K) to the same rows, the rectification
+    maps agree, and calibration.json round-trips it."""
+    ratio = 1.04
+    right = {"fx": ratio * RIG["fx"], "fy": ratio * RIG["fy"], "sigma_fx": 1.5, "sigma_fy": 1.5, "ratio": ratio,
+             "sigma_ratio": 0.002}
+    cal = make_cal(right_focal=right)
+    path = C.write_opencv_yaml(cal, tmp_path / "calibration.yaml")
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    node = {n: fs.getNode(n).mat() for n in ("K1", "K2", "D1", "D2", "R", "T", "P1", "P2", "R1", "R2")}
+    fs.release()
+    K, R, T = true_rig(RIG)
+    K2 = K.copy()
+    K2[0, 0], K2[1, 1] = right["fx"], right["fy"]
+    np.testing.assert_allclose(node["K1"], K, atol=1e-12)
+    np.testing.assert_allclose(node["K2"], K2, atol=1e-12)
+    X, uv_l, _ = gt_correspondences()
+    uv_r = cv2.projectPoints(X, cv2.Rodrigues(R)[0], T, K2, None)[0][:, 0]
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(node["K1"], node["D1"], node["K2"], node["D2"], SIZE, node["R"],
+                                           node["T"], flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+    rect_l = cv2.undistortPoints(uv_l[:, None], node["K1"], None, R=R1, P=P1)[:, 0]
+    rect_r = cv2.undistortPoints(uv_r[:, None], node["K2"], None, R=R2, P=P2)[:, 0]
+    assert np.abs(rect_l[:, 1] - rect_r[:, 1]).max() < 1e-6
+    rect = C.rectification(cal)
+    np.testing.assert_allclose(rect.P2, P2, atol=1e-9)
+    mapx, mapy = rect.maps("right")
+    expected = cv2.initUndistortRectifyMap(K2, np.zeros(5), R2, P2, SIZE, cv2.CV_32FC1)
+    np.testing.assert_allclose(mapx, expected[0], atol=1e-3)
+    assert C.rig_cameras(cal)["right"][0][0, 0] == right["fx"] and C.rig_cameras(cal)["left"][0][0, 0] == RIG["fx"]
+    back = C.Calibration.from_json(cal.to_json())
+    assert back.right_focal == pytest.approx(right)
+    assert C.Calibration.from_json(make_cal().to_json()).right_focal is None
+    with pytest.raises(ValueError, match="right_focal"):
+        make_cal(right_focal={**right, "fx": -1.0}).validate()

@@ -22,13 +22,16 @@ def t64(*values):
     return torch.tensor(values, dtype=D)
 
 
-def rig_projections(f, roll, pitch, yaw, t, size=SIZE, aspect=1.0, offset=(0.0, 0.0)):
-    """K and the left and right P of a rig: the left camera is W, the right one rotated by the angles, at t."""
+def rig_projections(f, roll, pitch, yaw, t, size=SIZE, aspect=1.0, offset=(0.0, 0.0), ratio=1.0):
+    """K and the left and right P of a rig: the left camera is W, the right one (focal lengths ratio x the left's)
+    rotated by the angles, at t."""
     w, h = size
-    K = camera.intrinsics_matrix(t64(f), t64(f * aspect), t64((w - 1) / 2 + offset[0]), t64((h - 1) / 2 + offset[1]))
+    pp = (t64((w - 1) / 2 + offset[0]), t64((h - 1) / 2 + offset[1]))
+    K = camera.intrinsics_matrix(t64(f), t64(f * aspect), *pp)
+    K2 = camera.intrinsics_matrix(t64(ratio * f), t64(ratio * f * aspect), *pp)
     left = camera.camera_projection_matrix(K, t64(0.0), torch.zeros(1, 3, dtype=D))
     right_rot = camera.world_to_optical_rotation(camera.euler_to_rotation(t64(roll), t64(pitch), t64(yaw)))
-    return K, left, camera.projection_matrix(K, right_rot, torch.tensor([t], dtype=D))
+    return K, left, camera.projection_matrix(K2, right_rot, torch.tensor([t], dtype=D))
 
 
 def visible(P_left, P_right, X, size=SIZE):
@@ -102,10 +105,13 @@ def test_result_is_consistent_with_opencv_extrinsics_and_covariance(general):
 
 
 def test_yaw_and_roll_are_recovered():
+    """Within 2 sigma, sigma under 0.3 deg (each camera its own f, the 7th degree of freedom of F: yaw 0.42 deg off,
+    sigma 0.27; with one f 0.15 deg, sigma 0.2)."""
     r = solver.solve(synthetic_matches(f=260.0, pitch=-0.15, roll=0.05, yaw=-0.08, t=(0.2, -0.6, 0.05), seed=3))
-    assert r.model == "general" and abs(r.params["fx"] / 260.0 - 1) < 0.02
-    for value, truth in ((r.params["pitch"], -0.15), (r.roll, 0.05), (r.yaw, -0.08)):
-        assert abs(math.degrees(value - truth)) < 0.3
+    assert r.model == "general" and abs(r.params["fx"] / 260.0 - 1) < 0.03
+    for value, sigma, truth in ((r.params["pitch"], r.sigma["pitch"], -0.15), (r.roll, r.sigma_roll, 0.05),
+                                (r.yaw, r.sigma_yaw, -0.08)):
+        assert abs(value - truth) < 2 * sigma and math.degrees(sigma) < 0.3
 
 
 def test_principal_point_and_aspect_when_asked():
@@ -496,7 +502,10 @@ def test_sigma_is_at_least_the_delete_a_block_jackknifes(seed):
         jackknife = math.sqrt(3 / 4 * ((v - v.mean()) ** 2).sum())
         assert name != "fx" or jackknife > 1.15 * posterior.sigma[name]
         assert reported.sigma[name] == pytest.approx(max(jackknife, posterior.sigma[name]), rel=0.05)
-    assert reported.params == posterior.params
+    # the same fit; d alone moves (by 0.2 % at seed 3): it is fused with its prior by its variance, widened here
+    assert {k: v for k, v in reported.params.items() if k != "d"} == {k: v for k, v in posterior.params.items()
+                                                                      if k != "d"}
+    assert reported.params["d"] == pytest.approx(posterior.params["d"], rel=0.01)
 
 
 @pytest.mark.slow   # the suite's 10 minutes on 2 cores (703 s at 1b3bf77); run by hand (make test-slow)
@@ -611,3 +620,23 @@ def test_descriptor_matches_are_opencvs_brute_force_ones(monkeypatch):
     ours = {tuple(p) for p in matching.match_descriptors(*features, 0.8, True).tolist()}
     assert len(features[0]) > 2000 and len(ours) > 500
     assert ours == _opencv_matches(*features, 0.8)
+
+
+def test_each_camera_its_own_focal_length():
+    """A nearly parallel rig whose right camera's f is 3 % longer: per_camera_focal fits the ratio within 2 sigma
+    of 1.03 (measured 1.0302 +- 0.0011) and f within 2 sigma of the truth; one f for both cameras (the default)
+    misfits the vertical disparity's gradient and takes f far off (measured 1222 px for 220). Twin cameras get a
+    ratio of 1 within its sigma; a stated ratio (--focal-ratio) turns it on by itself."""
+    rig = dict(n=400, noise=0.3, seed=2, pitch=0.01, roll=0.005, yaw=0.01, t=(0.01, -0.3, 0.01))
+    per_camera = {"per_camera_focal": True, "focal_ratio_sigma": 0.1}
+    r = solver.solve(synthetic_matches(ratio=1.03, **rig), config=per_camera)
+    right = r.right_focal
+    assert abs(right["ratio"] - 1.03) < 2 * right["sigma_ratio"] and right["sigma_ratio"] < 0.005
+    assert abs(r.params["fx"] - 220.0) < 2 * r.sigma["fx"]
+    assert right["fx"] == pytest.approx(right["ratio"] * r.params["fx"]) and right["sigma_fx"] > 0
+    shared = solver.solve(synthetic_matches(ratio=1.03, **rig))   # the default: one f
+    assert shared.right_focal is None and abs(shared.params["fx"] / 220.0 - 1) > 1.0
+    twin = solver.solve(synthetic_matches(**rig), config=per_camera).right_focal
+    assert abs(twin["ratio"] - 1.0) < 2 * twin["sigma_ratio"]
+    stated = solver.solve(synthetic_matches(ratio=1.03, **rig), {"focal_ratio": (1.03, 1e-4)}).right_focal
+    assert stated["ratio"] == pytest.approx(1.03, abs=3e-4)

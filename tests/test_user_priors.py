@@ -227,3 +227,23 @@ def test_a_weak_f_names_the_prior_and_says_what_helps():
                                                 {**origins, "fx": "file", "fy": "file"}).to_json())
     assert filed["notes"] == [calibrate.F_WEAK_FILE_NOTE.format(lo=150.0, hi=400.0)]
     assert filed["parameters"]["fx"]["source"] == "prior file"
+
+
+def test_a_stated_focal_ratio_gives_the_right_camera_its_own_f(pairs, tmp_path):
+    """--focal-ratio: the right camera's own f in calibration.json and the YAML's K2, and a --prior of either file
+    carries the ratio on."""
+    out = tmp_path / "ratio"
+    assert calibrate.main([*pairs["p0"], "--out", str(out), "--quiet", "--focal-ratio", "1.02+-0.01"]) == 0
+    cal = read(out / "calibration.json")
+    right = cal["right_camera"]
+    assert cal["prior"]["focal_ratio"] == "user" and abs(right["focal_ratio"]["value"] - 1.02) < 0.03
+    assert right["fx"]["value"] == pytest.approx(right["focal_ratio"]["value"] * cal["parameters"]["fx"]["value"])
+    fs = cv2.FileStorage(str(out / "calibration.yaml"), cv2.FILE_STORAGE_READ)
+    K1, K2 = fs.getNode("K1").mat(), fs.getNode("K2").mat()
+    fs.release()
+    assert K2[0, 0] == pytest.approx(right["fx"]["value"]) and K2[0, 2] == K1[0, 2]
+    for name in ("calibration.json", "calibration.yaml"):
+        ratio = user_priors.load_prior_file(out / name).values["focal_ratio"]
+        assert ratio[0] == pytest.approx(right["focal_ratio"]["value"], rel=1e-9) and ratio[1] > 0
+    assert calibrate.main([*pairs["p0"], "--out", str(tmp_path / "one"), "--quiet"]) == 0
+    assert read(tmp_path / "one" / "calibration.json")["right_camera"] is None

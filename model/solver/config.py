@@ -22,6 +22,14 @@ DEFAULTS = {
                                    # 68 % of the errors on held-out renders; set on seed 7, not the reported seed)
     "fit_principal_point": False,  # also fit px, py (otherwise fixed at the image centre, sigma from the prior)
     "shared_focal": True,          # fx = fy (otherwise log(fy / fx) is fitted too, with its prior)
+    "per_camera_focal": False,     # each camera its own focal length: log(f_right / f_left) fitted with the prior
+                                   # focal_ratio (the user's --focal-ratio R+-S turns it on, else 1 +- focal_ratio_sigma).
+                                   # F shows the ratio even on a parallel rig (vertical disparity grows with the row);
+                                   # held at 1, a 3 % mismatch took a synthetic nearly parallel rig's f from 212 to
+                                   # 1222 px (true 220). Not the default: on a 4-frame parallel room rig the free ratio
+                                   # traded with the weak f (548 +- 503 px for 179, f_unobservable no longer seen)
+    "focal_ratio_sigma": 0.02,     # sigma of the generic prior on f_right / f_left around 1 (per_camera_focal): two
+                                   # cameras of one model (0.1 gave 663 +- 932 px on that room rig)
     "max_iterations": 60,          # Levenberg-Marquardt iterations per start
     "tolerance": 1e-2,             # converged when a step lowers the cost (chi^2 units) by less: moves ~0.1 sigma
     "poselib_threshold_px": 1.0,   # PoseLib's epipolar threshold (px) for the shared-focal start
@@ -125,7 +133,9 @@ class SolveResult:
     noise_inflation); gric: both models' GRIC scores (lower wins); seconds: the solve's wall time;
     distortion: each camera's radial distortion in OpenCV's model, {"left": [k1, k2], "right": [k1, k2],
     "sigma_left": [sk1, sk2], "sigma_right": [...], "fitted": bool} (zeros and fitted False where no term was
-    fitted: flags["distortion_fixed"]).
+    fitted: flags["distortion_fixed"]); right_focal: where each camera has its own focal length (a prior
+    "focal_ratio"), {"ratio": f_right / f_left, "sigma_ratio", "fx", "fy", "sigma_fx", "sigma_fy"} of the right
+    camera (params' fx, fy are the left one's), else None (one focal length for both).
     """
     params: dict
     sigma: dict
@@ -150,6 +160,7 @@ class SolveResult:
     f_interval: tuple = (float("nan"), float("nan"))
     profile: dict | None = None
     distortion: dict = field(default_factory=lambda: _no_distortion())
+    right_focal: dict | None = None
 
 
 def _no_distortion() -> dict:

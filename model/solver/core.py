@@ -21,18 +21,19 @@ JACOBIAN_STEP = 1e-7   # the finite differences' step in every local parameter (
 @dataclass
 class _Model:
     """Which local parameters a model has: log f (unless held: a focal profile), rotation increment (3), t on the
-    sphere (2), pp (2), aspect."""
+    sphere (2), pp (2), aspect, the right camera's focal ratio."""
     translation: bool
     principal_point: bool
     aspect: bool
     focal: bool = True
     distortion: int = 0     # radial division terms fitted per camera: 0, 1 (l1) or 2 (l1, l2)
+    ratio: bool = False     # log(f_right / f_left) fitted (a prior "focal_ratio"): each camera its own f
 
     @property
     def names(self) -> tuple:
         names = (("log_f",) if self.focal else ()) + ("w1", "w2", "w3") + (("t1", "t2") if self.translation else ())
         names += (("px", "py") if self.principal_point else ()) + (("log_aspect",) if self.aspect else ())
-        return names + DISTORTION_NAMES[self.distortion]
+        return names + (("log_ratio",) if self.ratio else ()) + DISTORTION_NAMES[self.distortion]
 
     def index(self, name: str) -> int:
         return self.names.index(name)
@@ -60,6 +61,8 @@ def _apply(state: dict, delta: torch.Tensor, model: _Model) -> dict:
         out["pp"] = state["pp"] + at("px", 2)
     if model.aspect:
         out["log_aspect"] = state["log_aspect"] + at("log_aspect")[:, 0]
+    if model.ratio:
+        out["log_ratio"] = state["log_ratio"] + at("log_ratio")[:, 0]
     if model.distortion:
         columns = [DISTORTION_COLUMNS[name] for name in DISTORTION_NAMES[model.distortion]]
         step = torch.zeros_like(state["dist"])
@@ -69,31 +72,42 @@ def _apply(state: dict, delta: torch.Tensor, model: _Model) -> dict:
 
 
 def _intrinsics(state: dict) -> torch.Tensor:
+    """(B,3,3) K of the left camera (of both where the state has no focal ratio)."""
     f = torch.exp(state["log_f"])
+    return camera.intrinsics_matrix(f, f * torch.exp(state["log_aspect"]), state["pp"][:, 0], state["pp"][:, 1])
+
+
+def _intrinsics_right(state: dict) -> torch.Tensor:
+    """(B,3,3) K of the right camera: the left one's with both focal lengths times exp(log_ratio) (same pixel
+    aspect and principal point: two views cannot tell the principal points apart from the rotation)."""
+    if "log_ratio" not in state:
+        return _intrinsics(state)
+    f = torch.exp(state["log_f"] + state["log_ratio"])
     return camera.intrinsics_matrix(f, f * torch.exp(state["log_aspect"]), state["pp"][:, 0], state["pp"][:, 1])
 
 
 def _undistorted(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(B,N,2) both images' matches undistorted by each camera's division terms (state "dist": l1, l2 of the
     left camera, then the right's; none: the matches as they are)."""
-    K = _intrinsics(state)
-    B = K.shape[0]
+    B = state["R"].shape[0]
     x1, x2 = x1.expand(B, -1, -1), x2.expand(B, -1, -1)
     if "dist" not in state:
         return x1, x2
-    return camera.undistort_division(x1, K, state["dist"][:, :2]), camera.undistort_division(x2, K, state["dist"][:, 2:])
+    return (camera.undistort_division(x1, _intrinsics(state), state["dist"][:, :2]),
+            camera.undistort_division(x2, _intrinsics_right(state), state["dist"][:, 2:]))
 
 
 def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Model) -> torch.Tensor:
     """(B,N,c) pixel residuals of the undistorted matches: the signed Sampson distance (c = 1) or, for a rotation,
     half the transfer errors both ways (c = 4), whose squared norm approximates the 4D geometric error as
     Sampson's does."""
-    K = _intrinsics(state)
+    K, K2 = _intrinsics(state), _intrinsics_right(state)
     u1, u2 = _undistorted(state, x1, x2)
     if model.translation:
-        rows = camera.sampson_distance(camera.fundamental_from_pose(K, K, state["R"], state["T"]), u1, u2).unsqueeze(-1)
+        rows = camera.sampson_distance(camera.fundamental_from_pose(K, K2, state["R"], state["T"]), u1, u2).unsqueeze(-1)
     else:
-        H = camera.rotation_homography(K, state["R"])
+        H = camera.rotation_homography(K, state["R"]) if "log_ratio" not in state else \
+            K2 @ state["R"] @ torch.linalg.inv(K)
         rows = 0.5 * torch.cat([u2 - camera.homography_transfer(H, u1),
                                 u1 - camera.homography_transfer(torch.linalg.inv(H), u2)], -1)
     return rows * _magnification(state, x1, x2, u1, u2) if "dist" in state else rows
@@ -117,6 +131,7 @@ def _reported(state: dict) -> dict:
     return {"log_fx": state["log_f"], "log_fy": state["log_f"] + state["log_aspect"], "px": state["pp"][:, 0],
             "py": state["pp"][:, 1], "pitch": pitch, "yaw": yaw, "roll": roll, "ux": u[:, 0], "uy": u[:, 1],
             "uz": u[:, 2], "log_aspect": state["log_aspect"],
+            **({"log_ratio": state["log_ratio"]} if "log_ratio" in state else {}),
             **({name: state["dist"][:, i] for name, i in DISTORTION_COLUMNS.items()} if "dist" in state else {})}
 
 
@@ -156,11 +171,11 @@ def _behind(state: dict, data: dict, model: _Model) -> torch.Tensor:
         return torch.zeros(data["x1"].shape[:2], dtype=torch.bool).expand(state["R"].shape[0], -1)
     with torch.no_grad():
         z1, z2 = _midpoint_depths(state, data["x1"], data["x2"])
-        K_inv = torch.linalg.inv(_intrinsics(state))
+        K_inv, K2_inv = torch.linalg.inv(_intrinsics(state)), torch.linalg.inv(_intrinsics_right(state))
         u1, u2 = _undistorted(state, data["x1"], data["x2"])
         ones = torch.ones_like(u1[..., :1])
         r1 = torch.cat([u1, ones], -1) @ K_inv.transpose(-1, -2)
-        r2 = torch.cat([u2, ones], -1) @ K_inv.transpose(-1, -2) @ state["R"]   # right rays, left frame
+        r2 = torch.cat([u2, ones], -1) @ K2_inv.transpose(-1, -2) @ state["R"]   # right rays, left frame
         cos = (r1 * r2).sum(-1) / (r1.norm(dim=-1) * r2.norm(dim=-1))
         apart = torch.acos(cos.clamp(-1.0, 1.0)) > 3.0 * data["noise"] / torch.exp(state["log_f"]).unsqueeze(-1)
         return ((z1 <= 0) | (z2 <= 0)) & apart
@@ -276,12 +291,12 @@ def _covariance(state: dict, data: dict, model: _Model, config: dict) -> torch.T
 
 
 def _projections(state: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """P1 = K [I | 0], P2 = K [R | T] (|T| = 1) of each start, left optical frame."""
+    """P1 = K [I | 0], P2 = K2 [R | T] (|T| = 1) of each start, left optical frame."""
     K = _intrinsics(state)
     B = K.shape[0]
     eye = torch.eye(3, dtype=DTYPE).expand(B, 3, 3)
     zero = torch.zeros(B, 3, 1, dtype=DTYPE)
-    return K @ torch.cat([eye, zero], -1), K @ torch.cat([state["R"], state["T"].unsqueeze(-1)], -1)
+    return K @ torch.cat([eye, zero], -1), _intrinsics_right(state) @ torch.cat([state["R"], state["T"].unsqueeze(-1)], -1)
 
 
 def _depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -293,8 +308,8 @@ def _depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tens
 
 
 def _midpoint_depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    K = _intrinsics(state)
-    return camera.midpoint_depths(K, K, state["R"], state["T"], *_undistorted(state, x1, x2))
+    return camera.midpoint_depths(_intrinsics(state), _intrinsics_right(state), state["R"], state["T"],
+                                  *_undistorted(state, x1, x2))
 
 
 def _in_front(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> torch.Tensor:

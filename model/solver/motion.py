@@ -32,7 +32,7 @@ def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, 
     from motion, Kruppa). The poses are each pair's own, f is shared, so the joint fit's cost over f is the sum of
     the pairs' profiles (each pose refitted at every f), f's prior counted once: coarse over the prior's range,
     then fine around the least. The pairs' spread (the jackknife) keeps sigma honest where they disagree."""
-    config = make_config({**(config or {}), "right_of_left": False})
+    config = make_config({**(config or {}), "right_of_left": False, "per_camera_focal": False})   # one camera
     prior = merge_prior({**(prior or {}), **MOTION_PRIOR}, width, height)
     with _one_thread():
         fits = [f for f in (_motion_fit(m, prior, config) for m in pairs) if f is not None]

@@ -51,10 +51,12 @@ def merge_prior(prior: dict | None, width: int, height: int) -> dict:
     Where `prior` gives no fx, the merged prior also holds "fx_band": (log f_lo, log f_hi) of focal_band, the flat
     prior the fit uses instead of a Gaussian on f (the Gaussian row then only regularises, sigma BAND_REGULARISER);
     "aspect": (mu, sigma) of fy / fx, when given, is a prior on the pixel aspect (fitted with shared_focal off,
-    held at mu with it on).
+    held at mu with it on); "focal_ratio": (mu, sigma) of f_right / f_left, when given, gives each camera its own
+    focal length (fitted with that prior; without it both cameras share one).
     """
     prior = dict(prior or {})
     aspect = prior.pop("aspect", None)
+    ratio = prior.pop("focal_ratio", None)
     check_keys(prior, PRIOR_NAMES, "prior")
     merged = generic_prior(width, height)
     if "fx" not in prior:
@@ -71,6 +73,12 @@ def merge_prior(prior: dict | None, width: int, height: int) -> dict:
         merged["aspect"] = (mu, sigma)
         if "fy" not in prior:   # fy follows fx at the stated aspect
             merged["fy"] = (mu * merged["fx"][0], mu * merged["fx"][1])
+    if ratio is not None:
+        mu, sigma = (float(v) for v in ratio)
+        if not (math.isfinite(mu) and mu > 0 and math.isfinite(sigma) and sigma > 0):
+            raise ValueError(f"prior 'focal_ratio': need a finite f_right / f_left > 0 and a sigma > 0, got "
+                             f"({mu}, {sigma})")
+        merged["focal_ratio"] = (mu, sigma)
     if merged["fx"][0] <= 0 or merged["b"][0] <= 0:
         raise ValueError(f"prior fx and b must be positive, got fx {merged['fx'][0]}, b {merged['b'][0]}")
     return merged
@@ -89,6 +97,8 @@ def _prior_rows(prior: dict, model: _Model) -> list:
         rows.append(("log_fy", math.log(prior["fy"][0]), prior["fy"][1] / prior["fy"][0]))
     if model.principal_point:
         rows += [("px", *prior["px"]), ("py", *prior["py"])]
+    if model.ratio:
+        rows.append(("log_ratio", math.log(prior["focal_ratio"][0]), prior["focal_ratio"][1] / prior["focal_ratio"][0]))
     rows += [(name, *prior[name]) for name in ("pitch", "yaw", "roll")]
     if model.translation:
         rows += _direction_prior(prior)

@@ -89,7 +89,27 @@ def _result(fit: dict, prior: dict, refs: np.ndarray, noise, scores: dict, confi
         covariance=cov, covariance_names=COVARIANCE_NAMES, R=R, T=T, d_all=d_all, sigma_d_all=sd_all,
         noise_px=float(np.median(noise)) / config["noise_inflation"], gric=scores,
         seconds=time.perf_counter() - started, f_interval=f_interval, profile=_profile_summary(profile, values[0]),
-        distortion=_distortion_output(fit, config, size))
+        distortion=_distortion_output(fit, config, size),
+        right_focal=_right_focal(fit, config, values[0], sigma[0], values[1], sigma[1]))
+
+
+def _right_focal(fit: dict, config: dict, fx: float, sigma_fx: float, fy: float, sigma_fy: float) -> dict | None:
+    """SolveResult.right_focal of a fit with a focal ratio: the ratio f_right / f_left and the right camera's fx,
+    fy with their sigmas: the left's (jackknife and profile in) combined with the ratio's posterior variance and
+    its covariance with log f (None: both cameras share the left one's)."""
+    model, state = fit["model"], fit["state"]
+    if not model.ratio:
+        return None
+    local = _covariance(state, fit["data"], model, config)[0]
+    r = model.index("log_ratio")
+    var_ratio = float(local[r, r])
+    cross = float(local[r, model.index("log_f")]) if model.focal else 0.0
+    ratio = math.exp(float(state["log_ratio"][0]))
+    log_sigma = lambda s, f: math.sqrt(max((s / f) ** 2 + var_ratio + 2.0 * cross, 0.0))
+    fx, fy, sigma_fx, sigma_fy = (float(v) for v in (fx, fy, sigma_fx, sigma_fy))
+    return {"ratio": ratio, "sigma_ratio": ratio * math.sqrt(max(var_ratio, 0.0)), "fx": ratio * fx,
+            "fy": ratio * fy, "sigma_fx": ratio * fx * log_sigma(sigma_fx, fx),
+            "sigma_fy": ratio * fy * log_sigma(sigma_fy, fy)}
 
 
 def _distortion_output(fit: dict, config: dict, size: tuple | None) -> dict:

@@ -48,6 +48,8 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, f
     config = make_config(config)
     width, height = (int(v) for v in matches.size)
     prior = merge_prior(prior, width, height)
+    if config["per_camera_focal"] and "focal_ratio" not in prior:   # a stated ratio turns it on by itself
+        prior["focal_ratio"] = (1.0, config["focal_ratio_sigma"])
     refs = _reference_pixels(reference_pixels, width, height)
     x1, x2 = np.asarray(matches.x1, np.float64).reshape(-1, 2), np.asarray(matches.x2, np.float64).reshape(-1, 2)
     inliers_f = np.asarray(matches.inliers_f, bool)

@@ -20,12 +20,15 @@ from model.solver.priors import _prior_pose
 CHEIRALITY_MATCHES = 300   # matches that vote on the side of the cameras in _essential_start
 
 
-def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model) -> dict:
-    """Batched state of starts [(f, R (3,3), T (3,) or None)]."""
+def _state(starts: list, pp: np.ndarray, log_aspect: float, model: _Model, log_ratio: float = 0.0) -> dict:
+    """Batched state of starts [(f, R (3,3), T (3,) or None)]; log_ratio: log f_right / f_left (a model with a
+    focal ratio only)."""
     B = len(starts)
     state = {"log_f": camera.as_float64([math.log(f) for f, _, _ in starts]),
              "R": camera.as_float64([R for _, R, _ in starts]),
              "pp": camera.as_float64(pp).expand(B, 2).clone(), "log_aspect": torch.full((B,), log_aspect, dtype=DTYPE)}
+    if model.ratio:
+        state["log_ratio"] = torch.full((B,), log_ratio, dtype=DTYPE)
     if model.distortion:   # only then: undistorting by zeros would cost a third of every residual's time
         state["dist"] = torch.zeros(B, 4, dtype=DTYPE)
     if model.translation:
@@ -41,6 +44,11 @@ def _start_aspect(prior: dict, model: _Model) -> float:
     if "aspect" in prior:
         return math.log(prior["aspect"][0])
     return math.log(prior["fy"][0] / prior["fx"][0]) if model.aspect else 0.0
+
+
+def _start_ratio(prior: dict) -> float:
+    """log f_right / f_left of the starts: the prior's focal ratio, else 0 (one focal length)."""
+    return math.log(prior["focal_ratio"][0]) if "focal_ratio" in prior else 0.0
 
 
 def _poselib_start(x1: np.ndarray, x2: np.ndarray, pp: np.ndarray, config: dict) -> tuple:
@@ -169,14 +177,15 @@ def _fit_general(x1: np.ndarray, x2: np.ndarray, inliers: np.ndarray, F: np.ndar
     """MAP fit of the general model (f, R, t direction) to the matches x1 <-> x2 from the prior's, PoseLib's
     (extra_start) and the essential matrix's starts (from the F inliers); weight: each match's (N,); side: the
     right camera kept on the left camera's right (t's W-y <= 0, a one-sided row)."""
-    model = _Model(True, config["fit_principal_point"], not config["shared_focal"], distortion=_terms(config))
+    model = _Model(True, config["fit_principal_point"], not config["shared_focal"], distortion=_terms(config),
+                   ratio="focal_ratio" in prior)
     f0 = prior["fx"][0]
     R0, T0 = _prior_pose(prior)
     closed_form = (extra_start, _essential_start(F, x1[inliers], x2[inliers], f0, pp))
     starts = [(f0, R0, T0)] + [s for s in closed_form if s is not None]
     starts += _essential_starts(x1[inliers], x2[inliers], [f0 * k for k in config["focal_starts"]], pp, config)
     data = {**_data(x1, x2, noise, prior, model, weight), "side": side}
-    state = _state(starts, pp, _start_aspect(prior, model), model)
+    state = _state(starts, pp, _start_aspect(prior, model), model, _start_ratio(prior))
     state = _facing(state, data)
     state, cost = _multistart(state, data, model, config)
     front = _in_front(state, data["x1"], data["x2"])
@@ -209,14 +218,15 @@ def _fit_rotation(x1: np.ndarray, x2: np.ndarray, H: np.ndarray | None, prior: d
                   width: int, config: dict, extra_start: tuple | None, weight: np.ndarray, lost=None) -> dict:
     """MAP fit of the rotation-only model x2 ~ K R K^-1 x1 (f, R) from the prior's and the homography's starts
     (lost: _multistart's, the test that spares the refit on every match of a model that has lost)."""
-    model = _Model(False, config["fit_principal_point"], not config["shared_focal"], distortion=_terms(config))
+    model = _Model(False, config["fit_principal_point"], not config["shared_focal"], distortion=_terms(config),
+                   ratio="focal_ratio" in prior)
     starts = [(prior["fx"][0], _prior_pose(prior)[0], None)]
     if H is not None and np.all(np.isfinite(H)):
         starts.append((*focal_from_rotation_homography(H, pp, width), None))
     if extra_start is not None:
         starts.append(extra_start)
     data = _data(x1, x2, noise, prior, model, weight)
-    state = _state(starts, pp, _start_aspect(prior, model), model)
+    state = _state(starts, pp, _start_aspect(prior, model), model, _start_ratio(prior))
     state, cost = _multistart(state, data, model, config, lost)
     best, best_cost = _best(state, cost, torch.ones_like(cost, dtype=torch.bool))
     return {"model": model, "state": best, "cost": best_cost, "data": data, "starts": len(starts)}

@@ -150,12 +150,11 @@ def _focal_ratio(fit: dict, prior: dict, config: dict) -> float:
 
 def _focal_interval(f: float, variance: float, profile: dict | None) -> tuple[float, float]:
     """The 68 % interval of f (px): the profile's where there is one (asymmetric: a valley is often longer on the
-    long-lens side), widened to at least f +- the posterior's sigma."""
-    sigma = math.sqrt(max(variance, 0.0))
-    if profile is None:
-        return f - sigma, f + sigma
-    lo, hi = profile["interval"]
-    return min(f * math.exp(lo), f - sigma), max(f * math.exp(hi), f + sigma)
+    long-lens side), widened to at least f exp(-+ the posterior's sigma / f) (in log f, where f lives: f - sigma
+    would reach below 0 for a sigma beyond f)."""
+    s = math.sqrt(max(variance, 0.0)) / f
+    lo, hi = profile["interval"] if profile is not None else (0.0, 0.0)
+    return f * math.exp(min(lo, -s)), f * math.exp(max(hi, s))
 
 
 def _focal_spread(fit: dict, plan: dict | None, prior: dict, config: dict) -> np.ndarray:

@@ -519,16 +519,19 @@ def rectified_disparity_to_depth(uv: Tensor, disparity: Tensor, K: Tensor, R_rec
     return focal_baseline.unsqueeze(-1) / disparity / rect_z.squeeze(-1)
 
 
-def rotation_homography(K: Tensor, R: Tensor) -> Tensor:
-    """G = K R K^-1: where a pixel of one camera lands in a camera of the same K rotated by R (no translation).
+def rotation_homography(K: Tensor, R: Tensor, K2: Tensor | None = None) -> Tensor:
+    """G = K2 R K^-1: where a pixel of one camera lands in a camera rotated by R about the same centre.
 
     Args:
-        K: (B,3,3) intrinsics of both cameras; R: (B,3,3) optical-to-optical rotation (relative_optical_rotation).
+        K: (B,3,3) intrinsics of the first camera (and of the second unless K2); R: (B,3,3) optical-to-optical
+        rotation (relative_optical_rotation); K2: (B,3,3) the second camera's, or None (K).
     Returns:
         G: (B,3,3) acting on homogeneous pixels (pixel centres at integers).
     """
-    _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and R.shape == K.shape, "K and R must both be (B,3,3)", R)
-    return K @ R @ torch.linalg.inv(K)
+    K2 = K if K2 is None else K2
+    _require(K.dim() == 3 and K.shape[-2:] == (3, 3) and R.shape == K.shape == K2.shape,
+             "K, R (and K2) must all be (B,3,3)", R)
+    return K2 @ R @ torch.linalg.inv(K)
 
 
 def homography_grid(homography: Tensor, height: int, width: int) -> tuple[Tensor, Tensor]:

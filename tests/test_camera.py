@@ -350,6 +350,18 @@ def test_rotation_homography_maps_a_pixel_to_the_rotated_camera():
     torch.testing.assert_close(back[..., :2] / back[..., 2:], uv, atol=1e-8, rtol=0)
     torch.testing.assert_close(cam.rotation_homography(K, cam.relative_optical_rotation(torch.zeros(4, dtype=K.dtype))),
                                torch.eye(3, dtype=K.dtype).expand(4, 3, 3))
+    # a second camera with its own K (4 % longer focal length): OpenCV projects the points there
+    K2 = K.clone()
+    K2[:, 0, 0] *= 1.04
+    K2[:, 1, 1] *= 1.04
+    R = cam.relative_optical_rotation(pitch)
+    H2 = cam.rotation_homography(K, R, K2)
+    for b in range(4):
+        rays = torch.cat([uv[b], torch.ones_like(uv[b, :, :1])], -1) @ torch.linalg.inv(K[b]).T   # depth-1 points
+        expected = cv2.projectPoints(rays.numpy(), cv2.Rodrigues(R[b].numpy())[0], np.zeros(3), K2[b].numpy(),
+                                     None)[0][:, 0]
+        got = torch.cat([uv[b], torch.ones_like(uv[b, :, :1])], -1) @ H2[b].T
+        np.testing.assert_allclose((got[:, :2] / got[:, 2:]).numpy(), expected, atol=1e-8)
 
 
 def test_relative_rotation_matches_cv2_rodrigues():

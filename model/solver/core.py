@@ -106,8 +106,7 @@ def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Mod
     if model.translation:
         rows = camera.sampson_distance(camera.fundamental_from_pose(K, K2, state["R"], state["T"]), u1, u2).unsqueeze(-1)
     else:
-        H = camera.rotation_homography(K, state["R"]) if "log_ratio" not in state else \
-            K2 @ state["R"] @ torch.linalg.inv(K)
+        H = camera.rotation_homography(K, state["R"], K2)
         rows = 0.5 * torch.cat([u2 - camera.homography_transfer(H, u1),
                                 u1 - camera.homography_transfer(torch.linalg.inv(H), u2)], -1)
     return rows * _magnification(state, x1, x2, u1, u2) if "dist" in state else rows

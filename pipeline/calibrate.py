@@ -3,8 +3,8 @@
     pipeline calibrate LEFT RIGHT --out OUT [--run RUN]      one pair
     pipeline calibrate FOLDER --out OUT [--run RUN]          every pair found in a folder
     pipeline calibrate --shards SHARDS --split test --out OUT --run RUN    the raw pairs a split's index points to
-    ... [--baseline M[+-S]] [--focal PX[+-S] | --fov DEG[+-S]] [--aspect A[+-S]] [--principal-point PX,PY[+-S]]
-        [--prior FILE] [--allow-prior-only]
+    ... [--baseline M[+-S]] [--focal PX[+-S] | --fov DEG[+-S]] [--aspect A[+-S]] [--focal-ratio R[+-S]]
+        [--principal-point PX,PY[+-S]] [--prior FILE] [--allow-prior-only]
 
 Per pair: SIFT matches and MAGSAC++ two-view models (pipeline/matching.py) on the full-resolution images, then
 the MAP solver (model/solver/): Levenberg-Marquardt on a robust Sampson error plus a prior on every parameter.
@@ -13,10 +13,11 @@ prior (the resize to the network's input undone exactly), and the prior's fit ad
 image derotated by the prior's rotation (matching.densify). What two views cannot give (b and |t|: metric scale;
 f of a rectified pair; t of a pure rotation) comes from the prior and calibration.json says so.
 
-What you know of the rig (pipeline/user_priors.py): --baseline, --focal or --fov, --aspect, --principal-point: a
-value V is fixed, V+-S a prior of sigma S; --prior FILE takes an earlier calibration.json or OpenCV YAML of the rig
+What you know of the rig (pipeline/user_priors.py): --baseline, --focal or --fov, --aspect, --focal-ratio (each
+camera its own f), --principal-point: a value V is fixed, V+-S a prior of sigma S; --prior FILE takes an earlier calibration.json or OpenCV YAML of the rig
 as priors (a re-check for drift). The flags win over the file, the file over the network, the network over the
-generic prior, for every method. Without a baseline b is a placeholder (0.5 m) and the outputs are not metric: one
+generic prior, for every method; with --run, what of the network's prior the matches contradict is left out
+(network_conflict). Without a baseline b is a placeholder (0.5 m) and the outputs are not metric: one
 note says so. A pair with no geometric fit (too few matches: unrelated or featureless images) is rejected
 (no_geometric_fit): a calibration is never the prior alone, unless --allow-prior-only.
 

@@ -14,11 +14,11 @@ image derotated by the prior's rotation (matching.densify). What two views canno
 f of a rectified pair; t of a pure rotation) comes from the prior and calibration.json says so.
 
 What you know of the rig (pipeline/user_priors.py): --baseline, --focal or --fov, --aspect, --focal-ratio (each
-camera its own f), --principal-point: a value V is fixed, V+-S a prior of sigma S; --prior FILE takes an earlier calibration.json or OpenCV YAML of the rig
-as priors (a re-check for drift). The flags win over the file, the file over the network, the network over the
-generic prior, for every method; with --run, what of the network's prior the matches contradict is left out
-(network_conflict). Without a baseline b is a placeholder (0.5 m) and the outputs are not metric: one
-note says so. A pair with no geometric fit (too few matches: unrelated or featureless images) is rejected
+camera its own f), --principal-point: a value V is fixed, V+-S a prior of sigma S; --prior FILE takes an earlier
+calibration.json or OpenCV YAML of the rig as priors (a re-check for drift). The flags win over the file, the file
+over the network, the network over the generic prior, for every method; with --run, what of the network's prior
+the matches contradict is left out (network_conflict). Without a baseline b is a placeholder (0.5 m) and the
+outputs are not metric: one note says so. A pair with no geometric fit (too few matches: unrelated or featureless images) is rejected
 (no_geometric_fit): a calibration is never the prior alone, unless --allow-prior-only.
 
 A folder's pairs: LEFT/RIGHT subfolders (left/ and right/, any case) with the same file names, or files whose

@@ -640,3 +640,25 @@ def test_each_camera_its_own_focal_length():
     assert abs(twin["ratio"] - 1.0) < 2 * twin["sigma_ratio"]
     stated = solver.solve(synthetic_matches(ratio=1.03, **rig), {"focal_ratio": (1.03, 1e-4)}).right_focal
     assert stated["ratio"] == pytest.approx(1.03, abs=3e-4)
+
+
+def test_a_rendered_pure_rotation_gets_the_rotation_model():
+    """Two views from one centre, 40 deg apart, FoV 64 deg (bench/rotation.py's seed 3003): GRIC alone preferred F
+    (by 0.14 per inlier: F = [e]x H takes up SIFT's systematic errors along its epipolar lines) and gave f 70 % off;
+    with one homography fitting the matches the rotation model wins within ROTATION_TIE: f within 1 % (measured
+    0.1 %), t unobservable."""
+    from pipeline.synth import render
+    from pipeline.synth import scene as sc
+    f, (w, h) = 257.3704623, SIZE
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    scene = sc.build_scene("Town02", 1261388842, x_range=(-20.0, 200.0))
+    centre = np.array([10.0, sc.rig_lateral(scene), 1.5])
+    c, s = math.cos(0.0577988), math.sin(0.0577988)
+    tilt = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    turn = camera.axis_angle_to_rotation(camera.as_float64([[0.0347664, 0.0875940, 0.6918295]]))[0].numpy()
+    left, _ = render.render_view(scene, K, tilt, centre, h, w, 2)
+    right, _ = render.render_view(scene, K, tilt @ turn, centre, h, w, 2)
+    bgr = lambda image: cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    r = solver.solve(matching.match_pair(bgr(left), bgr(right)))
+    assert r.model == "rotation" and r.flags["t_unobservable"]
+    assert abs(r.params["fx"] / f - 1) < 0.01

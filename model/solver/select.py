@@ -24,6 +24,7 @@ from model.solver.starts import _best, _fit_general, _fit_rotation, _on_stated_s
 # Reference pixels when the caller gives none: fractions (u / (W-1), v / (H-1)) of the right image, the ingest's
 # default targets (the road, off the image centre).
 DEFAULT_REFERENCE = ((0.3, 0.85), (0.7, 0.85))
+ROTATION_TIE = 0.3      # GRIC per match within which the rotation model wins where one homography fits the matches
 ROTATION_MARGIN = 0.5   # GRIC per match by which the rotation model, fitted on the starts' subsample, must lose to
                         # the general one to be left there (its refit on every match took a third of a solve; on a
                         # translating pair its errors are capped for most matches, GRIC 2 per match above)
@@ -60,18 +61,23 @@ def _solve(matches, prior: dict | None, reference_pixels, config: dict | None, f
         return prior_result(prior, width, height, {}, len(refs))
     problem = _problem(matches, x1, x2, inliers_f, prior, config, frames)
     general, side_from_order, config = _general(problem, prior, config)
-    chosen, scores = _chosen(general, problem, matches.H, prior, config)
-    chosen, profile, pinned = _observed(chosen, problem, prior, config, side_from_order)
     # judged on SIFT's matches too: the dense grid covers the road, a plane, in every street scene
     judged = inliers_f & problem.judged
     on_plane = float((judged & np.asarray(matches.inliers_h, bool)).sum() / max(judged.sum(), 1))
+    chosen, scores = _chosen(general, problem, matches.H, prior, config, on_plane)
+    chosen, profile, pinned = _observed(chosen, problem, prior, config, side_from_order)
     return _result(chosen, prior, refs, problem.whitening(chosen["model"].translation), scores, config, started,
                    on_plane, side_from_order and chosen["model"].translation, pinned, profile, problem.size)
 
 
-def _chosen(general: dict, problem: "_Problem", H, prior: dict, config: dict) -> tuple[dict, dict]:
+def _chosen(general: dict, problem: "_Problem", H, prior: dict, config: dict,
+            on_plane: float = 0.0) -> tuple[dict, dict]:
     """(fit, GRIC scores): the general fit or the rotation model's (fitted here, from the general fit's f and R too),
-    whichever GRIC prefers, both judged on every tentative match (an outlier costs each model its cap)."""
+    whichever GRIC prefers, both judged on every tentative match (an outlier costs each model its cap). Where
+    nearly every match fits one homography (on_plane >= plane_share), the rotation model also where it scores
+    within ROTATION_TIE per match of the general one: F = [e]x H fits a pure rotation's matches for any epipole e,
+    and so takes up part of SIFT's systematic errors along its epipolar lines; the general model won GRIC on 35 of
+    100 rendered pure rotations (bench/rotation.py) by 0.05-0.25 per inlier, a t fitted to those errors."""
     noise = np.median(problem.noise)
     scores = {"general": gric(_squared_errors(general, problem.x1, problem.x2), noise, 3, len(general["model"].names))}
     score = lambda fit: gric(_squared_errors(fit, problem.x1, problem.x2), noise, 2, len(fit["model"].names))
@@ -80,7 +86,8 @@ def _chosen(general: dict, problem: "_Problem", H, prior: dict, config: dict) ->
                              problem.size[0], config, start, problem.weight[problem.rotation_set],
                              lost=lambda fit: score(fit) > scores["general"] + ROTATION_MARGIN * len(problem.x1))
     scores["rotation"] = score(rotation)
-    return (general if scores["general"] <= scores["rotation"] else rotation), scores
+    tie = on_plane >= config["plane_share"] and scores["rotation"] <= scores["general"] + ROTATION_TIE * len(problem.x1)
+    return (rotation if scores["rotation"] < scores["general"] or tie else general), scores
 
 
 @contextmanager

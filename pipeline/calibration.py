@@ -210,8 +210,9 @@ class Calibration:
             raise ValueError(f"right_focal must be None or {{{', '.join(RIGHT_FOCAL_KEYS)}}}, got {self.right_focal!r}")
         for key in RIGHT_FOCAL_KEYS:
             v = _finite(self.right_focal[key], f"right_focal['{key}']")
-            if v < 0 or (v == 0 and not key.startswith("sigma")):
-                raise ValueError(f"right_focal['{key}'] must be {'>= 0' if key.startswith('sigma') else '> 0'}, got {v}")
+            sigma = key.startswith("sigma")
+            if v < 0 or (v == 0 and not sigma):
+                raise ValueError(f"right_focal['{key}'] must be {'>= 0' if sigma else '> 0'}, got {v}")
 
     def D(self, eye: str) -> np.ndarray:
         """cv2's distortion coefficients (5,) of camera `eye` ("left", "right"): zeros without a distortion."""
@@ -370,7 +371,8 @@ def rig_cameras(cal: Calibration) -> dict:
     """{"left", "right": (K, world_from_optical (3,3), centre (3,))} in W, as the viewers place cameras."""
     level = camera.optical_to_world_rotation(camera.as_float64(np.eye(3)[None]))[0].numpy()
     posed = camera.optical_to_world_rotation(camera.as_float64(right_orientation(cal)[None]))[0].numpy()
-    return {"left": (intrinsics(cal), level, np.zeros(3)), "right": (intrinsics(cal, "right"), posed, right_centre(cal))}
+    return {"left": (intrinsics(cal), level, np.zeros(3)),
+            "right": (intrinsics(cal, "right"), posed, right_centre(cal))}
 
 
 @dataclass

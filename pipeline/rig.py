@@ -349,19 +349,10 @@ def solve_rig(matched: list[_Matched], prior: dict | None, refs, solver_config: 
                 aspect = (prior or {}).get("aspect", (1.0, 1.0))[0]
                 fused = {**(prior or {}), "fx": (motion["f"], motion["sigma"]),
                          "fy": (aspect * motion["f"], aspect * motion["sigma"])}
-                result = solver.solve(everything, fused, refs, _lens_decided(solver_config, result), frames=frames)
+                result = solver.solve(everything, fused, refs, solver_config, frames=frames)
                 agreement = frame_agreement(result, matched)
     return result, {"frames": [m.frame.name for m in matched], "agreement": agreement, "rejects": rejects,
                     "motion": motion}
-
-
-def _lens_decided(solver_config: dict, result: solver.SolveResult) -> dict:
-    """The settings of the refit with the motion's f: distortion "auto" resolved as the first fit resolved it
-    (k1, k2 kept, or none). With a prior on f that the stereo matches dispute, a lens would pay for itself
-    by trading with f (a pincushion k1 +0.44 on rendered undistorted drives), not by fitting a lens."""
-    if solver.make_config(solver_config)["distortion"] != "auto":
-        return solver_config
-    return {**solver_config, "distortion": "k1k2" if result.distortion.get("fitted") else "off"}
 
 
 def rig_report(report: dict, result: solver.SolveResult) -> dict:

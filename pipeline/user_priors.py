@@ -287,8 +287,7 @@ class UserPriors:
             file = load_prior_file(args.prior) if args.prior is not None else None
         except PriorFileError as err:
             raise PriorFileError(f"--prior {err}") from err
-        return cls(args.baseline, args.focal, args.fov, args.aspect, args.principal_point, file,
-                   getattr(args, "focal_ratio", None))
+        return cls(args.baseline, args.focal, args.fov, args.aspect, args.principal_point, file, args.focal_ratio)
 
     def flags_layer(self, width: int) -> dict:
         """{name: (mu, sigma, origin)} of the flags, in the pixels of an image `width` wide."""

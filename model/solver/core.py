@@ -104,7 +104,8 @@ def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Mod
     K, K2 = _intrinsics(state), _intrinsics_right(state)
     u1, u2 = _undistorted(state, x1, x2)
     if model.translation:
-        rows = camera.sampson_distance(camera.fundamental_from_pose(K, K2, state["R"], state["T"]), u1, u2).unsqueeze(-1)
+        F = camera.fundamental_from_pose(K, K2, state["R"], state["T"])
+        rows = camera.sampson_distance(F, u1, u2).unsqueeze(-1)
     else:
         H = camera.rotation_homography(K, state["R"], K2)
         rows = 0.5 * torch.cat([u2 - camera.homography_transfer(H, u1),
@@ -295,7 +296,8 @@ def _projections(state: dict) -> tuple[torch.Tensor, torch.Tensor]:
     B = K.shape[0]
     eye = torch.eye(3, dtype=DTYPE).expand(B, 3, 3)
     zero = torch.zeros(B, 3, 1, dtype=DTYPE)
-    return K @ torch.cat([eye, zero], -1), _intrinsics_right(state) @ torch.cat([state["R"], state["T"].unsqueeze(-1)], -1)
+    right = torch.cat([state["R"], state["T"].unsqueeze(-1)], -1)
+    return K @ torch.cat([eye, zero], -1), _intrinsics_right(state) @ right
 
 
 def _depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

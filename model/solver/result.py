@@ -103,7 +103,7 @@ def _right_focal(fit: dict, config: dict, fx: float, sigma_fx: float, fy: float,
     local = _covariance(state, fit["data"], model, config)[0]
     r = model.index("log_ratio")
     var_ratio = float(local[r, r])
-    cross = float(local[r, model.index("log_f")]) if model.focal else 0.0
+    cross = float(local[r, model.index("log_f")])
     ratio = math.exp(float(state["log_ratio"][0]))
     log_sigma = lambda s, f: math.sqrt(max((s / f) ** 2 + var_ratio + 2.0 * cross, 0.0))
     fx, fy, sigma_fx, sigma_fy = (float(v) for v in (fx, fy, sigma_fx, sigma_fy))

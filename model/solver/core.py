@@ -191,11 +191,17 @@ def _behind_mask(state: dict, data: dict, model: _Model) -> torch.Tensor:
 def _cost(state: dict, data: dict, model: _Model, config: dict) -> torch.Tensor:
     """(B,) robust cost: sum of rho over matches (a match behind a camera costs what one 5 sigma off does) plus
     the squared prior rows."""
+    return _cost_and_behind(state, data, model, config)[0]
+
+
+def _cost_and_behind(state: dict, data: dict, model: _Model, config: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(_cost (B,), the behind mask (B,N) it used): LM hands the mask on to the normal equations at that state."""
     zero = torch.zeros(state["R"].shape[0], len(model.names), dtype=DTYPE)
     rows, prior = _residuals(state, zero, data, model)
     rho = _robust((rows ** 2).sum(-1), config)[0]
     cap = _robust(torch.tensor(25.0 * config["loss_scale"] ** 2, dtype=DTYPE), config)[0]
-    return (torch.where(_behind_mask(state, data, model), cap, rho) * data["weight"]).sum(-1) + (prior ** 2).sum(-1)
+    behind = _behind_mask(state, data, model)
+    return (torch.where(behind, cap, rho) * data["weight"]).sum(-1) + (prior ** 2).sum(-1), behind
 
 
 def _jacobian(state: dict, data: dict, model: _Model) -> tuple:
@@ -254,21 +260,23 @@ def levenberg_marquardt(state: dict, data: dict, model: _Model, config: dict) ->
     """
     B = state["R"].shape[0]
     lam = torch.full((B,), 1e-3, dtype=DTYPE)
-    cost = _cost(state, data, model, config)
+    cost, behind = _cost_and_behind(state, data, model, config)
     done = torch.zeros(B, dtype=torch.bool)
     snapshot = cost
     for iteration in range(config["max_iterations"]):
-        H, g = _normal_equations(state, data, model, config)
+        # the state's behind mask is its cost's: cheirality takes a third of a cost, and this halves its count
+        H, g = _normal_equations(state, {**data, "behind": behind}, model, config)
         diag = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(1e-12)
         step = -torch.linalg.solve(H + lam.view(-1, 1, 1) * torch.diag_embed(diag), g.unsqueeze(-1)).squeeze(-1)
         step = torch.where(done.unsqueeze(-1) | ~torch.isfinite(step), torch.zeros_like(step), step)
         trial = _apply(state, step, model)
         if model.translation:
             trial["basis"] = _tangent_basis(trial["T"])
-        new_cost = _cost(trial, data, model, config)
+        new_cost, new_behind = _cost_and_behind(trial, data, model, config)
         accept = torch.isfinite(new_cost) & (new_cost < cost) & ~done
         decrease = torch.where(accept, cost - new_cost, torch.zeros_like(cost))
         state = _select(accept, trial, state)
+        behind = torch.where(accept.unsqueeze(-1), new_behind, behind)
         cost = torch.where(accept, new_cost, cost)
         lam = torch.where(accept, lam / 10.0, lam * 10.0).clamp(1e-10, 1e10)
         # converged: a step gains (or the quadratic model promises) less than `tolerance` of the cost, or no step

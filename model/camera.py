@@ -68,6 +68,7 @@ __all__ = [
     "homography_transfer",
     "triangulate_points",
     "midpoint_depths",
+    "midpoint_triangulation",
     "undistort_division",
     "division_to_opencv",
 ]
@@ -778,6 +779,19 @@ def midpoint_depths(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor, x1: Tensor, x2
     Returns:
         z1, z2: (B,N) depths along camera 1's and camera 2's optical axes, in T's unit.
     """
+    return midpoint_triangulation(K1, K2, R, T, x1, x2)[:2]
+
+
+def midpoint_triangulation(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor, x1: Tensor,
+                           x2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """midpoint_depths' z1, z2 and the angle between the two rays (rad, in [0, pi]): the parallax that tells
+    whether a match can be placed at all (rays closer than the noise can land on either side of a camera).
+
+    Args:
+        K1, K2, R: (B,3,3); T: (B,3); x1, x2: (B,N,2) pixels.
+    Returns:
+        z1, z2, angle: (B,N) each.
+    """
     _require(K1.dim() == 3 and K1.shape[-2:] == (3, 3) and K2.shape == R.shape == K1.shape
              and T.shape == (K1.shape[0], 3) and x1.dim() == 3 and x1.shape == x2.shape
              and x1.shape[0] == K1.shape[0] and x1.shape[-1] == 2,
@@ -788,7 +802,8 @@ def midpoint_depths(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor, x1: Tensor, x2
     a, b, e = (r1 * r1).sum(-1), -(r1 * r2).sum(-1), (r2 * r2).sum(-1)
     g1, g2 = (r1 * c).sum(-1), -(r2 * c).sum(-1)
     det = a * e - b * b
-    return (e * g1 - b * g2) / det, (a * g2 - b * g1) / det
+    angle = torch.acos((-b / torch.sqrt(a * e)).clamp(-1.0, 1.0))
+    return (e * g1 - b * g2) / det, (a * g2 - b * g1) / det, angle
 
 
 def undistort_division(uv: Tensor, K: Tensor, coeffs: Tensor) -> Tensor:

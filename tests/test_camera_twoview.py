@@ -189,3 +189,8 @@ def test_midpoint_depths_are_the_true_depths_and_their_signs():
     assert torch.allclose(z2, (left_opt @ R.transpose(-1, -2) + T.unsqueeze(1))[..., 2], rtol=1e-9)
     flipped = cam.midpoint_depths(K, K, R, -T, x1, x2)                               # the mirrored rig: behind
     assert (flipped[0] < 0).all() and (flipped[1] < 0).all()
+    _, _, angle = cam.midpoint_triangulation(K, K, R, T, x1, x2)   # the parallax: the angle at X of both centres
+    centre = -(R.transpose(-1, -2) @ T.unsqueeze(-1)).transpose(-1, -2)
+    to_right = left_opt - centre
+    cos = (left_opt * to_right).sum(-1) / (left_opt.norm(dim=-1) * to_right.norm(dim=-1))
+    assert torch.allclose(angle, torch.acos(cos), atol=1e-9)

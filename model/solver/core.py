@@ -170,14 +170,9 @@ def _behind(state: dict, data: dict, model: _Model) -> torch.Tensor:
     if not model.translation:
         return torch.zeros(data["x1"].shape[:2], dtype=torch.bool).expand(state["R"].shape[0], -1)
     with torch.no_grad():
-        z1, z2 = _midpoint_depths(state, data["x1"], data["x2"])
-        K_inv, K2_inv = torch.linalg.inv(_intrinsics(state)), torch.linalg.inv(_intrinsics_right(state))
-        u1, u2 = _undistorted(state, data["x1"], data["x2"])
-        ones = torch.ones_like(u1[..., :1])
-        r1 = torch.cat([u1, ones], -1) @ K_inv.transpose(-1, -2)
-        r2 = torch.cat([u2, ones], -1) @ K2_inv.transpose(-1, -2) @ state["R"]   # right rays, left frame
-        cos = (r1 * r2).sum(-1) / (r1.norm(dim=-1) * r2.norm(dim=-1))
-        apart = torch.acos(cos.clamp(-1.0, 1.0)) > 3.0 * data["noise"] / torch.exp(state["log_f"]).unsqueeze(-1)
+        z1, z2, angle = camera.midpoint_triangulation(_intrinsics(state), _intrinsics_right(state), state["R"],
+                                                      state["T"], *_undistorted(state, data["x1"], data["x2"]))
+        apart = angle > 3.0 * data["noise"] / torch.exp(state["log_f"]).unsqueeze(-1)
         return ((z1 <= 0) | (z2 <= 0)) & apart
 
 

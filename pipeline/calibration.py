@@ -35,7 +35,7 @@ import numpy as np
 from model import camera
 from model.parameters import PARAMS, UNITS
 from pipeline.shards.writer import write_atomic
-from pipeline.transforms import RECTIFY_ALPHA, block_matching_disparity, stereo_rectify
+from pipeline.transforms import block_matching_disparity, stereo_rectify
 
 FORMAT, VERSION = "stereocal.calibration", 1
 MODELS = ("general", "rotation", "prior")   # two-view model the solver kept; "prior": no geometric fit
@@ -65,9 +65,13 @@ CLOUD_DEFAULTS = {
     "texture_window": 7,                # px, the window of that standard deviation
     "max_points": 1_000_000,            # a regular subsample beyond this, so the viewers' files stay small
 }
-FILES = {"json": "calibration.json", "yaml": "calibration.yaml", "cityscapes": "camera.json", "kitti": "calib.txt",
+FILES = {"json": "calibration.json", "yaml": "calibration.yaml", "intrinsics": "intrinsics.yml",
+         "extrinsics": "extrinsics.yml", "ros_left": "left.yaml", "ros_right": "right.yaml",
+         "kalibr": "camchain.yaml", "colmap_cameras": "cameras.txt", "colmap_rig": "rig_config.json",
+         "cityscapes": "camera.json", "kitti": "calib.txt", "kitti_raw": "calib_cam_to_cam.txt",
          "left_rect": "left_rect.png", "right_rect": "right_rect.png", "rrd": "calibration.rrd",
          "mcap": "calibration.mcap"}
+HORIZONTAL_ONLY = ("ros_left", "ros_right", "cityscapes", "kitti", "kitti_raw")   # formats of a horizontal rig
 
 
 def _finite(value, name: str) -> float:
@@ -428,7 +432,7 @@ def rectification(cal: Calibration) -> Rectification:
     return rect
 
 
-def _require_horizontal(rect: Rectification, what: str) -> None:
+def require_horizontal(rect: Rectification, what: str) -> None:
     if not rect.horizontal:
         raise ValueError(f"{what} describes a horizontal rig; this baseline is mostly vertical (|ty| < |tz|), which "
                          "stereoRectify rectifies by columns")
@@ -436,7 +440,7 @@ def _require_horizontal(rect: Rectification, what: str) -> None:
 
 # --- the files --------------------------------------------------------------------------------------------------
 
-def _replace_from_tmp(path: Path, write) -> Path:
+def replace_from_tmp(path: Path, write) -> Path:
     """write(tmp) then rename: readers never see a partial file; the temporary name keeps the suffix (cv2 reads
     the format from it)."""
     path = Path(path)
@@ -449,65 +453,6 @@ def _replace_from_tmp(path: Path, write) -> Path:
 def write_calibration_json(cal: Calibration, path: Path) -> Path:
     write_atomic(Path(path), cal.to_json().encode())
     return Path(path)
-
-
-def write_opencv_yaml(cal: Calibration, path: Path) -> Path:
-    """OpenCV YAML (cv2.FileStorage): K1 D1 K2 D2 R T of stereoCalibrate (D1, D2: 1x5, the lens distortion or
-    zeros), image_size (1x2: width, height), and stereoRectify's R1 R2 P1 P2 Q of the project's rectification."""
-    R, T = stereo_extrinsics(cal)
-    rect, K, K2 = rectification(cal), intrinsics(cal), intrinsics(cal, "right")
-
-    def write(tmp: Path) -> None:
-        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
-        fs.writeComment("stereocal calibration, OpenCV stereoCalibrate convention: x_right = R x_left + T "
-                        "(optical frames, metres); K, image_size in pixels of the original images")
-        for name, value in (("K1", K), ("D1", cal.D("left").reshape(1, 5)), ("K2", K2),
-                            ("D2", cal.D("right").reshape(1, 5)), ("R", R),
-                            ("T", T.reshape(3, 1)), ("image_size", np.array([cal.image_size], np.int32))):
-            fs.write(name, value)
-        fs.writeComment(f"cv2.stereoRectify(K1, D1, K2, D2, image_size, R, T, flags=CALIB_ZERO_DISPARITY, "
-                        f"alpha={RECTIFY_ALPHA:g})")
-        for name in ("R1", "R2", "P1", "P2", "Q"):
-            fs.write(name, getattr(rect, name))
-        fs.release()
-
-    return _replace_from_tmp(path, write)
-
-
-def write_cityscapes_json(cal: Calibration, path: Path) -> Path:
-    """The rectified rig as a Cityscapes camera JSON: intrinsic fx, fy, u0, v0 of the rectified images, extrinsic
-    baseline, the left rectified camera at the origin with no rotation (no vehicle frame is known)."""
-    rect = rectification(cal)
-    _require_horizontal(rect, "a Cityscapes camera JSON")
-    P1 = rect.P1
-    data = {"extrinsic": {"baseline": rect.baseline, "pitch": 0.0, "roll": 0.0, "yaw": 0.0, "x": 0.0, "y": 0.0,
-                          "z": 0.0},
-            "intrinsic": {"fx": float(P1[0, 0]), "fy": float(P1[1, 1]), "u0": float(P1[0, 2]), "v0": float(P1[1, 2])}}
-    write_atomic(Path(path), (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
-    return Path(path)
-
-
-def write_kitti_calib(cal: Calibration, path: Path) -> Path:
-    """KITTI calib.txt of the rectified rig: P0 = P2 = the left P_rect, P1 = P3 = the right one (one pair serves as
-    KITTI's grey and colour cameras), 12 numbers each, row-major; R0_rect = R1 (9 numbers), the rotation from the
-    left camera's optical frame into the rectified frame the P act on."""
-    rect = rectification(cal)
-    _require_horizontal(rect, "a KITTI calib")
-    row = lambda name, matrix: f"{name}: " + " ".join(f"{v:.12e}" for v in np.ravel(matrix)) + "\n"
-    text = "".join(row(f"P{i}", rect.P1 if i % 2 == 0 else rect.P2) for i in range(4)) + row("R0_rect", rect.R1)
-    write_atomic(Path(path), text.encode())
-    return Path(path)
-
-
-def read_kitti_calib(path: Path) -> dict:
-    """{"P0".."P3": (3,4), "R0_rect": (3,3)} of a KITTI calib.txt (lines `NAME: numbers`)."""
-    out = {}
-    for line in Path(path).read_text().splitlines():
-        name, _, numbers = line.partition(":")
-        if numbers.strip():
-            values = np.array([float(v) for v in numbers.split()])
-            out[name.strip()] = values.reshape(3, 4) if values.size == 12 else values.reshape(3, 3)
-    return out
 
 
 def check_images(cal: Calibration, left: np.ndarray, right: np.ndarray) -> None:
@@ -615,22 +560,29 @@ def write_review(cal: Calibration, left: np.ndarray, right: np.ndarray, out: Pat
 
 def write_all(cal: Calibration, left: np.ndarray, right: np.ndarray, out_dir: Path) -> dict:
     """Every file of docs/calibration-outputs.md into out_dir (FILES); returns {key of FILES: path}. A rig whose
-    baseline is mostly vertical gets no Cityscapes or KITTI file (both formats are horizontal) and no cloud: a
+    baseline is mostly vertical gets none of HORIZONTAL_ONLY's files (those formats are horizontal) and no cloud: a
     warning says so. Bad input (images of different sizes, non-finite parameters, ...) raises ValueError naming
     the field before anything is written."""
+    from pipeline.formats import cityscapes, colmap, kalibr, kitti, opencv, ros   # they import this module
+
     cal.validate()
     check_images(cal, left, right)
     rect = rectification(cal)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"json": write_calibration_json(cal, out / FILES["json"]),
-             "yaml": write_opencv_yaml(cal, out / FILES["yaml"])}
-    if rect.horizontal:
-        paths["cityscapes"] = write_cityscapes_json(cal, out / FILES["cityscapes"])
-        paths["kitti"] = write_kitti_calib(cal, out / FILES["kitti"])
-    else:
-        warnings.warn(f"{out}: vertical baseline: no {FILES['cityscapes']}, {FILES['kitti']} or point cloud "
-                      "(those describe horizontal rigs)", stacklevel=2)
+    writers = {"json": write_calibration_json, "yaml": opencv.write_opencv_yaml,
+               "intrinsics": opencv.write_intrinsics, "extrinsics": opencv.write_extrinsics,
+               "kalibr": kalibr.write_camchain, "colmap_cameras": colmap.write_cameras,
+               "colmap_rig": colmap.write_rig_config,
+               "ros_left": lambda c, p: ros.write_camera_info(c, p, "left"),
+               "ros_right": lambda c, p: ros.write_camera_info(c, p, "right"),
+               "cityscapes": cityscapes.write_cityscapes_json, "kitti": kitti.write_kitti_calib,
+               "kitti_raw": kitti.write_kitti_raw_calib}
+    if not rect.horizontal:
+        warnings.warn(f"{out}: vertical baseline: no {', '.join(FILES[k] for k in HORIZONTAL_ONLY)} or point "
+                      "cloud (those describe horizontal rigs)", stacklevel=2)
+    paths = {key: write(cal, out / FILES[key]) for key, write in writers.items()
+             if rect.horizontal or key not in HORIZONTAL_ONLY}
     left_rect, right_rect, _ = rectify_pair(cal, left, right, rect)
     for key, image in (("left_rect", left_rect), ("right_rect", right_rect)):
         write_atomic(out / FILES[key], _png(image))

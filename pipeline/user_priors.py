@@ -218,7 +218,9 @@ def _from_opencv_yaml(path: Path) -> PriorFile:
 
     def matrix(name: str, shape: tuple) -> np.ndarray:
         node = fs.getNode(name)
-        value = None if node.empty() else node.mat()
+        # a sequence ([width, height], as calibration.yaml writes image_size) or a matrix (as cv2 writes arrays)
+        value = None if node.empty() else [node.at(i).real() for i in range(node.size())] if node.isSeq() \
+            else node.mat()
         if value is None:
             raise PriorFileError(f"{path}: field '{name}' is missing (K1, R, T and image_size are needed)")
         value = np.asarray(value, np.float64)

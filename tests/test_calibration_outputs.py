@@ -24,6 +24,7 @@ from model import camera  # noqa: E402
 from model.parameters import PARAMS, UNITS  # noqa: E402
 from pipeline import calibration as C  # noqa: E402
 from pipeline import ingest  # noqa: E402
+from pipeline.formats import cityscapes, kitti, opencv  # noqa: E402
 from pipeline.synth import daimler as synth_daimler  # noqa: E402
 from pipeline.synth import render  # noqa: E402
 from pipeline.synth import scene as sc  # noqa: E402
@@ -118,10 +119,12 @@ def test_rectified_points_to_world_undoes_r1():
 @pytest.mark.parametrize("rig", [RIG, {**RIG, "t": (0.0, -0.3, 0.0), "pitch": 0.0, "yaw": 0.0, "roll": 0.0}],
                          ids=["general", "rectified"])
 def test_opencv_yaml_read_back_rectifies_gt_correspondences(rig, tmp_path):
-    path = C.write_opencv_yaml(make_cal(rig), tmp_path / "calibration.yaml")
+    path = opencv.write_opencv_yaml(make_cal(rig), tmp_path / "calibration.yaml")
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    node = {n: fs.getNode(n).mat() for n in ("K1", "D1", "K2", "D2", "R", "T", "image_size", "R1", "R2", "P1", "P2",
+    node = {n: fs.getNode(n).mat() for n in ("K1", "D1", "K2", "D2", "R", "T", "E", "F", "R1", "R2", "P1", "P2",
                                              "Q")}
+    size = fs.getNode("image_size")                       # a plain [width, height]: tuple() of it is stereoRectify's
+    node["image_size"] = np.array([int(size.at(i).real()) for i in range(size.size())])
     fs.release()
     K, R, T = true_rig(rig)
     np.testing.assert_allclose(node["K1"], K, atol=1e-12)
@@ -140,6 +143,17 @@ def test_opencv_yaml_read_back_rectifies_gt_correspondences(rig, tmp_path):
     rect_r = cv2.undistortPoints(uv_r[:, None], node["K2"], node["D2"], R=R2, P=P2)[:, 0]
     assert np.abs(rect_l[:, 1] - rect_r[:, 1]).max() < 1e-6                        # measured ~1e-12
     assert (rect_l[:, 0] - rect_r[:, 0]).min() > 0                                  # positive disparities
+    # E = [T]x R and F: the true correspondences on their epipolar lines (OpenCV's Sampson distance), E with
+    # cv2.recoverPose's pose of them
+    h = lambda uv: np.array([uv[0], uv[1], 1.0])
+    sampson = [cv2.sampsonDistance(h(p), h(q), node["F"]) for p, q in zip(uv_l, uv_r)]
+    assert max(sampson) < 1e-16                                                     # px^2, measured ~1e-24
+    n_l = cv2.undistortPoints(uv_l[:, None], node["K1"], None)[:, 0]
+    n_r = cv2.undistortPoints(uv_r[:, None], node["K2"], None)[:, 0]
+    _, R_e, T_e, _ = cv2.recoverPose(node["E"], n_l, n_r, np.eye(3))
+    np.testing.assert_allclose(R_e, R, atol=1e-9)
+    np.testing.assert_allclose(T_e[:, 0], T / np.linalg.norm(T), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(node["E"]), np.sqrt(2) * np.linalg.norm(T), rtol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -154,7 +168,7 @@ def test_cityscapes_json_read_back_by_pipeline_ingest_daimler(daimler_raw, tmp_p
     size = (256, 128)
     rig = {**RIG, "fx": 240.0, "fy": 241.0, "px": 130.0, "py": 62.5}
     (camera_json,) = (daimler_raw / "camera").rglob("*_camera.json")
-    C.write_cityscapes_json(make_cal(rig, size), camera_json)
+    cityscapes.write_cityscapes_json(make_cal(rig, size), camera_json)
     assert ingest.main(["daimler", "--root", str(daimler_raw), "--out", str(tmp_path / "shards"), "--size", "64",
                         "--quiet"]) == 0
     (row,) = pd.read_parquet(tmp_path / "shards" / "daimler-test.parquet").to_dict("records")
@@ -170,7 +184,7 @@ def test_cityscapes_json_read_back_by_pipeline_ingest_daimler(daimler_raw, tmp_p
 
 
 def test_kitti_calib_reprojects_gt_points(tmp_path):
-    calib = C.read_kitti_calib(C.write_kitti_calib(make_cal(), tmp_path / "calib.txt"))
+    calib = kitti.read_kitti_calib(kitti.write_kitti_calib(make_cal(), tmp_path / "calib.txt"))
     text = (tmp_path / "calib.txt").read_text().splitlines()
     assert [line.split(":")[0] for line in text] == ["P0", "P1", "P2", "P3", "R0_rect"]
     assert all(len(line.split()) == 13 for line in text[:4])
@@ -328,7 +342,7 @@ def test_blank_pair_gives_an_empty_cloud_not_an_error(tmp_path):
 def test_vertical_rig_gets_no_horizontal_formats(tmp_path):
     cal = make_cal({**RIG, "t": (0.0, -0.05, 0.4), "yaw": 0.0, "roll": 0.0})
     with pytest.raises(ValueError, match="vertical"):
-        C.write_kitti_calib(cal, tmp_path / "calib.txt")
+        kitti.write_kitti_calib(cal, tmp_path / "calib.txt")
     blank = np.zeros((SIZE[1], SIZE[0], 3), np.uint8)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -408,10 +422,10 @@ def inside_both(left_at: np.ndarray, right_at: np.ndarray, margin: float) -> np.
 
 def test_distortion_reaches_the_yaml_and_the_rectification_maps(tmp_path):
     cal = make_cal(distortion=LENS)
-    path = C.write_opencv_yaml(cal, tmp_path / "calibration.yaml")
+    path = opencv.write_opencv_yaml(cal, tmp_path / "calibration.yaml")
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    node = {n: fs.getNode(n).mat() for n in ("K1", "D1", "K2", "D2", "R", "T", "image_size", "R1", "R2", "P1", "P2",
-                                             "Q")}
+    node = {n: fs.getNode(n).mat() for n in ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q")}
+    node["image_size"] = np.array([fs.getNode("image_size").at(i).real() for i in range(2)], int)
     fs.release()
     np.testing.assert_array_equal(node["D1"], [LENS["left"]])
     np.testing.assert_array_equal(node["D2"], [LENS["right"]])
@@ -517,7 +531,7 @@ def test_a_right_camera_with_its_own_focal_length_reaches_the_yaml_the_maps_and_
     right = {"fx": ratio * RIG["fx"], "fy": ratio * RIG["fy"], "sigma_fx": 1.5, "sigma_fy": 1.5, "ratio": ratio,
              "sigma_ratio": 0.002}
     cal = make_cal(right_focal=right)
-    path = C.write_opencv_yaml(cal, tmp_path / "calibration.yaml")
+    path = opencv.write_opencv_yaml(cal, tmp_path / "calibration.yaml")
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     node = {n: fs.getNode(n).mat() for n in ("K1", "K2", "D1", "D2", "R", "T", "P1", "P2", "R1", "R2")}
     fs.release()

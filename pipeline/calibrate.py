@@ -24,8 +24,10 @@ outputs are not metric: one note says so. A pair with no geometric fit (too few 
 A folder's pairs: LEFT/RIGHT subfolders (left/ and right/, any case) with the same file names, or files whose
 names differ only in left <-> right (LeftRGB_0001.png / RightRGB_0001.png, x_leftImg8bit.png / x_rightImg8bit.png)
 or im0 <-> im1 (Middlebury). Each pair's files go to OUT/<pair>/ (OUT itself for one pair): calibration.json,
-calibration.yaml (OpenCV), camera.json (Cityscapes), calib.txt (KITTI), left_rect.png / right_rect.png,
-calibration.rrd / calibration.mcap (docs/calibration-outputs.md). OUT/calibrations.parquet has a row per pair and
+calibration.yaml, intrinsics.yml, extrinsics.yml (OpenCV), left.yaml / right.yaml (ROS camera_info),
+camchain.yaml (Kalibr), cameras.txt / rig_config.json (COLMAP), camera.json (Cityscapes), calib.txt and
+calib_cam_to_cam.txt (KITTI), left_rect.png / right_rect.png, calibration.rrd / calibration.mcap
+(docs/calibration-outputs.md). OUT/calibrations.parquet has a row per pair and
 method (geometry, and with --run also network and hybrid), with the ground truth when --shards gives it; `pipeline
 eval --calibrations OUT/calibrations.parquet` scores it. A pair that cannot be used is listed in OUT/rejects.json
 with the reason and the others go on; the exit status is 0 when every pair was calibrated, 1 when some were

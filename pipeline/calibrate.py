@@ -53,7 +53,7 @@ from model import camera, solver
 from model.config import check_keys
 from model.parameters import PARAMS
 from pipeline import matching, rig
-from pipeline.calibration import Calibration, write_all
+from pipeline.calibration import ANGLES, COVARIANCE_NAMES, Calibration, write_all
 from pipeline.cli import command_parser, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
@@ -309,7 +309,22 @@ def to_calibration(result: solver.SolveResult, size: tuple[int, int], refs: list
                        flags=flags, reference_pixels=[tuple(map(float, r)) for r in refs], sources=sources,
                        notes=notes, f_interval=interval, focal_profile=profile, prior=dict(origins),
                        distortion=distortion,
-                       right_focal=getattr(result, "right_focal", None))
+                       right_focal=getattr(result, "right_focal", None), covariance=_covariance(result))
+
+
+def _covariance(result: solver.SolveResult) -> list | None:
+    """The solver's covariance over calibration.json's COVARIANCE_NAMES as the correlations of the fit's posterior
+    scaled by the reported sigmas (which the jackknife and the profile may have widened beyond its diagonal)."""
+    names = list(result.covariance_names)
+    if sorted(names) != sorted(COVARIANCE_NAMES):
+        return None
+    order = [names.index(n) for n in COVARIANCE_NAMES]
+    C = np.asarray(result.covariance, np.float64)[np.ix_(order, order)]
+    scale = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    correlation = C / np.where(scale > 0, np.outer(scale, scale), np.inf)
+    np.fill_diagonal(correlation, 1.0)
+    sigma = np.array([result.sigma[p] for p in PARAMS] + [result.sigma_yaw, result.sigma_roll])
+    return (correlation * np.outer(sigma, sigma)).tolist()
 
 
 def no_fit_reason(pair: Pair, matches, config: dict) -> str:
@@ -358,12 +373,16 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     for note in [str(n.message) for n in notes] + calibration.notes:
         print(f"pipeline calibrate: note: {pair.name}: {note}", file=sys.stderr)
     rows = [_row(pair, m, r.params, r.sigma, r.model, result_flags(r, stated[m][1], conflicts if m == method else []),
-                 r.inliers, r.seconds) for m, r in results.items()]
+                 r.inliers, r.seconds, _angles(r)) for m, r in results.items()]
     if network is not None:
         filled = solver.merge_prior(network, width, height)
         rows.append(_row(pair, "network", {p: filled[p][0] for p in PARAMS}, {p: filled[p][1] for p in PARAMS},
-                         "prior", {}, 0, 0.0))
+                         "prior", {}, 0, 0.0, {a: filled[a] for a in ANGLES}))
     return rows
+
+
+def _angles(result: solver.SolveResult) -> dict:
+    return {"yaw": (result.yaw, result.sigma_yaw), "roll": (result.roll, result.sigma_roll)}
 
 
 def _without_conflicts(network: dict, geometry: solver.SolveResult, config: dict) -> tuple[dict, list]:
@@ -376,9 +395,11 @@ def _without_conflicts(network: dict, geometry: solver.SolveResult, config: dict
 
 
 def _row(pair: Pair, method: str, params: dict, sigma: dict, model: str, flags: dict, inliers: int,
-         seconds: float) -> dict:
+         seconds: float, angles: dict) -> dict:
+    """One row of calibrations.parquet; angles: {"yaw": (value, sigma), "roll": (value, sigma)} (rad)."""
     row = {"key": pair.name, "method": method, "model": model, "inliers": int(inliers), "seconds": float(seconds),
            **{f"pred_{p}": float(params[p]) for p in PARAMS}, **{f"sigma_{p}": float(sigma[p]) for p in PARAMS},
+           **{f"pred_{a}": float(angles[a][0]) for a in ANGLES}, **{f"sigma_{a}": float(angles[a][1]) for a in ANGLES},
            **{f"flag_{k}": bool(v) for k, v in flags.items()}}
     if pair.truth is not None:
         row.update({f"gt_{p}": float(pair.truth[p]) for p in PARAMS})
@@ -449,7 +470,7 @@ def calibrate_rig(frames: list, out: Path, run: Path | None, config: dict, progr
     write_json_atomic(out / "rig.json", rig.rig_report(report, result))
     row = _row(Pair("rig", shown.frame.left or Path(shown.frame.name), shown.frame.right or Path(shown.frame.name)),
                "rig", result.params, result.sigma, result.model, result_flags(result, origins), result.inliers,
-               result.seconds)
+               result.seconds, _angles(result))
     write_parquet_atomic(out / "calibrations.parquet", pa.Table.from_pylist([row]))
     write_json_atomic(out / "rejects.json", rejects)
     return {"calibrated": 1, "frames": len(report["frames"]), "rejects": rejects}

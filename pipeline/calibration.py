@@ -44,6 +44,7 @@ SOURCES = ("geometry", "prior", "geometry+prior", "fixed", "user", "prior file")
                                             # a sigma, or px, py at the image centre)
 PRIOR_ORIGINS = ("generic", "network", "file", "user", "fixed")   # where the prior on a parameter came from
 ANGLES = ("yaw", "roll")                    # the right camera's other two angles, beside the ten parameters
+COVARIANCE_NAMES = PARAMS + ANGLES          # the order of calibration.json's covariance
 B_TOLERANCE = 1e-4                          # relative: b must be |t| (the solver gives both)
 CONVENTION = ("W is the left camera's FLU frame (x forward, y left, z up, metres); the right camera has "
               "world_from_flu = R_z(yaw) R_y(pitch) R_x(roll) (pitch positive looks down) and centre (tx, ty, tz) in "
@@ -99,6 +100,8 @@ class Calibration:
     (cv2's D, of the original pixels), optionally "sigma_left", "sigma_right" (five each); None: distortion-free.
     right_focal: the right camera's own focal lengths, {"fx", "fy", "sigma_fx", "sigma_fy" (px), "ratio",
     "sigma_ratio" (f_right / f_left)}; None: both cameras have params' fx, fy (the principal point is shared).
+    covariance: (12,12) nested lists over COVARIANCE_NAMES (the ten parameters, yaw, roll; their units), whose
+    diagonal is sigma^2 of the reported sigmas; None: not known (an older file).
     """
     params: dict
     sigma: dict
@@ -119,6 +122,7 @@ class Calibration:
     prior: dict = field(default_factory=dict)
     distortion: dict | None = None
     right_focal: dict | None = None
+    covariance: list | None = None
 
     def validate(self) -> "Calibration":
         """Raise ValueError naming the field at fault; returns self."""
@@ -187,6 +191,7 @@ class Calibration:
                              f"of {PRIOR_ORIGINS}")
         self._validate_distortion()
         self._validate_right_focal()
+        self._validate_covariance()
         length = math.sqrt(sum(self.params[n] ** 2 for n in ("tx", "ty", "tz")))
         if abs(length - self.params["b"]) > B_TOLERANCE * self.params["b"]:
             raise ValueError(f"params['b'] = {self.params['b']} m must equal |t| = |(tx, ty, tz)| = {length} m "
@@ -217,6 +222,18 @@ class Calibration:
             sigma = key.startswith("sigma")
             if v < 0 or (v == 0 and not sigma):
                 raise ValueError(f"right_focal['{key}'] must be {'>= 0' if sigma else '> 0'}, got {v}")
+
+    def _validate_covariance(self) -> None:
+        if self.covariance is None:
+            return
+        C = np.asarray(self.covariance, np.float64) if isinstance(self.covariance, (list, tuple, np.ndarray)) else None
+        n = len(COVARIANCE_NAMES)
+        if C is None or C.shape != (n, n) or not np.all(np.isfinite(C)) or np.abs(C - C.T).max() > 1e-9 * (
+                np.abs(C).max() + 1e-300):
+            raise ValueError(f"covariance must be a finite symmetric {n}x{n} matrix over {list(COVARIANCE_NAMES)}")
+        sigma = np.array([self.sigma[p] for p in PARAMS] + [self.sigma_yaw, self.sigma_roll])
+        if np.abs(np.sqrt(np.clip(np.diag(C), 0.0, None)) - sigma).max() > 1e-6 * (sigma.max() + 1e-300):
+            raise ValueError("covariance: its diagonal must be the sigmas squared (sigma, sigma_yaw, sigma_roll)")
 
     def D(self, eye: str) -> np.ndarray:
         """cv2's distortion coefficients (5,) of camera `eye` ("left", "right"): zeros without a distortion."""
@@ -259,8 +276,17 @@ class Calibration:
                            "unit": "px"},
                     "focal_ratio": {"value": float(self.right_focal["ratio"]),
                                     "sigma": float(self.right_focal["sigma_ratio"]), "unit": "1"}},
+                "covariance": None if self.covariance is None else {
+                    "names": list(COVARIANCE_NAMES), "units": [UNITS.get(n, "rad") for n in COVARIANCE_NAMES],
+                    "matrix": [[float(v) for v in row] for row in self.covariance]},
+                "stereo_extrinsics": self._stereo_extrinsics_json(),
                 "notes": [str(n) for n in self.notes]}
         return json.dumps(data, indent=1) + "\n"
+
+    def _stereo_extrinsics_json(self) -> dict:
+        R, T = stereo_extrinsics(self)
+        return {"convention": "x_right_opt = R x_left_opt + T (OpenCV's stereoCalibrate, optical frames, metres)",
+                "R": [[float(v) for v in row] for row in R], "T": [float(v) for v in T]}
 
     @property
     def reference_depth(self) -> float | None:
@@ -302,7 +328,8 @@ class Calibration:
                    f_interval=None if interval is None else tuple(interval) if isinstance(interval, list) else interval,
                    focal_profile=data.get("focal_profile"), prior=data.get("prior") or {},
                    distortion=_distortion_from_json(data.get("distortion")),
-                   right_focal=_right_focal_from_json(data.get("right_camera"))).validate()
+                   right_focal=_right_focal_from_json(data.get("right_camera")),
+                   covariance=(data.get("covariance") or {}).get("matrix")).validate()
 
 
 def _right_focal_from_json(block) -> dict | None:

@@ -2,15 +2,23 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
+import jsonschema
 import pytest
 
 from pipeline import ingest
 from pipeline.synth import cvgl
 
 RECTIFIED = {"right_x": 0.0, "right_z": 0.0, "right_pitch_deg": 0.0}
+SCHEMA = Path(__file__).resolve().parents[1] / "docs" / "calibration.schema.json"
+
+
+def validate_calibration_json(data: dict) -> None:
+    """jsonschema's verdict on a written calibration.json against docs/calibration.schema.json (raises)."""
+    jsonschema.validate(data, json.loads(SCHEMA.read_text()), cls=jsonschema.Draft202012Validator)
 
 
 def render_tree(root: Path, episodes: int, frames: int, size: int = 150, seed: int = 7, overrides=None,

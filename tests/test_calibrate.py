@@ -7,9 +7,11 @@ import subprocess
 import sys
 
 import cv2
+import jsonschema
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import validate_calibration_json
 
 from model import camera
 from model.parameters import PARAMS
@@ -76,6 +78,20 @@ def test_one_rendered_pair_end_to_end(rendered, tmp_path):
     assert all(cal["parameters"][p]["sigma"] > 0 for p in PARAMS)
     rows = pd.read_parquet(tmp_path / "calibrations.parquet")
     assert list(rows.method) == ["geometry"] and rows.pred_fx.iloc[0] == cal["parameters"]["fx"]["value"]
+    assert rows.pred_yaw.iloc[0] == cal["yaw"]["value"] and rows.sigma_roll.iloc[0] == cal["roll"]["sigma"]
+    # the schema in docs/ holds, the covariance's diagonal is the sigmas', R and T are the YAML's
+    validate_calibration_json(cal)
+    names, C = cal["covariance"]["names"], np.array(cal["covariance"]["matrix"])
+    sigma = [cal["parameters"][n]["sigma"] if n in PARAMS else cal[n]["sigma"] for n in names]
+    np.testing.assert_allclose(np.sqrt(np.diag(C)), sigma, rtol=1e-9)
+    assert np.all(np.linalg.eigvalsh(C / np.outer(sigma, sigma)) > -1e-9)          # a correlation matrix
+    fs = cv2.FileStorage(str(tmp_path / "calibration.yaml"), cv2.FILE_STORAGE_READ)
+    np.testing.assert_allclose(cal["stereo_extrinsics"]["R"], fs.getNode("R").mat(), atol=1e-12)
+    np.testing.assert_allclose(cal["stereo_extrinsics"]["T"], fs.getNode("T").mat()[:, 0], atol=1e-12)
+    fs.release()
+    for bad in ({**cal, "flags": {**cal["flags"], "matches": True}}, {**cal, "extra": 1}):   # extras are caught
+        with pytest.raises(jsonschema.ValidationError):
+            validate_calibration_json(bad)
 
 
 def test_middlebury_rectified_pair_reports_f_unobservable(tmp_path):

@@ -6,6 +6,7 @@ import math
 import cv2
 import numpy as np
 import pytest
+from conftest import validate_calibration_json
 
 from model import camera, solver
 from pipeline import matching, rig
@@ -172,6 +173,7 @@ def test_calibrate_rig_writes_one_calibration_and_names_the_frames_left_out(rend
     assert "frames matched; fitting the rig" in err and "left out frame_9999" in err and "placeholder" not in err
     truth = json.loads((rendered_rig / "truth.json").read_text())["rig"]
     cal = json.loads((out / "calibration.json").read_text())
+    validate_calibration_json(cal)
     p = {k: v["value"] for k, v in cal["parameters"].items()}
     s = {k: v["sigma"] for k, v in cal["parameters"].items()}
     assert p["b"] == 0.1 and cal["parameters"]["b"]["source"] == "fixed"

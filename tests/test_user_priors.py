@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import validate_calibration_json
 
 from model import solver
 from pipeline import calibrate, user_priors
@@ -141,6 +142,7 @@ def test_no_baseline_is_a_placeholder_said_once_and_unrelated_images_are_a_rejec
                            "--baseline", "0.2"])
     cal = read(tmp_path / "asked" / "calibration.json")
     assert code == 0 and cal["model"] == "prior" and cal["flags"]["prior_only"] and set(cal["flags"]) == keys
+    validate_calibration_json(cal)
     assert cal["parameters"]["b"]["value"] == 0.2 and calibrate.PRIOR_ONLY_NOTE in cal["notes"]
     assert not cal["flags"]["b_placeholder"] and cal["parameters"]["fx"]["source"] == "prior"
 

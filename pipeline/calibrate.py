@@ -48,12 +48,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import torch
+from tqdm import tqdm
 
 from model import camera, solver
 from model.config import check_keys
 from model.parameters import PARAMS
 from pipeline import matching, rig
-from pipeline.calibration import ANGLES, COVARIANCE_NAMES, Calibration, write_all
+from pipeline.formats import text
+from pipeline.calibration import ANGLES, COVARIANCE_NAMES, FILES, Calibration, write_all
 from pipeline.cli import command_parser, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
@@ -511,15 +513,16 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
     prior = NetworkPrior(run) if run is not None else None
     placeholder = prior is None and not user.states_baseline   # b is the generic prior's for every pair
     out.mkdir(parents=True, exist_ok=True)
-    rows, rejects = [], []
+    rows, rejects, shown = [], [], []
     with progress_bar(total=len(pairs), desc="calibrate", unit="pair", enabled=progress) as bar:
         for pair in pairs:
+            pair_out = out if len(pairs) == 1 else out / pair.name
             try:
-                rows += calibrate_pair(pair, prior, config, out if len(pairs) == 1 else out / pair.name, user,
-                                       allow_prior_only)
+                rows += calibrate_pair(pair, prior, config, pair_out, user, allow_prior_only)
                 if placeholder:   # once per run, at the first calibration written
                     print(f"pipeline calibrate: note: {PLACEHOLDER_NOTE}", file=sys.stderr)
                     placeholder = False
+                shown.append((pair.name, _said(bar, pair.name, pair_out, progress)))
             except (RejectError, ValueError) as err:   # ValueError: the matcher's or the writers' word on an input
                 kind, reason = (err.kind, err.reason) if isinstance(err, RejectError) else \
                     ("unusable_input", f"{pair.left}: {err}")
@@ -529,7 +532,19 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
     if rows:
         write_parquet_atomic(out / "calibrations.parquet", pa.Table.from_pylist(rows))
     write_json_atomic(out / "rejects.json", rejects)
+    if progress and len(pairs) > 1:
+        print(text.summary_table(shown, rejects))
     return {"rows": len(rows), "calibrated": len({r["key"] for r in rows}), "rejects": rejects}
+
+
+def _said(bar, name: str, folder: Path, show: bool) -> Calibration:
+    """The calibration just written to folder/calibration.json, its block printed on stdout (unless not show)
+    above the progress bar: what the terminal says is what the file says."""
+    cal = Calibration.from_json((folder / FILES["json"]).read_text())
+    if show:
+        block = text.result_block(cal, name, folder, sum(1 for f in FILES.values() if (folder / f).exists()))
+        tqdm.write(block, file=sys.stdout) if isinstance(bar, tqdm) else print(block, flush=True)
+    return cal
 
 
 def build_parser():
@@ -573,7 +588,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"pipeline calibrate: note: --prior: {note}", file=sys.stderr)
         if rig_mode:
             return _report_rig(calibrate_rig(rig_frames(args, config), args.out, args.run, config,
-                                             not args.quiet, user, args.allow_prior_only, args.distortion), args.out)
+                                             not args.quiet, user, args.allow_prior_only, args.distortion), args.out,
+                               not args.quiet)
         if args.distortion:
             config["solver"]["distortion"] = args.distortion
         pairs = shard_pairs(args.shards, args.split) if args.shards else find_pairs(args.inputs)
@@ -591,13 +607,15 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if summary["rejects"] else 0
 
 
-def _report_rig(summary: dict, out: Path) -> int:
-    """The rig's last lines: frames left out (rejects.json), the calibration's place; exit 0 calibrated, 2 not."""
+def _report_rig(summary: dict, out: Path, show: bool) -> int:
+    """The rig's last lines: frames left out (rejects.json), the result's block (unless not show), the
+    calibration's place; exit 0 calibrated, 2 not."""
     for reject in summary["rejects"]:
         print(f"pipeline calibrate: left out {reject['frame']}: {reject['reason']}", file=sys.stderr)
     if not summary["calibrated"]:
         print(f"{out}: the rig could not be calibrated ({len(summary['rejects'])} rejects, rejects.json)")
         return 2
+    _said(None, f"rig ({summary['frames']} frames)", out, show)
     print(f"{out}: the rig calibrated from {summary['frames']} frames"
           + (f", {len(summary['rejects'])} left out (rejects.json)" if summary["rejects"] else ""))
     return 0

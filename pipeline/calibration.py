@@ -26,7 +26,7 @@ import math
 import os
 import uuid
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -66,6 +66,10 @@ CLOUD_DEFAULTS = {
     "texture_window": 7,                # px, the window of that standard deviation
     "max_points": 1_000_000,            # a regular subsample beyond this, so the viewers' files stay small
 }
+KEPT_GAIN = 0.05          # share of the image the refitted rectified camera must keep beyond stereoRectify's
+KEPT_WARN = 0.5           # a rectified pair that keeps less of the image than this is warned about
+FRONT = 0.1               # least z of a unit-depth ray (cos of ~84 deg) that a rectified pinhole camera can frame
+KEPT_SAMPLES = 64         # grid points along the image's longer side that measure the kept share
 FILES = {"json": "calibration.json", "yaml": "calibration.yaml", "intrinsics": "intrinsics.yml",
          "extrinsics": "extrinsics.yml", "ros_left": "left.yaml", "ros_right": "right.yaml",
          "kalibr": "camchain.yaml", "colmap_cameras": "cameras.txt", "colmap_rig": "rig_config.json",
@@ -280,6 +284,7 @@ class Calibration:
                     "names": list(COVARIANCE_NAMES), "units": [UNITS.get(n, "rad") for n in COVARIANCE_NAMES],
                     "matrix": [[float(v) for v in row] for row in self.covariance]},
                 "stereo_extrinsics": self._stereo_extrinsics_json(),
+                "rectification": rectification_summary(self),
                 "notes": [str(n) for n in self.notes]}
         return json.dumps(data, indent=1) + "\n"
 
@@ -422,6 +427,7 @@ class Rectification:
     D1: np.ndarray = field(default_factory=lambda: np.zeros(5))   # cv2's distortion of the left original camera
     D2: np.ndarray = field(default_factory=lambda: np.zeros(5))   # ... and of the right one
     K2: np.ndarray | None = None                                  # the right camera's K (None: K)
+    refitted: bool = False                                        # P1, P2, Q refitted to keep the images
 
     @property
     def horizontal(self) -> bool:
@@ -445,18 +451,99 @@ class Rectification:
         """Metres between the rectified centres along the rectified x axis (b for a horizontal rig)."""
         return float(-self.P2[0, 3] / self.P2[0, 0])
 
+    def kept_share(self, samples: int = KEPT_SAMPLES) -> float:
+        """The share of the original left image that the rectified pair keeps: of a grid of its pixels, those that
+        land inside the rectified left frame where the rectified right view has content too (that pixel of it
+        comes from inside the right original). What a stereo matcher of the rectified pair can use."""
+        w, h = self.size
+        step = max(w, h) / samples
+        xs, ys = np.meshgrid(np.arange(step / 2, w, step), np.arange(step / 2, h, step))
+        grid = np.stack([xs.ravel(), ys.ravel()], -1)
+        rect = cv2.undistortPoints(grid[:, None], self.K, self.D1, R=self.R1, P=self.P1)[:, 0]
+        inside = lambda uv, size: (uv[:, 0] >= 0) & (uv[:, 0] <= size[0] - 1) & (uv[:, 1] >= 0) & (
+            uv[:, 1] <= size[1] - 1)
+        # the right view at those rectified pixels: its rays (P2's K' inverted, R2 undone) into the right original
+        K_rect = self.P2[:, :3]
+        rays = np.c_[rect, np.ones(len(rect))] @ np.linalg.inv(K_rect).T @ self.R2
+        seen = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), self.K if self.K2 is None else self.K2,
+                                 self.D2)[0][:, 0]
+        return float(np.mean(inside(rect, self.size) & inside(seen, self.size) & (rays[:, 2] > 0)))
+
 
 def rectification(cal: Calibration) -> Rectification:
+    """The rectification of the calibration's pair: stereoRectify's (zero disparity, RECTIFY_ALPHA), or where
+    another rectified camera keeps KEPT_GAIN more of the images (Rectification.kept_share), the same rotations R1,
+    R2 with the shared rectified camera fitted to what both views see (_refitted): a converged or strongly rotated
+    pair (a CVGL rig pitched 15 deg, its right camera 0.2 m ahead) otherwise has its principal point pushed off
+    the frame and keeps a fifth of the image; OpenCV's alpha > -1 does not help there (its focal length even turns
+    negative)."""
     cal.validate()
     R, T = stereo_extrinsics(cal)
     D1, D2 = cal.D("left"), cal.D("right")
     K1, K2 = intrinsics(cal), intrinsics(cal, "right")
-    R1, R2, P1, P2, Q, _, _ = stereo_rectify(K1, R, T, cal.image_size, D1, D2, K2)
-    rect = Rectification(K1, R1, R2, P1, P2, Q, tuple(int(v) for v in cal.image_size), D1, D2, K2)
+    size = tuple(int(v) for v in cal.image_size)
+    rect = Rectification(K1, *stereo_rectify(K1, R, T, size, D1, D2, K2)[:5], size, D1, D2, K2)
+    refitted = _refitted(rect)
+    if refitted is not None and refitted.kept_share() > rect.kept_share() + KEPT_GAIN:
+        rect = refitted
     if rect.horizontal and rect.baseline < 0:
         raise ValueError(f"params['ty'] = {cal.params['ty']} m: the right camera sits to the left of the left one "
                          "(W's y points left): the images are swapped; give LEFT first")
     return rect
+
+
+def _rays(rect: Rectification, eye: str, pixels: np.ndarray) -> np.ndarray:
+    """(N,3) rays of an original camera's pixels in its rectified frame (undistorted, rotated by R1 or R2)."""
+    K, D, R = (rect.K, rect.D1, rect.R1) if eye == "left" else (rect.K if rect.K2 is None else rect.K2, rect.D2,
+                                                               rect.R2)
+    normalised = cv2.undistortPoints(pixels[:, None].astype(np.float64), K, D)[:, 0]
+    return np.c_[normalised, np.ones(len(normalised))] @ R.T
+
+
+def _refitted(rect: Rectification, samples: int = KEPT_SAMPLES) -> Rectification | None:
+    """rect with the shared rectified camera (f', cx, cy of both P, zero disparity kept) chosen to frame what both
+    views see: the left image's samples whose rays fall inside the right image's outline (at infinity, where zero
+    disparity puts both at one pixel), their box fitted to the frame, f' at most stereoRectify's. None where the
+    views share nothing in front of both cameras."""
+    w, h = rect.size
+    step = max(w, h) / samples
+    xs, ys = np.meshgrid(np.arange(step / 2, w, step), np.arange(step / 2, h, step))
+    left = _rays(rect, "left", np.stack([xs.ravel(), ys.ravel()], -1))
+    edge = np.linspace(0.0, 1.0, samples)
+    outline = np.concatenate([np.c_[edge * (w - 1), np.zeros(samples)], np.c_[np.full(samples, w - 1.0), edge * (h - 1)],
+                              np.c_[edge[::-1] * (w - 1), np.full(samples, h - 1.0)],
+                              np.c_[np.zeros(samples), edge[::-1] * (h - 1)]])
+    right = _rays(rect, "right", outline)
+    right, left = right[right[:, 2] > FRONT], left[left[:, 2] > FRONT]   # rays beyond ~84 deg: no pinhole image
+    if len(right) < 3 or len(left) == 0:
+        return None
+    polygon = (right[:, :2] / right[:, 2:]).astype(np.float32)
+    points = left[:, :2] / left[:, 2:]
+    both = points[[cv2.pointPolygonTest(polygon, (float(x), float(y)), False) >= 0 for x, y in points]]
+    if len(both) < 0.01 * xs.size:
+        return None
+    lo, hi = both.min(0), both.max(0)
+    f_old, cx_old, cy_old = rect.P1[0, 0], rect.P1[0, 2], rect.P1[1, 2]
+    f = min((w - 1) / max(hi[0] - lo[0], 1e-12), (h - 1) / max(hi[1] - lo[1], 1e-12), f_old)
+    cx, cy = (w - 1) / 2 - f * (lo[0] + hi[0]) / 2, (h - 1) / 2 - f * (lo[1] + hi[1]) / 2
+    s = f / f_old
+    A = np.array([[s, 0, cx - s * cx_old], [0, s, cy - s * cy_old], [0, 0, 1]])   # old rectified pixel -> new
+    B = np.array([[s, 0, 0, cx - s * cx_old], [0, s, 0, cy - s * cy_old], [0, 0, s, 0], [0, 0, 0, 1]])   # (u,v,d,1)
+    # Q of the new pixels, scaled back to OpenCV's form ([0,0] = 1, [2,3] = f', [3,2] = -1/Tx)
+    return replace(rect, P1=A @ rect.P1, P2=A @ rect.P2, Q=s * rect.Q @ np.linalg.inv(B), refitted=True)
+
+
+def rectification_summary(cal: Calibration) -> dict | None:
+    """calibration.json's "rectification": how the rectified camera was chosen, the share of the left image the
+    rectified pair keeps, its focal length and its ratio to the original's (None: no rectification, a swapped
+    pair)."""
+    try:
+        rect = rectification(cal)
+    except ValueError:
+        return None
+    return {"method": "refitted" if rect.refitted else "stereoRectify", "kept_share": round(rect.kept_share(), 4),
+            "focal_px": float(rect.P1[0, 0]), "focal_scale": float(rect.P1[0, 0] / rect.K[0, 0]),
+            "axis": "rows" if rect.horizontal else "columns"}
 
 
 def require_horizontal(rect: Rectification, what: str) -> None:
@@ -608,6 +695,12 @@ def write_all(cal: Calibration, left: np.ndarray, right: np.ndarray, out_dir: Pa
     if not rect.horizontal:
         warnings.warn(f"{out}: vertical baseline: no {', '.join(FILES[k] for k in HORIZONTAL_ONLY)} or point "
                       "cloud (those describe horizontal rigs)", stacklevel=2)
+    kept, scale = rect.kept_share(), rect.P1[0, 0] / rect.K[0, 0]
+    if kept < KEPT_WARN or scale < KEPT_WARN:
+        warnings.warn(f"the rectified pair keeps {100 * kept:.0f} % of the left image at {scale:.2f} x its focal "
+                      "length: the baseline is far from square to the cameras' axes (one camera ahead of the other, "
+                      "or turned), which a planar rectification cannot keep; the calibration itself is not "
+                      "affected", stacklevel=2)
     paths = {key: write(cal, out / FILES[key]) for key, write in writers.items()
              if rect.horizontal or key not in HORIZONTAL_ONLY}
     left_rect, right_rect, _ = rectify_pair(cal, left, right, rect)

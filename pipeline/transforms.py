@@ -213,16 +213,17 @@ RECTIFY_ALPHA = -1.0                       # no zoom: the rectified focal length
 
 
 def stereo_rectify(K: np.ndarray, R: np.ndarray, T: np.ndarray, size: tuple[int, int],
-                   D1: np.ndarray | None = None, D2: np.ndarray | None = None, K2: np.ndarray | None = None) -> tuple:
+                   D1: np.ndarray | None = None, D2: np.ndarray | None = None, K2: np.ndarray | None = None,
+                   alpha: float = RECTIFY_ALPHA) -> tuple:
     """cv2.stereoRectify of two cameras, K (3,3) the left one's (and the right one's unless K2), with
     stereoCalibrate's R (3,3), T (3,) and size (width, height): (R1, R2, P1, P2, Q, roi1, roi2) with RECTIFY_FLAGS
-    and RECTIFY_ALPHA. D1, D2: each camera's OpenCV distortion (5,) (None: distortion-free); the same D then goes
-    to cv2.initUndistortRectifyMap."""
+    and alpha (default RECTIFY_ALPHA). D1, D2: each camera's OpenCV distortion (5,) (None: distortion-free); the
+    same D then goes to cv2.initUndistortRectifyMap."""
     dist = lambda D: np.zeros(5) if D is None else np.asarray(D, np.float64).reshape(-1)
     return cv2.stereoRectify(np.asarray(K, np.float64), dist(D1), np.asarray(K if K2 is None else K2, np.float64),
                              dist(D2),
                              (int(size[0]), int(size[1])), np.asarray(R, np.float64),
-                             np.asarray(T, np.float64).reshape(3, 1), flags=RECTIFY_FLAGS, alpha=RECTIFY_ALPHA)
+                             np.asarray(T, np.float64).reshape(3, 1), flags=RECTIFY_FLAGS, alpha=alpha)
 
 
 def rectified_block_matching_depth(left_bgr: np.ndarray, right_bgr: np.ndarray, K: np.ndarray, pitch: float,

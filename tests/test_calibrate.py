@@ -131,7 +131,7 @@ def test_bad_pairs_are_rejects_and_the_good_one_is_kept(rendered, tmp_path):
         (tmp_path / "in" / "ok" / f"{side}.png").write_bytes((good / f"{side.capitalize()}RGB_000000.png").read_bytes())
     result = run_cli(str(tmp_path / "in"), "--out", str(tmp_path / "out2"), "--quiet")
     assert result.returncode == 1 and "1 of 5 pairs calibrated" in result.stdout, result.stdout + result.stderr
-    assert "fx " not in result.stdout and "pair " not in result.stdout                # --quiet: no block, no table
+    assert "fx " not in result.stdout and "\npair " not in result.stdout              # --quiet: no block, no table
     # without --quiet (and not on a terminal): the good pair's block, then the folder's table with the rejects
     result = run_cli(str(tmp_path / "in"), "--out", str(tmp_path / "out3"))
     cal = json.loads((tmp_path / "out3" / "ok_left" / "calibration.json").read_text())
@@ -139,7 +139,7 @@ def test_bad_pairs_are_rejects_and_the_good_one_is_kept(rendered, tmp_path):
     block = result.stdout[result.stdout.index("ok_left: "):]
     assert f"fx {fx:.1f} +- {sigma:.1f} px" in block and f"yaw {math.degrees(cal['yaw']['value']):+.3f}" in block
     assert "b 0.5 m: a placeholder, give --baseline M" in block and "files: " + str(tmp_path / "out3" / "ok_left") in block
-    table = result.stdout[result.stdout.index("pair "):].splitlines()
+    table = result.stdout[result.stdout.index("\npair ") + 1:].splitlines()
     assert table[2].startswith("ok_left ") and f"{fx:>8.1f} +- {sigma:<5.1f}" in table[2]
     assert sum("rejected: " in line for line in table) == 4
 

@@ -429,11 +429,15 @@ def test_distortion_reaches_the_yaml_and_the_rectification_maps(tmp_path):
     fs.release()
     np.testing.assert_array_equal(node["D1"], [LENS["left"]])
     np.testing.assert_array_equal(node["D2"], [LENS["right"]])
-    # the stored rectification is OpenCV's of the stored K, D, R, T (default flags and alpha)
+    # the stored rotations are OpenCV's of the stored K, D, R, T (default flags and alpha); this barrel lens's
+    # corners reach beyond stereoRectify's frame, so its P's were refitted to keep them (the file says so)
     R1, R2, P1, P2, Q, *_ = cv2.stereoRectify(node["K1"], node["D1"], node["K2"], node["D2"], SIZE, node["R"],
                                               node["T"])
-    for name, value in (("R1", R1), ("R2", R2), ("P1", P1), ("P2", P2), ("Q", Q)):
+    for name, value in (("R1", R1), ("R2", R2)):
         np.testing.assert_allclose(node[name], value, atol=1e-9, err_msg=name)
+    assert C.rectification(cal).refitted and "refitted" in path.read_text()
+    assert node["P1"][0, 0] < P1[0, 0] and C.rectification(cal).kept_share() > C.Rectification(
+        node["K1"], R1, R2, P1, P2, Q, SIZE, node["D1"].ravel(), node["D2"].ravel()).kept_share() + C.KEPT_GAIN
     # cv2.initUndistortRectifyMap's maps (the product's) fetch each rectified pixel from where OpenCV's distorted
     # projection put the point, so a point lands on the same row of both rectified views
     X, uv_l, uv_r = distorted_grid()
@@ -558,3 +562,60 @@ def test_a_right_camera_with_its_own_focal_length_reaches_the_yaml_the_maps_and_
     assert C.Calibration.from_json(make_cal().to_json()).right_focal is None
     with pytest.raises(ValueError, match="right_focal"):
         make_cal(right_focal={**right, "fx": -1.0}).validate()
+
+
+# --- rectification that keeps the image ---------------------------------------------------------------------------
+
+def overlap_share(cal) -> float:
+    """The physical bound of the kept share: the left image's pixels whose rays (at infinity) the right camera
+    sees, by cv2.projectPoints of the rotated rays."""
+    K, R, _ = true_rig({**RIG, **{k: cal.params[k] for k in ("fx", "fy", "px", "py", "pitch")},
+                        "t": tuple(cal.params[k] for k in ("tx", "ty", "tz")), "yaw": cal.yaw, "roll": cal.roll})
+    w, h = cal.image_size
+    xs, ys = np.meshgrid(np.arange(2.5, w, 5), np.arange(2.5, h, 5))
+    rays = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], -1) @ np.linalg.inv(K).T
+    uv = cv2.projectPoints(rays, cv2.Rodrigues(R)[0], np.zeros(3), K, None)[0][:, 0]
+    front = rays @ R.T
+    return float(np.mean((front[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0)
+                         & (uv[:, 1] <= h - 1)))
+
+
+def test_kept_share_is_the_views_overlap_on_a_mild_rig():
+    cal = make_cal({**RIG, "yaw": 0.17, "pitch": 0.0, "roll": 0.0, "t": (0.0, -0.5, 0.0)})   # turned by 10 deg
+    rect = C.rectification(cal)
+    assert not rect.refitted
+    assert rect.kept_share() == pytest.approx(overlap_share(cal), abs=0.02)       # measured 0.006 apart
+    assert rect.kept_share() < 0.95
+
+
+CONVERGED = {**RIG, "fx": 140.0, "fy": 140.0, "px": 159.5, "py": 119.5, "t": (0.48, -0.44, 0.1), "pitch": -0.03,
+             "yaw": 0.0, "roll": 0.0}   # the right camera 0.48 m ahead: stereoRectify turns both by ~48 deg
+
+
+def test_a_converged_rig_is_rectified_to_keep_the_image(tmp_path):
+    cal = make_cal(CONVERGED)
+    K, R, T = true_rig(CONVERGED)
+    opencv_kept = C.Rectification(K, *cv2.stereoRectify(K, np.zeros(5), K, np.zeros(5), SIZE, R, T.reshape(3, 1),
+                                                        flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)[:5], SIZE).kept_share()
+    rect = C.rectification(cal)
+    assert rect.refitted and rect.kept_share() > 0.75 and opencv_kept < 0.05         # measured 0.81 and 0.0
+    assert rect.kept_share() <= overlap_share(cal) + 0.01                            # of at most 0.95
+    # still a rectification: true matches on one row, positive disparity, Q's points the true ones
+    X, uv_l, uv_r = gt_correspondences(CONVERGED)
+    X = X[X[:, 2] > 0]
+    rect_l = cv2.undistortPoints(uv_l[:, None], K, None, R=rect.R1, P=rect.P1)[:, 0]
+    rect_r = cv2.undistortPoints(uv_r[:, None], K, None, R=rect.R2, P=rect.P2)[:, 0]
+    assert np.abs(rect_l[:, 1] - rect_r[:, 1]).max() < 1e-6
+    disparity = rect_l[:, 0] - rect_r[:, 0]
+    assert disparity.min() > 0
+    points = cv2.perspectiveTransform(np.c_[rect_l, disparity][:, None], rect.Q)[:, 0]
+    np.testing.assert_allclose(points, gt_correspondences(CONVERGED)[0] @ rect.R1.T, atol=1e-6)
+    assert rect.Q[0, 0] == pytest.approx(1.0) and rect.Q[2, 3] == pytest.approx(rect.P1[0, 0])
+    # calibration.json says how, the YAML names it, a rig keeping less than half gets a warning
+    data = json.loads(cal.to_json())["rectification"]
+    assert data["method"] == "refitted" and data["kept_share"] == pytest.approx(rect.kept_share(), abs=1e-4)
+    assert data["focal_scale"] == pytest.approx(rect.P1[0, 0] / 140.0)
+    assert "refitted" in opencv.write_opencv_yaml(cal, tmp_path / "c.yaml").read_text()
+    left = np.random.default_rng(1).integers(0, 255, (SIZE[1], SIZE[0], 3), dtype=np.uint8)
+    with pytest.warns(UserWarning, match="keeps .* of the left image"):
+        C.write_all(cal, left, left.copy(), tmp_path / "out")

@@ -32,7 +32,8 @@ def _image_size(fs: cv2.FileStorage, size) -> None:
     fs.endWriteStruct()
 
 
-def _write(path: Path, comment: str, entries, size=None, rectify_comment: bool = False, rect_entries=()) -> Path:
+def _write(path: Path, comment: str, entries, size=None, rectify_comment: str | None = None,
+           rect_entries=()) -> Path:
     def write(tmp: Path) -> None:
         fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
         fs.writeComment(comment)
@@ -41,8 +42,7 @@ def _write(path: Path, comment: str, entries, size=None, rectify_comment: bool =
         if size is not None:
             _image_size(fs, size)
         if rectify_comment:
-            fs.writeComment(f"cv2.stereoRectify(K1, D1, K2, D2, image_size, R, T, flags=CALIB_ZERO_DISPARITY, "
-                            f"alpha={RECTIFY_ALPHA:g})")
+            fs.writeComment(rectify_comment)
         for name, value in rect_entries:
             fs.write(name, value)
         fs.release()
@@ -65,7 +65,12 @@ def write_opencv_yaml(cal: Calibration, path: Path) -> Path:
                ("D2", cal.D("right").reshape(1, 5)), ("R", R), ("T", T.reshape(3, 1)), ("E", E), ("F", F))
     comment = ("stereocal calibration, OpenCV stereoCalibrate convention: x_right = R x_left + T (optical frames, "
                "metres); K, image_size in pixels of the original images; E, F of undistorted points." + _placeholder(cal))
-    return _write(path, comment, entries, cal.image_size, True,
+    rectified = (f"cv2.stereoRectify(K1, D1, K2, D2, image_size, R, T, flags=CALIB_ZERO_DISPARITY, "
+                 f"alpha={RECTIFY_ALPHA:g})")
+    if rect.refitted:
+        rectified = (f"R1, R2 of {rectified}; P1, P2, Q refitted to keep the images (one shared rectified camera, "
+                     "zero disparity kept; docs/calibration-outputs.md)")
+    return _write(path, comment, entries, cal.image_size, rectified,
                   [(name, getattr(rect, name)) for name in ("R1", "R2", "P1", "P2", "Q")])
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.calibration import COVARIANCE_NAMES, Calibration
+from pipeline.calibration import COVARIANCE_NAMES, KEPT_WARN, Calibration, rectification_summary
 
 # Every flag a calibration carries, in words for the terminal (docs/calibration-outputs.md#calibrationjson).
 FLAG_WORDS = {
@@ -74,9 +74,20 @@ def result_block(cal: Calibration, name: str, out: Path, files: int | None = Non
              f"{deg(cal.sigma_yaw):.3f} deg, roll {deg(cal.roll):+.3f} +- {deg(cal.sigma_roll):.3f} deg",
              f"  t direction {direction} (left camera: x forward, y left, z up)",
              f"  {baseline}",
+             f"  {_rectified(cal)}",
              "  flags: " + ("\n         ".join(flags) if flags else "none"),
              f"  files: {out}" + (f" ({files} files)" if files else "")]
     return "\n".join(lines)
+
+
+def _rectified(cal: Calibration) -> str:
+    summary = rectification_summary(cal)
+    if summary is None:
+        return "rectified pair: none"
+    return (f"rectified pair ({summary['method']}, by {summary['axis']}): keeps {100 * summary['kept_share']:.0f} % "
+            f"of the left image, focal length {summary['focal_px']:.1f} px ({summary['focal_scale']:.2f} x)"
+            + (", less than half: see the note" if min(summary["kept_share"], summary["focal_scale"]) < KEPT_WARN
+               else ""))
 
 
 def summary_table(rows: list[tuple[str, Calibration]], rejects: list[dict]) -> str:

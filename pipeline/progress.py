@@ -33,12 +33,18 @@ def plural(unit: str, n: int) -> str:
     return unit + ("es" if unit.endswith(("s", "x", "ch", "sh")) else "s")
 
 
+def plural_count(n: int, unit: str) -> str:
+    """"1 sample", "2 samples": n and its unit in the right number."""
+    return f"{n} {plural(unit, n)}"
+
+
 class LineProgress:
     """The part of tqdm's interface the commands use, written as whole lines (no '\\r'); stream None: silent."""
 
-    def __init__(self, total: int | None, desc: str, unit: str, stream, heartbeat: float = HEARTBEAT_S):
+    def __init__(self, total: int | None, desc: str, unit: str, stream, heartbeat: float = HEARTBEAT_S,
+                 final: bool = True):
         self.total, self.desc, self.unit, self.stream, self.heartbeat = total, desc, unit, stream, heartbeat
-        self.n, self.postfix, self.closed = 0, "", False
+        self.n, self.postfix, self.closed, self.final = 0, "", False, final
         self.start = self.last = time.perf_counter()
 
     def update(self, n: int = 1) -> None:
@@ -54,7 +60,8 @@ class LineProgress:
     def close(self, stopped: bool = False) -> None:
         if not self.closed:
             self.closed = True
-            self._write(stopped=stopped)
+            if self.final or stopped:
+                self._write(stopped=stopped)
 
     def _write(self, running: bool = False, stopped: bool = False) -> None:
         if self.stream is None:
@@ -73,11 +80,12 @@ class LineProgress:
         self.close(stopped=exc_type is not None)
 
 
-def progress_bar(total: int | None, desc: str, unit: str, enabled: bool = True, stream=None):
-    """A progress bar on `stream` (default stderr): tqdm on a terminal, LineProgress otherwise."""
+def progress_bar(total: int | None, desc: str, unit: str, enabled: bool = True, stream=None, final: bool = True):
+    """A progress bar on `stream` (default stderr): tqdm on a terminal, LineProgress otherwise (final False: no
+    closing line, where the caller writes its own, e.g. an epoch's with its losses)."""
     stream = sys.stderr if stream is None else stream
     if not enabled:
         return LineProgress(total, desc, unit, None)
     if is_terminal(stream):
         return tqdm(total=total, desc=desc, unit=unit, file=stream)
-    return LineProgress(total, desc, unit, stream)
+    return LineProgress(total, desc, unit, stream, final=final)

@@ -40,7 +40,7 @@ from pipeline.cli import (command_parser, non_negative_float, non_negative_int, 
                           report_error)
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.processes import exit_on_sigterm
-from pipeline.progress import progress_bar
+from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.writer import write_atomic, write_json_atomic
 from pipeline.sources import hold_out
 from pipeline.verify import check_shards
@@ -489,7 +489,7 @@ def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
                                     max_batches=config["max_batches"], keys=run.selection.train_keys)
     sums, count, skipped, wait, errors = defaultdict(float), 0, 0, 0.0, []
     bar = progress_bar(total=n_batches, desc=f"epoch {epoch + 1}/{config['epochs']}", unit="batch",
-                       enabled=progress and run.rank == 0)
+                       enabled=progress and run.rank == 0, final=False)   # train() writes the epoch's line
     t_data = time.perf_counter()
     with loader:   # the workers are joined on the way out, whatever ends the pass
         for batch in loader:
@@ -508,7 +508,7 @@ def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
                 run.optimizer.step()
                 count += accumulate(sums, losses, metrics)
             bar.update(1)
-            bar.set_postfix_str(f"{count * world / max(time.perf_counter() - t0, 1e-9):.0f} samples/s")
+            bar.set_postfix_str(f"{count * world / max(time.perf_counter() - t0, 1e-9):.1f} samples/s")
             t_data = time.perf_counter()
     bar.close()
     elapsed = time.perf_counter() - t0
@@ -552,6 +552,16 @@ def end_epoch(run: Run, row: dict) -> bool:
         dist.broadcast(flag, 0)
         stop = bool(flag.item())
     return stop
+
+
+def epoch_line(row: dict, epochs: int) -> str:
+    """The line an epoch ends with: its training loss, the validation loss and the mean normalised validation
+    error (val/cam: |predicted - true| of the ten parameters in the scaler's units, averaged), the rate, the time."""
+    val = (f", val loss {row['val/total']:.4f}, val error {row['val/cam']:.4f} (normalised, mean of the ten)"
+           if "val/total" in row else ", no validation split")
+    return (f"epoch {row['epoch']}/{epochs}: train loss {row['train/total']:.4f}{val}, "
+            f"{plural_count(row['train_samples'], 'sample')} at {row['samples_per_s']:.1f} samples/s, "
+            f"{row['time_s']:.1f} s")
 
 
 SIGMA_MIN_SAMPLES = 20   # fewer selection samples than this: σ is left as the heads give it (too few for a quantile)
@@ -629,7 +639,11 @@ def train(config: dict, progress: bool = True) -> dict:
     if rank == 0:
         write_run_config(run)
     for epoch in range(run.start, run.config["epochs"]):
-        if end_epoch(run, train_one_epoch(run, epoch, progress)):
+        row = train_one_epoch(run, epoch, progress)
+        stop = end_epoch(run, row)
+        if progress and rank == 0:
+            print(epoch_line(row, run.config["epochs"]), file=sys.stderr, flush=True)
+        if stop:
             break
     sigma_calibration = calibrate_sigma(run) if rank == 0 else None
     if run.config["record_keys"]:
@@ -723,11 +737,12 @@ def main(argv: list[str] | None = None) -> int:
     if summary["rank"] == 0:
         chosen = (f"best validation total {summary['best']:.4f} (σ NLL excluded)" if math.isfinite(summary["best"])
                   else "no selection split: best.pt is the last epoch")
-        print(f"{summary['out']}: {summary['epochs']} epochs, {chosen} (metrics.csv, best.pt, last.pt)")
+        print(f"{summary['out']}: {plural_count(summary['epochs'], 'epoch')}, {chosen} (metrics.csv, best.pt, "
+              "last.pt)")
         if summary["sigma_calibration"]:
             cal = summary["sigma_calibration"]
             factors = ", ".join(f"{p} {f:.2f}" for p, f in cal["factors"].items())
-            print(f"σ rescaled on the {cal['split']} split ({cal['samples']} samples) so that 68 % intervals hold "
+            print(f"σ rescaled on the {cal['split']} split ({plural_count(cal['samples'], 'sample')}) so that 68 % intervals hold "
                   f"68 %: {factors}")
     return 0
 

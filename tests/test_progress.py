@@ -66,6 +66,7 @@ def test_training_epochs_in_a_log_file(shards_cvgl, tmp_path):
     assert "\r" not in text
     epochs = [line for line in text.splitlines() if line.startswith("epoch ")]
     assert [e.split(":")[0] for e in epochs] == ["epoch 1/2", "epoch 2/2"] and "samples/s" in epochs[0], text
+    assert "train loss " in epochs[0] and "val loss " in epochs[0] and "val error " in epochs[0], text
     assert len(text.splitlines()) <= 4, text
 
 

@@ -348,3 +348,17 @@ def test_sigma_is_rescaled_on_the_selection_split(shards, tmp_path, monkeypatch)
     for p in PARAMS:
         held = coverage((frame[f"pred_{p}"] - frame[f"gt_{p}"]).to_numpy(), frame[f"sigma_{p}"].to_numpy(), 0.68)
         assert abs(held - 0.68) <= 1.5 / len(frame), (p, held)
+
+
+def test_each_epoch_ends_with_its_losses_in_one_line(shards, tmp_path, capsys):
+    config = train.make_config({"shards": str(shards), "out": str(tmp_path / "run"), "workers": 0, "batch_size": 4,
+                                "epochs": 2, "max_batches": 1, "loss": "baseline"})
+    train.train(config, progress=True)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("epoch ")]
+    assert len(lines) == 2                                   # one per epoch: the bar's own closing line is not kept
+    for line, row in zip(lines, rows):
+        assert line.startswith(f"epoch {row['epoch']}/2: train loss {row['train/total']:.4f}, ")
+        assert f"val loss {row['val/total']:.4f}, val error {row['val/cam']:.4f} (normalised" in line
+        assert f"{row['train_samples']} samples at {row['samples_per_s']:.1f} samples/s" in line
+    assert train.epoch_line({**rows[0], "train_samples": 1}, 1).count("1 sample at") == 1

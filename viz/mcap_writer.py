@@ -208,7 +208,7 @@ class McapCalibration(McapFile):
     """calibration.mcap of `pipeline calibrate` (one pair, one message per topic at START_NS), for Foxglove.
 
     /tf                                   base_link (W, the left camera's FLU frame) -> cam_left, cam_right (optical)
-    /cam_left/camera_info, /cam_right/camera_info   CameraCalibration: K, D (the lens's), R and P of cv2.stereoRectify
+    /cam_left/camera_info, /cam_right/camera_info   CameraCalibration: K, D (the lens's), R and P of the calibration's rectification
                                           (R1, P1 / R2, P2: ROS's stereo convention, as in the review)
     /cam_left/image_compressed, /cam_right/image_compressed   the user's images (PNG) in their camera frames
     /points                               PointCloud in base_link, x y z float32 + red green blue alpha uint8

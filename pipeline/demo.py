@@ -6,14 +6,17 @@ stages:
   train   OUT/runs/ugcl     metrics.jsonl/.csv, curves.png, best.pt, last.pt
   eval    OUT/eval          predictions.parquet and scores.md/.csv/.json on the held-out split
   review  OUT/review        review.rrd (rerun) and review.mcap (Foxglove) of 20 held-out samples
+  calibrate OUT/calibrate   `pipeline calibrate --run` on [calibrate] pairs held-out pairs rendered at their full
+                            size (the network's prior, geometry on the full images), printed beside the truth
 
-The recipe is a TOML file of three tables; the default is manifests/demo.toml (built in as well, so the
+The recipe is a TOML file of four tables; the default is manifests/demo.toml (built in as well, so the
 demo runs from any folder). A --config recipe is merged over it key by key; unknown keys are errors.
   [synth]   episodes, frames, size, seed, towns, supersample, randomise (the options of `pipeline synth cvgl`)
   [ingest]  the ingest settings (size, shard_size, workers, seed, split, ...: `pipeline ingest cvgl`'s
             options with underscores)
   [train]   the training settings (model, backbone, fusion, loss, epochs, batch_size, lr, ...:
             `pipeline train`'s options with underscores)
+  [calibrate] pairs, size, seed of the pairs `pipeline calibrate --run` is shown on
 --episodes, --frames and --epochs override the recipe (a smoke run: --episodes 4 --frames 2 --epochs 1).
 """
 
@@ -21,13 +24,18 @@ from __future__ import annotations
 
 import argparse
 import copy
+import json
+import math
 import sys
 import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
+
 from model.parameters import DISPLAY_UNITS, to_display
-from pipeline import evaluate, ingest, review, train
+from pipeline import calibrate, evaluate, ingest, review, train
+from pipeline.sources import cvgl as cvgl_source
 from pipeline.cli import command_parser, report_error
 from pipeline.recipe import merge_recipe
 from pipeline.synth.cli import check_share, synth_cvgl
@@ -40,11 +48,16 @@ DEMO_DEFAULTS = {
     "train": {"model": "ugcl", "backbone": "small", "fusion": "parallax", "loss": "ugcl-vp-wc-r",
               "weighting": "uncertainty", "epochs": 10, "batch_size": 32, "lr": 1e-3, "workers": 1, "seed": 0,
               "augment": True},
+    "calibrate": {"pairs": 2, "size": 320, "seed": 1_000_000},
 }
 
 
 def load_recipe(path: Path | None) -> dict:
     recipe = copy.deepcopy(DEMO_DEFAULTS) if path is None else merge_recipe(DEMO_DEFAULTS, path, ("ingest", "train"))
+    pairs, size = recipe["calibrate"]["pairs"], recipe["calibrate"]["size"]
+    if not (isinstance(pairs, int) and pairs >= 1 and isinstance(size, int) and size >= 64):
+        raise ValueError(f"{path}: [calibrate] pairs must be an integer >= 1 and size one >= 64 px, got {pairs!r}, "
+                         f"{size!r}")
     share = recipe["synth"]["randomise"]
     try:
         check_share(share)
@@ -115,7 +128,44 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  review              {args.out / 'review'}  ({summary['samples']} test samples)")
     print(f"    rerun viewer:     rerun {args.out / 'review' / 'review.rrd'}")
     print(f"    Foxglove:         open {args.out / 'review' / 'review.mcap'} (app.foxglove.dev, Open local file)")
-    return 0
+    return calibrate_held_out(recipe["calibrate"], run, args.out, not args.quiet)
+
+
+def calibrate_held_out(settings: dict, run: Path, out: Path, progress: bool) -> int:
+    """The product's main use: `pipeline calibrate --run RUN` on pairs rendered at their full size from seeds the
+    training never saw, each result printed (calibrate's block), then beside its truth (params.txt)."""
+    raw = out / "raw" / "calibrate"
+    synth_cvgl(raw, settings["pairs"], 1, settings["size"], settings["seed"], progress=progress)
+    pairs = calibrate.find_pairs([str(raw)])
+    print(f"\n  calibrate           {out / 'calibrate'}  (pipeline calibrate --run {run} on {len(pairs)} held-out "
+          f"pairs of {settings['size']} px)")
+    summary = calibrate.calibrate(pairs, out / "calibrate", run, calibrate.make_config({}), progress=progress)
+    print("    pair                       fx [px] truth / calibrated      pitch [deg] truth / calibrated   "
+          "t direction error [deg]   b [m] truth / calibrated")
+    for pair in pairs:
+        folder = out / "calibrate" / (pair.name if len(pairs) > 1 else "")
+        if not (folder / "calibration.json").exists():
+            print(f"    {pair.name:<26} rejected (rejects.json)")
+            continue
+        cal = json.loads((folder / "calibration.json").read_text())["parameters"]
+        truth = _truth(pair.left.parent / "params.txt", settings["size"])
+        got = lambda name: cal[name]["value"]
+        t_true = np.array([truth[n] for n in ("tx", "ty", "tz")])
+        t_got = np.array([got(n) for n in ("tx", "ty", "tz")])
+        angle = math.degrees(math.acos(np.clip(t_true @ t_got / np.linalg.norm(t_true) / np.linalg.norm(t_got), -1, 1)))
+        print(f"    {pair.name[:26]:<26} {truth['fx']:>8.1f} / {got('fx'):.1f} +- {cal['fx']['sigma']:<8.1f}"
+              f"{math.degrees(truth['pitch']):>10.2f} / {math.degrees(got('pitch')):.2f} +- "
+              f"{math.degrees(cal['pitch']['sigma']):<8.2f}{angle:>10.2f}{'':>16}{truth['b']:.3f} / {got('b'):.3f} "
+              f"+- {cal['b']['sigma']:.3f}")
+    return 0 if summary["calibrated"] == len(pairs) else 1
+
+
+def _truth(params_txt: Path, size: int) -> dict:
+    """The true fx, pitch and t of a rendered CVGL pair (params.txt, the ingest's conversion), full size."""
+    raw = cvgl_source.parse_params(params_txt)
+    cams = cvgl_source.camera_parameters([raw], "episodes", cvgl_source.UNIT_SCALE["m"], "carla",
+                                         np.array([[size, size]], np.float64), np.ones((1, 2)))
+    return {k: float(v[0]) for k, v in cams.items()}
 
 
 if __name__ == "__main__":

@@ -41,7 +41,11 @@ def test_small_demo_runs_end_to_end(tmp_path):
     # stderr is a pipe: one progress line per stage, no carriage-return redraws
     assert "\r" not in r.stderr
     stages = [m.group(1) for m in re.finditer(r"^([\w /]+): \d+ \w+, [\d.]+ s", r.stderr, re.M)]
-    assert stages == ["synth cvgl", "ingest cvgl", "epoch 1/1", "eval test", "review"], r.stderr
+    assert stages == ["synth cvgl", "ingest cvgl", "eval test", "review", "synth cvgl", "calibrate"], r.stderr
+    assert re.search(r"^epoch 1/1: train loss [\d.]+, val loss [\d.]+, val error [\d.]+ ", r.stderr, re.M), r.stderr
+    # calibrate --run on two held-out full-size pairs, each beside its truth
+    assert "pipeline calibrate --run" in r.stdout and "fx [px] truth / calibrated" in r.stdout
+    assert len(list((tmp_path / "calibrate").glob("*/calibration.json"))) == 2
     manifest = json.loads((tmp_path / "shards" / "cvgl" / "manifest.json").read_text())
     assert manifest["counts"]["written"] == 8
     assert str(tmp_path / "shards" / "cvgl" / "manifest.json") in r.stdout

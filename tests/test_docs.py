@@ -111,3 +111,24 @@ def test_shards_md_snippet_keeps_16bit_disparity(daimler_shards):
     # the page's reason for the handler: webdataset's own image decoding clips the map to 8 bits
     clipped = next(iter(wds.WebDataset(str(daimler_shards / Path(url).name), shardshuffle=False).decode("l8")))
     assert clipped["disp.png"].max() == 255
+
+
+def test_the_outputs_doc_lists_the_files_flags_and_sources_written():
+    """docs/calibration-outputs.md against the code: its files table is write_all's FILES, every flag a
+    calibration carries (the schema's, calibrate's words for them) and every source value is documented."""
+    import json
+
+    from pipeline import calibration
+    from pipeline.formats import text
+    doc = (DOCS / "calibration-outputs.md").read_text()
+    table = doc[doc.index("## Files"):doc.index("### The rig these files describe")]
+    listed = {name for row in table.splitlines() if row.startswith("| `")
+              for name in re.findall(r"`([^`]+)`", row.split("|")[1])}
+    assert listed == set(calibration.FILES.values())
+    schema = json.loads((DOCS / "calibration.schema.json").read_text())
+    flags = set(schema["properties"]["flags"]["required"])
+    assert flags == set(text.FLAG_WORDS)
+    assert not [f for f in flags if f"`{f}`" not in doc]
+    assert not [s for s in calibration.SOURCES if f"`{s}`" not in doc]
+    assert set(schema["properties"]["parameters"]["properties"]["fx"]["properties"]["source"]["enum"]) == set(
+        calibration.SOURCES)

@@ -20,7 +20,7 @@ FLAG_WORDS = {
     "f_weak": "f is hardly constrained: its 68 % interval is wider than +-10 %",
     "t_unobservable": "no translation seen: the t direction is the prior's",
     "d_from_prior": "no matches near the reference pixel: d is the prior's",
-    "b_from_prior": "the images have no scale: b is not measured",
+    "b_from_prior": "the images have no scale: b is not measured (set on every calibration)",
     "b_placeholder": "b is a placeholder: give --baseline M",
     "plane_dominant": "most matches lie on one plane: f and t may be off by more than sigma",
     "side_from_order": "the order given decided which camera is the right one",

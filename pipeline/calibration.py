@@ -31,6 +31,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from matplotlib.path import Path as MplPath
 
 from model import camera
 from model.parameters import PARAMS, UNITS
@@ -478,18 +479,28 @@ def rectification(cal: Calibration) -> Rectification:
     the frame and keeps a fifth of the image; OpenCV's alpha > -1 does not help there (its focal length even turns
     negative)."""
     cal.validate()
+    key = json.dumps([cal.params, cal.yaw, cal.roll, list(cal.image_size), cal.distortion, cal.right_focal],
+                     sort_keys=True, default=float)
+    cached = getattr(cal, "_rectification", None)   # every writer asks; the choice costs ~10 ms
+    if cached is not None and cached[0] == key:
+        rect = cached[1]
+    else:
+        rect = _chosen_rectification(cal)
+        cal._rectification = (key, rect)
+    if rect.horizontal and rect.baseline < 0:
+        raise ValueError(f"params['ty'] = {cal.params['ty']} m: the right camera sits to the left of the left one "
+                         "(W's y points left): the images are swapped; give LEFT first")
+    return rect
+
+
+def _chosen_rectification(cal: Calibration) -> Rectification:
     R, T = stereo_extrinsics(cal)
     D1, D2 = cal.D("left"), cal.D("right")
     K1, K2 = intrinsics(cal), intrinsics(cal, "right")
     size = tuple(int(v) for v in cal.image_size)
     rect = Rectification(K1, *stereo_rectify(K1, R, T, size, D1, D2, K2)[:5], size, D1, D2, K2)
     refitted = _refitted(rect)
-    if refitted is not None and refitted.kept_share() > rect.kept_share() + KEPT_GAIN:
-        rect = refitted
-    if rect.horizontal and rect.baseline < 0:
-        raise ValueError(f"params['ty'] = {cal.params['ty']} m: the right camera sits to the left of the left one "
-                         "(W's y points left): the images are swapped; give LEFT first")
-    return rect
+    return refitted if refitted is not None and refitted.kept_share() > rect.kept_share() + KEPT_GAIN else rect
 
 
 def _rays(rect: Rectification, eye: str, pixels: np.ndarray) -> np.ndarray:
@@ -517,9 +528,8 @@ def _refitted(rect: Rectification, samples: int = KEPT_SAMPLES) -> Rectification
     right, left = right[right[:, 2] > FRONT], left[left[:, 2] > FRONT]   # rays beyond ~84 deg: no pinhole image
     if len(right) < 3 or len(left) == 0:
         return None
-    polygon = (right[:, :2] / right[:, 2:]).astype(np.float32)
     points = left[:, :2] / left[:, 2:]
-    both = points[[cv2.pointPolygonTest(polygon, (float(x), float(y)), False) >= 0 for x, y in points]]
+    both = points[MplPath(right[:, :2] / right[:, 2:]).contains_points(points)]
     if len(both) < 0.01 * xs.size:
         return None
     lo, hi = both.min(0), both.max(0)

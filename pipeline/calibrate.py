@@ -60,7 +60,7 @@ from pipeline.cli import command_parser, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards
-from pipeline.progress import progress_bar
+from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
 from pipeline.transforms import resize_image
 from pipeline.user_priors import PriorFileError, UserPriors, add_arguments
@@ -447,7 +447,7 @@ def calibrate_rig(frames: list, out: Path, run: Path | None, config: dict, progr
     prior, origins = user.prior(network, width, height)
     refs = [((width - 1) * u, (height - 1) * v) for u, v in config["reference_pixels"]]
     # one line per stage, in a log too (the progress bars are the terminal's alone)
-    print(f"pipeline calibrate: rig: {len(matched)} of {len(frames)} frames matched; fitting the rig",
+    print(f"pipeline calibrate: rig: {len(matched)} of {plural_count(len(frames), 'frame')} matched; fitting the rig",
           file=sys.stderr)
     result, report = rig.solve_rig(matched, prior or None, refs, rig_solver_config(config, distortion),
                                    config["matching"], stages, progress)
@@ -600,7 +600,7 @@ def main(argv: list[str] | None = None) -> int:
         return report_error("calibrate", err)
     for reject in summary["rejects"]:
         print(f"pipeline calibrate: rejected {reject['pair']}: {reject['reason']}", file=sys.stderr)
-    print(f"{args.out}: {summary['calibrated']} of {len(pairs)} pairs calibrated"
+    print(f"{args.out}: {summary['calibrated']} of {plural_count(len(pairs), 'pair')} calibrated"
           + (f", {len(summary['rejects'])} rejected (rejects.json)" if summary["rejects"] else ""))
     if not summary["calibrated"]:
         return 2
@@ -615,8 +615,8 @@ def _report_rig(summary: dict, out: Path, show: bool) -> int:
     if not summary["calibrated"]:
         print(f"{out}: the rig could not be calibrated ({len(summary['rejects'])} rejects, rejects.json)")
         return 2
-    _said(None, f"rig ({summary['frames']} frames)", out, show)
-    print(f"{out}: the rig calibrated from {summary['frames']} frames"
+    _said(None, f"rig ({plural_count(summary['frames'], 'frame')})", out, show)
+    print(f"{out}: the rig calibrated from {plural_count(summary['frames'], 'frame')}"
           + (f", {len(summary['rejects'])} left out (rejects.json)" if summary["rejects"] else ""))
     return 0
 

@@ -37,6 +37,7 @@ from model.parameters import DISPLAY_UNITS, to_display
 from pipeline import calibrate, evaluate, ingest, review, train
 from pipeline.sources import cvgl as cvgl_source
 from pipeline.cli import command_parser, report_error
+from pipeline.progress import plural_count
 from pipeline.recipe import merge_recipe
 from pipeline.synth.cli import check_share, synth_cvgl
 
@@ -102,17 +103,17 @@ def main(argv: list[str] | None = None) -> int:
     t_train = time.time() - start - t_synth - t_ingest
     counts = manifest["counts"]
     print(f"\nstereocal demo ({time.time() - start:.0f} s)")
-    print(f"  raw CVGL episodes   {raw}  ({s['episodes']} episodes x {s['frames']} frames, {t_synth:.1f} s)")
-    print(f"  shards              {shards}  ({counts['written']} samples, {counts['rejected']} rejected, "
+    print(f"  raw CVGL episodes   {raw}  ({plural_count(s['episodes'], 'episode')} x {plural_count(s['frames'], 'frame')}, {t_synth:.1f} s)")
+    print(f"  shards              {shards}  ({plural_count(counts['written'], 'sample')}, {counts['rejected']} rejected, "
           f"{t_ingest:.1f} s)")
     for split, info in manifest["splits"].items():
-        print(f"    {split:<5} {info['samples']:>5} samples, {info['episodes']} episodes, {len(info['shards'])} "
-              f"shards, index {shards / info['index']}")
+        print(f"    {split:<5} {plural_count(info['samples'], 'sample'):>12}, {plural_count(info['episodes'], 'episode')}, "
+              f"{plural_count(len(info['shards']), 'shard')}, index {shards / info['index']}")
     print(f"  manifest            {shards / 'manifest.json'}")
     print(f"  rejects             {shards / 'rejects.parquet'}")
     rows = train.read_metrics(run)
     last = rows[-1]
-    print(f"  training run        {run}  ({len(rows)} epochs of {recipe['train']['loss']}, {t_train:.0f} s; "
+    print(f"  training run        {run}  ({plural_count(len(rows), 'epoch')} of {recipe['train']['loss']}, {t_train:.0f} s; "
           f"metrics.csv, best.pt, last.pt)")
     prefix = "val" if any(k.startswith("val/") for k in last) else "train"
     errors = ", ".join(f"{p} {to_display(p, last[f'{prefix}/abs_err/{p}']):.3g} {DISPLAY_UNITS[p]}"

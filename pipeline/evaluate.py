@@ -36,7 +36,7 @@ from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
 from pipeline.cli import command_parser, non_negative_int, positive_int, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.processes import exit_on_sigterm
-from pipeline.progress import progress_bar
+from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.schema import DERIVED
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
 from pipeline.sigma_eval import format_sigma_tables, sigma_scores
@@ -274,7 +274,7 @@ def selection_text(selection: dict) -> str:
     if not selection["split"]:
         return "the last epoch (no selection split)"
     where = "the val split" if selection["split"] == "val" else "rigs held out of the train split"
-    return f"chosen on {where} ({selection['samples']} samples, {selection['rigs']} rigs)"
+    return f"chosen on {where} ({plural_count(selection['samples'], 'sample')}, {plural_count(selection['rigs'], 'rig')})"
 
 
 def format_tables(scores: dict, meta: dict) -> tuple[str, str]:

@@ -33,7 +33,7 @@ from pipeline import __version__
 from pipeline.processes import pool_initializer
 from pipeline.cli import add_quiet, command_parser, report_error
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
-from pipeline.progress import progress_bar
+from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
 from pipeline.shards.schema import DERIVED, REF_FIELDS, VECTOR_LABELS
 from pipeline.shards.writer import (own_temp_target, sha256_bytes, sha256_file, write_json_atomic,
@@ -574,9 +574,9 @@ def main(argv: list[str] | None = None) -> int:
     except IngestError as err:
         return report_error("ingest", err)
     counts = manifest["counts"]
-    print(f"{args.out}: {counts['written']} samples written, {counts['rejected']} rejected "
-          f"({manifest['_resumed_shards']} shards reused); "
-          + ", ".join(f"{s} {v['samples']} in {len(v['shards'])} shards" for s, v in manifest["splits"].items()))
+    print(f"{args.out}: {plural_count(counts['written'], 'sample')} written, {counts['rejected']} rejected "
+          f"({plural_count(manifest['_resumed_shards'], 'shard')} reused); "
+          + ", ".join(f"{s} {v['samples']} in {plural_count(len(v['shards']), 'shard')}" for s, v in manifest["splits"].items()))
     if counts["rejected"]:
         print(f"  rejects by kind: {counts['rejected_by_kind']} (details: {args.out / schema.REJECTS})")
     return 0

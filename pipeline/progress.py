@@ -30,6 +30,8 @@ def is_terminal(stream) -> bool:
 def plural(unit: str, n: int) -> str:
     if n == 1:
         return unit
+    if unit in ("epoch",):   # a hard "ch"
+        return unit + "s"
     return unit + ("es" if unit.endswith(("s", "x", "ch", "sh")) else "s")
 
 

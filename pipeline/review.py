@@ -31,7 +31,7 @@ from pipeline.decode import SampleError, decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.processes import exit_on_sigterm
-from pipeline.progress import progress_bar
+from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
 from pipeline.shards.writer import write_json_atomic
 from pipeline.verify import check_shards
@@ -277,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
                          budget=args.budget, verify=args.verify)
     except (ReviewError, EvalError) as err:
         return report_error("review", err)
-    print(f"{summary['samples']} samples ({summary['samples_without_cloud']} without a point cloud"
+    print(f"{plural_count(summary['samples'], 'sample')} ({summary['samples_without_cloud']} without a point cloud"
           + (f", {len(summary['skipped'])} skipped: review.json" if summary["skipped"] else "") + ") in "
           f"{summary['seconds']} s: " + ", ".join(f"{args.out / k} ({v} bytes)" for k, v in summary["files"].items()))
     if "review.rrd" in summary["files"]:

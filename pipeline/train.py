@@ -328,7 +328,7 @@ class Selection:
         if not self.split:
             return "no selection split: best.pt is the last epoch"
         where = "the val split" if self.split == "val" else "rigs carved out of the train split"
-        return f"best.pt chosen on {where} ({self.samples} samples, {self.rigs} rigs), never on test"
+        return f"best.pt chosen on {where} ({plural_count(self.samples, 'sample')}, {plural_count(self.rigs, 'rig')}), never on test"
 
     def record(self) -> dict:
         return {"split": self.split, "samples": self.samples, "rigs": self.rigs,

@@ -26,6 +26,7 @@ from pathlib import Path
 
 from pipeline.cli import command_parser, report_error
 from pipeline.loader import ShardError, ShardSet, resolve_shards
+from pipeline.progress import plural_count
 from pipeline.shards.writer import sha256_file
 
 _KEY = re.compile(r"^((?:.*/|)[^.]+)[.]([^/]*)$")   # webdataset's key.member split of a member name
@@ -170,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         problems += found
         urls, total = shards.urls(split)
         size = sum(e["bytes"] for e in shards.manifest["splits"][split]["shards"])
-        print(f"{split}: {len(urls)} shards, {total} samples, {size} bytes: "
+        print(f"{split}: {plural_count(len(urls), 'shard')}, {plural_count(total, 'sample')}, {size} bytes: "
               + (f"{len(found)} mismatch(es)" if found else "ok"))
     if problems:
         return report_error("verify", f"{shards.manifest_path}: {len(problems)} mismatch(es):\n  "

@@ -67,7 +67,7 @@ def test_one_rendered_pair_end_to_end(rendered, tmp_path):
     result = run_cli(str(episode / "LeftRGB_000000.png"), str(episode / "RightRGB_000000.png"), "--out",
                      str(tmp_path), "--quiet")
     assert result.returncode == 0, result.stderr
-    assert "Traceback" not in result.stderr
+    assert "Traceback" not in result.stderr and "1 of 1 pair calibrated" in result.stdout
     for name in ("calibration.json", "calibration.yaml", "left_rect.png", "right_rect.png", "calibration.rrd",
                  "calibration.mcap", "calibrations.parquet"):
         assert (tmp_path / name).exists(), name

@@ -84,3 +84,9 @@ def test_line_progress_heartbeat_and_stop():
             bar.update(3)
             raise KeyError
     assert stream.getvalue().startswith("stage: stopped at 3/10 pairs, ") and stream.getvalue().count("\n") == 1
+
+
+def test_counts_take_the_number_of_their_unit():
+    assert [progress.plural_count(n, u) for n, u in ((1, "sample"), (2, "sample"), (0, "epoch"), (1, "batch"),
+                                                     (3, "batch"))] == ["1 sample", "2 samples", "0 epochs",
+                                                                        "1 batch", "3 batches"]

@@ -340,7 +340,7 @@ def test_cli_writes_the_layout(tmp_path, capsys):
     assert cli.main(["synth", "rig", "--out", str(out), "--rigs", "1", "--frames", "2", "--width", "160",
                      "--height", "120", "--preset", "parallel", "--seed", "0", "--quiet", "--supersample", "1",
                      "--k1", "-0.1", "--baseline", "0.1,0.2"]) == 0
-    assert "wrote 1 rigs x 2 frames" in capsys.readouterr().out
+    assert "wrote 1 rig x 2 frames" in capsys.readouterr().out
     for frame in ("frame_0000", "frame_0001"):
         image = cv2.imread(str(out / "rig_0000" / frame / "left.png"))
         assert image.shape == (120, 160, 3) and (out / "rig_0000" / frame / "right.png").is_file()

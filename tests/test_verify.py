@@ -35,7 +35,7 @@ def flip_byte(path, offset=None):
 def test_intact_shards_verify_with_a_summary_per_split(shards, capsys):
     status, out, err = verify_main(capsys, shards)
     assert status == 0 and not err, err
-    assert "train: 4 shards, 14 samples" in out and "val: 1 shards, 3 samples" in out and "test: 2 shards, 7" in out
+    assert "train: 4 shards, 14 samples" in out and "val: 1 shard, 3 samples" in out and "test: 2 shards, 7" in out
     assert out.count(": ok") == 3
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.calibration import COVARIANCE_NAMES, KEPT_WARN, Calibration, rectification_summary
+from pipeline.progress import plural_count
 
 # Every flag a calibration carries, in words for the terminal (docs/calibration-outputs.md#calibrationjson).
 FLAG_WORDS = {
@@ -76,7 +77,7 @@ def result_block(cal: Calibration, name: str, out: Path, files: int | None = Non
              f"  {baseline}",
              f"  {_rectified(cal)}",
              "  flags: " + ("\n         ".join(flags) if flags else "none"),
-             f"  files: {out}" + (f" ({files} files)" if files else "")]
+             f"  files: {out}" + (f" ({plural_count(files, 'file')})" if files else "")]
     return "\n".join(lines)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.cli import add_quiet, command_parser, non_negative_float, positive_int, report_error
-from pipeline.progress import progress_bar
+from pipeline.progress import plural_count, progress_bar
 from pipeline.synth import cvgl, daimler, rig
 from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
 
@@ -161,7 +161,7 @@ def synth_rig(args: argparse.Namespace) -> int:
                     bar.update(args.frames)
     except ValueError as err:   # a later rig's draw that the ranges cannot satisfy
         return report_error("synth", err)
-    print(f"wrote {args.rigs} rigs x {args.frames} frames ({args.preset}) to {args.out}")
+    print(f"wrote {plural_count(args.rigs, 'rig')} x {plural_count(args.frames, 'frame')} ({args.preset}) to {args.out}")
     return 0
 
 
@@ -231,14 +231,14 @@ def main(argv: list[str] | None = None) -> int:
                 stems += daimler.write_daimler_frame(args.out, i, args.frames, args.seed, args.width, args.height,
                                                      args.split, args.no_right, args.towns, args.supersample)
                 bar.update(1)
-        print(f"wrote {len(stems)} frames ({'left only' if args.no_right else 'left and right'}) to {args.out}")
+        print(f"wrote {plural_count(len(stems), 'frame')} ({'left only' if args.no_right else 'left and right'}) to {args.out}")
         return 0
     if args.episodes < 1 or args.frames < 1 or args.size < 8:
         print("pipeline synth: --episodes and --frames must be >= 1 and --size >= 8", file=sys.stderr)
         return 2
     folders = synth_cvgl(args.out, args.episodes, args.frames, args.size, args.seed, args.towns, args.supersample,
                          args.workers, progress=not args.quiet, randomise=args.randomise)
-    print(f"wrote {len(folders)} episodes x {args.frames} frames to {args.out}")
+    print(f"wrote {plural_count(len(folders), 'episode')} x {plural_count(args.frames, 'frame')} to {args.out}")
     return 0
 
 

@@ -183,7 +183,8 @@ def block_matching_disparity(image_bgr: np.ndarray, other_bgr: np.ndarray, other
 
     other_side "right": `other` was taken from the right, a point at column u appears at u - d there (SGBM's own
     case, image = its left view); "left": from the left, the point appears at u + d (the right view of a pair):
-    mirroring both images turns that into SGBM's case. settings: overrides of SGBM_DEFAULTS.
+    mirroring both images turns that into SGBM's case. settings: overrides of SGBM_DEFAULTS. An image too small
+    for SGBM's window and its least disparity range (16) has no match: all NaN (OpenCV would crash on it).
     """
     if other_side not in ("left", "right"):
         raise ValueError(f"other_side must be 'left' or 'right', got {other_side!r}")
@@ -194,6 +195,8 @@ def block_matching_disparity(image_bgr: np.ndarray, other_bgr: np.ndarray, other
     mirror = (lambda a: np.ascontiguousarray(a[:, ::-1])) if other_side == "left" else np.ascontiguousarray
     first, second = (mirror(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)) for a in (image_bgr, other_bgr))
     num = max(16, min(int(s["max_disparities"]), int(first.shape[1] * s["width_fraction"]) // 16 * 16))
+    if first.shape[1] <= num + s["block_size"] or first.shape[0] < s["block_size"]:   # segfaults at 15 px wide
+        return np.full(first.shape, np.nan, np.float32)
     area = s["block_size"] ** 2
     sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=s["block_size"],
                                  P1=s["p1_per_pixel"] * area, P2=s["p2_per_pixel"] * area,

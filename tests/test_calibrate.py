@@ -15,7 +15,7 @@ from conftest import validate_calibration_json
 
 from model import camera
 from model.parameters import PARAMS
-from pipeline import calibrate, evaluate, ingest, train
+from pipeline import calibrate, evaluate, ingest, train, transforms
 from pipeline.synth.cli import synth_cvgl
 
 
@@ -300,3 +300,25 @@ def test_a_network_prior_the_matches_contradict_is_left_out(tmp_path):
     assert _direction_error_deg(value(unchecked), truth) > 45.0
     assert abs(value(checked)["pitch"] - truth["pitch"]) < abs(geometry["pitch"] - truth["pitch"]) + math.radians(0.2)
     assert abs(value(unchecked)["pitch"] - truth["pitch"]) > math.radians(10.0)
+
+
+def test_images_too_small_to_block_match_are_no_crash(rendered, tmp_path):
+    """Pairs narrower or lower than SGBM's window and disparity range (15-30 px) beside a good pair: no segfault
+    and no traceback (written prior-only, as asked, with an empty cloud), and the good pair is still calibrated."""
+    good = sorted(rendered.glob("*/episode_*"))[0]
+    rng = np.random.default_rng(0)
+    for w, h in ((15, 40), (16, 16), (30, 12)):
+        image = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        folder = tmp_path / "in" / f"tiny{w}x{h}"
+        folder.mkdir(parents=True)
+        cv2.imwrite(str(folder / "left.png"), image)
+        cv2.imwrite(str(folder / "right.png"), np.roll(image, 1, 1))
+    (tmp_path / "in" / "ok").mkdir()
+    for side in ("left", "right"):
+        (tmp_path / "in" / "ok" / f"{side}.png").write_bytes((good / f"{side.capitalize()}RGB_000000.png").read_bytes())
+    result = run_cli(str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--quiet", "--allow-prior-only")
+    assert result.returncode in (0, 1) and "Traceback" not in result.stderr, result.stderr
+    assert json.loads((tmp_path / "out" / "ok_left" / "calibration.json").read_text())["model"] == "general"
+    for w, h in ((15, 40), (16, 16), (30, 12)):
+        assert all(np.isnan(transforms.block_matching_disparity(*(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+                                                                  for _ in range(2)), "right")).ravel())

@@ -6,6 +6,7 @@ import argparse
 import importlib
 import math
 import os
+import signal
 import sys
 
 from pipeline import __version__
@@ -95,6 +96,10 @@ def main(argv: list[str] | None = None) -> int:
             return dispatch(argv)
         finally:   # flush here, inside the try: a pipe closed early (`| head`) raises now, not at exit
             sys.stdout.flush()
+    except KeyboardInterrupt:   # Ctrl-C: the finally blocks ran (workers joined, temporary files left unrenamed)
+        name = argv[0] if argv and argv[0] in COMMANDS else ""
+        print(f"pipeline{' ' + name if name else ''}: stopped by Ctrl-C (SIGINT)", file=sys.stderr)
+        return 128 + signal.SIGINT
     except BrokenPipeError:
         # the reader went away: no traceback; stdout to devnull so Python's own flush at exit cannot fail again
         # (https://docs.python.org/3/library/signal.html#note-on-sigpipe)

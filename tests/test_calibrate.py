@@ -3,8 +3,10 @@ bad input as rejects (never a traceback), and eval's table of the methods."""
 
 import json
 import math
+import signal
 import subprocess
 import sys
+import time
 
 import cv2
 import jsonschema
@@ -322,3 +324,22 @@ def test_images_too_small_to_block_match_are_no_crash(rendered, tmp_path):
     for w, h in ((15, 40), (16, 16), (30, 12)):
         assert all(np.isnan(transforms.block_matching_disparity(*(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
                                                                   for _ in range(2)), "right")).ravel())
+
+
+def test_ctrl_c_stops_calibrate_with_one_line_and_no_traceback(rendered, tmp_path):
+    episodes = sorted(rendered.glob("*/episode_*"))
+    for i in range(6):   # enough pairs that the interrupt lands inside the run
+        folder = tmp_path / "in" / f"p{i}"
+        folder.mkdir(parents=True)
+        for side in ("Left", "Right"):
+            (folder / f"{side.lower()}.png").write_bytes((episodes[i % len(episodes)] / f"{side}RGB_000000.png")
+                                                         .read_bytes())
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "calibrate", str(tmp_path / "in"), "--out",
+                             str(tmp_path / "out"), "--quiet"], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (tmp_path / "out").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == 130 and "Traceback" not in err and "pipeline calibrate: stopped by Ctrl-C" in err, err

@@ -669,16 +669,19 @@ def write_review(cal: Calibration, left: np.ndarray, right: np.ndarray, out: Pat
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     recording_id = str(uuid.uuid4())
-    rrd = RerunCalibration(out / FILES["rrd"], recording_id)
-    rrd.write(rig)
-    rrd.close()
     summary = json.loads(text)
-    mcap = McapCalibration(out / FILES["mcap"], {
-        "recording_id": recording_id, "model": cal.model, "inliers": cal.inliers,
-        "sampson_rms_px": cal.sampson_rms_px, "image_size": list(cal.image_size), "points": len(cloud[0]),
-        **{p: summary["parameters"][p]["value"] for p in PARAMS}, "yaw": cal.yaw, "roll": cal.roll})
-    mcap.write(rig)
-    mcap.close()
+    metadata = {"recording_id": recording_id, "model": cal.model, "inliers": cal.inliers,
+                "sampson_rms_px": cal.sampson_rms_px, "image_size": list(cal.image_size), "points": len(cloud[0]),
+                **{p: summary["parameters"][p]["value"] for p in PARAMS}, "yaw": cal.yaw, "roll": cal.roll}
+    for opened in (lambda: RerunCalibration(out / FILES["rrd"], recording_id),
+                   lambda: McapCalibration(out / FILES["mcap"], metadata)):
+        writer = opened()
+        try:
+            writer.write(rig)
+        except BaseException:   # SIGTERM's SystemExit too: the partial file goes, nothing stands under its name
+            writer.close(commit=False)
+            raise
+        writer.close()
     return {"rrd": out / FILES["rrd"], "mcap": out / FILES["mcap"]}
 
 

@@ -29,6 +29,7 @@ from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS
 from pipeline import evaluate, ingest, train
 from pipeline.cli import command_parser, report_error
 from pipeline.convert import write_motorcycle
+from pipeline.shards.writer import write_text_atomic
 from pipeline.recipe import RecipeError, merge_recipe
 from pipeline.synth.cli import synth_cvgl
 from pipeline.synth.daimler import write_daimler
@@ -168,10 +169,10 @@ def experiment(recipe: dict, out: Path, progress: bool = True) -> dict:
     ablation, ablation_csv = results_table(results, constant, ablation_names, n, "# Table 3: ablation")
     line = comparison_line(results)
     ablation += "\n" + line + "\n"
-    (out / "table1.md").write_text(table1)
-    (out / "table1.csv").write_text(table1_csv)
-    (out / "ablation.md").write_text(ablation)
-    (out / "ablation.csv").write_text(ablation_csv)
+    write_text_atomic(out / "table1.md", table1)
+    write_text_atomic(out / "table1.csv", table1_csv)
+    write_text_atomic(out / "ablation.md", ablation)
+    write_text_atomic(out / "ablation.csv", ablation_csv)
     plot_curves(results, e["methods"], out / "curves.png", "val/cam", "Training curves: every method")
     plot_curves(results, ablation_names, out / "ablation_curves.png", "val/cam", "Training curves: the ablation")
     # cross-town generalisation
@@ -184,7 +185,7 @@ def experiment(recipe: dict, out: Path, progress: bool = True) -> dict:
             r = run_method(name, e["seeds"][0], xtown, out / "runs-crosstown" / name, recipe, progress)
             xrows.append((f"{name}, trained on {', '.join(t for t in towns if t != e['cross_town_test'])}, "
                           f"tested on {e['cross_town_test']}", r["scores"], ""))
-    (out / "cross_town.md").write_text(scores_table(xrows, "# Cross-town generalisation"))
+    write_text_atomic(out / "cross_town.md", scores_table(xrows, "# Cross-town generalisation"))
     # forward passes on Daimler-layout shards
     drows = []
     model_name = "UGCL-VP-WC-R" if "UGCL-VP-WC-R" in results else e["methods"][0]
@@ -206,12 +207,12 @@ def experiment(recipe: dict, out: Path, progress: bool = True) -> dict:
         _, meta = evaluate.read_predictions(predictions)
         drows.append((f"{model_name} on {label}", {**scored["scores"], "constant_source": meta["constant_source"]},
                       meta["caveat"]))
-    (out / "daimler.md").write_text(scores_table(drows, "# Forward pass on Daimler-layout shards"))
+    write_text_atomic(out / "daimler.md", scores_table(drows, "# Forward pass on Daimler-layout shards"))
     summary = {"wall_s": round(time.time() - start, 1), "commit": commit(), "recipe": recipe,
                "test_samples": n, "train_samples": manifest["splits"]["train"]["samples"], "comparison": line,
                "files": ["table1.md", "table1.csv", "ablation.md", "ablation.csv", "curves.png",
                          "ablation_curves.png", "cross_town.md", "daimler.md"]}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=1))
     return summary
 
 

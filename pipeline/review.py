@@ -219,7 +219,8 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
     n, without_cloud, skipped = 0, 0, []
     with progress_bar(total=len(rows), desc="review", unit="sample", enabled=progress) as bar, \
             contextlib.ExitStack() as closing:   # the writers are closed whatever ends the loop
-        closing.callback(lambda: [w.close() for w in writers])
+        # committed only when the pass ends well: a stopped or failed review leaves no partial file under its name
+        closing.push(lambda exc_type, exc, tb: [w.close(commit=exc_type is None) for w in writers] and None)
         for sample in samples:
             bar.update(1)
             if "skipped" in sample:   # reported, and the others go on

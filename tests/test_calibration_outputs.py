@@ -619,3 +619,21 @@ def test_a_converged_rig_is_rectified_to_keep_the_image(tmp_path):
     left = np.random.default_rng(1).integers(0, 255, (SIZE[1], SIZE[0], 3), dtype=np.uint8)
     with pytest.warns(UserWarning, match="keeps .* of the left image"):
         C.write_all(cal, left, left.copy(), tmp_path / "out")
+
+
+@pytest.mark.parametrize("fails", ["RerunCalibration", "McapCalibration"])
+def test_a_viewer_file_stopped_midway_never_stands_under_its_final_name(fails, monkeypatch, tmp_path):
+    """SIGTERM (SystemExit) while calibration.rrd or .mcap is written: neither is left under its final name half
+    written, and no temporary file stays behind."""
+    from viz import mcap_writer, rerun_writer
+    cls = getattr(rerun_writer if fails == "RerunCalibration" else mcap_writer, fails)
+
+    def stopped(self, rig):
+        raise SystemExit(143)
+    monkeypatch.setattr(cls, "write", stopped)
+    left = np.random.default_rng(2).integers(0, 255, (SIZE[1], SIZE[0], 3), dtype=np.uint8)
+    with pytest.raises(SystemExit):
+        C.write_review(make_cal(), left, left.copy(), tmp_path)
+    name = C.FILES["rrd" if fails == "RerunCalibration" else "mcap"]
+    assert not (tmp_path / name).exists()
+    assert not [p.name for p in tmp_path.iterdir() if ".stereocal-partial-" in p.name]

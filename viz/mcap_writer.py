@@ -29,6 +29,7 @@ McapCalibration writes `pipeline calibrate`'s calibration.mcap (its layout in it
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,7 @@ from mcap_protobuf.schema import register_schema
 from model import camera
 from model.parameters import DISPLAY_UNITS as UNITS, PARAMS   # the units people read: the pitch in degrees
 from pipeline.transforms import stereo_rectify
+from pipeline.shards.writer import commit_temp, temp_path
 
 START_NS = 1_700_000_000 * 10**9
 STEP_NS = 100_000_000
@@ -105,7 +107,8 @@ class McapFile:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self.file = open(self.path, "wb")
+        self.tmp = temp_path(self.path)   # renamed to path by close(): a stopped run leaves no partial file there
+        self.file = open(self.tmp, "wb")
         self.writer = Writer(self.file, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library="stereocal")
         self.channels, self.schemas = {}, {}
@@ -159,9 +162,17 @@ class McapFile:
         msg.pose.orientation.w = 1.0
         return msg
 
-    def close(self) -> None:
-        self.writer.finish()
+    def close(self, commit: bool = True) -> None:
+        """Finish the file and (commit) put it under its name; commit False (a failed or stopped run): remove it."""
+        if commit:
+            self.writer.finish()
+            self.file.flush()
+            os.fsync(self.file.fileno())
         self.file.close()
+        if commit:
+            commit_temp(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
 
 
 class McapReview(McapFile):

@@ -23,6 +23,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from model.parameters import DISPLAY_UNITS as UNITS, PARAMS, to_display   # UNITS: what people read
+from pipeline.shards.writer import commit_temp, temp_path
 
 COLORS = {"gt": (40, 200, 80), "pred": (230, 60, 60)}
 CALIBRATION_COLORS = {"left": (60, 140, 230), "right": (230, 150, 40)}
@@ -50,7 +51,8 @@ class RerunReview:
     def __init__(self, path: Path, meta: dict, recording_id: str):
         self.path = Path(path)
         self.rec = rr.RecordingStream("stereocal_review", recording_id=recording_id)
-        self.rec.save(str(self.path), default_blueprint=blueprint())
+        self.tmp = temp_path(self.path)   # renamed to path by close()
+        self.rec.save(str(self.tmp), default_blueprint=blueprint())
         self.rec.log("world", rr.ViewCoordinates.FLU, static=True)
         run = {k: meta[k] for k in ("checkpoint", "checkpoint_sha256", "epoch", "dataset", "trained_on", "caveat")}
         self.rec.log("run", rr.TextDocument(json.dumps(dict(run, recording_id=recording_id), indent=1),
@@ -85,9 +87,15 @@ class RerunReview:
         lines += ["", f"valid disparity pixels: {s['valid_pixels']}"]
         rec.log("table", rr.TextDocument("\n".join(lines), media_type="text/markdown"))
 
-    def close(self) -> None:
+    def close(self, commit: bool = True) -> None:
+        """Flush the recording and (commit) put it under its name; commit False (a failed or stopped run): remove
+        it."""
         self.rec.flush()
         self.rec.disconnect()
+        if commit:
+            commit_temp(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
 
 
 class RerunCalibration:
@@ -103,7 +111,8 @@ class RerunCalibration:
     def __init__(self, path: Path, recording_id: str):
         self.path = Path(path)
         self.rec = rr.RecordingStream("stereocal_calibration", recording_id=recording_id)
-        self.rec.save(str(self.path), default_blueprint=rrb.Blueprint(rrb.Horizontal(
+        self.tmp = temp_path(self.path)   # renamed to path by close()
+        self.rec.save(str(self.tmp), default_blueprint=rrb.Blueprint(rrb.Horizontal(
             rrb.Spatial3DView(origin="world", name="3D"),
             rrb.Vertical(rrb.Spatial2DView(origin="world/cameras/left", name="left"),
                          rrb.Spatial2DView(origin="world/cameras/right", name="right")),
@@ -120,6 +129,12 @@ class RerunCalibration:
         self.rec.log("world/points", rr.Points3D(rig["points"], colors=rig["colors"], radii=0.02), static=True)
         self.rec.log("calibration", rr.TextDocument(rig["text"], media_type="text/plain"), static=True)
 
-    def close(self) -> None:
+    def close(self, commit: bool = True) -> None:
+        """Flush the recording and (commit) put it under its name; commit False (a failed or stopped run): remove
+        it."""
         self.rec.flush()
         self.rec.disconnect()
+        if commit:
+            commit_temp(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)

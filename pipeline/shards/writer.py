@@ -49,7 +49,8 @@ def own_temp_target(name: str) -> tuple[str, int] | None:
     return (m["final"], int(m["pid"])) if m else None
 
 
-def _commit(tmp: Path, path: Path) -> None:
+def commit_temp(tmp: Path, path: Path) -> None:
+    """Rename a finished temporary file (temp_path) to its final name and fsync the folder."""
     os.replace(tmp, path)
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:
@@ -67,7 +68,7 @@ def write_atomic(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        _commit(tmp, path)
+        commit_temp(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)   # after an error; gone already after the rename
 
@@ -96,10 +97,15 @@ def write_tar_atomic(path: Path, samples: Iterable[dict],
         result = count, tmp.stat().st_size, sha256_file(tmp)
         if before_commit is not None:
             before_commit(*result)
-        _commit(tmp, path)
+        commit_temp(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
     return result
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """write_atomic of UTF-8 text."""
+    write_atomic(path, text.encode())
 
 
 def write_json_atomic(path: Path, obj, indent: int | None = 1) -> None:

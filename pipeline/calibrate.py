@@ -337,12 +337,24 @@ def no_fit_reason(pair: Pair, matches, config: dict) -> str:
             "(--allow-prior-only writes the prior alone)")
 
 
+def _overwritten_input(inputs, out: Path) -> str | None:
+    """The first input (paths; None for a video's frames) that one of the files calibrate writes into `out` would
+    overwrite (--out their folder, an input named left_rect.png), as an error message; None: none would."""
+    resolved = {Path(p).resolve() for p in inputs if p is not None}
+    clash = sorted(str(out / name) for name in (*FILES.values(), *RIG_FILES) if (Path(out) / name).resolve() in resolved)
+    return f"{clash[0]}: an input would be overwritten by an output of the same name: give --out another folder" \
+        if clash else None
+
+
 def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Path, user: UserPriors | None = None,
                    allow_prior_only: bool = False) -> list[dict]:
     """Calibrate one pair, write its files to `out`; returns its rows of calibrations.parquet. user: what the user
     stated (flags, prior file), over the network's prior and the generic one. A pair with no geometric fit is a
     RejectError (no_geometric_fit) unless allow_prior_only."""
     user = user or UserPriors()
+    clash = _overwritten_input((pair.left, pair.right), out)
+    if clash:
+        raise RejectError("output_is_input", clash)
     left, right = read_image(pair.left), read_image(pair.right)
     check_pair(left, right, pair, config)
     height, width = left.shape[:2]
@@ -435,6 +447,9 @@ def calibrate_rig(frames: list, out: Path, run: Path | None, config: dict, progr
     out and why) and calibrations.parquet (one row, method "rig"). Returns {"calibrated": 0 or 1, "frames": n,
     "rejects": [...]}; no geometric fit (and not allow_prior_only): nothing but rejects.json is written."""
     user, stages = user or UserPriors(), rig.make_config(config["rig"])
+    clash = _overwritten_input([p for f in frames for p in (f.left, f.right)], out)
+    if clash:
+        raise CalibrateError(clash)
     matched, rejects = rig.match_frames(frames, read_image, _frame_check(config), stages, config["matching"],
                                         progress)
     out.mkdir(parents=True, exist_ok=True)

@@ -343,3 +343,16 @@ def test_ctrl_c_stops_calibrate_with_one_line_and_no_traceback(rendered, tmp_pat
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == 130 and "Traceback" not in err and "pipeline calibrate: stopped by Ctrl-C" in err, err
+
+
+def test_outputs_never_overwrite_the_inputs(rendered, tmp_path):
+    """--out the folder of the inputs, whose names are outputs' names (left_rect.png): refused, inputs intact."""
+    good = sorted(rendered.glob("*/episode_*"))[0]
+    for side in ("left", "right"):
+        (tmp_path / f"{side}_rect.png").write_bytes((good / f"{side.capitalize()}RGB_000000.png").read_bytes())
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    result = run_cli(str(tmp_path / "left_rect.png"), str(tmp_path / "right_rect.png"), "--out", str(tmp_path),
+                     "--quiet")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert "left_rect.png" in result.stderr and "input" in result.stderr
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.name in before} == before

@@ -699,7 +699,9 @@ def fundamental_from_pose(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor) -> Tenso
     """
     _require(K1.dim() == 3 and K1.shape[-2:] == (3, 3) and K2.shape == R.shape == K1.shape
              and T.shape == (K1.shape[0], 3), f"K1, K2, R must be (B,3,3) and T (B,3); T {tuple(T.shape)}", K1)
-    return torch.linalg.inv(K2).transpose(-1, -2) @ skew(T) @ R @ torch.linalg.inv(K1)
+    K1_inv = torch.linalg.inv(K1)
+    K2_inv = K1_inv if K2 is K1 else torch.linalg.inv(K2)   # one camera's K twice: inverted once
+    return K2_inv.transpose(-1, -2) @ skew(T) @ R @ K1_inv
 
 
 def _homogeneous(uv: Tensor) -> Tensor:
@@ -796,8 +798,10 @@ def midpoint_triangulation(K1: Tensor, K2: Tensor, R: Tensor, T: Tensor, x1: Ten
              and T.shape == (K1.shape[0], 3) and x1.dim() == 3 and x1.shape == x2.shape
              and x1.shape[0] == K1.shape[0] and x1.shape[-1] == 2,
              f"K1, K2, R must be (B,3,3), T (B,3) and x1, x2 (B,N,2); x1 {tuple(x1.shape)}", K1)
-    r1 = _homogeneous(x1) @ torch.linalg.inv(K1).transpose(-1, -2)
-    r2 = _homogeneous(x2) @ torch.linalg.inv(K2).transpose(-1, -2) @ R            # (R^T r2) as rows
+    K1_inv = torch.linalg.inv(K1)
+    K2_inv = K1_inv if K2 is K1 else torch.linalg.inv(K2)
+    r1 = _homogeneous(x1) @ K1_inv.transpose(-1, -2)
+    r2 = _homogeneous(x2) @ K2_inv.transpose(-1, -2) @ R                          # (R^T r2) as rows
     c = -(R.transpose(-1, -2) @ T.unsqueeze(-1)).squeeze(-1).unsqueeze(1)          # (B,1,3)
     a, b, e = (r1 * r1).sum(-1), -(r1 * r2).sum(-1), (r2 * r2).sum(-1)
     g1, g2 = (r1 * c).sum(-1), -(r2 * c).sum(-1)

@@ -19,17 +19,22 @@ from __future__ import annotations
 
 import glob
 import math
+import multiprocessing as mp
+import os
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from model import camera, solver
 from model.config import check_keys
 from pipeline import matching
 from pipeline.decode import RejectError
+from pipeline.processes import pool_initializer
 from pipeline.progress import progress_bar
 
 # Settings of rig mode; one comment per key.
@@ -47,7 +52,10 @@ DEFAULTS = {
                                 # matches are the scene's motion, not the camera's, and say nothing of f
     "coverage_cells": (8, 6),   # (columns, rows) of the left image for the coverage choice
     "coverage_depths": 4,       # disparity bins (quantiles of the frames' horizontal disparities) for it
+    "workers": 2,               # processes that fit the motion pairs side by side (1: this one alone); the result
+                                # is the same for any number: each pair is its own problem
 }
+MIN_PARALLEL_PAIRS = 8   # fewer motion pairs are fitted here: a worker's start (importing torch) costs ~3 s
 MOTION_MODES = ("auto", "off")
 STILL_PX = 0.5     # a match that moved less than this (px) between a camera's frames: the scene and camera still there
 REPEAT_PX = 1.0    # matches of two frames whose four coordinates agree to this (px) are one scene point seen twice
@@ -68,7 +76,7 @@ def make_config(overrides: dict | None) -> dict:
     """DEFAULTS updated by `overrides`; unknown keys or bad values are ValueErrors naming them."""
     check_keys(overrides or {}, DEFAULTS, "rig")
     config = {**DEFAULTS, **(overrides or {})}
-    for key in ("max_frames", "min_frame_inliers", "coverage_depths"):
+    for key in ("max_frames", "min_frame_inliers", "coverage_depths", "workers"):
         if isinstance(config[key], bool) or not isinstance(config[key], int) or config[key] < 1:
             raise ValueError(f"rig {key} must be a positive integer, got {config[key]!r}")
     for key in ("duplicate_grey", "agreement", "min_motion_px", "still_share"):
@@ -318,6 +326,24 @@ def _intrinsic_prior(prior: dict | None) -> dict:
     return {k: v for k, v in (prior or {}).items() if k in ("fx", "fy", "px", "py", "aspect")}
 
 
+@contextmanager
+def _pool(workers: int):
+    """A process pool of `workers` (None for 1), each worker dying with this process (pipeline/processes.py) and
+    set to one thread. Forked, not spawned: a spawned worker imports the caller's main module, and a script that
+    calls calibrate without an `if __name__ == "__main__"` guard would run again in it (and the pool restart its
+    workers for ever); a forked one starts at once (no torch import) and torch resets its thread pool in it."""
+    if workers <= 1:
+        yield None
+        return
+    with mp.get_context("fork").Pool(workers, initializer=pool_initializer,
+                                     initargs=(os.getpid(), "pipeline.rig:_one_thread_worker")) as pool:
+        yield pool
+
+
+def _one_thread_worker() -> None:
+    torch.set_num_threads(1)   # not cv2.setNumThreads: in a forked child it waits for the parent's threads for ever
+
+
 def solve_rig(matched: list[_Matched], prior: dict | None, refs, solver_config: dict, matching_config: dict,
               config: dict, progress: bool = False) -> tuple[solver.SolveResult, dict]:
     """The rig's calibration from its matched frames: (result, report). report: "frames" (the names fitted),
@@ -344,7 +370,9 @@ def solve_rig(matched: list[_Matched], prior: dict | None, refs, solver_config: 
         pairs = motion_pairs(matched, matching_config, config, progress)
         if pairs:
             width, height = matched[0].matches.size
-            motion = solver.focal_from_motion(pairs, _intrinsic_prior(prior), width, height, solver_config)
+            with _pool(config["workers"] if len(pairs) >= MIN_PARALLEL_PAIRS else 1) as pool:
+                motion = solver.focal_from_motion(pairs, _intrinsic_prior(prior), width, height, solver_config,
+                                                  map_=pool.map if pool is not None else map)
             if motion["pairs"] and motion["closed"]:   # the motion's f (its prior in) is the stereo fit's prior
                 aspect = (prior or {}).get("aspect", (1.0, 1.0))[0]
                 fused = {**(prior or {}), "fx": (motion["f"], motion["sigma"]),

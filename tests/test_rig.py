@@ -2,6 +2,9 @@
 once, a frame that disagrees left out, the joint fit and its sigma, f from the rig's own motion."""
 
 import math
+import os
+import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -119,6 +122,30 @@ def test_f_from_the_rigs_own_motion():
     assert motion["pairs"] == 3 and motion["closed"]
     assert abs(motion["f"] / 220.0 - 1) < 0.03
     assert motion["interval"][0] <= 220.0 <= motion["interval"][1]
+
+
+def test_motion_pairs_fitted_in_worker_processes_give_the_same_f():
+    """rig mode's pool (2 spawned workers, pipeline/rig.py) maps the pairs' fits and profiles: bit-identical."""
+    pairs = [motion_matches(s) for s in range(3)]
+    alone = solver.focal_from_motion(pairs, None, *SIZE)
+    with rig._pool(2) as pool:
+        pooled = solver.focal_from_motion(pairs, None, *SIZE, map_=pool.map)
+        workers = [p.pid for p in pool._pool]
+    assert pooled == alone and len(workers) == 2
+    deadline = time.time() + 10                          # the pool's workers go with it
+    while any(_alive(pid) for pid in workers) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not [pid for pid in workers if _alive(pid)]
+    with rig._pool(1) as none:
+        assert none is None
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return not Path(f"/proc/{pid}/stat").exists() or Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
 
 
 def test_motion_pairs_that_disagree_widen_fs_sigma():

@@ -77,6 +77,13 @@ def _intrinsics(state: dict) -> torch.Tensor:
     return camera.intrinsics_matrix(f, f * torch.exp(state["log_aspect"]), state["pp"][:, 0], state["pp"][:, 1])
 
 
+def _both_intrinsics(state: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, K2) of the left and the right camera, K2 the same tensor as K where the state has no focal ratio (built
+    once: the solver asks for both in every residual)."""
+    K = _intrinsics(state)
+    return K, (K if "log_ratio" not in state else _intrinsics_right(state))
+
+
 def _intrinsics_right(state: dict) -> torch.Tensor:
     """(B,3,3) K of the right camera: the left one's with both focal lengths times exp(log_ratio) (same pixel
     aspect and principal point: two views cannot tell the principal points apart from the rotation)."""
@@ -93,15 +100,16 @@ def _undistorted(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch
     x1, x2 = x1.expand(B, -1, -1), x2.expand(B, -1, -1)
     if "dist" not in state:
         return x1, x2
-    return (camera.undistort_division(x1, _intrinsics(state), state["dist"][:, :2]),
-            camera.undistort_division(x2, _intrinsics_right(state), state["dist"][:, 2:]))
+    K, K2 = _both_intrinsics(state)
+    return (camera.undistort_division(x1, K, state["dist"][:, :2]),
+            camera.undistort_division(x2, K2, state["dist"][:, 2:]))
 
 
 def _data_residuals(state: dict, x1: torch.Tensor, x2: torch.Tensor, model: _Model) -> torch.Tensor:
     """(B,N,c) pixel residuals of the undistorted matches: the signed Sampson distance (c = 1) or, for a rotation,
     half the transfer errors both ways (c = 4), whose squared norm approximates the 4D geometric error as
     Sampson's does."""
-    K, K2 = _intrinsics(state), _intrinsics_right(state)
+    K, K2 = _both_intrinsics(state)
     u1, u2 = _undistorted(state, x1, x2)
     if model.translation:
         F = camera.fundamental_from_pose(K, K2, state["R"], state["T"])
@@ -170,8 +178,8 @@ def _behind(state: dict, data: dict, model: _Model) -> torch.Tensor:
     if not model.translation:
         return torch.zeros(data["x1"].shape[:2], dtype=torch.bool).expand(state["R"].shape[0], -1)
     with torch.no_grad():
-        z1, z2, angle = camera.midpoint_triangulation(_intrinsics(state), _intrinsics_right(state), state["R"],
-                                                      state["T"], *_undistorted(state, data["x1"], data["x2"]))
+        z1, z2, angle = camera.midpoint_triangulation(*_both_intrinsics(state), state["R"], state["T"],
+                                                      *_undistorted(state, data["x1"], data["x2"]))
         apart = angle > 3.0 * data["noise"] / torch.exp(state["log_f"]).unsqueeze(-1)
         return ((z1 <= 0) | (z2 <= 0)) & apart
 
@@ -312,7 +320,7 @@ def _depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tens
 
 
 def _midpoint_depths(state: dict, x1: torch.Tensor, x2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return camera.midpoint_depths(_intrinsics(state), _intrinsics_right(state), state["R"], state["T"],
+    return camera.midpoint_depths(*_both_intrinsics(state), state["R"], state["T"],
                                   *_undistorted(state, x1, x2))
 
 

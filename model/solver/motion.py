@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from functools import partial
 
 import numpy as np
 
@@ -21,7 +22,8 @@ MOTION_MATCHES = 600     # matches of a motion pair that the profile fits (a det
                          # information grows slowly past a few hundred, its cost linearly
 
 
-def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, config: dict | None = None) -> dict:
+def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, config: dict | None = None,
+                      map_=map) -> dict:
     """f from the motion of a rig's cameras between frames: {"f", "sigma", "interval", "closed", "pairs" (used),
     "log_f", "delta", "sigma_profile", "sigma_jackknife"} (px, of the matches' images), or {"pairs": 0} when none
     could be fitted. sigma is the larger of the summed profile's (half its 68 % interval) and the delete-one-pair
@@ -31,20 +33,23 @@ def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, 
     rotation between the frames makes f visible even where the rig's two cameras are parallel (self-calibration
     from motion, Kruppa). The poses are each pair's own, f is shared, so the joint fit's cost over f is the sum of
     the pairs' profiles (each pose refitted at every f), f's prior counted once: coarse over the prior's range,
-    then fine around the least. The pairs' spread (the jackknife) keeps sigma honest where they disagree."""
+    then fine around the least. The pairs' spread (the jackknife) keeps sigma honest where they disagree.
+
+    map_: how the pairs' fits and profiles are mapped (a process pool's map runs them side by side: each pair is
+    its own problem, and the results are the same in any order)."""
     config = make_config({**(config or {}), "right_of_left": False, "per_camera_focal": False})   # one camera
     prior = merge_prior({**(prior or {}), **MOTION_PRIOR}, width, height)
     with _one_thread():
-        fits = [f for f in (_motion_fit(m, prior, config) for m in pairs) if f is not None]
+        fits = [f for f in map_(partial(_motion_fit, prior=prior, config=config), pairs) if f is not None]
         if not fits:
             return {"pairs": 0}
         lo, hi = prior.get("fx_band") or (math.log(prior["fx"][0]) - 3 * prior["fx"][1] / prior["fx"][0],
                                           math.log(prior["fx"][0]) + 3 * prior["fx"][1] / prior["fx"][0])
         coarse = np.arange(lo, hi + 1e-9, 0.2)
-        f_prior, each = _profiles(fits, prior, coarse, config)
+        f_prior, each = _profiles(fits, prior, coarse, config, map_)
         centre = coarse[int(np.argmin(f_prior + each.sum(0)))]
         fine = centre + np.arange(-0.24, 0.24 + 1e-9, 0.04)
-        f_prior, each = _profiles(fits, prior, fine, config)
+        f_prior, each = _profiles(fits, prior, fine, config, map_)
     total = f_prior + each.sum(0)
     best = int(np.argmin(total))
     delta = total - total[best]
@@ -82,6 +87,11 @@ def _jackknife(log_f: np.ndarray, f_prior: np.ndarray, each: np.ndarray) -> floa
 
 def _motion_fit(matches, prior: dict, config: dict) -> dict | None:
     """A motion pair's chosen fit (general or rotation, GRIC), or None with too few inliers or no motion."""
+    with _one_thread():
+        return _chosen_motion_fit(matches, prior, config)
+
+
+def _chosen_motion_fit(matches, prior: dict, config: dict) -> dict | None:
     x1, x2 = np.asarray(matches.x1, np.float64).reshape(-1, 2), np.asarray(matches.x2, np.float64).reshape(-1, 2)
     inliers_f = np.asarray(matches.inliers_f, bool)
     if inliers_f.sum() < config["min_inliers"] or matches.F is None:
@@ -96,15 +106,18 @@ def _motion_fit(matches, prior: dict, config: dict) -> dict | None:
     return {"fit": chosen, "F": problem.F if chosen is general else None}
 
 
-def _profiles(fits: list, prior: dict, log_f: np.ndarray, config: dict) -> tuple[np.ndarray, np.ndarray]:
+def _profiles(fits: list, prior: dict, log_f: np.ndarray, config: dict, map_=map) -> tuple[np.ndarray, np.ndarray]:
     """f's prior cost (G,) and each motion fit's profile without it (P,G), each from its least: their sum is the
     joint fit's cost over f (the poses are each pair's own, f's prior counted once)."""
-    grid = camera.as_float64(log_f)
-    each = []
-    for item in fits:
-        _, cost = focal_profile(item["fit"], prior, grid, config, with_prior=False, F=item["F"])
-        each.append(cost.numpy() - float(cost.min()))
-    return _focal_prior_cost(grid, prior).numpy(), np.stack(each)
+    each = list(map_(partial(_fit_profile, prior=prior, log_f=log_f, config=config), fits))
+    return _focal_prior_cost(camera.as_float64(log_f), prior).numpy(), np.stack(each)
+
+
+def _fit_profile(item: dict, prior: dict, log_f: np.ndarray, config: dict) -> np.ndarray:
+    """(G,) one motion fit's profile over log_f without f's prior, from its least."""
+    with _one_thread():
+        _, cost = focal_profile(item["fit"], prior, camera.as_float64(log_f), config, with_prior=False, F=item["F"])
+    return cost.numpy() - float(cost.min())
 
 
 def _parabola_minimum(x: np.ndarray, y: np.ndarray, i: int) -> float:

@@ -341,7 +341,8 @@ def _overwritten_input(inputs, out: Path) -> str | None:
     """The first input (paths; None for a video's frames) that one of the files calibrate writes into `out` would
     overwrite (--out their folder, an input named left_rect.png), as an error message; None: none would."""
     resolved = {Path(p).resolve() for p in inputs if p is not None}
-    clash = sorted(str(out / name) for name in (*FILES.values(), *RIG_FILES) if (Path(out) / name).resolve() in resolved)
+    clash = sorted(str(out / name) for name in (*FILES.values(), *RIG_FILES)
+                   if (Path(out) / name).resolve() in resolved)
     return f"{clash[0]}: an input would be overwritten by an output of the same name: give --out another folder" \
         if clash else None
 

@@ -521,7 +521,8 @@ def _refitted(rect: Rectification, samples: int = KEPT_SAMPLES) -> Rectification
     xs, ys = np.meshgrid(np.arange(step / 2, w, step), np.arange(step / 2, h, step))
     left = _rays(rect, "left", np.stack([xs.ravel(), ys.ravel()], -1))
     edge = np.linspace(0.0, 1.0, samples)
-    outline = np.concatenate([np.c_[edge * (w - 1), np.zeros(samples)], np.c_[np.full(samples, w - 1.0), edge * (h - 1)],
+    outline = np.concatenate([np.c_[edge * (w - 1), np.zeros(samples)],
+                              np.c_[np.full(samples, w - 1.0), edge * (h - 1)],
                               np.c_[edge[::-1] * (w - 1), np.full(samples, h - 1.0)],
                               np.c_[np.zeros(samples), edge[::-1] * (h - 1)]])
     right = _rays(rect, "right", outline)

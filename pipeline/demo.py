@@ -98,22 +98,25 @@ def main(argv: list[str] | None = None) -> int:
     t_synth = time.time() - start
     manifest = ingest.ingest("cvgl", raw, shards, ingest.make_config(recipe["ingest"]), progress=not args.quiet)
     t_ingest = time.time() - start - t_synth
-    train.train(train.make_config({**recipe["train"], "shards": str(shards), "out": str(run)}),
-                progress=not args.quiet)
+    train.train(train.make_config({**recipe["train"], "shards": str(shards), "out": str(run),
+                                   "overwrite": True}), progress=not args.quiet)   # the demo's own run folder
     t_train = time.time() - start - t_synth - t_ingest
     counts = manifest["counts"]
     print(f"\nstereocal demo ({time.time() - start:.0f} s)")
-    print(f"  raw CVGL episodes   {raw}  ({plural_count(s['episodes'], 'episode')} x {plural_count(s['frames'], 'frame')}, {t_synth:.1f} s)")
-    print(f"  shards              {shards}  ({plural_count(counts['written'], 'sample')}, {counts['rejected']} rejected, "
-          f"{t_ingest:.1f} s)")
+    print(f"  raw CVGL episodes   {raw}  ({plural_count(s['episodes'], 'episode')} x "
+          f"{plural_count(s['frames'], 'frame')}, {t_synth:.1f} s)")
+    print(f"  shards              {shards}  ({plural_count(counts['written'], 'sample')}, "
+          f"{counts['rejected']} rejected, {t_ingest:.1f} s)")
     for split, info in manifest["splits"].items():
-        print(f"    {split:<5} {plural_count(info['samples'], 'sample'):>12}, {plural_count(info['episodes'], 'episode')}, "
-              f"{plural_count(len(info['shards']), 'shard')}, index {shards / info['index']}")
+        print(f"    {split:<5} {plural_count(info['samples'], 'sample'):>12}, "
+              f"{plural_count(info['episodes'], 'episode')}, {plural_count(len(info['shards']), 'shard')}, "
+              f"index {shards / info['index']}")
     print(f"  manifest            {shards / 'manifest.json'}")
     print(f"  rejects             {shards / 'rejects.parquet'}")
     rows = train.read_metrics(run)
     last = rows[-1]
-    print(f"  training run        {run}  ({plural_count(len(rows), 'epoch')} of {recipe['train']['loss']}, {t_train:.0f} s; "
+    print(f"  training run        {run}  ({plural_count(len(rows), 'epoch')} of {recipe['train']['loss']}, "
+          f"{t_train:.0f} s; "
           f"metrics.csv, best.pt, last.pt)")
     prefix = "val" if any(k.startswith("val/") for k in last) else "train"
     errors = ", ".join(f"{p} {to_display(p, last[f'{prefix}/abs_err/{p}']):.3g} {DISPLAY_UNITS[p]}"

@@ -89,7 +89,7 @@ def commit() -> str:
 def run_method(name: str, seed: int, shards: Path, out: Path, recipe: dict, progress: bool) -> dict:
     model, loss = METHODS[name]
     config = train.make_config({**recipe["train"], "model": model, "loss": loss, "seed": seed, "shards": str(shards),
-                                "out": str(out)})
+                                "out": str(out), "overwrite": True})   # the experiment's own run folder
     train.train(config, progress=progress)
     predictions = evaluate.predict(out, str(shards), out / "eval", "best", "test", progress=progress)
     return {"scores": evaluate.score(predictions)["scores"], "metrics": train.read_metrics(out)}

@@ -70,6 +70,8 @@ TRAIN_DEFAULTS = {
     "threads": 0,             # torch CPU threads per rank (0: torch's default)
     "record_keys": False,     # write the sample keys each rank trained on (keys.json; for checks)
     "resume": False,          # continue from out/last.pt
+    "overwrite": False,       # start afresh in an out that holds a run (its best.pt, last.pt, metrics replaced);
+                              # without it (or resume) such an out is refused
     "augment": False,         # photometric augmentation of the training pairs (pipeline/augment.py; geometry exact)
     "verify": False,          # full sha256 of every shard read before starting (the cheap size / first-key /
                               # count check against the manifest always runs: pipeline/verify.py)
@@ -404,8 +406,21 @@ class Run:
                 "selection": self.selection.record()}
 
 
+RUN_FILES = ("best.pt", "last.pt", "metrics.jsonl", "metrics.csv")   # what a finished run holds
+
+
+def check_out(config: dict) -> None:
+    """TrainError where `out` holds a run that this one would replace: resume it or say overwrite."""
+    out = Path(config["out"])
+    found = [name for name in RUN_FILES if (out / name).exists()]
+    if found and not config["resume"] and not config["overwrite"]:
+        raise TrainError(f"{out}: holds a run ({', '.join(found)}): give --resume to continue it, --overwrite to "
+                         "replace it, or another --out")
+
+
 def set_up(config: dict, rank: int, world: int, device) -> Run:
     """Shards, selection, model, loss and optimiser of a run (no file written)."""
+    check_out(config)
     try:
         shards = resolve_shards(config["shards"])
         trained_on = shards.trained_on()
@@ -701,6 +716,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dataset", help="dataset the model expects (default: any)")
     parser.add_argument("--record-keys", action="store_true", default=None, help="write keys.json")
     parser.add_argument("--resume", action="store_true", default=None, help="continue from OUT/last.pt")
+    parser.add_argument("--overwrite", action="store_true", default=None,
+                        help="replace the run OUT holds (otherwise such an OUT is refused)")
     parser.add_argument("--verify", action="store_true", default=None,
                         help="check the full sha256 of every shard read against the manifest before starting "
                              "(sizes, first samples and counts are always checked)")

@@ -362,3 +362,12 @@ def test_each_epoch_ends_with_its_losses_in_one_line(shards, tmp_path, capsys):
         assert f"val loss {row['val/total']:.4f}, val error {row['val/cam']:.4f} (normalised" in line
         assert f"{row['train_samples']} samples at {row['samples_per_s']:.1f} samples/s" in line
     assert train.epoch_line({**rows[0], "train_samples": 1}, 1).count("1 sample at") == 1
+
+
+def test_a_finished_run_is_not_replaced_without_overwrite(shards, tmp_path):
+    run(shards, tmp_path / "run", epochs=1, max_batches=1, loss="baseline", workers=0, val_split="")
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.suffix in (".pt", ".jsonl")}
+    with pytest.raises(train.TrainError, match=r"best\.pt.*--resume.*--overwrite"):
+        run(shards, tmp_path / "run", epochs=1, max_batches=1, loss="baseline", workers=0, val_split="")
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.suffix in (".pt", ".jsonl")} == before
+    run(shards, tmp_path / "run", epochs=1, max_batches=1, loss="baseline", workers=0, val_split="", overwrite=True)

@@ -60,6 +60,7 @@ from pipeline.cli import command_parser, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards
+from pipeline.locks import out_lock
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
 from pipeline.transforms import resize_image
@@ -603,15 +604,18 @@ def main(argv: list[str] | None = None) -> int:
         for note in user.file.notes if user.file is not None else []:
             print(f"pipeline calibrate: note: --prior: {note}", file=sys.stderr)
         if rig_mode:
-            return _report_rig(calibrate_rig(rig_frames(args, config), args.out, args.run, config,
-                                             not args.quiet, user, args.allow_prior_only, args.distortion), args.out,
-                               not args.quiet)
+            frames = rig_frames(args, config)
+            with out_lock(args.out, "calibrate"):
+                summary = calibrate_rig(frames, args.out, args.run, config, not args.quiet, user,
+                                        args.allow_prior_only, args.distortion)
+            return _report_rig(summary, args.out, not args.quiet)
         if args.distortion:
             config["solver"]["distortion"] = args.distortion
         pairs = shard_pairs(args.shards, args.split) if args.shards else find_pairs(args.inputs)
         pairs = pairs[:args.limit] if args.limit else pairs
-        summary = calibrate(pairs, args.out, args.run, config, progress=not args.quiet, user=user,
-                            allow_prior_only=args.allow_prior_only)
+        with out_lock(args.out, "calibrate"):   # one command at a time writes a folder
+            summary = calibrate(pairs, args.out, args.run, config, progress=not args.quiet, user=user,
+                                allow_prior_only=args.allow_prior_only)
     except (CalibrateError, PriorFileError, OSError, ValueError) as err:
         return report_error("calibrate", err)
     for reject in summary["rejects"]:

@@ -116,6 +116,9 @@ def load_model(run: Path, ckpt: str = "best") -> tuple:
         load_weights(model, state["model"], path)
     except CheckpointError as err:
         raise EvalError(str(err)) from err
+    for name, value in model.state_dict().items():   # a diverged run's weights would predict NaN tables
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise EvalError(f"{path}: weight {name} is not finite (NaN or inf): the run diverged; train it again")
     return model.eval(), state
 
 

@@ -30,6 +30,7 @@ from model import camera
 from model.config import check_keys
 from model.parameters import PARAMS, UNITS
 from pipeline import __version__
+from pipeline.locks import LockError, out_lock
 from pipeline.processes import pool_initializer
 from pipeline.cli import add_quiet, command_parser, report_error
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
@@ -314,7 +315,11 @@ def ingest(dataset: str, root: Path, out: Path, config: dict, progress: bool = T
         raise IngestError(str(err)) from err
     prepare_out(out)
     try:
-        return _ingest(dataset, root, out, config, found, progress)
+        with out_lock(out, "ingest"):   # another ingest into the same --out would mix its shards with these
+            (out / PARTS).mkdir(exist_ok=True)
+            return _ingest(dataset, root, out, config, found, progress)
+    except LockError as err:
+        raise IngestError(str(err)) from None
     except OSError as err:   # writing the output: a full disk, a folder made read-only meanwhile, ...
         raise IngestError(f"{err.filename or out}: {err.strerror or err}") from err
 
@@ -370,16 +375,16 @@ def build_shards(tasks: list[dict], workers: int):
 
 
 def prepare_out(out: Path) -> None:
-    """Create --out and its _parts/; a path that is a file, lies under a file or cannot be written is an
-    IngestError naming it."""
+    """Create --out (its _parts/ come under the lock); a path that is a file, lies under a file or cannot be
+    written is an IngestError naming it."""
     if out.exists() and not out.is_dir():
         raise IngestError(f"--out {out}: exists and is not a folder")
     try:
-        (out / PARTS).mkdir(parents=True, exist_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise IngestError(f"--out {out}: cannot create the folder ({err.strerror}: {err.filename})") from err
     for folder in (out, out / PARTS):
-        if not os.access(folder, os.W_OK | os.X_OK):
+        if folder.exists() and not os.access(folder, os.W_OK | os.X_OK):
             raise IngestError(f"--out {out}: {folder} is not writable")
 
 

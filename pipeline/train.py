@@ -10,6 +10,7 @@ from last.pt with the optimiser, scheduler and RNG states.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
 import io
@@ -39,6 +40,7 @@ from pipeline.augment import augment_pair
 from pipeline.cli import (command_parser, non_negative_float, non_negative_int, positive_float, positive_int,
                           report_error)
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
+from pipeline.locks import out_lock
 from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.writer import write_atomic, write_json_atomic
@@ -518,6 +520,7 @@ def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
                 if config["augment"]:
                     batch["left"], batch["right"] = augment_pair(batch["left"], batch["right"])
                 losses, metrics = run.ddp(batch, run.amp)
+                check_finite(losses["total"].mean(), epoch, bar.n + 1, run)
                 run.optimizer.zero_grad(set_to_none=True)
                 losses["total"].mean().backward()
                 run.optimizer.step()
@@ -538,6 +541,18 @@ def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
            "data_wait_fraction": totals["__wait"] / world / max(elapsed, 1e-9)}
     row.update({f"train/{k}": v / max(totals["__count"], 1) for k, v in totals.items() if not k.startswith("__")})
     return row
+
+
+def check_finite(loss: torch.Tensor, epoch: int, batch: int, run: Run) -> None:
+    """TrainError naming the epoch and batch where the training loss is NaN or infinite on any rank (every rank
+    learns it at the same batch: one scalar all-reduce), before its gradient reaches the weights."""
+    finite = torch.isfinite(loss.detach()).to(torch.float32).reshape(1)
+    if run.world > 1:
+        dist.all_reduce(finite, op=dist.ReduceOp.MIN)
+    if not bool(finite.item()):
+        raise TrainError(f"epoch {epoch + 1}, batch {batch}: the training loss is not finite ({float(loss):g}): the "
+                         f"optimiser diverged; lower --lr (now {run.optimizer.param_groups[0]['lr']:g}) or check the "
+                         "labels (pipeline verify)")
 
 
 def end_epoch(run: Run, row: dict) -> bool:
@@ -635,13 +650,21 @@ def record_keys(run: Run) -> None:
 
 
 def train(config: dict, progress: bool = True) -> dict:
-    """Train with a config of make_config; returns a summary (best validation total, epochs, paths)."""
+    """Train with a config of make_config; returns a summary (best validation total, epochs, paths). Rank 0 holds
+    out's lock (pipeline/locks.py) throughout: a second run into the same folder is refused."""
     rank, world, device = setup_distributed()
+    with contextlib.ExitStack() as held:
+        return _train(config, progress, rank, world, device, held)
+
+
+def _train(config: dict, progress: bool, rank: int, world: int, device, held: contextlib.ExitStack) -> dict:
     if config["threads"]:
         torch.set_num_threads(config["threads"])
     # every rank sets up, then all learn whether any failed: one rank's error stops all of them cleanly
     # instead of leaving the others blocked in a collective
     try:
+        if rank == 0:
+            held.enter_context(out_lock(config["out"], "train"))
         run = set_up(config, rank, world, device)
         if config["resume"]:
             resume(run)

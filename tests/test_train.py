@@ -1,6 +1,7 @@
 """pipeline train: learning (not plumbing), DDP on uneven shards, kill-and-resume, bad input."""
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import pytest
 import torch
 
 from model.losses import LOSSES
-from pipeline import demo, ingest, train
+from pipeline import demo, evaluate, ingest, train
 from pipeline.synth.cli import synth_cvgl
 from viz.plots import plot_training_curves
 
@@ -371,3 +372,19 @@ def test_a_finished_run_is_not_replaced_without_overwrite(shards, tmp_path):
         run(shards, tmp_path / "run", epochs=1, max_batches=1, loss="baseline", workers=0, val_split="")
     assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.suffix in (".pt", ".jsonl")} == before
     run(shards, tmp_path / "run", epochs=1, max_batches=1, loss="baseline", workers=0, val_split="", overwrite=True)
+
+
+def test_a_loss_that_is_not_finite_stops_training_naming_epoch_and_batch(shards, tmp_path):
+    with pytest.raises(train.TrainError, match=r"epoch 1, batch \d+: the training loss is not finite .*--lr"):
+        run(shards, tmp_path / "run", epochs=2, max_batches=3, loss="baseline", workers=0, lr=1e30, val_split="")
+    assert not (tmp_path / "run" / "best.pt").exists()
+
+
+def test_eval_refuses_weights_that_are_not_finite(shards, tmp_path):
+    run(shards, tmp_path / "run", epochs=1, max_batches=1, loss="baseline", workers=0, val_split="")
+    state = train.load_checkpoint(tmp_path / "run" / "last.pt")
+    name = next(k for k, v in state["model"].items() if v.is_floating_point() and v.numel() > 1)
+    state["model"][name] = state["model"][name].clone().fill_(float("nan"))
+    train.save_checkpoint(tmp_path / "run" / "last.pt", state)
+    with pytest.raises(evaluate.EvalError, match=rf"last\.pt: weight {re.escape(name)} is not finite"):
+        evaluate.load_model(tmp_path / "run", "last")

@@ -581,9 +581,13 @@ def main(argv: list[str] | None = None) -> int:
     counts = manifest["counts"]
     print(f"{args.out}: {plural_count(counts['written'], 'sample')} written, {counts['rejected']} rejected "
           f"({plural_count(manifest['_resumed_shards'], 'shard')} reused); "
-          + ", ".join(f"{s} {v['samples']} in {plural_count(len(v['shards']), 'shard')}" for s, v in manifest["splits"].items()))
+          + ", ".join(f"{s} {v['samples']} in {plural_count(len(v['shards']), 'shard')}"
+                      for s, v in manifest["splits"].items()))
     if counts["rejected"]:
         print(f"  rejects by kind: {counts['rejected_by_kind']} (details: {args.out / schema.REJECTS})")
+    if not counts["written"]:   # nothing to train on: a failure, whatever was rejected why
+        return report_error("ingest", f"{args.out}: no sample written: every input was rejected "
+                                      f"({args.out / schema.REJECTS} says why)")
     return 0
 
 

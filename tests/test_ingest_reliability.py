@@ -455,3 +455,15 @@ def test_the_fov_range_is_a_setting(good_tree, tmp_path):
     assert manifest["counts"]["written"] == 4 and len(r) == 2 and set(r.kind) == {"params_out_of_range"}
     assert all("fov_range_deg" in why for why in r.reason)
     assert manifest["config"]["fov_range_deg"] == [low, 170.0]
+
+
+def test_an_ingest_that_writes_no_sample_exits_non_zero(tmp_path):
+    """Every input rejected: exit 2 with the reason, not exit 0 beside an empty set of shards."""
+    from pipeline.synth import cvgl
+    folder = cvgl.write_episode(tmp_path / "raw", "Town01", 0, 2, 48, seed=1)
+    for png in folder.glob("*RGB_*.png"):
+        png.write_bytes(b"not a png")
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "cvgl", "--root", str(tmp_path / "raw"),
+                        "--out", str(tmp_path / "out"), "--size", "48", "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stdout + r.stderr
+    assert "no sample written" in r.stderr and "rejects.parquet" in r.stderr

@@ -460,11 +460,19 @@ def set_up(config: dict, rank: int, world: int, device) -> Run:
                loss, module, optimizer, scheduler, amp)
 
 
+RESUME_SAME = ("seed", "loss", "batch_size")   # settings a resumed run must share with the one it continues
+
+
 def resume(run: Run) -> None:
     """Continue from out/last.pt: weights, optimiser, scheduler, RNG states, epoch, selection state and rows."""
     path = run.out / "last.pt"
     ckpt = load_checkpoint(path, RESUME_FIELDS)
     check_compatible(ckpt, run.model.architecture, run.shards.dataset, path)
+    for key in RESUME_SAME:   # another of these would be another run, under the first one's name
+        was, now = (ckpt.get("config") or {}).get(key), run.config[key]
+        if was is not None and was != now:
+            raise TrainError(f"{path}: trained with {key} {was}, this run has {key} {now}: resume with the same "
+                             f"{key}, or start a new run (another --out, or --overwrite)")
     if ckpt.get("selection") != run.selection.record():
         raise TrainError(f"{path}: selected on {ckpt.get('selection')}, this run would select on "
                          f"{run.selection.record()} (same shards and val_split / val_fraction / seed to resume)")

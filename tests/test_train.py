@@ -388,3 +388,12 @@ def test_eval_refuses_weights_that_are_not_finite(shards, tmp_path):
     train.save_checkpoint(tmp_path / "run" / "last.pt", state)
     with pytest.raises(evaluate.EvalError, match=rf"last\.pt: weight {re.escape(name)} is not finite"):
         evaluate.load_model(tmp_path / "run", "last")
+
+
+def test_resume_refuses_another_seed(shards, tmp_path):
+    run(shards, tmp_path / "run", epochs=1, max_batches=1, loss="baseline", workers=0, val_split="", seed=0)
+    config_before = (tmp_path / "run" / "config.json").read_text()
+    with pytest.raises(train.TrainError, match=r"last\.pt: trained with seed 0, this run has seed 1"):
+        run(shards, tmp_path / "run", epochs=2, max_batches=1, loss="baseline", workers=0, val_split="", seed=1,
+            resume=True)
+    assert (tmp_path / "run" / "config.json").read_text() == config_before

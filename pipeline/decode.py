@@ -25,13 +25,17 @@ class RejectError(Exception):
 
 
 def decode_image(data: bytes, source: str) -> np.ndarray:
-    """Decode an image file's bytes to 8-bit BGR (H,W,3); grey, alpha and 16-bit inputs are normalised.
+    """Decode an image file's bytes to 8-bit BGR (H,W,3), turned upright by its EXIF orientation; grey, alpha and
+    16-bit inputs are normalised.
 
     Raises RejectError naming the file when the bytes are not a complete image.
     """
     if data[:8] == PNG_SIGNATURE and PNG_END not in data[-16:]:
         raise RejectError("truncated_image", f"{source}: truncated PNG (no IEND chunk at the end)")
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    # ANYDEPTH | ANYCOLOR: 16-bit and grey as stored, like IMREAD_UNCHANGED, but turned upright by the EXIF
+    # orientation tag (a phone's or a camera's portrait JPEG), which UNCHANGED ignores: read as stored, a turned
+    # image is a 90-degree roll to the solver. The alpha channel, which they drop, is dropped below anyway.
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR) if data else None
     if image is None:
         raise RejectError("corrupt_image", f"{source}: not a decodable image ({len(data)} bytes)")
     if image.dtype == np.uint16:

@@ -558,9 +558,9 @@ def check_finite(loss: torch.Tensor, epoch: int, batch: int, run: Run) -> None:
     if run.world > 1:
         dist.all_reduce(finite, op=dist.ReduceOp.MIN)
     if not bool(finite.item()):
-        raise TrainError(f"epoch {epoch + 1}, batch {batch}: the training loss is not finite ({float(loss):g}): the "
-                         f"optimiser diverged; lower --lr (now {run.optimizer.param_groups[0]['lr']:g}) or check the "
-                         "labels (pipeline verify)")
+        raise TrainError(f"epoch {epoch + 1}, batch {batch}: the training loss is not finite "
+                         f"({float(loss.detach()):g}): the optimiser diverged; lower --lr (now "
+                         f"{run.optimizer.param_groups[0]['lr']:g}) or check the labels (pipeline verify)")
 
 
 def end_epoch(run: Run, row: dict) -> bool:

@@ -18,6 +18,7 @@ from conftest import validate_calibration_json
 from model import camera
 from model.parameters import PARAMS
 from pipeline import calibrate, evaluate, ingest, train, transforms
+from pipeline.decode import decode_image
 from pipeline.synth.cli import synth_cvgl
 
 
@@ -356,3 +357,23 @@ def test_outputs_never_overwrite_the_inputs(rendered, tmp_path):
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "left_rect.png" in result.stderr and "input" in result.stderr
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.name in before} == before
+
+
+@pytest.mark.parametrize("orientation", [3, 6, 8])
+def test_images_are_read_the_way_the_camera_meant_them(orientation):
+    """A JPEG whose EXIF orientation tag says it was taken turned (3: 180 deg, 6 and 8: +-90 deg) is read turned
+    upright, as Pillow's exif_transpose shows it, not as stored (a 90-degree roll for the solver)."""
+    import io
+
+    from PIL import Image, ImageOps
+    rng = np.random.default_rng(orientation)
+    image = Image.fromarray(rng.integers(0, 255, (40, 64, 3), dtype=np.uint8))
+    exif = image.getexif()
+    exif[0x0112] = orientation
+    buffer = io.BytesIO()
+    image.save(buffer, "JPEG", exif=exif.tobytes(), quality=95)
+    data = buffer.getvalue()
+    upright = np.asarray(ImageOps.exif_transpose(Image.open(io.BytesIO(data))).convert("RGB"))[..., ::-1]
+    decoded = decode_image(data, "turned.jpg")
+    assert decoded.shape == upright.shape
+    assert np.abs(decoded.astype(int) - upright.astype(int)).mean() < 2.0   # two JPEG decoders

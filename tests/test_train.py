@@ -388,6 +388,11 @@ def test_eval_refuses_weights_that_are_not_finite(shards, tmp_path):
     train.save_checkpoint(tmp_path / "run" / "last.pt", state)
     with pytest.raises(evaluate.EvalError, match=rf"last\.pt: weight {re.escape(name)} is not finite"):
         evaluate.load_model(tmp_path / "run", "last")
+    # calibrate --run names the checkpoint, not the first pair's left image (as on main)
+    from pipeline import calibrate
+    train.save_checkpoint(tmp_path / "run" / "best.pt", state)
+    with pytest.raises(calibrate.CalibrateError, match=r"best\.pt: weight .* is not finite"):
+        calibrate.NetworkPrior(tmp_path / "run")
 
 
 def test_resume_refuses_another_seed(shards, tmp_path):

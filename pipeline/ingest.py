@@ -15,6 +15,7 @@ import argparse
 import fnmatch
 import hashlib
 import json
+import math
 import multiprocessing as mp
 import os
 import platform
@@ -82,8 +83,13 @@ def make_config(overrides: dict, dataset: str = "cvgl") -> dict:
     except ValueError as err:
         raise IngestError(str(err)) from err
     bad = sorted(set(config["split"]) - set(SPLITS))
-    if bad or not config["split"] or any(v < 0 for v in config["split"].values()):
-        raise IngestError(f"split must map {SPLITS} to fractions >= 0, got {config['split']}")
+    values = list(config["split"].values())
+    if bad or not values or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                    and v >= 0 for v in values) or sum(values) <= 0:
+        raise IngestError(f"split must map {SPLITS} to finite fractions >= 0 that are not all 0, got "
+                          f"{config['split']}")
+    if isinstance(config["seed"], bool) or not isinstance(config["seed"], int) or config["seed"] < 0:
+        raise IngestError(f"seed must be an integer >= 0, got {config['seed']!r}")
     if not config["ref_pixels"] or any(len(p) != 2 or not all(0 <= c <= 1 for c in p) for p in config["ref_pixels"]):
         raise IngestError(f"ref_pixels must be a list of (u, v) fractions in [0, 1], got {config['ref_pixels']}")
     if config["shard_size"] < 1 or config["size"] < 8 or config["workers"] < 1:

@@ -467,3 +467,16 @@ def test_an_ingest_that_writes_no_sample_exits_non_zero(tmp_path):
                         "--out", str(tmp_path / "out"), "--size", "48", "--quiet"], capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stdout + r.stderr
     assert "no sample written" in r.stderr and "rejects.parquet" in r.stderr
+
+
+@pytest.mark.parametrize("args, named", [
+    (["--split", "train=nan,val=0.5,test=0.5"], "split"), (["--split", "train=0,val=0,test=0"], "split"),
+    (["--split", "train=inf,val=0,test=0"], "split"), (["--seed", "-1"], "seed")])
+def test_bad_split_and_seed_are_clear_errors(args, named, tmp_path):
+    from pipeline.synth import cvgl
+    cvgl.write_episode(tmp_path / "raw", "Town01", 0, 1, 48, seed=1)
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", "cvgl", "--root", str(tmp_path / "raw"),
+                        "--out", str(tmp_path / "out"), "--size", "48", "--quiet", *args], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and named in r.stderr, r.stderr
+    assert not (tmp_path / "out").exists()

@@ -56,7 +56,7 @@ from model.parameters import PARAMS
 from pipeline import matching, rig
 from pipeline.formats import text
 from pipeline.calibration import ANGLES, COVARIANCE_NAMES, FILES, Calibration, write_all
-from pipeline.cli import command_parser, report_error
+from pipeline.cli import command_parser, non_negative_int, positive_int, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards
@@ -572,7 +572,7 @@ def build_parser():
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--run", type=Path, help="a trained run (pipeline train): its network is the prior")
     parser.add_argument("--config", type=Path, help="TOML of settings (DEFAULTS' keys; [matching], [solver])")
-    parser.add_argument("--limit", type=int, default=0, help="at most this many pairs (0: all)")
+    parser.add_argument("--limit", type=non_negative_int, default=0, help="at most this many pairs (0: all)")
     modes = parser.add_argument_group("rig mode: ONE calibration of a fixed rig from many frames (docs/rig.md)")
     modes.add_argument("--rig", type=Path, help="a folder of frames: pair folders, left/ and right/, or files named "
                                                  "left/right, im0/im1, cam0/cam1, L/R")
@@ -580,7 +580,7 @@ def build_parser():
     modes.add_argument("--right", help="a glob of the right images")
     modes.add_argument("--left-video", type=Path, help="the left camera's video (with --right-video), read by OpenCV")
     modes.add_argument("--right-video", type=Path, help="the right camera's video, frame-synchronised")
-    modes.add_argument("--every", type=int, default=10, help="videos: every N-th frame (default 10)")
+    modes.add_argument("--every", type=positive_int, default=10, help="videos: every N-th frame (default 10)")
     parser.add_argument("--distortion", choices=("auto", *solver.DISTORTION_MODES),
                         help="radial lens distortion per camera: off (held at 0), k1, k1k2, or auto (k1 where the "
                              "matches reach the outer image and it pays: check the result, docs/rig.md); default off")

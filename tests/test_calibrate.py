@@ -377,3 +377,10 @@ def test_images_are_read_the_way_the_camera_meant_them(orientation):
     decoded = decode_image(data, "turned.jpg")
     assert decoded.shape == upright.shape
     assert np.abs(decoded.astype(int) - upright.astype(int)).mean() < 2.0   # two JPEG decoders
+
+
+def test_a_negative_limit_is_an_error_not_the_last_pair_dropped(tmp_path):
+    result = run_cli(str(tmp_path), "--out", str(tmp_path / "o"), "--limit", "-1")
+    assert result.returncode == 2 and "--limit" in result.stderr and "Traceback" not in result.stderr, result.stderr
+    result = run_cli("--left-video", "a.mp4", "--right-video", "b.mp4", "--every", "0", "--out", str(tmp_path / "o"))
+    assert result.returncode == 2 and "--every" in result.stderr and "Traceback" not in result.stderr, result.stderr

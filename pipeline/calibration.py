@@ -557,6 +557,13 @@ def rectification_summary(cal: Calibration) -> dict | None:
             "axis": "rows" if rect.horizontal else "columns"}
 
 
+def placeholder_note(cal: Calibration) -> str:
+    """The files' words where b is the generic prior's (flag b_placeholder; b_from_prior is set on every
+    calibration, a stated baseline's too), else ""."""
+    return ("lengths (T, the P's last column) have the placeholder baseline's scale (no --baseline given): scale "
+            "them by your b" if cal.flags.get("b_placeholder") else "")
+
+
 def require_horizontal(rect: Rectification, what: str) -> None:
     if not rect.horizontal:
         raise ValueError(f"{what} describes a horizontal rig; this baseline is mostly vertical (|ty| < |tz|), which "

@@ -140,3 +140,15 @@ def test_write_all_writes_every_format(tmp_path):
     paths = C.write_all(make_cal(), left, left.copy(), tmp_path)
     assert {k: p.name for k, p in paths.items()} == C.FILES
     assert json.loads((tmp_path / "rig_config.json").read_text())[0]["cameras"][0]["ref_sensor"] is True
+
+
+@pytest.mark.parametrize("placeholder", [True, False])
+def test_the_yaml_files_say_placeholder_only_where_b_is_one(placeholder, tmp_path):
+    """b_from_prior is set on every calibration (the images have no scale); only b_placeholder (no baseline
+    stated) makes T's length a guess, and only then do the files say so."""
+    cal = make_cal(flags={"b_from_prior": True, "b_placeholder": placeholder})
+    texts = [opencv.write_opencv_yaml(cal, tmp_path / "c.yaml").read_text(),
+             opencv.write_extrinsics(cal, tmp_path / "e.yml").read_text(),
+             kalibr.write_camchain(cal, tmp_path / "k.yaml").read_text(),
+             ros.write_camera_info(cal, tmp_path / "r.yaml", "right").read_text()]
+    assert [("placeholder" in t) for t in texts] == [placeholder] * 4

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.calibration import Calibration, intrinsics, stereo_extrinsics
+from pipeline.calibration import Calibration, intrinsics, placeholder_note, stereo_extrinsics
 from pipeline.shards.writer import write_atomic
 
 def _camera(cal: Calibration, eye: str) -> str:
@@ -30,9 +30,7 @@ def camchain_yaml(cal: Calibration) -> str:
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = R, T
     rows = "".join(f"  - [{', '.join(f'{float(v):.12g}' for v in row)}]\n" for row in M)
-    note = "# stereocal calibration" + (
-        "; T_cn_cnm1's translation has the placeholder baseline's length (no --baseline given)"
-        if cal.flags.get("b_from_prior") else "") + "\n"
+    note = "# stereocal calibration\n" + (f"# {placeholder_note(cal)}\n" if placeholder_note(cal) else "")
     return (note + "cam0:\n" + _camera(cal, "left") + "  cam_overlaps: [1]\n"
             + "cam1:\n  T_cn_cnm1:\n" + rows + _camera(cal, "right")
             + "  cam_overlaps: [0]\n")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.calibration import Calibration, intrinsics, rectification, require_horizontal
+from pipeline.calibration import Calibration, intrinsics, placeholder_note, rectification, require_horizontal
 from pipeline.shards.writer import write_atomic
 
 DISTORTION_MODEL = "plumb_bob"   # ROS's name for OpenCV's (k1, k2, p1, p2, k3)
@@ -30,9 +30,8 @@ def camera_info_yaml(cal: Calibration, eye: str) -> str:
     require_horizontal(rect, "a ROS stereo camera_info")
     R, P = (rect.R1, rect.P1) if eye == "left" else (rect.R2, rect.P2)
     width, height = (int(v) for v in cal.image_size)
-    note = ("# stereocal calibration; the right camera's P[0][3] = -fx' b"
-            + (" with b the placeholder baseline (no --baseline given)" if cal.flags.get("b_from_prior") else "")
-            + "\n")
+    note = "# stereocal calibration; the right camera's P[0][3] = -fx' b\n" + (
+        f"# {placeholder_note(cal)}\n" if placeholder_note(cal) else "")
     return (note + f"image_width: {width}\nimage_height: {height}\ncamera_name: {eye}\n"
             + _matrix("camera_matrix", intrinsics(cal, eye)) + f"distortion_model: {DISTORTION_MODEL}\n"
             + _matrix("distortion_coefficients", cal.D(eye).reshape(1, 5)) + _matrix("rectification_matrix", R)

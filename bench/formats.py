@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from pipeline import calibration as C  # noqa: E402
 from pipeline.formats import colmap, kalibr, kitti, opencv, ros, text  # noqa: E402
 from test_calibration_outputs import LENS, RIG, gt_correspondences, make_cal, true_rectification, true_rig  # noqa: E402
+from test_formats import read_colmap_cameras  # noqa: E402
 
 K, R, T = true_rig(RIG)
 X, UV_L, UV_R = gt_correspondences()
@@ -79,11 +80,7 @@ def kalibr_camchain(cal, tmp: Path) -> dict:
 
 def colmap_files(lens, tmp: Path) -> dict:
     cal = make_cal(distortion=lens)
-    colmap.write_cameras(cal, tmp / "cameras.txt")
-    (tmp / "images.txt").write_text("")
-    (tmp / "points3D.txt").write_text("")
-    model = pycolmap.Reconstruction()
-    model.read_text(str(tmp))
+    model = read_colmap_cameras(cal, tmp)
     posed = pycolmap.read_rig_config(str(colmap.write_rig_config(cal, tmp / "rig.json")))[0].cameras[1].cam_from_rig
     errors = []
     for index, eye in ((1, "left"), (2, "right")):

@@ -456,11 +456,7 @@ class Rectification:
         """The share of the original left image that the rectified pair keeps: of a grid of its pixels, those that
         land inside the rectified left frame where the rectified right view has content too (that pixel of it
         comes from inside the right original). What a stereo matcher of the rectified pair can use."""
-        w, h = self.size
-        step = max(w, h) / samples
-        xs, ys = np.meshgrid(np.arange(step / 2, w, step), np.arange(step / 2, h, step))
-        grid = np.stack([xs.ravel(), ys.ravel()], -1)
-        rect = cv2.undistortPoints(grid[:, None], self.K, self.D1, R=self.R1, P=self.P1)[:, 0]
+        rect = cv2.undistortPoints(_grid(self.size, samples)[:, None], self.K, self.D1, R=self.R1, P=self.P1)[:, 0]
         inside = lambda uv, size: (uv[:, 0] >= 0) & (uv[:, 0] <= size[0] - 1) & (uv[:, 1] >= 0) & (
             uv[:, 1] <= size[1] - 1)
         # the right view at those rectified pixels: its rays (P2's K' inverted, R2 undone) into the right original
@@ -503,6 +499,14 @@ def _chosen_rectification(cal: Calibration) -> Rectification:
     return refitted if refitted is not None and refitted.kept_share() > rect.kept_share() + KEPT_GAIN else rect
 
 
+def _grid(size: tuple, samples: int) -> np.ndarray:
+    """(N,2) pixel centres of a regular grid over an image of `size`, `samples` along its longer side."""
+    w, h = size
+    step = max(w, h) / samples
+    xs, ys = np.meshgrid(np.arange(step / 2, w, step), np.arange(step / 2, h, step))
+    return np.stack([xs.ravel(), ys.ravel()], -1)
+
+
 def _rays(rect: Rectification, eye: str, pixels: np.ndarray) -> np.ndarray:
     """(N,3) rays of an original camera's pixels in its rectified frame (undistorted, rotated by R1 or R2)."""
     K, D, R = (rect.K, rect.D1, rect.R1) if eye == "left" else (rect.K if rect.K2 is None else rect.K2, rect.D2,
@@ -517,9 +521,8 @@ def _refitted(rect: Rectification, samples: int = KEPT_SAMPLES) -> Rectification
     disparity puts both at one pixel), their box fitted to the frame, f' at most stereoRectify's. None where the
     views share nothing in front of both cameras."""
     w, h = rect.size
-    step = max(w, h) / samples
-    xs, ys = np.meshgrid(np.arange(step / 2, w, step), np.arange(step / 2, h, step))
-    left = _rays(rect, "left", np.stack([xs.ravel(), ys.ravel()], -1))
+    grid = _grid(rect.size, samples)
+    left = _rays(rect, "left", grid)
     edge = np.linspace(0.0, 1.0, samples)
     outline = np.concatenate([np.c_[edge * (w - 1), np.zeros(samples)],
                               np.c_[np.full(samples, w - 1.0), edge * (h - 1)],
@@ -531,7 +534,7 @@ def _refitted(rect: Rectification, samples: int = KEPT_SAMPLES) -> Rectification
         return None
     points = left[:, :2] / left[:, 2:]
     both = points[MplPath(right[:, :2] / right[:, 2:]).contains_points(points)]
-    if len(both) < 0.01 * xs.size:
+    if len(both) < 0.01 * len(grid):
         return None
     lo, hi = both.min(0), both.max(0)
     f_old, cx_old, cy_old = rect.P1[0, 0], rect.P1[0, 2], rect.P1[1, 2]

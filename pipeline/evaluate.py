@@ -277,7 +277,8 @@ def selection_text(selection: dict) -> str:
     if not selection["split"]:
         return "the last epoch (no selection split)"
     where = "the val split" if selection["split"] == "val" else "rigs held out of the train split"
-    return f"chosen on {where} ({plural_count(selection['samples'], 'sample')}, {plural_count(selection['rigs'], 'rig')})"
+    return (f"chosen on {where} ({plural_count(selection['samples'], 'sample')}, "
+            f"{plural_count(selection['rigs'], 'rig')})")
 
 
 def format_tables(scores: dict, meta: dict) -> tuple[str, str]:

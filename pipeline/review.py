@@ -219,8 +219,11 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
     n, without_cloud, skipped = 0, 0, []
     with progress_bar(total=len(rows), desc="review", unit="sample", enabled=progress) as bar, \
             contextlib.ExitStack() as closing:   # the writers are closed whatever ends the loop
-        # committed only when the pass ends well: a stopped or failed review leaves no partial file under its name
-        closing.push(lambda exc_type, exc, tb: [w.close(commit=exc_type is None) for w in writers] and None)
+        def close(exc_type, exc, tb) -> None:
+            # committed only when the pass ends well: a stopped or failed review leaves no partial file there
+            for w in writers:
+                w.close(commit=exc_type is None)
+        closing.push(close)
         for sample in samples:
             bar.update(1)
             if "skipped" in sample:   # reported, and the others go on

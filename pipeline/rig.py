@@ -55,7 +55,8 @@ DEFAULTS = {
     "workers": 2,               # processes that fit the motion pairs side by side (1: this one alone); the result
                                 # is the same for any number: each pair is its own problem
 }
-MIN_PARALLEL_PAIRS = 8   # fewer motion pairs are fitted here: a worker's start (importing torch) costs ~3 s
+MIN_PARALLEL_PAIRS = 8   # fewer motion pairs are fitted here: each takes ~0.5 s, and the pool's forks and the
+                         # pickled fits cost about as much as a couple of them
 MOTION_MODES = ("auto", "off")
 STILL_PX = 0.5     # a match that moved less than this (px) between a camera's frames: the scene and camera still there
 REPEAT_PX = 1.0    # matches of two frames whose four coordinates agree to this (px) are one scene point seen twice

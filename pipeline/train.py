@@ -332,7 +332,8 @@ class Selection:
         if not self.split:
             return "no selection split: best.pt is the last epoch"
         where = "the val split" if self.split == "val" else "rigs carved out of the train split"
-        return f"best.pt chosen on {where} ({plural_count(self.samples, 'sample')}, {plural_count(self.rigs, 'rig')}), never on test"
+        return (f"best.pt chosen on {where} ({plural_count(self.samples, 'sample')}, "
+                f"{plural_count(self.rigs, 'rig')}), never on test")
 
     def record(self) -> dict:
         return {"split": self.split, "samples": self.samples, "rigs": self.rigs,
@@ -528,9 +529,10 @@ def train_one_epoch(run: Run, epoch: int, progress: bool) -> dict:
                 if config["augment"]:
                     batch["left"], batch["right"] = augment_pair(batch["left"], batch["right"])
                 losses, metrics = run.ddp(batch, run.amp)
-                check_finite(losses["total"].mean(), epoch, bar.n + 1, run)
+                loss = losses["total"].mean()
+                check_finite(loss, epoch, bar.n + 1, run)   # a sync, as accumulate's float() already is
                 run.optimizer.zero_grad(set_to_none=True)
-                losses["total"].mean().backward()
+                loss.backward()
                 run.optimizer.step()
                 count += accumulate(sums, losses, metrics)
             bar.update(1)
@@ -790,8 +792,8 @@ def main(argv: list[str] | None = None) -> int:
         if summary["sigma_calibration"]:
             cal = summary["sigma_calibration"]
             factors = ", ".join(f"{p} {f:.2f}" for p, f in cal["factors"].items())
-            print(f"σ rescaled on the {cal['split']} split ({plural_count(cal['samples'], 'sample')}) so that 68 % intervals hold "
-                  f"68 %: {factors}")
+            print(f"σ rescaled on the {cal['split']} split ({plural_count(cal['samples'], 'sample')}) so that "
+                  f"68 % intervals hold 68 %: {factors}")
     return 0
 
 

@@ -68,15 +68,22 @@ def test_kalibr_camchain_maps_the_left_frame_into_the_right_camera(tmp_path):
         kalibr.camchain_yaml(make_cal(distortion={**LENS, "left": [-0.1, 0.01, 0.0, 0.0, 0.002]}))
 
 
+def read_colmap_cameras(cal, folder):
+    """pycolmap's Reconstruction of the cameras.txt written for cal into folder (with empty images and points)."""
+    import pycolmap
+    colmap.write_cameras(cal, folder / "cameras.txt")
+    (folder / "images.txt").write_text("")
+    (folder / "points3D.txt").write_text("")
+    model = pycolmap.Reconstruction()
+    model.read_text(str(folder))
+    return model
+
+
 @pytest.mark.parametrize("lens", [None, LENS], ids=["pinhole", "opencv"])
 def test_colmap_cameras_and_rig_read_by_pycolmap_project_as_opencv(lens, tmp_path):
     pycolmap = pytest.importorskip("pycolmap")
     cal = make_cal(distortion=lens)
-    colmap.write_cameras(cal, tmp_path / "cameras.txt")
-    (tmp_path / "images.txt").write_text("")
-    (tmp_path / "points3D.txt").write_text("")
-    model = pycolmap.Reconstruction()
-    model.read_text(str(tmp_path))
+    model = read_colmap_cameras(cal, tmp_path)
     cameras = {camera_id: model.cameras[camera_id] for camera_id in (1, 2)}
     assert cameras[1].model.name == ("PINHOLE" if lens is None else "OPENCV")
     assert (cameras[1].width, cameras[1].height) == SIZE

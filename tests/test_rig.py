@@ -129,9 +129,11 @@ def test_motion_pairs_fitted_in_worker_processes_give_the_same_f():
     pairs = [motion_matches(s) for s in range(3)]
     alone = solver.focal_from_motion(pairs, None, *SIZE)
     with rig._pool(2) as pool:
-        pooled = solver.focal_from_motion(pairs, None, *SIZE, map_=pool.map)
+        mapped = []   # the fits and both grids' profiles go through the pool
+        pooled = solver.focal_from_motion(pairs, None, *SIZE,
+                                          map_=lambda f, items: mapped.append(len(items)) or pool.map(f, items))
         workers = [p.pid for p in pool._pool]
-    assert pooled == alone and len(workers) == 2
+    assert pooled == alone and len(workers) == 2 and mapped == [3, 3, 3]
     deadline = time.time() + 10                          # the pool's workers go with it
     while any(_alive(pid) for pid in workers) and time.time() < deadline:
         time.sleep(0.05)

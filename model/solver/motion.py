@@ -39,17 +39,17 @@ def focal_from_motion(pairs: list, prior: dict | None, width: int, height: int, 
     its own problem, and the results are the same in any order)."""
     config = make_config({**(config or {}), "right_of_left": False, "per_camera_focal": False})   # one camera
     prior = merge_prior({**(prior or {}), **MOTION_PRIOR}, width, height)
-    with _one_thread():
-        fits = [f for f in map_(partial(_motion_fit, prior=prior, config=config), pairs) if f is not None]
-        if not fits:
-            return {"pairs": 0}
-        lo, hi = prior.get("fx_band") or (math.log(prior["fx"][0]) - 3 * prior["fx"][1] / prior["fx"][0],
-                                          math.log(prior["fx"][0]) + 3 * prior["fx"][1] / prior["fx"][0])
-        coarse = np.arange(lo, hi + 1e-9, 0.2)
-        f_prior, each = _profiles(fits, prior, coarse, config, map_)
-        centre = coarse[int(np.argmin(f_prior + each.sum(0)))]
-        fine = centre + np.arange(-0.24, 0.24 + 1e-9, 0.04)
-        f_prior, each = _profiles(fits, prior, fine, config, map_)
+    # each pair's fit and profile runs on one thread itself (_motion_fit, _fit_profile), here or in a worker
+    fits = [f for f in map_(partial(_motion_fit, prior=prior, config=config), pairs) if f is not None]
+    if not fits:
+        return {"pairs": 0}
+    lo, hi = prior.get("fx_band") or (math.log(prior["fx"][0]) - 3 * prior["fx"][1] / prior["fx"][0],
+                                      math.log(prior["fx"][0]) + 3 * prior["fx"][1] / prior["fx"][0])
+    coarse = np.arange(lo, hi + 1e-9, 0.2)
+    f_prior, each = _profiles(fits, prior, coarse, config, map_)
+    centre = coarse[int(np.argmin(f_prior + each.sum(0)))]
+    fine = centre + np.arange(-0.24, 0.24 + 1e-9, 0.04)
+    f_prior, each = _profiles(fits, prior, fine, config, map_)
     total = f_prior + each.sum(0)
     best = int(np.argmin(total))
     delta = total - total[best]

@@ -45,8 +45,9 @@ def direction_sigma_deg(cal: Calibration) -> float | None:
     return math.degrees(math.sqrt(across) / np.linalg.norm(t))
 
 
-def _flags(cal: Calibration) -> list[str]:
-    return [f"{k}: {FLAG_WORDS.get(k, k)}" for k, v in cal.flags.items() if v and k not in QUIET_FLAGS]
+def _raised(cal: Calibration) -> list[str]:
+    """The flags set on the calibration that the block and the table name (QUIET_FLAGS left out)."""
+    return [k for k, v in cal.flags.items() if v and k not in QUIET_FLAGS]
 
 
 def result_block(cal: Calibration, name: str, out: Path, files: int | None = None) -> str:
@@ -65,7 +66,7 @@ def result_block(cal: Calibration, name: str, out: Path, files: int | None = Non
     baseline = (f"b {p['b']:.4g} m: a placeholder, give --baseline M" if cal.flags.get("b_placeholder")
                 else f"b {p['b']:.4g} m (fixed)" if source("b") == "fixed"
                 else f"b {p['b']:.4g} +- {s['b']:.2g} m ({source('b') or 'prior'})")
-    flags = _flags(cal)
+    flags = [f"{k}: {FLAG_WORDS.get(k, k)}" for k in _raised(cal)]
     lens = "none fitted" if cal.distortion is None else ", ".join(
         f"{eye} k1 {cal.distortion[eye][0]:+.3f} k2 {cal.distortion[eye][1]:+.3f}" for eye in ("left", "right"))
     lines = [f"{name}: {cal.model} model, {fit}",
@@ -97,7 +98,7 @@ def summary_table(rows: list[tuple[str, Calibration]], rejects: list[dict]) -> s
     header = f"{'pair':<28} {'model':<8} {'fx [px]':>16} {'pitch':>8} {'yaw':>8} {'roll':>8}  flags"
     lines = [header, "-" * len(header)]
     for name, cal in rows:
-        flags = ",".join(k for k, v in cal.flags.items() if v and k not in QUIET_FLAGS) or "-"
+        flags = ",".join(_raised(cal)) or "-"
         lines.append(f"{name[:28]:<28} {cal.model:<8} {cal.params['fx']:>8.1f} +- {cal.sigma['fx']:<5.1f} "
                      f"{math.degrees(cal.params['pitch']):>+8.3f} {math.degrees(cal.yaw):>+8.3f} "
                      f"{math.degrees(cal.roll):>+8.3f}  {flags}")

@@ -161,7 +161,8 @@ def synth_rig(args: argparse.Namespace) -> int:
                     bar.update(args.frames)
     except ValueError as err:   # a later rig's draw that the ranges cannot satisfy
         return report_error("synth", err)
-    print(f"wrote {plural_count(args.rigs, 'rig')} x {plural_count(args.frames, 'frame')} ({args.preset}) to {args.out}")
+    print(f"wrote {plural_count(args.rigs, 'rig')} x {plural_count(args.frames, 'frame')} ({args.preset}) to "
+          f"{args.out}")
     return 0
 
 
@@ -231,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
                 stems += daimler.write_daimler_frame(args.out, i, args.frames, args.seed, args.width, args.height,
                                                      args.split, args.no_right, args.towns, args.supersample)
                 bar.update(1)
-        print(f"wrote {plural_count(len(stems), 'frame')} ({'left only' if args.no_right else 'left and right'}) to {args.out}")
+        print(f"wrote {plural_count(len(stems), 'frame')} "
+              f"({'left only' if args.no_right else 'left and right'}) to {args.out}")
         return 0
     if args.episodes < 1 or args.frames < 1 or args.size < 8:
         print("pipeline synth: --episodes and --frames must be >= 1 and --size >= 8", file=sys.stderr)

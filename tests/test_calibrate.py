@@ -113,6 +113,24 @@ def test_middlebury_rectified_pair_reports_f_unobservable(tmp_path):
     assert t[1] < 0
 
 
+@pytest.mark.parametrize("shift", [12, 40])
+def test_a_left_image_shifted_sideways_leaves_f_unobservable(tmp_path, shift):
+    """The right image = the left moved sideways (an ideal rectified pair of a plane): a rotation of a lens longer
+    than any fits it ever better as f grows. On main the fit stopped at the band's wall, 3939 +- 148 px for a
+    700 px image, source geometry+prior and no flag; f must be the prior's and said to be."""
+    skimage = pytest.importorskip("skimage.data")
+    left = cv2.cvtColor(skimage.stereo_motorcycle()[0], cv2.COLOR_RGB2BGR)
+    right = cv2.warpAffine(left, np.float32([[1, 0, -shift], [0, 1, 0]]), left.shape[1::-1],
+                           borderMode=cv2.BORDER_REFLECT)
+    for name, image in (("left.png", left[:, 20:-20]), ("right.png", right[:, 20:-20])):
+        cv2.imwrite(str(tmp_path / name), image)
+    result = run_cli(str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--out", str(tmp_path / "out"),
+                     "--quiet")
+    assert result.returncode == 0, result.stderr
+    cal = json.loads((tmp_path / "out" / "calibration.json").read_text())
+    assert cal["flags"]["f_unobservable"] and cal["parameters"]["fx"]["source"] == "prior", cal["parameters"]["fx"]
+
+
 def test_bad_pairs_are_rejects_and_the_good_one_is_kept(rendered, tmp_path):
     good = sorted(rendered.glob("*/episode_*"))[0]
     image = cv2.imread(str(good / "LeftRGB_000000.png"))

@@ -247,9 +247,9 @@ def test_gric_prefers_the_simpler_model_when_both_fit():
 
 def test_bad_settings_and_priors_are_named():
     matches = synthetic_matches(n=40)
-    with pytest.raises(ValueError, match=r"unknown solver key\(s\) 'los' \(did you mean 'loss'\?\)"):
+    with pytest.raises(ValueError, match=r"unknown \[solver\] key\(s\) 'los' \(did you mean 'loss'\?\)"):
         solver.solve(matches, config={"los": "huber"})
-    with pytest.raises(ValueError, match="unknown solver loss 'l1'"):
+    with pytest.raises(ValueError, match=r"\[solver\] loss: must be one of cauchy, huber, got 'l1'"):
         solver.solve(matches, config={"loss": "l1"})
     with pytest.raises(ValueError, match=r"unknown prior key\(s\) 'focal'"):
         solver.solve(matches, prior={"focal": (200.0, 20.0)})
@@ -257,7 +257,7 @@ def test_bad_settings_and_priors_are_named():
         solver.solve(matches, prior={"fx": (200.0, 0.0)})
     with pytest.raises(ValueError, match="reference_pixels must be finite"):
         solver.solve(matches, reference_pixels=[[np.nan, 3.0]])
-    with pytest.raises(ValueError, match=r"unknown matching key\(s\) 'ratio_test'"):
+    with pytest.raises(ValueError, match=r"unknown \[matching\] key\(s\) 'ratio_test'"):
         matching.make_config({"ratio_test": 0.7})
 
 
@@ -476,7 +476,7 @@ def test_spatial_blocks_are_the_quadrants_at_the_medians():
     assert sorted(np.concatenate(blocks).tolist()) == list(range(len(x))) and {len(b) for b in blocks} == {80}
     assert sorted(sorted(b.tolist()) for b in blocks) == sorted(sorted(np.flatnonzero(q).tolist()) for q in _quadrants(x))
     assert len(solver._spatial_blocks(x, 8)) == 8 and len(solver._spatial_blocks(x, 1)) == 1
-    with pytest.raises(ValueError, match="jackknife_blocks must be 0, 1 or a power of two, not 3"):
+    with pytest.raises(ValueError, match="jackknife_blocks: must be 0, 1 or a power of two, got 3"):
         solver.make_config({"jackknife_blocks": 3})
 
 
@@ -625,8 +625,10 @@ def test_descriptor_matches_are_opencvs_brute_force_ones(monkeypatch):
 def test_each_camera_its_own_focal_length():
     """A nearly parallel rig whose right camera's f is 3 % longer: per_camera_focal fits the ratio within 2 sigma
     of 1.03 (measured 1.0302 +- 0.0011) and f within 2 sigma of the truth; one f for both cameras (the default)
-    misfits the vertical disparity's gradient and takes f far off (measured 1222 px for 220). Twin cameras get a
-    ratio of 1 within its sigma; a stated ratio (--focal-ratio) turns it on by itself."""
+    misfits the vertical disparity's gradient and takes f beyond the generic band's top (1222 px for 220, the band
+    ends at 1215), where the matches' cost is still falling: flagged f_unobservable, f the prior's, not a
+    measurement. Twin cameras get a ratio of 1 within its sigma; a stated ratio (--focal-ratio) turns it on by
+    itself."""
     rig = dict(n=400, noise=0.3, seed=2, pitch=0.01, roll=0.005, yaw=0.01, t=(0.01, -0.3, 0.01))
     per_camera = {"per_camera_focal": True, "focal_ratio_sigma": 0.1}
     r = solver.solve(synthetic_matches(ratio=1.03, **rig), config=per_camera)
@@ -635,7 +637,7 @@ def test_each_camera_its_own_focal_length():
     assert abs(r.params["fx"] - 220.0) < 2 * r.sigma["fx"]
     assert right["fx"] == pytest.approx(right["ratio"] * r.params["fx"]) and right["sigma_fx"] > 0
     shared = solver.solve(synthetic_matches(ratio=1.03, **rig))   # the default: one f
-    assert shared.right_focal is None and abs(shared.params["fx"] / 220.0 - 1) > 1.0
+    assert shared.right_focal is None and shared.flags["f_unobservable"] and shared.sources["fx"] == "prior"
     twin = solver.solve(synthetic_matches(**rig), config=per_camera).right_focal
     assert abs(twin["ratio"] - 1.0) < 2 * twin["sigma_ratio"]
     stated = solver.solve(synthetic_matches(ratio=1.03, **rig), {"focal_ratio": (1.03, 1e-4)}).right_focal

@@ -82,7 +82,8 @@ def _profile_outputs(state: dict, b: float) -> np.ndarray:
 
 def _profile(fit: dict, prior: dict, config: dict, F: np.ndarray | None = None) -> dict | None:
     """The focal profile around a fit: {"offsets", "delta" (cost above the fit's), "interval" (lo, hi) of log f
-    offsets, "closed" (both sides), "slope" (12,): how each output moves per unit of log f across the interval,
+    offsets, "closed" (both sides), "data_interval" (lo, hi) and "data_open" (lo, hi): the same of the matches'
+    own cost (f's prior taken out) at f_unobservable_delta, "slope" (12,): how each output moves per unit of log f across the interval,
     "better": the profile's state where it beat the fit by more than 1 (a lower basin), else None}."""
     steps = np.asarray(config["profile_offsets"], np.float64)
     if len(steps) == 0:
@@ -115,10 +116,11 @@ def _profile(fit: dict, prior: dict, config: dict, F: np.ndarray | None = None) 
     f_prior = _focal_prior_cost(states["log_f"], prior).numpy()
     data_delta = delta - (f_prior - f_prior[centre])   # what the matches alone say (f's prior taken out)
     level = config["f_unobservable_delta"]
-    data_interval = (_crossing(offsets, data_delta, centre, -1, level)[0],
-                     _crossing(offsets, data_delta, centre, +1, level)[0])
+    (data_lo, data_closed_lo), (data_hi, data_closed_hi) = (_crossing(offsets, data_delta, centre, step, level)
+                                                            for step in (-1, +1))
     return {"offsets": offsets, "delta": delta, "interval": (lo, hi), "closed": closed_lo and closed_hi,
-            "slope": slope, "better": better, "data_interval": data_interval}
+            "slope": slope, "better": better, "data_interval": (data_lo, data_hi),
+            "data_open": (not data_closed_lo, not data_closed_hi)}
 
 
 def _thinned(fit: dict, most: int) -> dict:

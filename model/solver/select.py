@@ -327,11 +327,15 @@ def _band_unobservable(fit: dict, profile: dict | None, prior: dict, config: dic
     """Under a flat prior on f: the matches' own interval (the profile without f's prior, cost within
     f_unobservable_delta), within the band, spans at least f_unobservable_ratio of the band's 68 % (the data cannot
     exclude most focal lengths a lens could have; with the prior in, a fit that the noise took to a wall would
-    look bounded by the wall)."""
+    look bounded by the wall). Also where the fit's f lies beyond the band's top and the matches' own cost stays
+    that low up to the profile's end: they prefer f -> infinity (an image shifted sideways, a rectified pair,
+    fitted as a rotation of a lens longer than any in the band) and the fit's f is where the wall stopped it."""
     if profile is None or "fx_band" not in prior:
         return False
     log_f = float(fit["state"]["log_f"][0])
     lo, hi = prior["fx_band"]
+    if log_f > hi and profile["data_open"][1]:
+        return True
     width = min(log_f + profile["data_interval"][1], hi) - max(log_f + profile["data_interval"][0], lo)
     return bool(width >= config["f_unobservable_ratio"] * BAND_SHARE_68 * (hi - lo))
 

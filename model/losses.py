@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from model import camera
-from model.config import check_keys
+from model.config import merge_settings
 from model.parameters import PARAMS
 from model.uncertainty import STD_PER_SCALE, half_width, laplace_nll
 
@@ -38,6 +38,7 @@ LOSS_DEFAULTS = {
 }
 LOSSES = ("baseline", "cpl", "ugcl-vp", "ugcl-vp-wc", "ugcl-vp-wc-r")
 WEIGHTINGS = ("sigmoid", "uncertainty", "fixed")
+LOSS_LIMITS = {"loss": LOSSES, "weighting": WEIGHTINGS, "dense_points": "[0, inf)", "sigma_weight": "[0, inf)"}
 INDEX = {p: i for i, p in enumerate(PARAMS)}
 # What the unit vanishing points (columns 1-3 of P = K R) depend on for a pitch-only camera. Not fx: it only
 # scales V_y = (-fx, 0, 0), a point at infinity along u, whose unit vector is (-1, 0, 0) for every fx (the
@@ -219,15 +220,7 @@ class CalibrationLoss(nn.Module):
 
 
 def loss_config(overrides: dict) -> dict:
-    check_keys(overrides, LOSS_DEFAULTS, "loss config")
-    config = {**LOSS_DEFAULTS, **overrides}
-    if config["loss"] not in LOSSES:
-        raise ValueError(f"unknown loss {config['loss']!r}; choose from {LOSSES}")
-    if config["weighting"] not in WEIGHTINGS:
-        raise ValueError(f"unknown weighting {config['weighting']!r}; choose from {WEIGHTINGS}")
-    if not (isinstance(config["sigma_weight"], (int, float)) and config["sigma_weight"] >= 0):
-        raise ValueError(f"sigma_weight must be a number >= 0, got {config['sigma_weight']!r}")
-    return config
+    return merge_settings(LOSS_DEFAULTS, overrides, LOSS_LIMITS, "loss config")
 
 
 def build_loss(config: dict, scaler: nn.Module, stats: dict) -> CalibrationLoss:

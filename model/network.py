@@ -19,7 +19,7 @@ from torch import nn
 
 from model import camera
 from model.backbones import BACKBONES, build_backbone, conv_bn
-from model.config import check_keys
+from model.config import merge_settings
 from model.parallax import ParallaxBranch, grey
 from model.parameters import PARAMS
 from model.sweep import RotationSweep
@@ -54,6 +54,8 @@ FUSIONS = ("late", "parallax")
 FROM_TOWERS = ("fx", "fy", "px", "py", "d", "pitch")
 FROM_PARALLAX = ("b", "tx", "ty", "tz")
 MODELS = ("ugcl", "deepfocal", "deephomo")
+MODEL_LIMITS = {"model": MODELS, "backbone": BACKBONES, "fusion": ("auto", *FUSIONS), "head_hidden": "[1, 100000]",
+                "derotate": ("auto", True, False), "sweep": ("auto", True, False)}
 
 
 class ParamScaler(nn.Module):
@@ -319,20 +321,11 @@ def load_weights(model: CalibrationModel, state: dict, source) -> None:
 
 
 def model_config(overrides: dict) -> dict:
-    check_keys(overrides, MODEL_DEFAULTS, "model config")
-    config = {**MODEL_DEFAULTS, **overrides}
-    if config["model"] not in MODELS:
-        raise ValueError(f"unknown model {config['model']!r}; choose from {MODELS}")
+    config = merge_settings(MODEL_DEFAULTS, overrides, MODEL_LIMITS, "model config")
     if config["fusion"] == "auto":
         config["fusion"] = "parallax" if config["model"] == "ugcl" else "late"
-    if config["fusion"] not in FUSIONS:
-        raise ValueError(f"unknown fusion {config['fusion']!r}; choose from {FUSIONS}")
     if config["fusion"] != "late" and config["model"] != "ugcl":
         raise ValueError(f"fusion {config['fusion']!r} is for the two-tower ugcl model, not {config['model']!r}")
-    if config["derotate"] not in ("auto", True, False):
-        raise ValueError(f"derotate must be auto, true or false, got {config['derotate']!r}")
-    if config["sweep"] not in ("auto", True, False):
-        raise ValueError(f"sweep must be auto, true or false, got {config['sweep']!r}")
     if config["sweep"] == "auto":
         config["sweep"] = config["model"] == "ugcl" and config["derotate"] is True
     if config["sweep"] and config["model"] != "ugcl":
@@ -342,8 +335,6 @@ def model_config(overrides: dict) -> dict:
         raise ValueError(f"sweep_alone must be a list of distinct parameters of {FROM_TOWERS}, got {alone!r}")
     if alone and not config["sweep"]:
         raise ValueError(f"sweep_alone {alone} needs the sweep (sweep is {config['sweep']!r})")
-    if config["backbone"] not in BACKBONES:
-        raise ValueError(f"unknown backbone {config['backbone']!r}; choose from {BACKBONES}")
     return config
 
 

@@ -31,7 +31,7 @@ from torch import nn
 
 from model import camera
 from model.backbones import conv_bn
-from model.config import check_keys
+from model.config import merge_settings
 from model.parallax import grey, local_mean
 
 # Defaults of RotationSweep; one comment per key.
@@ -45,6 +45,8 @@ SWEEP_DEFAULTS = {
     "cells": 2,                      # the score is kept per cell of a cells x cells grid over the left image
     "width": 32,                     # channels of the first conv over the score volume
 }
+SWEEP_LIMITS = {"work_size": "[4, 1024]", "focal_range": "(0, inf)", "focal_steps": "[1, 1000]",
+                "pitch_range_deg": "(-90, 90)", "pitch_steps": "[1, 1000]", "cells": "[1, 64]", "width": "[1, 4096]"}
 
 
 def sweep_homographies(size: int, focal: torch.Tensor, pitch: torch.Tensor) -> torch.Tensor:
@@ -108,8 +110,7 @@ class RotationSweep(nn.Module):
 
     def __init__(self, **settings):
         super().__init__()
-        check_keys(settings, SWEEP_DEFAULTS, "sweep")
-        s = {**SWEEP_DEFAULTS, **settings}
+        s = merge_settings(SWEEP_DEFAULTS, settings, SWEEP_LIMITS, "sweep")
         self.size, self.cells = s["work_size"], s["cells"]
         lo, hi = s["focal_range"]
         ratios = torch.logspace(math.log10(lo), math.log10(hi), s["focal_steps"], dtype=torch.float64)

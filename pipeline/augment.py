@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from model.config import check_keys
+from model.config import merge_settings
 
 # Defaults of augment_pair; one comment per key. Unknown keys are errors. (lo, hi): uniform ranges.
 AUGMENT_DEFAULTS = {
@@ -24,6 +24,9 @@ AUGMENT_DEFAULTS = {
     "blur": 0.3,                   # probability of a blur of each image (a mix with its 3x3 Gaussian blur)
     "noise": (0.0, 0.02),          # std of Gaussian noise per image, images in [0, 1]
 }
+AUGMENT_LIMITS = {"gain": "(0, inf)", "gain_image": "(0, inf)", "gamma": "(0, inf)", "contrast": "[0, inf)",
+                  "colour": "(0, inf)", "colour_image": "(0, inf)", "channel_shuffle": "[0, 1]", "grey": "[0, 1]",
+                  "blur": "[0, 1]", "noise": "[0, inf)"}
 
 
 def _uniform(shape, bounds, like):
@@ -46,8 +49,7 @@ def augment_pair(left: torch.Tensor, right: torch.Tensor, settings: dict | None 
     """
     if left.shape != right.shape or left.dim() != 4 or left.shape[1] != 3:
         raise ValueError(f"expected two equal (B,3,H,W) batches, got {tuple(left.shape)} and {tuple(right.shape)}")
-    check_keys(settings or {}, AUGMENT_DEFAULTS, "augment")
-    s = {**AUGMENT_DEFAULTS, **(settings or {})}
+    s = merge_settings(AUGMENT_DEFAULTS, settings, AUGMENT_LIMITS, "augment")
     b = len(left)
     pair = {"gain": _uniform((b, 1, 1, 1), s["gain"], left), "gamma": _uniform((b, 1, 1, 1), s["gamma"], left),
             "contrast": _uniform((b, 1, 1, 1), s["contrast"], left),

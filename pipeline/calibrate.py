@@ -40,7 +40,6 @@ import json
 import math
 import re
 import sys
-import tomllib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +50,7 @@ import torch
 from tqdm import tqdm
 
 from model import camera, solver
-from model.config import check_keys
+from model.config import merge_settings, read_toml
 from model.parameters import PARAMS
 from pipeline import matching, rig
 from pipeline.formats import text
@@ -79,6 +78,7 @@ DEFAULTS = {
     "rig": {},                                        # overrides of pipeline/rig.py's DEFAULTS (rig mode)
     "max_video_frames": 600,                          # rig mode: frames read at most from two videos
 }
+LIMITS = {"reference_pixels": "[0, 1]", "min_contrast": "[0, 255]", "max_video_frames": "[1, inf)"}
 
 
 class CalibrateError(Exception):
@@ -511,8 +511,12 @@ def rig_frames(args, config: dict) -> list:
 # --- the command ------------------------------------------------------------------------------------------------
 
 def make_config(overrides: dict) -> dict:
-    check_keys(overrides, DEFAULTS, "calibrate config", CalibrateError)
-    config = json.loads(json.dumps({**DEFAULTS, **overrides}))
+    """DEFAULTS updated by overrides (a --config's tables); the [matching], [solver] and [rig] tables are checked
+    by their own make_config. A CalibrateError names the table, the key and the reason."""
+    config = json.loads(json.dumps(merge_settings(DEFAULTS, overrides, LIMITS, "", CalibrateError)))
+    refs = config["reference_pixels"]
+    if not refs or not all(isinstance(p, list) and len(p) == 2 for p in refs):
+        raise CalibrateError(f"reference_pixels: must be a list of (u, v) fractions, got {refs!r}")
     try:
         matching.make_config(config["matching"])
         solver.make_config(config["solver"])
@@ -520,6 +524,17 @@ def make_config(overrides: dict) -> dict:
     except ValueError as err:
         raise CalibrateError(str(err)) from err
     return config
+
+
+def _config(path: Path | None) -> dict:
+    """The settings of --config (its file named in any error), or the defaults."""
+    if path is None:
+        return make_config({})
+    overrides = read_toml(path)   # its errors name the file
+    try:
+        return make_config(overrides)
+    except CalibrateError as err:
+        raise CalibrateError(f"{path}: {err}") from None
 
 
 def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, progress: bool = True,
@@ -594,8 +609,7 @@ def build_parser():
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        overrides = tomllib.loads(args.config.read_text()) if args.config else {}
-        config = make_config(overrides)
+        config = _config(args.config)
         rig_mode = any((args.rig, args.left, args.right, args.left_video, args.right_video))
         if sum((bool(args.shards), bool(args.inputs), rig_mode)) != 1:
             raise CalibrateError("give LEFT RIGHT, a FOLDER, --shards, or a rig (--rig, --left/--right, "

@@ -34,6 +34,7 @@ import numpy as np
 from matplotlib.path import Path as MplPath
 
 from model import camera
+from model.config import merge_settings
 from model.parameters import PARAMS, UNITS
 from pipeline.shards.writer import write_atomic
 from pipeline.transforms import block_matching_disparity, stereo_rectify
@@ -67,6 +68,9 @@ CLOUD_DEFAULTS = {
     "texture_window": 7,                # px, the window of that standard deviation
     "max_points": 1_000_000,            # a regular subsample beyond this, so the viewers' files stay small
 }
+CLOUD_LIMITS = {"sgbm": None,   # a table of its own: transforms.SGBM_LIMITS
+                "min_disparity_px": "[0, inf)", "min_texture": "[0, inf)", "texture_window": "[1, 101]",
+                "max_points": "[1, inf)"}
 KEPT_GAIN = 0.05          # share of the image the refitted rectified camera must keep beyond stereoRectify's
 KEPT_WARN = 0.5           # a rectified pair that keeps less of the image than this is warned about
 FRONT = 0.1               # least z of a unit-depth ray (cos of ~84 deg) that a rectified pinhole camera can frame
@@ -626,10 +630,7 @@ def rectified_cloud(left_rect: np.ndarray, right_rect: np.ndarray, rect: Rectifi
     CLOUD_DEFAULTS["sgbm"]) on the left rectified view, cv2.reprojectImageTo3D with Q, moved into W
     (camera.rectified_points_to_world). Returns (points (N,3) float32 in W, colors (N,3) uint8 RGB of the left
     rectified view); empty for a vertical rig (rows are not aligned) or when nothing matches."""
-    unknown = sorted(set(settings or {}) - set(CLOUD_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown cloud setting(s) {unknown}; known: {sorted(CLOUD_DEFAULTS)}")
-    s = {**CLOUD_DEFAULTS, **(settings or {})}
+    s = merge_settings(CLOUD_DEFAULTS, settings, CLOUD_LIMITS, "cloud")
     empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
     if not rect.horizontal:
         return empty

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import math
 import os
 import signal
 import sys
 
+from model.config import value_error
 from pipeline import __version__
 
 # command -> (module with main(argv), one-line help)
@@ -47,24 +47,33 @@ def report_error(command: str, err: object) -> int:
     return 2
 
 
-def _bounded(kind, low, inclusive: bool, words: str):
-    """An argparse type: `kind` values >= low (inclusive) or > low; a clear error naming the option otherwise."""
+def number_type(default: int | float, interval: str):
+    """An argparse type: an integer (int default) or a number (float default) in `interval` ("[1, inf)"), checked
+    as a config key is (model/config.py's value_error); argparse's error names the option."""
+    kind = int if isinstance(default, int) else float
+
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {words}") from None
-        if not math.isfinite(value) or not (value >= low if inclusive else value > low):
-            raise argparse.ArgumentTypeError(f"{text!r} is not {words}")
+            value = text
+        reason = value_error(value, default, interval)
+        if reason:
+            raise argparse.ArgumentTypeError(f"{reason}, got {text!r}")
         return value
-    parse.__name__ = words   # argparse names the type in its message
+    parse.__name__ = "an integer" if kind is int else "a number"   # argparse names the type in some messages
     return parse
 
 
-positive_int = _bounded(int, 1, True, "an integer >= 1")
-non_negative_int = _bounded(int, 0, True, "an integer >= 0")
-positive_float = _bounded(float, 0.0, False, "a number > 0")
-non_negative_float = _bounded(float, 0.0, True, "a number >= 0")
+def setting_type(defaults: dict, limits: dict, key: str):
+    """The argparse type of the option that sets config key `key`: its default's kind within its LIMITS."""
+    return number_type(defaults[key], limits[key])
+
+
+positive_int = number_type(1, "[1, inf)")
+non_negative_int = number_type(0, "[0, inf)")
+positive_float = number_type(1.0, "(0, inf)")
+non_negative_float = number_type(0.0, "[0, inf)")
 
 
 def usage() -> str:

@@ -28,18 +28,18 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from model.config import merge_settings
 from model.parameters import DISPLAY_UNITS, to_display
 from pipeline import calibrate, evaluate, ingest, review, train
 from pipeline.sources import cvgl as cvgl_source
-from pipeline.cli import command_parser, report_error
+from pipeline.cli import command_parser, positive_int, report_error
 from pipeline.progress import plural_count
 from pipeline.recipe import merge_recipe
-from pipeline.synth.cli import check_share, synth_cvgl
+from pipeline.synth.cli import synth_cvgl
 
 # The default recipe, equal to manifests/demo.toml; one comment per key there.
 DEMO_DEFAULTS = {
@@ -51,21 +51,24 @@ DEMO_DEFAULTS = {
               "augment": True},
     "calibrate": {"pairs": 2, "size": 320, "seed": 1_000_000},
 }
+# the intervals of the [synth] and [calibrate] settings ([ingest] and [train]: their make_config's)
+DEMO_LIMITS = {"synth": {"episodes": "[1, inf)", "frames": "[1, inf)", "size": "[8, 16384]", "seed": "[0, inf)",
+                         "supersample": "[1, 8]", "randomise": "[0, 1]"},
+               "calibrate": {"pairs": "[1, inf)", "size": "[64, 16384]", "seed": "[0, inf)"}}
 
 
 def load_recipe(path: Path | None) -> dict:
-    recipe = copy.deepcopy(DEMO_DEFAULTS) if path is None else merge_recipe(DEMO_DEFAULTS, path, ("ingest", "train"))
-    pairs, size = recipe["calibrate"]["pairs"], recipe["calibrate"]["size"]
-    if not (isinstance(pairs, int) and pairs >= 1 and isinstance(size, int) and size >= 64):
-        raise ValueError(f"{path}: [calibrate] pairs must be an integer >= 1 and size one >= 64 px, got {pairs!r}, "
-                         f"{size!r}")
-    share = recipe["synth"]["randomise"]
+    """The demo's recipe: DEMO_DEFAULTS, merged with the TOML at path (when given); errors name the file."""
+    if path is None:
+        return copy.deepcopy(DEMO_DEFAULTS)
+    recipe = merge_recipe(DEMO_DEFAULTS, path, ("ingest", "train"))
     try:
-        check_share(share)
-    except ValueError:
-        raise ValueError(f"{path}: [synth] randomise must be a share in [0, 1], got {share!r}") from None
-    ingest.make_config(recipe["ingest"])  # unknown ingest and train keys are errors too
-    train.make_config({**recipe["train"], "shards": "-", "out": "-"})
+        for section, limits in DEMO_LIMITS.items():
+            merge_settings(DEMO_DEFAULTS[section], recipe[section], limits, f"[{section}]")
+        ingest.make_config(recipe["ingest"])  # unknown ingest and train keys are errors too
+        train.make_config({**recipe["train"], "shards": "-", "out": "-"})
+    except (ValueError, ingest.IngestError, train.TrainError) as err:
+        raise ValueError(f"{path}: {err}") from None
     return recipe
 
 
@@ -73,9 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("demo", __doc__)
     parser.add_argument("--out", type=Path, default=Path("demo-out"), help="output folder (default demo-out)")
     parser.add_argument("--config", type=Path, help="recipe TOML (default: manifests/demo.toml, built in)")
-    parser.add_argument("--episodes", type=int, help="override [synth] episodes")
-    parser.add_argument("--frames", type=int, help="override [synth] frames")
-    parser.add_argument("--epochs", type=int, help="override [train] epochs")
+    parser.add_argument("--episodes", type=positive_int, help="override [synth] episodes")
+    parser.add_argument("--frames", type=positive_int, help="override [synth] frames")
+    parser.add_argument("--epochs", type=positive_int, help="override [train] epochs")
     return parser
 
 
@@ -83,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         recipe = load_recipe(args.config)
-    except (OSError, ValueError, tomllib.TOMLDecodeError, ingest.IngestError, train.TrainError) as err:
+    except (OSError, ValueError) as err:
         return report_error("demo", err)
     for key in ("episodes", "frames"):
         if getattr(args, key) is not None:

@@ -20,11 +20,11 @@ import json
 import subprocess
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from model.config import merge_settings
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS
 from pipeline import evaluate, ingest, train
 from pipeline.cli import command_parser, report_error
@@ -60,6 +60,11 @@ EXPERIMENT_DEFAULTS = {
                    "daimler_width": 1024, "daimler_height": 512,
                    "middlebury": True},                   # the real pair, forward pass only
 }
+# the intervals of the [data] and [experiment] settings ([train]: train.make_config's)
+EXPERIMENT_LIMITS = {"data": {"episodes": "[1, inf)", "frames": "[1, inf)", "size": "[8, 16384]", "seed": "[0, inf)",
+                              "shard_size": "[1, inf)", "workers": "[1, 256]"},
+                     "experiment": {"seeds": "[0, inf)", "daimler_frames": "[0, inf)", "daimler_width": "[16, 16384]",
+                                    "daimler_height": "[16, 16384]"}}
 
 
 class ExperimentError(Exception):
@@ -69,8 +74,12 @@ class ExperimentError(Exception):
 def load_recipe(path: Path) -> dict:
     try:
         recipe = merge_recipe(EXPERIMENT_DEFAULTS, path, ("train",))
+        for section, limits in EXPERIMENT_LIMITS.items():
+            merge_settings(EXPERIMENT_DEFAULTS[section], recipe[section], limits, f"[{section}]")
     except RecipeError as err:
         raise ExperimentError(str(err)) from err
+    except ValueError as err:   # a bad value: name the file (read_toml's own errors already do)
+        raise ExperimentError(err if str(err).startswith(str(path)) else f"{path}: {err}") from None
     unknown = sorted(set(recipe["experiment"]["methods"]) - set(METHODS))
     if unknown:
         raise ExperimentError(f"{path}: unknown method(s) {unknown}; known: {list(METHODS)}")
@@ -228,8 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         recipe = load_recipe(args.config)
         summary = experiment(recipe, args.out, progress=not args.quiet)
-    except (ExperimentError, train.TrainError, evaluate.EvalError, ingest.IngestError, OSError,
-            tomllib.TOMLDecodeError) as err:
+    except (ExperimentError, train.TrainError, evaluate.EvalError, ingest.IngestError, OSError) as err:
         return report_error("experiment", err)
     for name in ("table1.md", "ablation.md", "cross_town.md", "daimler.md"):
         print((args.out / name).read_text())

@@ -15,12 +15,10 @@ import argparse
 import fnmatch
 import hashlib
 import json
-import math
 import multiprocessing as mp
 import os
 import platform
 import sys
-import tomllib
 from collections import Counter, defaultdict
 from pathlib import Path
 
@@ -28,12 +26,12 @@ import numpy as np
 import pyarrow as pa
 
 from model import camera
-from model.config import check_keys
+from model.config import merge_settings, read_toml
 from model.parameters import PARAMS, UNITS
 from pipeline import __version__
 from pipeline.locks import LockError, out_lock
 from pipeline.processes import pool_initializer
-from pipeline.cli import add_quiet, command_parser, report_error
+from pipeline.cli import add_quiet, command_parser, report_error, setting_type
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
@@ -57,6 +55,8 @@ INGEST_DEFAULTS = {
     "seed": 0,                              # seed of the episode shuffle before splitting
     "png_compression": 3,                   # zlib level of re-encoded PNGs (0-9)
 }
+INGEST_LIMITS = {"size": "[8, 4096]", "shard_size": "[1, inf)", "workers": "[1, 256]", "ref_pixels": "[0, 1]",
+                 "split": "[0, inf)", "seed": "[0, inf)", "png_compression": "[0, 9]"}
 SPLITS = ("train", "val", "test")
 PARTS = "_parts"
 DATASETS = {"cvgl": cvgl, "daimler": daimler}   # reader modules, see pipeline/sources/__init__.py
@@ -69,40 +69,19 @@ class IngestError(Exception):
 def make_config(overrides: dict, dataset: str = "cvgl") -> dict:
     """The ingest settings of `dataset`: shared defaults, the reader's defaults, then overrides."""
     reader = DATASETS[dataset]
-    config = json.loads(json.dumps({**INGEST_DEFAULTS, **reader.DEFAULTS}))
-    check_keys(overrides, config, f"{dataset} ingest config", IngestError)
-    for key, value in overrides.items():
-        if not _same_type(value, config[key]):
-            raise IngestError(f"{key} must be of the type of its default {config[key]!r}, got {value!r}")
-    config.update(overrides)
-    for key, choices in reader.CHOICES.items():
-        if config[key] not in choices:
-            raise IngestError(f"{key} must be one of {list(choices)}, got {config[key]!r}")
+    defaults = json.loads(json.dumps({**INGEST_DEFAULTS, **reader.DEFAULTS}))
+    config = merge_settings(defaults, overrides, {**INGEST_LIMITS, **reader.LIMITS}, "", IngestError)
     try:
         reader.check_config(config)
     except ValueError as err:
         raise IngestError(str(err)) from err
     bad = sorted(set(config["split"]) - set(SPLITS))
-    values = list(config["split"].values())
-    if bad or not values or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                                    and v >= 0 for v in values) or sum(values) <= 0:
-        raise IngestError(f"split must map {SPLITS} to finite fractions >= 0 that are not all 0, got "
+    if bad or not config["split"] or sum(config["split"].values()) <= 0:
+        raise IngestError(f"split: must map {SPLITS} to finite fractions >= 0 that are not all 0, got "
                           f"{config['split']}")
-    if isinstance(config["seed"], bool) or not isinstance(config["seed"], int) or config["seed"] < 0:
-        raise IngestError(f"seed must be an integer >= 0, got {config['seed']!r}")
-    if not config["ref_pixels"] or any(len(p) != 2 or not all(0 <= c <= 1 for c in p) for p in config["ref_pixels"]):
-        raise IngestError(f"ref_pixels must be a list of (u, v) fractions in [0, 1], got {config['ref_pixels']}")
-    if config["shard_size"] < 1 or config["size"] < 8 or config["workers"] < 1:
-        raise IngestError("shard_size and workers must be >= 1 and size >= 8")
+    if not config["ref_pixels"] or any(not isinstance(p, list) or len(p) != 2 for p in config["ref_pixels"]):
+        raise IngestError(f"ref_pixels: must be a list of (u, v) fractions in [0, 1], got {config['ref_pixels']}")
     return config
-
-
-def _same_type(value, default) -> bool:
-    if isinstance(default, bool) or isinstance(value, bool):
-        return isinstance(value, bool) and isinstance(default, bool)
-    if isinstance(default, (int, float)):
-        return isinstance(value, (int, float)) and (isinstance(default, float) or isinstance(value, int))
-    return isinstance(value, type(default))
 
 
 # --- one sample -----------------------------------------------------------------
@@ -520,6 +499,11 @@ def _refs_arg(text: str) -> list:
         raise argparse.ArgumentTypeError(f"--ref-pixels wants 'u,v;u,v' fractions: {text!r}") from err
 
 
+def _option(key: str):
+    """The argparse type of the option of ingest setting `key` (INGEST_LIMITS)."""
+    return setting_type(INGEST_DEFAULTS, INGEST_LIMITS, key)
+
+
 def _list_arg(text: str) -> list:
     return [t for t in text.split(",") if t]
 
@@ -528,12 +512,12 @@ def _common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--root", type=Path, required=True, help="raw dataset root")
     p.add_argument("--out", type=Path, required=True, help="output folder for shards, indexes and manifest")
     p.add_argument("--config", type=Path, help="TOML file of settings (the keys of the options, with underscores)")
-    p.add_argument("--size", type=int, help=f"stored square size, px (default {INGEST_DEFAULTS['size']})")
-    p.add_argument("--shard-size", type=int, help=f"samples per shard (default {INGEST_DEFAULTS['shard_size']})")
-    p.add_argument("--workers", type=int, help="worker processes, one shard each at a time (default 1)")
+    p.add_argument("--size", type=_option("size"), help=f"stored square size, px (default {INGEST_DEFAULTS['size']})")
+    p.add_argument("--shard-size", type=_option("shard_size"), help=f"samples per shard (default {INGEST_DEFAULTS['shard_size']})")
+    p.add_argument("--workers", type=_option("workers"), help="worker processes, one shard each at a time (default 1)")
     p.add_argument("--ref-pixels", type=_refs_arg, help="reference pixel targets as u,v fractions of the image, "
                                                        "';'-separated (default '0.3,0.85;0.7,0.85')")
-    p.add_argument("--png-compression", type=int, help="PNG level for re-encoded images (default 3)")
+    p.add_argument("--png-compression", type=_option("png_compression"), help="PNG level for re-encoded images (default 3)")
     add_quiet(p)
 
 
@@ -551,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--npy-convention", choices=cvgl.CHOICES["npy_convention"],
                    help="array release extrinsics (default carla)")
     p.add_argument("--d-source", choices=cvgl.CHOICES["d_source"], help="where d comes from (default auto)")
-    p.add_argument("--seed", type=int, help="split shuffle seed (default 0)")
+    p.add_argument("--seed", type=_option("seed"), help="split shuffle seed (default 0)")
     p = sub.add_parser("daimler", help="Tsinghua-Daimler / Cityscapes layout with camera JSON and 16-bit disparity",
                        description="Ingest leftImg8bit/, rightImg8bit/ (optional: else the right view is warped from "
                                    "the left and the disparity), disparity/ and camera/; splits are the dataset's.")
@@ -560,22 +544,27 @@ def build_parser() -> argparse.ArgumentParser:
                                                                   "train,val (default: all present)")
     p.add_argument("--keep-aspect", action="store_true", default=None,
                    help="resize keeping the aspect ratio and pad to the square (default: stretch, as in the paper)")
-    p.add_argument("--disparity-window", type=int, help="window (px) of the median d at a reference pixel (default 5)")
+    p.add_argument("--disparity-window", type=setting_type(daimler.DEFAULTS, daimler.LIMITS, "disparity_window"),
+                   help="window (px) of the median d at a reference pixel (default 5)")
     return parser
 
 
 def config_from_args(args) -> dict:
     overrides = {}
-    if args.config is not None:
+    if args.config is not None:   # checked alone first, so that its errors name it
         try:
-            overrides.update(tomllib.loads(args.config.read_text()))
-        except (OSError, ValueError) as err:   # ValueError: not UTF-8, not TOML
-            raise IngestError(f"{args.config}: {err}") from err
+            overrides.update(read_toml(args.config))   # its errors name the file
+            make_config(overrides, args.dataset)
+        except (ValueError, IngestError) as err:
+            raise IngestError(err if isinstance(err, ValueError) else f"{args.config}: {err}") from None
     for key in (*INGEST_DEFAULTS, *DATASETS[args.dataset].DEFAULTS):
         value = getattr(args, key, None)
         if value is not None:
             overrides[key] = value
-    return make_config(overrides, args.dataset)
+    try:
+        return make_config(overrides, args.dataset)
+    except IngestError as err:
+        raise IngestError(f"command line: {err}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import torch
 
-from model.config import check_keys
+from model.config import merge_settings
 
 # Settings of the matcher; one comment per key.
 DEFAULTS = {
@@ -39,6 +39,9 @@ DEFAULTS = {
     "dense_fb_px": 0.3,            # a grid point is kept when the backward flow returns it within this (px)
     "dense_texture_share": 0.7,    # and when its image gradient is among this share of the grid's strongest
 }
+LIMITS = {"max_features": "[8, inf)", "contrast_threshold": "(0, 1)", "ratio": "(0, 1]", "f_threshold_px": "(0, inf)",
+          "h_threshold_px": "(0, inf)", "confidence": "(0, 1)", "max_iters": "[1, inf)", "seed": "[0, inf)",
+          "dense_grid": "[0, 10000]", "dense_fb_px": "(0, inf)", "dense_texture_share": "(0, 1]"}
 MIN_GRADIENT = 8.0                 # least blurred Sobel magnitude of a dense grid point (1 grey level per px): a blank
                                    # or flat image gives no dense matches
 MATCH_BLOCK = 1024                 # descriptor rows per block of the distance matrix (1024 x 4000 float32: 16 MB)
@@ -69,9 +72,8 @@ class Matches:
 
 
 def make_config(overrides: dict | None = None) -> dict:
-    """DEFAULTS updated by `overrides`; an unknown key is a ValueError naming it."""
-    check_keys(overrides or {}, DEFAULTS, "matching")
-    return {**DEFAULTS, **(overrides or {})}
+    """DEFAULTS updated by `overrides`; an unknown key or a value out of LIMITS is a ValueError naming it."""
+    return merge_settings(DEFAULTS, overrides, LIMITS, "[matching]")
 
 
 def to_gray(image: np.ndarray, name: str) -> np.ndarray:

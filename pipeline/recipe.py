@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import copy
-import tomllib
 from pathlib import Path
 
-from model.config import unknown_keys_message
+from model.config import read_toml, unknown_keys_message
 
 
 class RecipeError(ValueError):
@@ -17,7 +16,7 @@ def merge_recipe(defaults: dict, path: Path, checked_elsewhere: tuple = ()) -> d
     """defaults updated section by section from the TOML at path. Unknown sections are errors, and so are
     unknown keys, except in the sections named in checked_elsewhere (their own make_config checks them)."""
     recipe = copy.deepcopy(defaults)
-    given = tomllib.loads(Path(path).read_text())
+    given = read_toml(path)   # its errors name the file
     for section, values in given.items():
         if section not in recipe:
             raise RecipeError(f"{path}: unknown section [{section}]; known: {sorted(recipe)}")

@@ -18,7 +18,6 @@ disparities), and frames that disagree with the rig's fit are named and left out
 from __future__ import annotations
 
 import glob
-import math
 import multiprocessing as mp
 import os
 import re
@@ -31,7 +30,7 @@ import numpy as np
 import torch
 
 from model import camera, solver
-from model.config import check_keys
+from model.config import merge_settings
 from pipeline import matching
 from pipeline.decode import RejectError
 from pipeline.processes import pool_initializer
@@ -55,9 +54,12 @@ DEFAULTS = {
     "workers": 2,               # processes that fit the motion pairs side by side (1: this one alone); the result
                                 # is the same for any number: each pair is its own problem
 }
+MOTION_MODES = ("auto", "off")
+LIMITS = {"max_frames": "[1, inf)", "min_frame_inliers": "[1, inf)", "duplicate_grey": "[0, 255]",
+          "agreement": "[0, 1]", "motion": MOTION_MODES, "min_motion_px": "[0, inf)", "still_share": "[0, 1]",
+          "coverage_cells": "[1, 1000]", "coverage_depths": "[1, 1000]", "workers": "[1, 1024]"}
 MIN_PARALLEL_PAIRS = 8   # fewer motion pairs are fitted here: each takes ~0.5 s, and the pool's forks and the
                          # pickled fits cost about as much as a couple of them
-MOTION_MODES = ("auto", "off")
 STILL_PX = 0.5     # a match that moved less than this (px) between a camera's frames: the scene and camera still there
 REPEAT_PX = 1.0    # matches of two frames whose four coordinates agree to this (px) are one scene point seen twice
 _TOKENS = ((re.compile("left", re.I), "right"), (re.compile(r"(?<![0-9])im0(?![0-9])"), "im1"),
@@ -75,17 +77,10 @@ class Frame:
 
 def make_config(overrides: dict | None) -> dict:
     """DEFAULTS updated by `overrides`; unknown keys or bad values are ValueErrors naming them."""
-    check_keys(overrides or {}, DEFAULTS, "rig")
-    config = {**DEFAULTS, **(overrides or {})}
-    for key in ("max_frames", "min_frame_inliers", "coverage_depths", "workers"):
-        if isinstance(config[key], bool) or not isinstance(config[key], int) or config[key] < 1:
-            raise ValueError(f"rig {key} must be a positive integer, got {config[key]!r}")
-    for key in ("duplicate_grey", "agreement", "min_motion_px", "still_share"):
-        value = config[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-            raise ValueError(f"rig {key} must be a finite number >= 0, got {value!r}")
-    if config["motion"] not in MOTION_MODES:
-        raise ValueError(f"rig motion must be one of {MOTION_MODES}, got {config['motion']!r}")
+    config = merge_settings(DEFAULTS, overrides, LIMITS, "[rig]")
+    if len(config["coverage_cells"]) != 2 or not all(isinstance(n, int) for n in config["coverage_cells"]):
+        raise ValueError(f"[rig] coverage_cells: must be two integers (columns, rows), got "
+                         f"{config['coverage_cells']!r}")
     return config
 
 

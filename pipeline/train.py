@@ -20,7 +20,6 @@ import os
 import random
 import sys
 import time
-import tomllib
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,15 +29,14 @@ import torch
 import torch.distributed as dist
 
 from model.backbones import BACKBONES
-from model.config import check_keys
-from model.losses import LOSS_DEFAULTS, LOSSES, WEIGHTINGS, build_loss
-from model.network import (FUSIONS, MODEL_DEFAULTS, MODELS, CheckpointError, build_model, load_weights,
+from model.config import merge_settings, read_toml
+from model.losses import LOSS_DEFAULTS, LOSS_LIMITS, LOSSES, WEIGHTINGS, build_loss
+from model.network import (FUSIONS, MODEL_DEFAULTS, MODEL_LIMITS, MODELS, CheckpointError, build_model, load_weights,
                            read_checkpoint)
 from model.parameters import PARAMS
 from model.uncertainty import LEVELS, interval_scale
 from pipeline.augment import augment_pair
-from pipeline.cli import (command_parser, non_negative_float, non_negative_int, positive_float, positive_int,
-                          report_error)
+from pipeline.cli import command_parser, report_error, setting_type
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.locks import out_lock
 from pipeline.processes import exit_on_sigterm
@@ -78,15 +76,11 @@ TRAIN_DEFAULTS = {
     "verify": False,          # full sha256 of every shard read before starting (the cheap size / first-key /
                               # count check against the manifest always runs: pipeline/verify.py)
 }
-# numeric settings and their lower bounds: (bound, inclusive); everything else of these keys is an error
-BOUNDS = {"epochs": (1, True), "batch_size": (1, True), "lr": (0.0, False), "weight_decay": (0.0, True),
-          "seed": (0, True), "workers": (0, True), "shuffle_buffer": (0, True), "early_stopping": (0, True),
-          "max_batches": (0, True), "threads": (0, True), "dense_points": (0, True), "sigma_weight": (0.0, True)}
-INTEGERS = ("epochs", "batch_size", "seed", "workers", "shuffle_buffer", "early_stopping", "max_batches", "threads",
-            "dense_points")
-
-
 SELECTIONS = ("auto", "val", "carve", "")
+TRAIN_LIMITS = {"epochs": "[1, inf)", "batch_size": "[1, inf)", "lr": "(0, inf)", "weight_decay": "[0, inf)",
+                "scheduler": ("cosine", "constant"), "seed": "[0, inf)", "workers": "[0, 256]",
+                "shuffle_buffer": "[0, inf)", "early_stopping": "[0, inf)", "max_batches": "[0, inf)",
+                "val_split": SELECTIONS, "val_fraction": "(0, 1)", "threads": "[0, 1024]"}
 # the σ heads' NLL is left out of the choice of best.pt: the paper's method picks the same epoch with or without them
 SELECTION_RULE = "lowest validation total, σ NLL excluded"
 
@@ -100,34 +94,17 @@ class AgreedError(TrainError):
 
 
 def make_config(overrides: dict) -> dict:
-    known = {**TRAIN_DEFAULTS, **MODEL_DEFAULTS, **LOSS_DEFAULTS}
-    check_keys(overrides, known, "training config", TrainError)
-    config = json.loads(json.dumps({**known, **overrides}))
-    if not config["shards"] or not config["out"]:
-        raise TrainError("shards and out are required")
-    if config["scheduler"] not in ("cosine", "constant"):
-        raise TrainError(f"scheduler must be cosine or constant, got {config['scheduler']!r}")
-    if config["val_split"] == "test":
+    """The training settings: TRAIN_DEFAULTS, MODEL_DEFAULTS and LOSS_DEFAULTS updated by overrides, each value
+    checked against its LIMITS (a TrainError names the key and the reason)."""
+    if overrides.get("val_split") == "test":
         raise TrainError("val_split 'test': the checkpoint is never selected on the split it is scored on; use val, "
                          "carve (part of train) or '' (the last epoch)")
-    if config["val_split"] not in SELECTIONS:
-        raise TrainError(f"val_split must be one of {SELECTIONS}, got {config['val_split']!r}")
-    if not 0 < config["val_fraction"] < 1:
-        raise TrainError(f"val_fraction must be in (0, 1), got {config['val_fraction']!r}")
-    check_bounds(config)
+    config = json.loads(json.dumps(merge_settings({**TRAIN_DEFAULTS, **MODEL_DEFAULTS, **LOSS_DEFAULTS}, overrides,
+                                                  {**TRAIN_LIMITS, **MODEL_LIMITS, **LOSS_LIMITS}, "training config",
+                                                  TrainError)))
+    if not config["shards"] or not config["out"]:
+        raise TrainError("shards and out are required")
     return config
-
-
-def check_bounds(config: dict) -> None:
-    """Each numeric setting a number (an integer where INTEGERS says so) at or above its bound in BOUNDS."""
-    for key, (low, inclusive) in BOUNDS.items():
-        value = config[key]
-        number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-        if not number or (key in INTEGERS and not isinstance(value, int)) \
-                or not (value >= low if inclusive else value > low):
-            kind = "an integer" if key in INTEGERS else "a number"
-            raise TrainError(f"training config key {key!r} must be {kind} {'>=' if inclusive else '>'} {low}, "
-                             f"got {value!r}")
 
 
 def _subset(config: dict, defaults: dict) -> dict:
@@ -736,16 +713,16 @@ def build_parser() -> argparse.ArgumentParser:
                              "default auto: val if the shards have it, else carve. Never test")
     parser.add_argument("--loss", choices=LOSSES, help=f"default {LOSS_DEFAULTS['loss']}")
     parser.add_argument("--weighting", choices=WEIGHTINGS, help=f"default {LOSS_DEFAULTS['weighting']}")
-    parser.add_argument("--dense-points", type=non_negative_int, help="dense CPL over this many disparity pixels (default 0)")
-    parser.add_argument("--sigma-weight", type=non_negative_float,
+    parser.add_argument("--dense-points", type=_option("dense_points"), help="dense CPL over this many disparity pixels (default 0)")
+    parser.add_argument("--sigma-weight", type=_option("sigma_weight"),
                         help="weight of the σ heads' Laplace NLL in the total (default 1.0; 0: σ untrained)")
-    parser.add_argument("--epochs", type=positive_int, help="default 10")
-    parser.add_argument("--batch-size", type=positive_int, help="default 32")
-    parser.add_argument("--lr", type=positive_float, help="default 1e-3")
-    parser.add_argument("--seed", type=non_negative_int, help="default 0")
-    parser.add_argument("--workers", type=non_negative_int, help="DataLoader workers per rank (default 2)")
-    parser.add_argument("--early-stopping", type=non_negative_int, help="patience in epochs (default 0: off)")
-    parser.add_argument("--max-batches", type=non_negative_int, help="cap on batches per epoch (default 0: all)")
+    parser.add_argument("--epochs", type=_option("epochs"), help="default 10")
+    parser.add_argument("--batch-size", type=_option("batch_size"), help="default 32")
+    parser.add_argument("--lr", type=_option("lr"), help="default 1e-3")
+    parser.add_argument("--seed", type=_option("seed"), help="default 0")
+    parser.add_argument("--workers", type=_option("workers"), help="DataLoader workers per rank (default 2)")
+    parser.add_argument("--early-stopping", type=_option("early_stopping"), help="patience in epochs (default 0: off)")
+    parser.add_argument("--max-batches", type=_option("max_batches"), help="cap on batches per epoch (default 0: all)")
     parser.add_argument("--dataset", help="dataset the model expects (default: any)")
     parser.add_argument("--record-keys", action="store_true", default=None, help="write keys.json")
     parser.add_argument("--resume", action="store_true", default=None, help="continue from OUT/last.pt")
@@ -757,11 +734,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _option(key: str):
+    """The argparse type of the option of training setting `key` (its LIMITS)."""
+    return setting_type({**TRAIN_DEFAULTS, **LOSS_DEFAULTS}, {**TRAIN_LIMITS, **LOSS_LIMITS}, key)
+
+
 def read_recipe(path: Path) -> dict:
     try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise TrainError(f"{path}: {err}") from err
+        data = read_toml(path)
+    except ValueError as err:   # it names the file
+        raise TrainError(str(err)) from None
     return data.get("train", data)
 
 
@@ -770,6 +752,11 @@ def main(argv: list[str] | None = None) -> int:
     exit_on_sigterm("train")   # SIGTERM unwinds through the loaders' cleanup: no worker outlives the run
     try:
         overrides = read_recipe(args.config) if args.config else {}
+        if args.config:   # checked alone first, so that its errors name it
+            try:
+                make_config({**overrides, "shards": "-", "out": "-"})
+            except TrainError as err:
+                raise TrainError(f"{args.config}: {err}") from None
         for key, value in vars(args).items():
             if key not in ("config", "quiet") and value is not None:
                 overrides[key] = value

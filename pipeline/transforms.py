@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from model import camera
+from model.config import merge_settings
 from pipeline.decode import RejectError
 
 def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -174,6 +175,9 @@ SGBM_DEFAULTS = {
     "speckle_range": 2,        # px (x16 inside SGBM), disparity variation allowed inside one region
     "disp12_max_diff": 1,      # px, left-right consistency check
 }
+SGBM_LIMITS = {"width_fraction": "(0, 1]", "max_disparities": "[16, 4096]", "block_size": "[1, 51]",
+               "p1_per_pixel": "[0, inf)", "p2_per_pixel": "[0, inf)", "uniqueness_ratio": "[0, 100]",
+               "speckle_window_size": "[0, inf)", "speckle_range": "[0, inf)", "disp12_max_diff": "[-1, inf)"}
 
 
 def block_matching_disparity(image_bgr: np.ndarray, other_bgr: np.ndarray, other_side: str,
@@ -188,10 +192,7 @@ def block_matching_disparity(image_bgr: np.ndarray, other_bgr: np.ndarray, other
     """
     if other_side not in ("left", "right"):
         raise ValueError(f"other_side must be 'left' or 'right', got {other_side!r}")
-    unknown = sorted(set(settings or {}) - set(SGBM_DEFAULTS))
-    if unknown:
-        raise ValueError(f"unknown StereoSGBM setting(s) {unknown}; known: {sorted(SGBM_DEFAULTS)}")
-    s = {**SGBM_DEFAULTS, **(settings or {})}
+    s = merge_settings(SGBM_DEFAULTS, settings, SGBM_LIMITS, "StereoSGBM")
     mirror = (lambda a: np.ascontiguousarray(a[:, ::-1])) if other_side == "left" else np.ascontiguousarray
     first, second = (mirror(cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)) for a in (image_bgr, other_bgr))
     num = max(16, min(int(s["max_disparities"]), int(first.shape[1] * s["width_fraction"]) // 16 * 16))

@@ -29,7 +29,7 @@ def test_unknown_recipe_keys_are_errors(tmp_path):
                         str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and "shardsize" in r.stderr
     bad.write_text("[synth]\nrandomise = 1.5\n")
-    with pytest.raises(ValueError, match=r"randomise must be a share in \[0, 1\], got 1.5"):
+    with pytest.raises(ValueError, match=r"\[synth\] randomise: must be a number in \[0, 1\], got 1.5"):
         demo.load_recipe(bad)
 
 

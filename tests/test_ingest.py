@@ -159,7 +159,7 @@ def test_split_by_town_and_val(raw_cvgl, tmp_path):
 
 
 def test_unknown_config_key_is_an_error():
-    with pytest.raises(ingest.IngestError, match="unknown cvgl ingest config key"):
+    with pytest.raises(ingest.IngestError, match="unknown key"):
         ingest.make_config({"shard_sise": 3})
 
 

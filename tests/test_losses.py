@@ -200,7 +200,7 @@ def test_models_forward_and_unknown_keys():
     assert separate.net.left is not separate.net.right
     with pytest.raises(ValueError, match="unknown model config key"):
         build_model({"backbon": "small"}, stats)
-    with pytest.raises(ValueError, match="unknown loss"):
+    with pytest.raises(ValueError, match="loss config loss: must be one of baseline"):
         build_loss({"loss": "ugcl-xyz"}, ParamScaler(STATS), STATS)
 
 
@@ -338,5 +338,5 @@ def test_a_checkpoint_without_sigma_heads_is_refused_clearly():
     with pytest.raises(CheckpointError, match="without σ heads"):
         load_weights(model, old, "old.pt")
     load_weights(model, model.state_dict(), "new.pt")
-    with pytest.raises(ValueError, match="sigma_weight must be a number >= 0"):
+    with pytest.raises(ValueError, match=r"sigma_weight: must be a number in \[0, inf\)"):
         build_loss({"sigma_weight": -1.0}, ParamScaler(STATS), STATS)

@@ -234,5 +234,5 @@ def test_out_of_range_numeric_options_are_argparse_errors(tmp_path, capsys, comm
 def test_a_recipe_with_an_out_of_range_number_is_refused():
     for key, value in (("epochs", -1), ("epochs", 0), ("batch_size", 0), ("lr", 0.0), ("workers", -1),
                        ("epochs", 2.5), ("lr", float("inf")), ("epochs", True)):
-        with pytest.raises(train.TrainError, match=f"training config key '{key}' must be"):
+        with pytest.raises(train.TrainError, match=f"training config {key}: must be"):
             train.make_config({"shards": "s", "out": "o", key: value})

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from model.config import check_keys
+from model.config import merge_settings
 from model.parameters import PARAMS
 
 # Settings of the solver; one comment per key.
@@ -169,18 +169,23 @@ def _no_distortion() -> dict:
             "fitted": False}
 
 
+# each setting's interval, or its choices (model/config.py's merge_settings)
+LIMITS = {"min_inliers": "[8, inf)", "fit_set": FIT_SETS, "loss": LOSSES, "loss_scale": "(0, inf)",
+          "noise_px": "(0, inf)", "noise_floor_px": "(0, inf)", "noise_inflation": "(0, inf)",
+          "focal_ratio_sigma": "(0, inf)", "max_iterations": "[1, inf)", "tolerance": "(0, inf)",
+          "poselib_threshold_px": "(0, inf)", "focal_starts": "(0, inf)", "f_unobservable_ratio": "(0, inf)",
+          "t_unobservable_ratio": "(0, inf)", "plane_share": "(0, 1]", "dense_weight": "(0, inf)",
+          "side_evidence": "[0, inf)", "prior_conflict": "(0, inf)", "jackknife_blocks": "[0, 1024]",
+          "profile_offsets": "(0, inf)", "f_unobservable_delta": "[0, inf)", "profile_matches": "[8, inf)",
+          "f_weak": "(0, inf)", "start_matches": "[8, inf)", "start_keep": "[1, inf)",
+          "distortion": ("auto", *DISTORTION_MODES), "distortion_outer": "[0, inf)", "d_neighbours": "[1, inf)",
+          "d_min_neighbours": "[1, inf)", "d_extrapolation": "[0, inf)"}
+
+
 def make_config(overrides: dict | None = None) -> dict:
-    """DEFAULTS updated by `overrides`; an unknown key or loss is a ValueError naming it."""
-    check_keys(overrides or {}, DEFAULTS, "solver")
-    config = {**DEFAULTS, **(overrides or {})}
-    if config["distortion"] not in (*DISTORTION_MODES, "auto"):
-        raise ValueError(f"unknown solver distortion {config['distortion']!r}; choose from auto, "
-                         f"{', '.join(DISTORTION_MODES)}")
-    if config["loss"] not in LOSSES:
-        raise ValueError(f"unknown solver loss {config['loss']!r}; choose from {LOSSES}")
-    if config["fit_set"] not in FIT_SETS:
-        raise ValueError(f"unknown solver fit_set {config['fit_set']!r}; choose from {FIT_SETS}")
+    """DEFAULTS updated by `overrides`; an unknown key or a value out of LIMITS is a ValueError naming it."""
+    config = merge_settings(DEFAULTS, overrides, LIMITS, "[solver]")
     blocks = config["jackknife_blocks"]
-    if not isinstance(blocks, int) or blocks < 0 or (blocks > 1 and blocks & (blocks - 1)):
-        raise ValueError(f"solver jackknife_blocks must be 0, 1 or a power of two, not {blocks!r}")
+    if blocks > 1 and blocks & (blocks - 1):
+        raise ValueError(f"[solver] jackknife_blocks: must be 0, 1 or a power of two, got {blocks!r}")
     return config

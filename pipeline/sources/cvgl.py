@@ -43,6 +43,7 @@ DEFAULTS = {
                                       # any yaw or roll would make them describe another camera
 }
 CHOICES = {"units": ("m", "cm"), "npy_convention": ("carla", "world"), "d_source": ("auto", "depth", "sgbm", "released")}
+LIMITS = {**CHOICES, "fov_range_deg": "(0, 180)", "baseline_range_m": "(0, inf)", "max_yaw_roll_deg": "[0, 90)"}
 EXTRINSICS = ("W is the left camera's FLU frame (x forward, y left, z up); (tx, ty, tz, pitch) is the right camera's "
               "pose relative to the left; b = |t|; labels, reference pixels and proxies describe the right camera")
 LABELLED_CAMERA = "right"
@@ -131,8 +132,6 @@ def check_params(values: dict, rel: str, config: dict) -> None:
 def check_config(config: dict) -> None:
     check_interval_setting(config, "fov_range_deg", 0.0, 180.0)
     check_interval_setting(config, "baseline_range_m", 0.0, math.inf)
-    if not isinstance(config["max_yaw_roll_deg"], (int, float)) or not 0 <= config["max_yaw_roll_deg"] < 90:
-        raise ValueError(f"max_yaw_roll_deg must be a number in [0, 90), got {config['max_yaw_roll_deg']!r}")
 
 
 def _is_number(text: str) -> bool:

@@ -45,6 +45,8 @@ DEFAULTS = {
                                       # would make them describe another camera); Cityscapes rigs: |yaw| ~ 0.01
 }
 CHOICES: dict = {}
+LIMITS = {"disparity_window": "[1, 101]", "fov_range_deg": "(0, 180)", "baseline_range_m": "(0, inf)",
+          "max_position_m": "[0, inf)", "max_yaw_roll": "[0, 1.5707963267948966)"}   # yaw, roll below pi / 2
 EXTRINSICS = ("W is the vehicle frame (Cityscapes: x forward, y left, z up); (tx, ty, tz, pitch) is the left "
               "camera's pose in it and b the rig's baseline; labels, reference pixels and proxies describe the "
               "left camera. Not the CVGL semantics (right camera relative to left): a model trained on one is "
@@ -181,9 +183,6 @@ def check_camera(values: dict, rel: str, width: int, height: int, config: dict) 
 def check_config(config: dict) -> None:
     check_interval_setting(config, "fov_range_deg", 0.0, 180.0)
     check_interval_setting(config, "baseline_range_m", 0.0, math.inf)
-    for key, high in (("max_position_m", math.inf), ("max_yaw_roll", math.pi / 2)):
-        if not isinstance(config[key], (int, float)) or isinstance(config[key], bool) or not 0 <= config[key] < high:
-            raise ValueError(f"{key} must be a number in [0, {high:g}), got {config[key]!r}")
 
 
 def load_disparity(data: bytes, rel: str, shape: tuple[int, int]) -> np.ndarray:

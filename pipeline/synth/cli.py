@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.cli import add_quiet, command_parser, non_negative_float, positive_int, report_error
+from pipeline.cli import (add_quiet, command_parser, non_negative_float, non_negative_int, number_type, positive_int,
+                          report_error)
 from pipeline.progress import plural_count, progress_bar
 from pipeline.synth import cvgl, daimler, rig
 from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
@@ -28,6 +29,11 @@ def _cvgl_towns(text: str) -> list[str]:
     return _towns(text, {**TOWN_STYLES, **HELDOUT_STYLES})
 
 
+_SIZE = number_type(0, "[8, 16384]")          # px of a rendered image side
+_SUPERSAMPLE = number_type(0, "[1, 8]")       # anti-aliasing factor per axis (its cost grows with the square)
+_WORKERS = number_type(0, "[1, 256]")         # processes
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("synth", __doc__, quiet=False)
     sub = parser.add_subparsers(dest="dataset", required=True)
@@ -35,10 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Render episodes in the CVGL episode layout: params.txt in CARLA's convention, "
                                    "LeftRGB_/RightRGB_ PNGs, LeftDepth_/RightDepth_ .npy and truth.json.")
     p.add_argument("--out", type=Path, required=True, help="output root (created)")
-    p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
-    p.add_argument("--frames", type=int, default=10, help="frames per episode (default 10)")
-    p.add_argument("--size", type=int, default=150, help="square image size in pixels (default 150)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--episodes", type=positive_int, default=10, help="number of episodes (default 10)")
+    p.add_argument("--frames", type=positive_int, default=10, help="frames per episode (default 10)")
+    p.add_argument("--size", type=_SIZE, default=150, help="square image size in pixels (default 150)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument("--towns", type=_cvgl_towns, default=list(TOWN_STYLES),
                    help=f"comma-separated towns, assigned to episodes in turn (default {','.join(TOWN_STYLES)}; "
                         + "; ".join(f"{k}={v['style']}" for k, v in TOWN_STYLES.items()) + "). Held out, never "
@@ -51,8 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "camera's height (1.2-2.0 m), the FoV (30-120 deg), the image aspect (1, 4:3, 16:9) and "
                         "each image's exposure, gamma, colour, noise, blur, vignetting and JPEG; depth and the "
                         "labels stay exact")
-    p.add_argument("--supersample", type=int, default=2, help="anti-aliasing factor per axis (default 2)")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--supersample", type=_SUPERSAMPLE, default=2, help="anti-aliasing factor per axis (default 2)")
+    p.add_argument("--workers", type=_WORKERS, default=1, help="parallel processes (default 1)")
     add_quiet(p)
     p = sub.add_parser("daimler", help="Tsinghua-Daimler / Cityscapes layout from rectified Daimler-like rigs",
                        description="Render frames in the Cityscapes layout (leftImg8bit/, rightImg8bit/, 16-bit "
@@ -60,14 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(fx about 2260 px at 2048 px, baseline about 0.21 m, 1.2 m high, pitch about "
                                    "0.04 rad), one rig per city (town style).")
     p.add_argument("--out", type=Path, required=True, help="output root (created)")
-    p.add_argument("--frames", type=int, default=6, help="frames in all, cities in turn (default 6)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--frames", type=positive_int, default=6, help="frames in all, cities in turn (default 6)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument("--no-right", action="store_true", help="omit rightImg8bit (the ingest then warps the left)")
-    p.add_argument("--width", type=int, default=2048, help="image width (default 2048)")
-    p.add_argument("--height", type=int, default=1024, help="image height (default 1024)")
+    p.add_argument("--width", type=_SIZE, default=2048, help="image width (default 2048)")
+    p.add_argument("--height", type=_SIZE, default=1024, help="image height (default 1024)")
     p.add_argument("--split", default="test", help="split folder name (default test)")
     p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES), help="comma-separated towns, one city each (default: all)")
-    p.add_argument("--supersample", type=int, default=1, help="anti-aliasing factor per axis (default 1)")
+    p.add_argument("--supersample", type=_SUPERSAMPLE, default=1, help="anti-aliasing factor per axis (default 1)")
     add_quiet(p)
     _add_rig_parser(sub)
     return parser
@@ -109,10 +115,10 @@ def _add_rig_parser(sub) -> None:
     p.add_argument("--preset", choices=list(rig.PRESETS), default="general", help="rig preset (default general)")
     p.add_argument("--rigs", type=positive_int, default=4, help="number of rigs (default 4)")
     p.add_argument("--frames", type=positive_int, default=8, help="frames per rig (default 8)")
-    p.add_argument("--width", type=positive_int, default=640, help="image width in pixels (default 640)")
-    p.add_argument("--height", type=positive_int, default=480, help="image height in pixels (default 480)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--supersample", type=positive_int, default=2, help="anti-aliasing factor per axis (default 2)")
+    p.add_argument("--width", type=_SIZE, default=640, help="image width in pixels (default 640)")
+    p.add_argument("--height", type=_SIZE, default=480, help="image height in pixels (default 480)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
+    p.add_argument("--supersample", type=_SUPERSAMPLE, default=2, help="anti-aliasing factor per axis (default 2)")
     p.add_argument("--fov-deg", type=_value_or_range, help="horizontal FoV of the left camera's K, deg")
     p.add_argument("--aspect", type=_value_or_range, help="fy / fx of both cameras (default 1)")
     p.add_argument("--focal-ratio", type=_value_or_range, help="fx_right / fx_left (default 1)")

@@ -314,7 +314,8 @@ def _ingest(dataset: str, root: Path, out: Path, config: dict, found, progress: 
     (out / schema.MANIFEST).unlink(missing_ok=True)
     remove_own_temps(out, dataset)
     items, rejects = unique_items(found.items)
-    rejects = [list(r) for r in found.rejects] + rejects
+    items, linked = distinct_inputs(items, root)
+    rejects = [list(r) for r in found.rejects] + rejects + linked
     if all(i.split in SPLITS for i in items):   # the dataset's own splits (Cityscapes layout), val carved if absent
         carved = carve_val(items, config)
         split_of = {i.key: "val" if i.split == "train" and i.group in carved else i.split for i in items}
@@ -434,6 +435,24 @@ def unique_items(found_items: list) -> tuple[list, list]:
             rejects.append([key, item.source, "duplicate_key",
                             f"{item.source}: key {key} is also the key of {others}; rename one of them"])
     return items, rejects
+
+
+def distinct_inputs(items: list, root: Path) -> tuple[list, list]:
+    """(items, a duplicate_input reject for each item whose left image is a file an earlier item (in key order)
+    already reads: an episode or image reachable under two names through a link. Both would be written, with
+    one image hash, and could land in two splits: the test split would hold training images."""
+    first, kept, rejects = {}, [], []
+    for item in sorted(items, key=lambda i: i.key):
+        left = item.file("left")
+        real = os.path.realpath(root / left) if left else None
+        if real is not None and real in first:
+            rejects.append([item.key, item.source, "duplicate_input",
+                            f"{left}: the same file as {first[real]} (a link): one input under two names"])
+            continue
+        first.setdefault(real, left)
+        kept.append(item)
+    order = {id(i): n for n, i in enumerate(items)}
+    return sorted(kept, key=lambda i: order[id(i)]), rejects
 
 
 def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) -> dict:

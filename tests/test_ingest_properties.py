@@ -57,15 +57,15 @@ NUMBERS = st.one_of(
     st.integers(-10 ** 6, 10 ** 6).map(str),
     st.sampled_from(["", "abc", "1e999", "-0", "0x10", "1,5", "1.5.2", "+.5", "\u0663", "90;", "1e-6", "180"]),
 )
-PLAUSIBLE = {"fov": st.floats(5.0, 175.0), "x": st.floats(-2.0, 2.0), "y": st.floats(-2.0, 2.0),
-             "z": st.floats(-2.0, 2.0), "pitch": st.floats(-95.0, 95.0),
+PLAUSIBLE = {"fov": st.floats(5.0, 175.0), "x": st.floats(-2.0, 2.0), "y": st.floats(-0.3, 2.0),
+             "z": st.floats(-2.0, 2.0), "pitch": st.floats(-70.0, 70.0),
              "yaw": st.sampled_from([0.0] * 8 + [-0.0, 1e-7, 5.0]), "roll": st.sampled_from([0.0] * 8 + [-3.0])}
 
 
 def cvgl_expected(values: dict) -> bool:
     """The oracle: every value inside the documented CVGL ranges (DEFAULTS)."""
     b = math.hypot(values["x"], values["y"], values["z"])
-    return (10.0 <= values["fov"] <= 170.0 and abs(values["pitch"]) < 90.0 and values["yaw"] == 0.0
+    return (10.0 <= values["fov"] <= 170.0 and abs(values["pitch"]) <= 60.0 and values["y"] >= 0 and values["yaw"] == 0.0
             and values["roll"] == 0.0 and 0.01 <= b <= 5.0)
 
 

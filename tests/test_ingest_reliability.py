@@ -127,6 +127,8 @@ DAMAGE = {
          "LeftRGB_000000.png", ""),
     20: ("right PNG a dangling link", _relink("RightRGB_000000.png", "nowhere.png"), "broken_link",
          "RightRGB_000000.png", ""),
+    22: ("pitch 89.9, implausible", _set("pitch", "89.9"), "params_out_of_range", "params.txt", "max_pitch_deg"),
+    23: ("right camera on the left", _set("y", "-0.5"), "params_out_of_range", "params.txt", "'y'"),
     21: ("left PNG a folder", lambda ep: [(ep / "LeftRGB_000000.png").unlink(), (ep / "LeftRGB_000000.png").mkdir()],
          "missing_file", "LeftRGB_000000.png", "not a regular file"),
 }
@@ -455,6 +457,20 @@ def test_the_fov_range_is_a_setting(good_tree, tmp_path):
     assert manifest["counts"]["written"] == 4 and len(r) == 2 and set(r.kind) == {"params_out_of_range"}
     assert all("fov_range_deg" in why for why in r.reason)
     assert manifest["config"]["fov_range_deg"] == [low, 170.0]
+
+
+def test_an_episode_reachable_under_two_names_is_written_once(good_tree, tmp_path):
+    """A link to an episode (or to one image) is the same input again: on main it was written twice, under two
+    keys and one image hash, and the seed put the two copies in train and test."""
+    root = shutil.copytree(good_tree, tmp_path / "raw", symlinks=True)
+    (root / "Town02" / "episode_0050").symlink_to(root / "Town01" / "episode_0000", target_is_directory=True)
+    manifest = ingest.ingest("cvgl", root, tmp_path / "out", ingest.make_config({"size": SIZE}), progress=False)
+    r = rejects(tmp_path / "out")
+    assert manifest["counts"]["written"] == 6 and list(r.kind) == ["duplicate_input"] * 2, r
+    assert all(why.startswith("Town02/episode_0050/LeftRGB_") and "Town01/episode_0000/LeftRGB_" in why
+               for why in r.reason), list(r.reason)
+    rows = index(tmp_path / "out")
+    assert not rows.left_sha256.duplicated().any()
 
 
 def test_an_ingest_that_writes_no_sample_exits_non_zero(tmp_path):

@@ -33,7 +33,8 @@ DEFAULTS = {
     "npy_convention": "carla",     # array release extrinsics: carla (y right, pitch deg nose-up) or world
     "d_source": "auto",            # auto: depth when present, released in the .npy release, else sgbm
     # Plausible label ranges: an input outside them is a reject (params_out_of_range, array_out_of_range), not
-    # a label. |pitch| < 90 deg is not a setting: beyond it the camera looks backwards.
+    # a label. Not a setting either: the right camera lies right of the left one (CARLA's y >= 0), as calibrate
+    # imposes for the order LEFT RIGHT; a rig described from its other camera has the images swapped.
     "fov_range_deg": [10.0, 170.0],   # horizontal FoV, deg (inside the open (0, 180)); CVGL's rigs: 50-110
                                       # deg. The array release's fx, fy must give a FoV in this range over its
                                       # width, height
@@ -41,9 +42,13 @@ DEFAULTS = {
                                       # CVGL's rigs: 0.2-1.2 m
     "max_yaw_roll_deg": 0.0,          # largest |yaw|, |roll| of params.txt, deg: the labels have pitch only, so
                                       # any yaw or roll would make them describe another camera
+    "max_pitch_deg": 60.0,            # largest |pitch| (the relative pitch), deg: CVGL's rigs within 30; at 60 the
+                                      # two views of a street share little, near 90 the right camera looks at
+                                      # the sky or the road (a sign or unit slip, not a rig)
 }
 CHOICES = {"units": ("m", "cm"), "npy_convention": ("carla", "world"), "d_source": ("auto", "depth", "sgbm", "released")}
-LIMITS = {**CHOICES, "fov_range_deg": "(0, 180)", "baseline_range_m": "(0, inf)", "max_yaw_roll_deg": "[0, 90)"}
+LIMITS = {**CHOICES, "fov_range_deg": "(0, 180)", "baseline_range_m": "(0, inf)",
+          "max_yaw_roll_deg": "[0, 90)", "max_pitch_deg": "(0, 90)"}
 EXTRINSICS = ("W is the left camera's FLU frame (x forward, y left, z up); (tx, ty, tz, pitch) is the right camera's "
               "pose relative to the left; b = |t|; labels, reference pixels and proxies describe the right camera")
 LABELLED_CAMERA = "right"
@@ -116,9 +121,13 @@ def parse_params(source: Path | bytes, rel: str | None = None, config: dict | No
 def check_params(values: dict, rel: str, config: dict) -> None:
     """The plausible ranges of params.txt's values (DEFAULTS); raises RejectError naming the file and the field."""
     check_range("params_out_of_range", rel, "fov", values["fov"], *config["fov_range_deg"], "deg", "fov_range_deg")
-    if not abs(values["pitch"]) < 90.0:
+    if not abs(values["pitch"]) <= config["max_pitch_deg"]:
         raise RejectError("params_out_of_range", f"{rel}: field 'pitch' = {values['pitch']:g} deg: |pitch| must be "
-                                                 "below 90 deg")
+                                                 f"at most {config['max_pitch_deg']:g} deg (setting max_pitch_deg)")
+    if values["y"] < 0:
+        raise RejectError("params_out_of_range", f"{rel}: field 'y' = {values['y']:g}: the right camera lies left of "
+                                                 "the left one (CARLA's y points right): the images are swapped or "
+                                                 "the rig is described from its other camera")
     for name in ("yaw", "roll"):
         if abs(values[name]) > config["max_yaw_roll_deg"]:
             raise RejectError("params_unsupported", f"{rel}: field '{name}' = {values[name]:g} deg: the labels have "
@@ -281,7 +290,9 @@ def npy_row_problems(arrays: dict, n: int, config: dict) -> dict[int, RejectErro
     if images.ndim != 4 or min(images.shape[1:3]) < 1:
         raise ValueError(f"left_img.npy: expected (N, H, W, 3) images, got {images.shape}")
     height, width = images.shape[1:3]
-    fov, pitch_limit = config["fov_range_deg"], 90.0 if config["npy_convention"] == "carla" else math.pi / 2
+    carla = config["npy_convention"] == "carla"
+    fov = config["fov_range_deg"]
+    pitch_limit = config["max_pitch_deg"] if carla else math.radians(config["max_pitch_deg"])
     checks = [("fx", *focal_range(width, fov), "px", "fov_range_deg"),
               ("fy", *focal_range(height, fov), "px", "fov_range_deg"),
               ("U0", 0.0, width - 1.0, "px", ""), ("V0", 0.0, height - 1.0, "px", ""),
@@ -300,10 +311,17 @@ def npy_row_problems(arrays: dict, n: int, config: dict) -> dict[int, RejectErro
             except RejectError as err:
                 problems.setdefault(i, err)
     unit = "deg" if config["npy_convention"] == "carla" else "rad"
-    for i in np.flatnonzero(~(np.abs(columns["pitch"]) < pitch_limit)).tolist():
+    for i in np.flatnonzero(~(np.abs(columns["pitch"]) <= pitch_limit)).tolist():
         problems.setdefault(i, RejectError("array_out_of_range", f"pitch.npy[{i}]: field 'pitch' = "
                                                                  f"{columns['pitch'][i]:g} {unit}: |pitch| must be "
-                                                                 f"below {pitch_limit:g} {unit}"))
+                                                                 f"at most {pitch_limit:g} {unit} (setting "
+                                                                 "max_pitch_deg)"))
+    left_side = columns["y"] < 0 if carla else columns["y"] > 0   # carla: y right; world: the left camera's FLU
+    for i in np.flatnonzero(left_side).tolist():
+        problems.setdefault(i, RejectError("array_out_of_range", f"y.npy[{i}]: field 'y' = {columns['y'][i]:g}: the "
+                                                                 "right camera lies left of the left one: the images "
+                                                                 "are swapped or the rig is described from its other "
+                                                                 "camera"))
     return problems
 
 

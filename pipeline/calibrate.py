@@ -123,20 +123,30 @@ def find_pairs(inputs: list[str]) -> list[Pair]:
     if len(paths) == 2 and all(p.is_file() for p in paths):
         return [Pair(_safe(paths[0].stem), paths[0], paths[1])]
     if len(paths) != 1 or not paths[0].is_dir():
-        missing = [str(p) for p in paths if not p.exists()]
-        raise CalibrateError(f"{', '.join(missing) or ' '.join(inputs)}: give LEFT RIGHT image files or one folder "
-                             "of pairs" + (" (not found)" if missing else ""))
+        for path in paths:   # the system's own word: not found, a link loop, no permission
+            try:
+                path.stat()
+            except OSError as err:
+                raise CalibrateError(f"{path}: {err.strerror} (give LEFT RIGHT image files or one folder of "
+                                     "pairs)") from None
+        raise CalibrateError(f"{' '.join(inputs)}: give LEFT RIGHT image files or one folder of pairs")
     root = paths[0]
     images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    pairs = []
+    pairs, alone = [], []
     for left in images:
         other = partner(left.relative_to(root))
-        if other is not None and (root / other).is_file():
-            pairs.append(Pair(_safe(str(left.relative_to(root).with_suffix(""))), left, root / other))
+        right = rig.casefold_file(root, other) if other is not None else None   # right.png beside left.PNG too
+        if right is not None:
+            pairs.append(Pair(_safe(str(left.relative_to(root).with_suffix(""))), left, right))
+        elif other is not None:   # a left image without its partner
+            alone.append(f"{left} (no {root / other})")
     if not pairs:
         raise CalibrateError(f"{root}: no stereo pair found (left/ and right/ folders, or names with left/right or "
-                             "im0/im1)")
-    return pairs
+                             "im0/im1)" + (f"; unpaired: {', '.join(alone[:3])}" if alone else ""))
+    for note in alone:
+        print(f"pipeline calibrate: note: not calibrated, no right image: {note}", file=sys.stderr)
+    names = rig.unique_names([p.name for p in pairs], [p.left.relative_to(root) for p in pairs])
+    return [Pair(name, p.left, p.right) for name, p in zip(names, pairs)]
 
 
 def shard_pairs(spec: str, split: str) -> list[Pair]:
@@ -560,13 +570,37 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
                     ("unusable_input", f"{pair.left}: {err}")
                 rejects.append({"pair": pair.name, "left": str(pair.left), "right": str(pair.right),
                                 "kind": kind, "reason": reason})
+                if kind != "output_is_input":
+                    _drop_stale(pair, pair_out)
             bar.update(1)
     if rows:
         write_parquet_atomic(out / "calibrations.parquet", pa.Table.from_pylist(rows))
+    else:   # an earlier run's table would list calibrations this run did not make
+        (out / "calibrations.parquet").unlink(missing_ok=True)
     write_json_atomic(out / "rejects.json", rejects)
     if progress and len(pairs) > 1:
         print(text.summary_table(shown, rejects))
     return {"rows": len(rows), "calibrated": len({r["key"] for r in rows}), "rejects": rejects}
+
+
+def _drop_stale(pair: Pair, folder: Path) -> None:
+    """A rejected pair's calibration files in its folder (FILES' names: an earlier run's, or this run's partial
+    write), never one of its inputs: beside rejects.json they would say the pair is calibrated. Only where the
+    folder's calibration.json is calibrate's own (its "format"): then the set of files is ours to remove."""
+    try:
+        ours = json.loads((folder / FILES["json"]).read_text()).get("format") == "stereocal.calibration"
+    except (OSError, ValueError, AttributeError):
+        ours = False
+    if not ours:
+        return
+    inputs = {Path(pair.left).resolve(), Path(pair.right).resolve()}
+    stale = [folder / name for name in FILES.values() if (folder / name).is_file()
+             and (folder / name).resolve() not in inputs]
+    for path in stale:
+        path.unlink()
+    if stale:
+        print(f"pipeline calibrate: note: {pair.name}: removed {plural_count(len(stale), 'file')} of an earlier "
+              f"calibration from {folder} (the pair is rejected now)", file=sys.stderr)
 
 
 def _said(bar, name: str, folder: Path, show: bool) -> Calibration:

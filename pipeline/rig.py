@@ -18,6 +18,7 @@ disparities), and frames that disagree with the rig's fit are named and left out
 from __future__ import annotations
 
 import glob
+import hashlib
 import multiprocessing as mp
 import os
 import re
@@ -105,6 +106,32 @@ def safe_name(text: str, fallback: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or fallback
 
 
+def unique_names(names: list[str], sources: list) -> list[str]:
+    """names, each one that several sources share (after safe_name: "x y" and "x_y", "é" and "ü") followed by a
+    short hash of its own source: distinct folders and rows, the same on every run."""
+    counts = {n: names.count(n) for n in names}
+    return [n if counts[n] == 1 else f"{n}-{hashlib.sha1(str(s).encode('utf-8', 'surrogateescape')).hexdigest()[:8]}"
+            for n, s in zip(names, sources)]
+
+
+def casefold_file(root: Path, rel: Path) -> Path | None:
+    """root / rel when that file exists, else the one file whose path from root differs from rel only by case
+    (right.PNG for right.png, Right/ for right/); None when there is none, or several."""
+    here = Path(root)
+    for part in rel.parts:
+        if (here / part).exists():
+            here = here / part
+            continue
+        try:
+            alike = [p for p in here.iterdir() if p.name.casefold() == part.casefold()]
+        except OSError:
+            return None
+        if len(alike) != 1:
+            return None
+        here = alike[0]
+    return here if here.is_file() else None
+
+
 def find_frames(root: Path) -> list[Frame]:
     """The frames of a rig folder, in name order: pair folders, left/ and right/ folders, or flat files."""
     from pipeline.calibrate import IMAGE_SUFFIXES   # one list of image types
@@ -119,8 +146,8 @@ def find_frames(root: Path) -> list[Frame]:
         for i in range(len(parts) - 1, -1, -1):   # the file name first, then the folders (left/x.png)
             other = _partner_name(parts[i])
             if other is not None:
-                right = root.joinpath(*parts[:i], other, *parts[i + 1:])
-                if right.is_file() and right != left and right not in seen:
+                right = casefold_file(root, Path(*parts[:i], other, *parts[i + 1:]))
+                if right is not None and right != left and right not in seen:
                     seen.update((left, right))
                     stems = [*parts[:-1], Path(parts[-1]).stem]
                     name = "_".join(p for p in (*stems[:i], _TOKEN_WORD.sub("", stems[i]), *stems[i + 1:]) if p)
@@ -129,6 +156,8 @@ def find_frames(root: Path) -> list[Frame]:
     if not frames:
         raise FileNotFoundError(f"{root}: no stereo frames found (pair folders with left/right, im0/im1, cam0/cam1 "
                                 "or L/R images, or files named so)")
+    for frame, name in zip(frames, unique_names([f.name for f in frames], [f.left.relative_to(root) for f in frames])):
+        frame.name = name
     return frames
 
 
@@ -138,7 +167,8 @@ def glob_frames(left: str, right: str) -> list[Frame]:
     if not lefts or len(lefts) != len(rights):
         raise FileNotFoundError(f"--left {left!r} matches {len(lefts)} files, --right {right!r} {len(rights)}: "
                                 "need the same number, at least one")
-    return [Frame(safe_name(Path(a).stem, "frame"), Path(a), Path(b)) for a, b in zip(lefts, rights)]
+    names = unique_names([safe_name(Path(a).stem, "frame") for a in lefts], lefts)
+    return [Frame(name, Path(a), Path(b)) for name, a, b in zip(names, lefts, rights)]
 
 
 def video_frames(left: Path, right: Path, every: int, limit: int) -> list[Frame]:

@@ -46,8 +46,29 @@ def test_find_pairs_by_folder_name_and_by_file_name(tmp_path):
                      "f/leftImg8bit/test/c/s_leftImg8bit.png": "f/rightImg8bit/test/c/s_rightImg8bit.png"}
     with pytest.raises(calibrate.CalibrateError, match="no stereo pair"):
         calibrate.find_pairs([str(tmp_path / "e")])
-    with pytest.raises(calibrate.CalibrateError, match="not found"):
+    with pytest.raises(calibrate.CalibrateError, match="nope.png: No such file or directory"):
         calibrate.find_pairs([str(tmp_path / "nope.png"), str(tmp_path / "c/im1.png")])
+    (tmp_path / "loop.png").symlink_to(tmp_path / "loop.png")   # on main: "not found"
+    with pytest.raises(calibrate.CalibrateError, match="loop.png: Too many levels of symbolic links"):
+        calibrate.find_pairs([str(tmp_path / "loop.png"), str(tmp_path / "c/im1.png")])
+
+
+def test_pairs_whose_names_meet_after_sanitising_or_differ_by_case_are_all_found(tmp_path, capsys):
+    """On main "x y" and "x_y" (and "é", "ü") wrote 4 pairs into 2 folders, and right.png beside left.PNG was
+    neither paired nor reported."""
+    for rel in ("x y/left.png", "x y/right.png", "x_y/left.png", "x_y/right.png", "é/left.png", "é/right.png",
+                "ü/left.png", "ü/right.png", "c/left.PNG", "c/right.png", "d/Left/a.png", "d/right/a.png",
+                "e/left.png"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes(b"")
+    pairs = calibrate.find_pairs([str(tmp_path)])
+    found = {p.left.relative_to(tmp_path).as_posix(): p.right.relative_to(tmp_path).as_posix() for p in pairs}
+    assert found == {f"{d}/left.png": f"{d}/right.png" for d in ("x y", "x_y", "é", "ü")} | \
+        {"c/left.PNG": "c/right.png", "d/Left/a.png": "d/right/a.png"}
+    names = [p.name for p in pairs]
+    assert len(set(names)) == len(names) == 6 and "c_left" in names and "d_Left_a" in names, names
+    assert calibrate.find_pairs([str(tmp_path)])[0].name == pairs[0].name   # the same on every run
+    assert f"no right image: {tmp_path / 'e/left.png'}" in capsys.readouterr().err
 
 
 def test_stored_to_original_undoes_the_ingest_resize():
@@ -163,6 +184,27 @@ def test_bad_pairs_are_rejects_and_the_good_one_is_kept(rendered, tmp_path):
     table = result.stdout[result.stdout.index("\npair ") + 1:].splitlines()
     assert table[2].startswith("ok_left ") and f"{fx:>8.1f} +- {sigma:<5.1f}" in table[2]
     assert sum("rejected: " in line for line in table) == 4
+
+
+def test_a_rerun_after_a_pair_went_bad_leaves_no_old_calibration_beside_its_reject(rendered, tmp_path):
+    """On main the first run's calibration.json (and the other files) stayed beside a rejects.json listing the
+    pair; files that are not calibrate's own are left alone."""
+    folder = tmp_path / "in"
+    for n, episode in enumerate(sorted(rendered.glob("*/episode_*"))):
+        (folder / f"p{n}").mkdir(parents=True)
+        for side in ("left", "right"):
+            (folder / f"p{n}" / f"{side}.png").write_bytes((episode / f"{side.capitalize()}RGB_000000.png").read_bytes())
+    assert run_cli(str(folder), "--out", str(tmp_path / "out"), "--quiet").returncode == 0
+    (tmp_path / "out" / "p0_left" / "mine.txt").write_text("the user's")
+    (folder / "p0" / "right.png").write_bytes(b"broken")
+    result = run_cli(str(folder), "--out", str(tmp_path / "out"), "--quiet")
+    assert result.returncode == 1 and "removed 16 files of an earlier calibration" in result.stderr, result.stderr
+    rejects = json.loads((tmp_path / "out" / "rejects.json").read_text())
+    assert [r["pair"] for r in rejects] == ["p0_left"]
+    assert sorted(p.name for p in (tmp_path / "out" / "p0_left").iterdir()) == ["mine.txt"]
+    assert (tmp_path / "out" / "p1_left" / "calibration.json").exists()
+    keys = set(pd.read_parquet(tmp_path / "out" / "calibrations.parquet").key)
+    assert keys == {"p1_left"}, keys
 
 
 def test_unknown_setting_and_no_input_are_clear_errors(tmp_path):

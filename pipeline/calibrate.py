@@ -39,6 +39,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import stat
 import sys
 import warnings
 from dataclasses import dataclass
@@ -65,6 +66,8 @@ from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
 from pipeline.transforms import resize_image
 from pipeline.user_priors import PriorFileError, UserPriors, add_arguments
 
+MAX_IMAGE_BYTES = 1 << 30   # a larger file is no camera's image (a 100 MP 16-bit TIFF: 600 MB); reading it would
+                            # take as much memory
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm")
 METHODS = ("network", "geometry", "hybrid")   # rows of calibrations.parquet: the prior alone, geometry with the
                                               # generic prior, geometry with the network's prior
@@ -125,10 +128,13 @@ def find_pairs(inputs: list[str]) -> list[Pair]:
     if len(paths) != 1 or not paths[0].is_dir():
         for path in paths:   # the system's own word: not found, a link loop, no permission
             try:
-                path.stat()
+                mode = path.stat().st_mode
             except OSError as err:
                 raise CalibrateError(f"{path}: {err.strerror} (give LEFT RIGHT image files or one folder of "
                                      "pairs)") from None
+            if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):   # a FIFO or a device: reading it could block
+                raise CalibrateError(f"{path}: not a regular file (give LEFT RIGHT image files or one folder of "
+                                     "pairs)")
         raise CalibrateError(f"{' '.join(inputs)}: give LEFT RIGHT image files or one folder of pairs")
     root = paths[0]
     images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
@@ -219,7 +225,15 @@ class NetworkPrior:
 # --- one pair ---------------------------------------------------------------------------------------------------
 
 def read_image(path: Path) -> np.ndarray:
+    """The image at path as 8-bit BGR (decode_image); a RejectError naming the file when it is not a regular file
+    (a FIFO would block the read), larger than MAX_IMAGE_BYTES, or not an image."""
     try:
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise RejectError("unreadable_image", f"{path}: not a regular file")
+        if info.st_size > MAX_IMAGE_BYTES:
+            raise RejectError("image_too_large", f"{path}: {info.st_size / 2**30:.1f} GiB, more than a camera's "
+                                                 f"image ({MAX_IMAGE_BYTES / 2**30:.0f} GiB at most)")
         return decode_image(path.read_bytes(), str(path))
     except OSError as err:
         raise RejectError("unreadable_image", f"{path}: {err.strerror or err}") from err

@@ -26,7 +26,8 @@ class RejectError(Exception):
 
 def decode_image(data: bytes, source: str) -> np.ndarray:
     """Decode an image file's bytes to 8-bit BGR (H,W,3), turned upright by its EXIF orientation; grey, alpha and
-    16-bit inputs are normalised.
+    16-bit inputs are normalised (16-bit: the top 8 of the bits the image uses, so 12-bit data in a 16-bit PNG
+    keeps its contrast).
 
     Raises RejectError naming the file when the bytes are not a complete image.
     """
@@ -35,11 +36,18 @@ def decode_image(data: bytes, source: str) -> np.ndarray:
     # ANYDEPTH | ANYCOLOR: 16-bit and grey as stored, like IMREAD_UNCHANGED, but turned upright by the EXIF
     # orientation tag (a phone's or a camera's portrait JPEG), which UNCHANGED ignores: read as stored, a turned
     # image is a 90-degree roll to the solver. The alpha channel, which they drop, is dropped below anyway.
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR) if data else None
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR) if data else None
+    except cv2.error as err:   # OpenCV refuses a header declaring more pixels than it decodes, rather than None
+        if "CV_IO_MAX_IMAGE_PIXELS" in str(err):
+            raise RejectError("image_too_large", f"{source}: its header declares more pixels than OpenCV decodes "
+                                                 "(2^30, CV_IO_MAX_IMAGE_PIXELS)") from None
+        image = None
     if image is None:
         raise RejectError("corrupt_image", f"{source}: not a decodable image ({len(data)} bytes)")
-    if image.dtype == np.uint16:
-        image = (image >> 8).astype(np.uint8)
+    if image.dtype == np.uint16:   # 10-, 12- and 14-bit sensors store their range in the low bits of 16
+        bits = max(8, int(image.max()).bit_length())
+        image = (image >> (bits - 8)).astype(np.uint8)
     elif image.dtype != np.uint8:
         raise RejectError("corrupt_image", f"{source}: unsupported pixel type {image.dtype}")
     if image.ndim == 2:

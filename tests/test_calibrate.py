@@ -3,6 +3,7 @@ bad input as rejects (never a traceback), and eval's table of the methods."""
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -205,6 +206,45 @@ def test_a_rerun_after_a_pair_went_bad_leaves_no_old_calibration_beside_its_reje
     assert (tmp_path / "out" / "p1_left" / "calibration.json").exists()
     keys = set(pd.read_parquet(tmp_path / "out" / "calibrations.parquet").key)
     assert keys == {"p1_left"}, keys
+
+
+def _png_declaring(width: int, height: int) -> bytes:
+    import struct
+    import zlib
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xffffffff)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\0" * 100)) + chunk(b"IEND", b""))
+
+
+def test_files_no_camera_writes_are_rejects_naming_them(rendered, tmp_path, capsys):
+    """On main a PNG header declaring 40000 x 40000 and a 3 GB sparse file ended the run in a cv2.error traceback
+    (the sparse file read whole into memory first); each is now its pair's reject, the good pair calibrated."""
+    good = sorted(rendered.glob("*/episode_*"))[0]
+    for name, left in (("huge", _png_declaring(40000, 40000)), ("sparse", None), ("ok", None)):
+        (tmp_path / "in" / name).mkdir(parents=True)
+        (tmp_path / "in" / name / "right.png").write_bytes((good / "RightRGB_000000.png").read_bytes())
+        path = tmp_path / "in" / name / "left.png"
+        if name == "sparse":
+            path.touch()
+            os.truncate(path, 3 << 30)
+        else:
+            path.write_bytes(left or (good / "LeftRGB_000000.png").read_bytes())
+    assert calibrate.main([str(tmp_path / "in"), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    rejects = {r["pair"]: r for r in json.loads((tmp_path / "out" / "rejects.json").read_text())}
+    assert {k: r["kind"] for k, r in rejects.items()} == {"huge_left": "image_too_large", "sparse_left": "image_too_large"}
+    assert all(r["reason"].startswith(r["left"]) for r in rejects.values())
+    assert (tmp_path / "out" / "ok_left" / "calibration.json").exists()
+
+
+def test_12_bit_data_in_a_16_bit_png_keeps_its_contrast():
+    """A 12-bit sensor's 0..4095 in a 16-bit PNG: on main its top byte (0..15) was taken, a 'blank' image."""
+    ramp = np.tile(np.linspace(0, 4095, 64).astype(np.uint16), (8, 1))
+    ok, buf = cv2.imencode(".png", ramp)
+    image = decode_image(buf.tobytes(), "x.png")
+    assert image.dtype == np.uint8 and np.array_equal(image[..., 0], (ramp >> 4).astype(np.uint8))
+    full = (ramp.astype(np.uint32) * 16).astype(np.uint16)   # 16-bit data: the top byte, as before
+    assert np.array_equal(decode_image(cv2.imencode(".png", full)[1].tobytes(), "x.png")[..., 0], full >> 8)
 
 
 def test_unknown_setting_and_no_input_are_clear_errors(tmp_path):

@@ -488,7 +488,7 @@ def finish(dataset, root, out, config, layout, seen, parts, rejects, resumed) ->
         "label_stats": label_stats(train),
         "label_stats_split": "train" if "train" in rows_by_split else "all",
         "label_stats_by_split": {s: label_stats(r) for s, r in rows_by_split.items()},
-        "config": {**{k: v for k, v in config.items() if k != "workers"}, "root": str(root)},
+        "config": {**{k: v for k, v in config.items() if k != "workers"}, "root": os.path.abspath(root)},
         "versions": versions(),
         "counts": {"inputs_seen": seen,
                    "written": written, "rejected": len(rejects),

@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 import webdataset as wds
 
-from pipeline import ingest
+from pipeline import calibrate, ingest
 from pipeline.shards.writer import sha256_file
 from model.parameters import PARAMS
 from pipeline.sources.cvgl import camera_parameters as cvgl_cameras
@@ -324,3 +324,15 @@ def test_reference_pixel_search_is_the_global_nearest():
         assert nearest_valid_pixel(region, depth.shape, target) == expected
     assert nearest_valid_pixel(lambda r, c: np.zeros((r.stop - r.start, c.stop - c.start), bool), (5, 5),
                                (2, 2)) is None
+
+
+def test_a_relative_root_is_stored_absolute(raw_cvgl, tmp_path, monkeypatch):
+    """On main a --root typed relative was stored as typed: calibrate --shards (which reads the raw pairs through
+    it) failed from any other working directory."""
+    monkeypatch.chdir(raw_cvgl.parent)
+    ingest.ingest("cvgl", Path(raw_cvgl.name), tmp_path / "out", ingest.make_config({"size": 48}), progress=False)
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert manifest["config"]["root"] == str(raw_cvgl)
+    monkeypatch.chdir(tmp_path)
+    pairs = calibrate.shard_pairs(str(tmp_path / "out"), "test")
+    assert pairs and all(p.left.is_file() and p.right.is_file() for p in pairs)

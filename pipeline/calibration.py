@@ -67,10 +67,14 @@ CLOUD_DEFAULTS = {
                                         # on a uniform patch and its uniqueness test then passes any disparity
     "texture_window": 7,                # px, the window of that standard deviation
     "max_points": 1_000_000,            # a regular subsample beyond this, so the viewers' files stay small
+    "max_pixels": 2_000_000,            # block matching runs on a copy of a larger rectified pair resized to this
+                                        # many pixels: the cloud is for looking at (a 24 MP pair took 6 GB)
 }
 CLOUD_LIMITS = {"sgbm": None,   # a table of its own: transforms.SGBM_LIMITS
                 "min_disparity_px": "[0, inf)", "min_texture": "[0, inf)", "texture_window": "[1, 101]",
-                "max_points": "[1, inf)"}
+                "max_points": "[1, inf)", "max_pixels": "[1000, inf)"}
+REVIEW_PIXELS = 2_000_000   # calibration.rrd / .mcap show the images resized to at most this many pixels (a 24 MP
+                            # pair wrote 200 MB of review files); calibration.json and left_rect.png are full size
 KEPT_GAIN = 0.05          # share of the image the refitted rectified camera must keep beyond stereoRectify's
 KEPT_WARN = 0.5           # a rectified pair that keeps less of the image than this is warned about
 FRONT = 0.1               # least z of a unit-depth ray (cos of ~84 deg) that a rectified pinhole camera can frame
@@ -634,10 +638,15 @@ def rectified_cloud(left_rect: np.ndarray, right_rect: np.ndarray, rect: Rectifi
     empty = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
     if not rect.horizontal:
         return empty
+    scale = min(1.0, math.sqrt(s["max_pixels"] / (left_rect.shape[0] * left_rect.shape[1])))
+    if scale < 1.0:
+        left_rect, right_rect = (_resized(image, scale) for image in (left_rect, right_rect))
     disparity = block_matching_disparity(left_rect, right_rect, "right", s["sgbm"])
     # only pixels that saw the scene (the rectified view's black border is no surface) and have texture
     window = (int(s["texture_window"]),) * 2
-    inside = cv2.erode(rect.valid("left").astype(np.uint8), np.ones(window, np.uint8)) > 0   # border: no texture
+    valid = rect.valid("left").astype(np.uint8)
+    valid = valid if scale == 1.0 else cv2.resize(valid, left_rect.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+    inside = cv2.erode(valid, np.ones(window, np.uint8)) > 0   # the border: no texture
     grey = cv2.cvtColor(left_rect, cv2.COLOR_BGR2GRAY).astype(np.float32)
     variance = cv2.boxFilter(grey * grey, -1, window) - cv2.boxFilter(grey, -1, window) ** 2
     textured = variance >= s["min_texture"] ** 2
@@ -647,11 +656,23 @@ def rectified_cloud(left_rect: np.ndarray, right_rect: np.ndarray, rect: Rectifi
         vs, us = vs[keep], us[keep]
     if not len(vs):
         return empty
-    rect_points = cv2.reprojectImageTo3D(np.nan_to_num(disparity, nan=0.0), rect.Q)[vs, us].astype(np.float64)
+    if scale == 1.0:
+        rect_points = cv2.reprojectImageTo3D(np.nan_to_num(disparity, nan=0.0), rect.Q)[vs, us].astype(np.float64)
+    else:   # Q of the full-size pair on each pixel's full-size (u, v, d): pixel centres at integers
+        sx, sy = (full / small for full, small in zip(rect.size, left_rect.shape[1::-1]))
+        uvd1 = np.stack([(us + 0.5) * sx - 0.5, (vs + 0.5) * sy - 0.5, disparity[vs, us] * sx, np.ones(len(us))], -1)
+        homogeneous = uvd1 @ rect.Q.T
+        rect_points = homogeneous[:, :3] / homogeneous[:, 3:]
     world = camera.rectified_points_to_world(camera.as_float64(rect_points[None]), camera.as_float64(rect.R1[None]),
                                              camera.as_float64(np.eye(3)[None]),
                                              camera.as_float64(np.zeros((1, 3))))[0].numpy()
     return world.astype(np.float32), np.ascontiguousarray(left_rect[vs, us, ::-1])
+
+
+def _resized(image: np.ndarray, scale: float) -> np.ndarray:
+    """image resized by about `scale` (a whole number of pixels each way), INTER_AREA."""
+    size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
 
 
 def _png(image: np.ndarray) -> bytes:
@@ -674,9 +695,17 @@ def write_review(cal: Calibration, left: np.ndarray, right: np.ndarray, out: Pat
     if cloud is None:
         cloud = rectified_cloud(*rectify_pair(cal, left, right, rect)[:2], rect)
     text = cal.to_json()
-    rig = {"size": tuple(cal.image_size), "cameras": rig_cameras(cal), "points": cloud[0], "colors": cloud[1],
-           "images": {"left": _png(left), "right": _png(right)}, "text": text,
-           "rectified": {"left": (rect.R1, rect.P1), "right": (rect.R2, rect.P2)},
+    # the viewers' images at most REVIEW_PIXELS, each camera's K and P for the image it is shown with
+    scale = min(1.0, math.sqrt(REVIEW_PIXELS / (left.shape[0] * left.shape[1])))
+    shown = {eye: image if scale == 1.0 else _resized(image, scale)
+             for eye, image in (("left", left), ("right", right))}
+    size = shown["left"].shape[1::-1]
+    S = np.diag([size[0] / left.shape[1], size[1] / left.shape[0], 1.0])
+    S[:2, 2] = (S[0, 0] - 1) / 2, (S[1, 1] - 1) / 2    # pixel centres at integers: u' = sx (u + 0.5) - 0.5
+    cameras = {eye: (S @ K, *pose) for eye, (K, *pose) in rig_cameras(cal).items()}
+    rig = {"size": tuple(size), "cameras": cameras, "points": cloud[0], "colors": cloud[1],
+           "images": {eye: _png(image) for eye, image in shown.items()}, "text": text,
+           "rectified": {"left": (rect.R1, S @ rect.P1), "right": (rect.R2, S @ rect.P2)},
            "distortion": {"left": rect.D1, "right": rect.D2}}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ Pixels are those of the given images (pixel centres at integer coordinates, as O
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -38,10 +39,14 @@ DEFAULTS = {
                                    # noisy images (a road at dusk) SIFT finds 20-60 matches, the flow hundreds
     "dense_fb_px": 0.3,            # a grid point is kept when the backward flow returns it within this (px)
     "dense_texture_share": 0.7,    # and when its image gradient is among this share of the grid's strongest
+    "sift_max_pixels": 8_000_000,  # SIFT runs on a copy of a larger image resized to this many pixels (INTER_AREA),
+                                   # keypoints mapped back: OpenCV's SIFT doubles the image first and holds its
+                                   # pyramid in float32, 5.6 GB and 20 s for a 24 MP image (1.9 GB at 8 MP)
 }
 LIMITS = {"max_features": "[8, inf)", "contrast_threshold": "(0, 1)", "ratio": "(0, 1]", "f_threshold_px": "(0, inf)",
           "h_threshold_px": "(0, inf)", "confidence": "(0, 1)", "max_iters": "[1, inf)", "seed": "[0, inf)",
-          "dense_grid": "[0, 10000]", "dense_fb_px": "(0, inf)", "dense_texture_share": "(0, 1]"}
+          "dense_grid": "[0, 10000]", "dense_fb_px": "(0, inf)", "dense_texture_share": "(0, 1]",
+          "sift_max_pixels": "[1000, inf)"}
 MIN_GRADIENT = 8.0                 # least blurred Sobel magnitude of a dense grid point (1 grey level per px): a blank
                                    # or flat image gives no dense matches
 MATCH_BLOCK = 1024                 # descriptor rows per block of the distance matrix (1024 x 4000 float32: 16 MB)
@@ -94,12 +99,20 @@ def to_gray(image: np.ndarray, name: str) -> np.ndarray:
 
 
 def sift_features(gray: np.ndarray, config: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(K,2) float64 keypoint pixels and (K,128) float32 SIFT descriptors of an 8-bit image."""
+    """(K,2) float64 keypoint pixels and (K,128) float32 SIFT descriptors of an 8-bit image (found on a copy of
+    at most sift_max_pixels, their pixels those of the image given)."""
     sift = cv2.SIFT_create(nfeatures=config["max_features"], contrastThreshold=config["contrast_threshold"])
-    keypoints, descriptors = sift.detectAndCompute(gray, None)
+    scale = min(1.0, math.sqrt(config["sift_max_pixels"] / gray.size))
+    small = gray if scale == 1.0 else cv2.resize(gray, (max(1, round(gray.shape[1] * scale)),
+                                                         max(1, round(gray.shape[0] * scale))),
+                                                 interpolation=cv2.INTER_AREA)
+    keypoints, descriptors = sift.detectAndCompute(small, None)
     if descriptors is None:
         return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
-    return np.array([k.pt for k in keypoints], np.float64), descriptors
+    points = np.array([k.pt for k in keypoints], np.float64)
+    if small is not gray:   # pixel centres at integers: x = (x' + 0.5) W / W' - 0.5
+        points = (points + 0.5) * (np.array(gray.shape[1::-1]) / np.array(small.shape[1::-1])) - 0.5
+    return points, descriptors
 
 
 def match_descriptors(d1: np.ndarray, d2: np.ndarray, ratio: float, mutual: bool) -> np.ndarray:

@@ -268,6 +268,26 @@ def test_rectified_cloud_depth_matches_the_renderer(rendered):
     np.testing.assert_array_equal(colors, left_rect[pixel[:, 1], pixel[:, 0], ::-1])
 
 
+def test_a_large_pair_is_block_matched_on_a_bounded_copy(rendered):
+    """cloud max_pixels: SGBM on the rectified pair resized to at most that many pixels (a 24 MP pair took 6 GB),
+    each point back on the full-size pixel its small-pixel centre covers, at the renderer's depth."""
+    left, right, depth = rendered
+    cal = make_cal(RENDER, (256, 128))
+    left_rect, right_rect, rect = C.rectify_pair(cal, left, right)
+    points, _ = C.rectified_cloud(left_rect, right_rect, rect, {"max_pixels": 128 * 64})   # half size each way
+    K = true_rig(RENDER)[0]
+    x_opt = points.astype(np.float64) @ A.T
+    h = (x_opt @ rect.R1.T) @ rect.P1[:, :3].T
+    small = (h[:, :2] / h[:, 2:] + 0.5) / 2 - 0.5          # the small copy's pixels: whole numbers
+    np.testing.assert_allclose(small, np.round(small), atol=1e-3)
+    uv = np.round((x_opt @ K.T)[:, :2] / x_opt[:, 2:]).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < 256) & (uv[:, 1] >= 0) & (uv[:, 1] < 128)
+    truth = depth[uv[inside, 1], uv[inside, 0]]
+    seen = np.isfinite(truth)
+    assert len(points) > 2000 and inside.mean() > 0.95 and seen.mean() > 0.95
+    assert np.median(np.abs(x_opt[inside][seen, 2] - truth[seen]) / truth[seen]) < 0.05
+
+
 # --- viewers' files, write_all, calibration.json ------------------------------------------------------------------
 
 def rrd_entities(path) -> dict:
@@ -309,6 +329,29 @@ def test_write_review_read_back(rendered, tmp_path):
     right_tf = [m for m in topics["/tf"] if m.child_frame_id == "cam_right"][0]
     assert (right_tf.translation.x, right_tf.translation.y, right_tf.translation.z) == pytest.approx(RENDER["t"])
     assert metadata["calibration"]["points"] == str(len(points)) and metadata["calibration"]["model"] == "general"
+
+
+def test_the_viewers_images_of_a_large_pair_are_bounded_with_their_cameras(rendered, tmp_path, monkeypatch):
+    """REVIEW_PIXELS: a pair above it is shown resized (a 24 MP pair wrote 200 MB of review files), each camera's
+    K and P those of the image shown: a point projects to the same place on the small image as on the big one."""
+    left, right, _ = rendered
+    cal = make_cal(RENDER, (256, 128))
+    monkeypatch.setattr(C, "REVIEW_PIXELS", 128 * 64)
+    paths = C.write_review(cal, left, right, tmp_path, cloud=(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)))
+    topics, _ = mcap_topics(paths["mcap"])
+    image = cv2.imdecode(np.frombuffer(bytes(topics["/cam_left/image_compressed"][0].data), np.uint8), 1)
+    info = topics["/cam_right/camera_info"][0]
+    assert image.shape == (64, 128, 3) and (info.width, info.height) == (128, 64)
+    K = np.array(info.K).reshape(3, 3)
+    full = C.intrinsics(cal, "right")
+    np.testing.assert_allclose(K, [[full[0, 0] / 2, 0, (full[0, 2] + 0.5) / 2 - 0.5],
+                                   [0, full[1, 1] / 2, (full[1, 2] + 0.5) / 2 - 0.5], [0, 0, 1]], atol=1e-12)
+    P2 = np.array(info.P).reshape(3, 4)
+    big = true_rectification(RENDER, (256, 128))[3]
+    x = np.array([0.3, -0.2, 4.0, 1.0])
+    np.testing.assert_allclose((P2 @ x)[:2] / (P2 @ x)[2], ((big @ x)[:2] / (big @ x)[2] + 0.5) / 2 - 0.5, atol=1e-9)
+    pinhole = rrd_entities(paths["rrd"])["/world/cameras/left"]
+    assert pinhole["Pinhole:resolution"][0] == pytest.approx([128, 64])
 
 
 def test_write_all_files_and_calibration_json(rendered, tmp_path):
@@ -637,3 +680,19 @@ def test_a_viewer_file_stopped_midway_never_stands_under_its_final_name(fails, m
     name = C.FILES["rrd" if fails == "RerunCalibration" else "mcap"]
     assert not (tmp_path / name).exists()
     assert not [p.name for p in tmp_path.iterdir() if ".stereocal-partial-" in p.name]
+
+
+def test_sift_on_a_large_image_runs_on_a_bounded_copy_in_the_images_pixels(rendered):
+    """matching sift_max_pixels: SIFT of an image twice the bound is found on a copy at half size (OpenCV's SIFT
+    took 5.6 GB for a 24 MP image) and its keypoints land on the big image's pixels: those of SIFT on the
+    original, mapped by u' = 2 (u + 0.5) - 0.5."""
+    from pipeline import matching
+    grey = cv2.cvtColor(rendered[0], cv2.COLOR_BGR2GRAY)
+    big = cv2.resize(grey, (512, 256), interpolation=cv2.INTER_CUBIC)
+    config = matching.make_config({"sift_max_pixels": 256 * 128})
+    points, descriptors = matching.sift_features(big, config)
+    direct, _ = matching.sift_features(grey, config)
+    assert len(points) > 100 and descriptors.shape == (len(points), 128)
+    mapped = 2 * (direct + 0.5) - 0.5
+    nearest = np.min(np.linalg.norm(points[:, None] - mapped[None], axis=-1), axis=1)
+    assert np.median(nearest) < 0.2, np.median(nearest)   # measured 0.0: the copy is the original's size

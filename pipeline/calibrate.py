@@ -56,7 +56,7 @@ from model.parameters import PARAMS
 from pipeline import matching, rig
 from pipeline.formats import text
 from pipeline.calibration import ANGLES, COVARIANCE_NAMES, FILES, Calibration, write_all
-from pipeline.cli import command_parser, non_negative_int, positive_int, report_error
+from pipeline.cli import command_parser, out_folder, non_negative_int, positive_int, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards
@@ -632,7 +632,7 @@ def build_parser():
     parser.add_argument("inputs", nargs="*", help="LEFT RIGHT image files, or one folder of pairs")
     parser.add_argument("--shards", help="calibrate the raw pairs of a split of these shards instead")
     parser.add_argument("--split", default="test", help="with --shards: the split (default test)")
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", type=out_folder, required=True, help="output folder")
     parser.add_argument("--run", type=Path, help="a trained run (pipeline train): its network is the prior")
     parser.add_argument("--config", type=Path, help="TOML of settings (DEFAULTS' keys; [matching], [solver])")
     parser.add_argument("--limit", type=non_negative_int, default=0, help="at most this many pairs (0: all)")

@@ -7,6 +7,7 @@ import importlib
 import os
 import signal
 import sys
+from pathlib import Path
 
 from model.config import value_error
 from pipeline import __version__
@@ -68,6 +69,19 @@ def number_type(default: int | float, interval: str):
 def setting_type(defaults: dict, limits: dict, key: str):
     """The argparse type of the option that sets config key `key`: its default's kind within its LIMITS."""
     return number_type(defaults[key], limits[key])
+
+
+def out_folder(text: str) -> Path:
+    """The argparse type of --out: a folder, or a path where one can be made (no part of it an existing file,
+    which makes the command fail after its work, or a traceback)."""
+    path = Path(text)
+    for part in (path, *path.parents):
+        if part.exists():
+            if not part.is_dir():
+                raise argparse.ArgumentTypeError(f"{part} exists and is not a folder" + (
+                    f" (--out {path} would lie under it)" if part != path else ""))
+            break
+    return path
 
 
 positive_int = number_type(1, "[1, inf)")

@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.cli import command_parser, report_error
+from pipeline.cli import command_parser, out_folder, report_error
 from pipeline.shards.schema import encode_disparity
 
 MOTORCYCLE = {"fx": 994.978, "fy": 994.978, "u0": 311.193, "v0": 254.877, "dx": 31.086, "baseline": 0.193001}
@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Write scikit-image's Middlebury 2014 Motorcycle pair, its disparity and its "
                                    "published calibration in the Daimler / Cityscapes layout (leftImg8bit/, "
                                    "rightImg8bit/, disparity/, camera/), ready for `pipeline ingest daimler`.")
-    p.add_argument("--out", type=Path, required=True, help="output root (created)")
+    p.add_argument("--out", type=out_folder, required=True, help="output root (created)")
     p.add_argument("--split", default="test", help="split folder name (default test)")
     p.add_argument("--no-right", action="store_true", help="omit the right image (the ingest then warps the left)")
     return parser

@@ -36,7 +36,7 @@ from model.config import merge_settings
 from model.parameters import DISPLAY_UNITS, to_display
 from pipeline import calibrate, evaluate, ingest, review, train
 from pipeline.sources import cvgl as cvgl_source
-from pipeline.cli import command_parser, positive_int, report_error
+from pipeline.cli import command_parser, out_folder, positive_int, report_error
 from pipeline.progress import plural_count
 from pipeline.recipe import merge_recipe
 from pipeline.synth.cli import synth_cvgl
@@ -74,7 +74,7 @@ def load_recipe(path: Path | None) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("demo", __doc__)
-    parser.add_argument("--out", type=Path, default=Path("demo-out"), help="output folder (default demo-out)")
+    parser.add_argument("--out", type=out_folder, default=Path("demo-out"), help="output folder (default demo-out)")
     parser.add_argument("--config", type=Path, help="recipe TOML (default: manifests/demo.toml, built in)")
     parser.add_argument("--episodes", type=positive_int, help="override [synth] episodes")
     parser.add_argument("--frames", type=positive_int, help="override [synth] frames")

@@ -33,7 +33,7 @@ from model.losses import projection_proxies, reference_points
 from model.network import (ARCHITECTURE_KEYS, LEGACY_ARCHITECTURE, CheckpointError, build_model, load_weights,
                            read_checkpoint)
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
-from pipeline.cli import command_parser, non_negative_int, positive_int, report_error
+from pipeline.cli import command_parser, out_folder, non_negative_int, positive_int, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
@@ -400,7 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--ckpt", default="best", help="best, last, or a checkpoint path (default best)")
     parser.add_argument("--shards", help="SHARDS folder, manifest.json or brace pattern")
     parser.add_argument("--split", default="test", help="split to evaluate (default test)")
-    parser.add_argument("--out", type=Path, help="output folder (predictions.parquet, scores.*)")
+    parser.add_argument("--out", type=out_folder, help="output folder (predictions.parquet, scores.*)")
     parser.add_argument("--score", type=Path, metavar="PREDICTIONS", help="only score this predictions file")
     parser.add_argument("--calibrations", type=Path, metavar="CALIBRATIONS",
                         help="score pipeline calibrate's calibrations.parquet (network, geometry, hybrid rows)")

@@ -27,7 +27,7 @@ import numpy as np
 from model.config import merge_settings
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS
 from pipeline import evaluate, ingest, train
-from pipeline.cli import command_parser, report_error
+from pipeline.cli import command_parser, out_folder, report_error
 from pipeline.convert import write_motorcycle
 from pipeline.shards.writer import write_text_atomic
 from pipeline.recipe import RecipeError, merge_recipe
@@ -228,7 +228,7 @@ def experiment(recipe: dict, out: Path, progress: bool = True) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("experiment", __doc__)
     parser.add_argument("--config", type=Path, required=True, help="recipe TOML (manifests/ablation-cpu.toml)")
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", type=out_folder, required=True, help="output folder")
     return parser
 
 

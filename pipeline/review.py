@@ -26,7 +26,7 @@ import webdataset as wds
 
 from model import camera
 from model.parameters import PARAMS, to_display
-from pipeline.cli import command_parser, non_negative_int, report_error
+from pipeline.cli import command_parser, out_folder, non_negative_int, report_error
 from pipeline.decode import SampleError, decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
@@ -254,7 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("review", __doc__)
     parser.add_argument("--predictions", type=Path, required=True, help="EVAL/predictions.parquet")
     parser.add_argument("--shards", required=True, help="the shards the predictions were made from")
-    parser.add_argument("--out", type=Path, required=True, help="output folder")
+    parser.add_argument("--out", type=out_folder, required=True, help="output folder")
     parser.add_argument("--rrd", action="store_true", help="write review.rrd (default: both formats)")
     parser.add_argument("--mcap", action="store_true", help="write review.mcap (default: both formats)")
     parser.add_argument("--limit", type=non_negative_int, default=200,

@@ -36,7 +36,7 @@ from model.network import (FUSIONS, MODEL_DEFAULTS, MODEL_LIMITS, MODELS, Checkp
 from model.parameters import PARAMS
 from model.uncertainty import LEVELS, interval_scale
 from pipeline.augment import augment_pair
-from pipeline.cli import command_parser, report_error, setting_type
+from pipeline.cli import command_parser, out_folder, report_error, setting_type
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.locks import out_lock
 from pipeline.processes import exit_on_sigterm
@@ -694,7 +694,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = command_parser("train", __doc__)
     parser.add_argument("--config", type=Path, help="TOML recipe (its [train] table, or the top level)")
     parser.add_argument("--shards", help="SHARDS folder, its manifest.json, or a brace pattern of shards")
-    parser.add_argument("--out", help="run folder")
+    parser.add_argument("--out", type=lambda text: str(out_folder(text)), help="run folder")
     parser.add_argument("--model", choices=MODELS, help=f"default {MODEL_DEFAULTS['model']}")
     parser.add_argument("--backbone", choices=BACKBONES, help=f"default {MODEL_DEFAULTS['backbone']}")
     parser.add_argument("--separate-towers", dest="shared_towers", action="store_false", default=None,
@@ -713,7 +713,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "default auto: val if the shards have it, else carve. Never test")
     parser.add_argument("--loss", choices=LOSSES, help=f"default {LOSS_DEFAULTS['loss']}")
     parser.add_argument("--weighting", choices=WEIGHTINGS, help=f"default {LOSS_DEFAULTS['weighting']}")
-    parser.add_argument("--dense-points", type=_option("dense_points"), help="dense CPL over this many disparity pixels (default 0)")
+    parser.add_argument("--dense-points", type=_option("dense_points"),
+                        help="dense CPL over this many disparity pixels (default 0)")
     parser.add_argument("--sigma-weight", type=_option("sigma_weight"),
                         help="weight of the σ heads' Laplace NLL in the total (default 1.0; 0: σ untrained)")
     parser.add_argument("--epochs", type=_option("epochs"), help="default 10")

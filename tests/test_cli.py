@@ -122,3 +122,20 @@ def test_output_to_a_closed_pipe_exits_quietly(args, tmp_path):
 def test_unknown_command_fails():
     r = run("frobnicate")
     assert r.returncode == 2 and "unknown command" in r.stderr
+
+
+def test_an_out_that_is_a_file_is_refused_by_every_command(tmp_path):
+    """On main eval, review, synth and convert ended in a FileExistsError traceback after their work (train and
+    calibrate said '[Errno 17] File exists'); the file is left as it was."""
+    (tmp_path / "f").write_text("mine")
+    commands = [["eval", "--score", "p.parquet"], ["review", "--predictions", "p", "--shards", "s"],
+                ["synth", "cvgl"], ["synth", "daimler"], ["synth", "rig"], ["convert", "middlebury"],
+                ["train", "--shards", "s"], ["calibrate", "a", "b"], ["experiment", "--config", "c.toml"],
+                ["demo"]]
+    for command in commands:
+        for out in (tmp_path / "f", tmp_path / "f" / "under"):
+            result = subprocess.run([sys.executable, "-m", "pipeline.cli", *command, "--out", str(out)],
+                                    capture_output=True, text=True, timeout=120)
+            assert result.returncode == 2 and "Traceback" not in result.stderr, (command, result.stderr)
+            assert f"argument --out: {tmp_path / 'f'} exists and is not a folder" in result.stderr, result.stderr
+    assert (tmp_path / "f").read_text() == "mine"

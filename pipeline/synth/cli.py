@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.cli import (add_quiet, command_parser, non_negative_float, non_negative_int, number_type, positive_int,
-                          report_error)
+from pipeline.cli import (add_quiet, command_parser, non_negative_float, non_negative_int, number_type, out_folder,
+                          positive_int, report_error)
 from pipeline.progress import plural_count, progress_bar
 from pipeline.synth import cvgl, daimler, rig
 from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("cvgl", help="CVGL (CARLA) episode layout with ground-truth depth for both cameras",
                        description="Render episodes in the CVGL episode layout: params.txt in CARLA's convention, "
                                    "LeftRGB_/RightRGB_ PNGs, LeftDepth_/RightDepth_ .npy and truth.json.")
-    p.add_argument("--out", type=Path, required=True, help="output root (created)")
+    p.add_argument("--out", type=out_folder, required=True, help="output root (created)")
     p.add_argument("--episodes", type=positive_int, default=10, help="number of episodes (default 10)")
     p.add_argument("--frames", type=positive_int, default=10, help="frames per episode (default 10)")
     p.add_argument("--size", type=_SIZE, default=150, help="square image size in pixels (default 150)")
@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "disparity/, camera/ JSON) from rectified rigs with Daimler-like calibration "
                                    "(fx about 2260 px at 2048 px, baseline about 0.21 m, 1.2 m high, pitch about "
                                    "0.04 rad), one rig per city (town style).")
-    p.add_argument("--out", type=Path, required=True, help="output root (created)")
+    p.add_argument("--out", type=out_folder, required=True, help="output root (created)")
     p.add_argument("--frames", type=positive_int, default=6, help="frames in all, cities in turn (default 6)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed (default 0)")
     p.add_argument("--no-right", action="store_true", help="omit rightImg8bit (the ingest then warps the left)")
@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=_SIZE, default=1024, help="image height (default 1024)")
     p.add_argument("--split", default="test", help="split folder name (default test)")
     p.add_argument("--towns", type=_towns, default=list(TOWN_STYLES), help="comma-separated towns, one city each (default: all)")
-    p.add_argument("--supersample", type=_SUPERSAMPLE, default=1, help="anti-aliasing factor per axis (default 1)")
+    p.add_argument("--supersample", type=_SUPERSAMPLE, default=1,
+                   help="anti-aliasing factor per axis (default 1)")
     add_quiet(p)
     _add_rig_parser(sub)
     return parser
@@ -111,7 +112,7 @@ def _add_rig_parser(sub) -> None:
                                    "OUT/rig_<n>/frame_<k>/left.png, right.png, left_depth.npy, right_depth.npy; "
                                    "`pipeline calibrate --rig OUT/rig_<n>` reads a rig folder. Presets: " + presets
                                    + ". Each option below replaces the preset's value (a number) or range (LO,HI).")
-    p.add_argument("--out", type=Path, required=True, help="output root (created)")
+    p.add_argument("--out", type=out_folder, required=True, help="output root (created)")
     p.add_argument("--preset", choices=list(rig.PRESETS), default="general", help="rig preset (default general)")
     p.add_argument("--rigs", type=positive_int, default=4, help="number of rigs (default 4)")
     p.add_argument("--frames", type=positive_int, default=8, help="frames per rig (default 8)")

@@ -20,6 +20,7 @@ import numpy as np
 
 from pipeline.cli import command_parser, out_folder, report_error
 from pipeline.shards.schema import encode_disparity
+from pipeline.shards.writer import write_image_atomic, write_text_atomic
 
 MOTORCYCLE = {"fx": 994.978, "fy": 994.978, "u0": 311.193, "v0": 254.877, "dx": 31.086, "baseline": 0.193001}
 STEM = "middlebury_000000_000000"   # city "middlebury", sequence 0, frame 0
@@ -46,15 +47,15 @@ def write_motorcycle(out: Path, split: str = "test", with_right: bool = True) ->
         paths["right"] = out / "rightImg8bit" / split / city / f"{STEM}_rightImg8bit.png"
     for path in paths.values():
         path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(paths["left"]), cv2.cvtColor(left, cv2.COLOR_RGB2BGR))
+    write_image_atomic(paths["left"], cv2.cvtColor(left, cv2.COLOR_RGB2BGR))
     if with_right:
-        cv2.imwrite(str(paths["right"]), cv2.cvtColor(right, cv2.COLOR_RGB2BGR))
-    cv2.imwrite(str(paths["disparity"]), encode_disparity(disp))
+        write_image_atomic(paths["right"], cv2.cvtColor(right, cv2.COLOR_RGB2BGR))
+    write_image_atomic(paths["disparity"], encode_disparity(disp))
     m = MOTORCYCLE
     camera = {"extrinsic": {"baseline": m["baseline"], "pitch": 0.0, "roll": 0.0, "yaw": 0.0, "x": 0.0, "y": 0.0,
                             "z": 0.0},
               "intrinsic": {"fx": m["fx"], "fy": m["fy"], "u0": m["u0"], "v0": m["v0"], "dx": m["dx"]}}
-    paths["camera"].write_text(json.dumps(camera, indent=2, sort_keys=True))
+    write_text_atomic(paths["camera"], json.dumps(camera, indent=2, sort_keys=True))
     return paths
 
 

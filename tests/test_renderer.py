@@ -91,3 +91,27 @@ def test_supersampling_antialiases_edges():
     np.testing.assert_array_equal(depth, depth1)  # depth is always sampled at the pixel centres
     tv = lambda im: np.abs(np.diff(im.astype(float), axis=1)).mean()
     assert tv(smooth) < tv(aliased)
+
+
+def test_an_interrupted_render_leaves_no_partial_file_under_a_final_name(tmp_path, monkeypatch):
+    """Every file the renderer writes goes through a temporary name and a rename (write_atomic, durable=False:
+    one os.sync at the command's end): stopped in the middle of a file, nothing stands under that file's name
+    and no temporary file is left; the files before it are whole (on main a stop left a partial PNG)."""
+    from pipeline.shards import writer
+    from pipeline.synth import cvgl
+    full = cvgl.write_episode(tmp_path / "full", "Town01", 0, 2, 48, 3)
+    calls = {"n": 0}
+    real_write = writer.os.replace
+
+    def stop_at_the_fourth(src, dst):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real_write(src, dst)
+    monkeypatch.setattr(writer.os, "replace", stop_at_the_fourth)
+    with pytest.raises(KeyboardInterrupt):
+        cvgl.write_episode(tmp_path / "cut", "Town01", 0, 2, 48, 3)
+    cut = tmp_path / "cut" / full.relative_to(tmp_path / "full")
+    names = sorted(p.name for p in cut.iterdir())
+    assert len(names) == 3 and not [n for n in names if "tmp" in n], names
+    assert all((cut / n).read_bytes() == (full / n).read_bytes() for n in names)

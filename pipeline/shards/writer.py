@@ -59,18 +59,38 @@ def commit_temp(tmp: Path, path: Path) -> None:
         os.close(dir_fd)
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write to a temporary name beside `path`, fsync, rename: readers never see a partial file."""
+def write_atomic(path: Path, data: bytes, durable: bool = True) -> None:
+    """Write to a temporary name beside `path`, fsync, rename: readers never see a partial file. durable False:
+    no fsync (a bulk writer of thousands of small files, 7 ms each here, that calls os.sync() once at its end);
+    the rename still keeps a partial file from its final name."""
     path = Path(path)
     tmp = temp_path(path)
     try:
         with open(tmp, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        commit_temp(tmp, path)
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
+        commit_temp(tmp, path) if durable else os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)   # after an error; gone already after the rename
+
+
+def write_image_atomic(path: Path, image, params: tuple = (), durable: bool = True) -> None:
+    """cv2.imwrite's bytes (the encoder of path's suffix, its params) through write_atomic."""
+    import cv2
+    ok, data = cv2.imencode(Path(path).suffix, image, list(params))
+    if not ok:
+        raise ValueError(f"{path}: OpenCV could not encode the image")
+    write_atomic(path, data.tobytes(), durable)
+
+
+def write_npy_atomic(path: Path, array, durable: bool = True) -> None:
+    """np.save's bytes through write_atomic."""
+    import numpy as np
+    buf = io.BytesIO()
+    np.save(buf, array)
+    write_atomic(path, buf.getvalue(), durable)
 
 
 def write_tar_atomic(path: Path, samples: Iterable[dict],
@@ -103,9 +123,9 @@ def write_tar_atomic(path: Path, samples: Iterable[dict],
     return result
 
 
-def write_text_atomic(path: Path, text: str) -> None:
+def write_text_atomic(path: Path, text: str, durable: bool = True) -> None:
     """write_atomic of UTF-8 text."""
-    write_atomic(path, text.encode())
+    write_atomic(path, text.encode(), durable)
 
 
 def write_json_atomic(path: Path, obj, indent: int | None = 1) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import sys
 from functools import partial
 from pathlib import Path
@@ -168,6 +169,7 @@ def synth_rig(args: argparse.Namespace) -> int:
                     bar.update(args.frames)
     except ValueError as err:   # a later rig's draw that the ranges cannot satisfy
         return report_error("synth", err)
+    os.sync()   # the files were written unsynced (write_atomic durable=False): on disk once, here
     print(f"wrote {plural_count(args.rigs, 'rig')} x {plural_count(args.frames, 'frame')} ({args.preset}) to "
           f"{args.out}")
     return 0
@@ -222,6 +224,7 @@ def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int
             for e in range(episodes):
                 folders.append(job(e))
                 bar.update(frames)
+    os.sync()   # the files were written unsynced (write_atomic durable=False): on disk once, here
     return folders
 
 
@@ -239,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                 stems += daimler.write_daimler_frame(args.out, i, args.frames, args.seed, args.width, args.height,
                                                      args.split, args.no_right, args.towns, args.supersample)
                 bar.update(1)
+        os.sync()   # the files were written unsynced (write_atomic durable=False): on disk once, here
         print(f"wrote {plural_count(len(stems), 'frame')} "
               f"({'left only' if args.no_right else 'left and right'}) to {args.out}")
         return 0

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from model import camera
+from pipeline.shards.writer import write_image_atomic, write_npy_atomic, write_text_atomic
 from pipeline.synth import appearance as ap
 from pipeline.synth import render
 from pipeline.synth import scene as sc
@@ -42,7 +43,8 @@ def frame_name(kind: str, frame: int, ext: str = "png") -> str:
 
 
 def write_params(path: Path, params: dict) -> None:
-    path.write_text("".join(f"{k}: {params[k]:.6f}\n" for k in ("fov", "x", "y", "z", "pitch", "yaw", "roll")))
+    write_text_atomic(path, "".join(f"{k}: {params[k]:.6f}\n" for k in ("fov", "x", "y", "z", "pitch", "yaw", "roll")),
+                      durable=False)
 
 
 def sample_episode(rng: np.random.Generator, overrides: dict | None = None) -> dict:
@@ -132,9 +134,9 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
                                             "rng": ap.image_rng(seed, episode, i, side)}
             rgb, depth = render.render_view(scene, K, pose[f"{side.lower()}_rot"], pose[f"{side.lower()}_centre"],
                                             size, width, supersample, **post)
-            cv2.imwrite(str(folder / frame_name(f"{side}RGB", i)), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                        [cv2.IMWRITE_PNG_COMPRESSION, 3])
-            np.save(folder / frame_name(f"{side}Depth", i, "npy"), depth)
+            write_image_atomic(folder / frame_name(f"{side}RGB", i), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                               (cv2.IMWRITE_PNG_COMPRESSION, 3), durable=False)
+            write_npy_atomic(folder / frame_name(f"{side}Depth", i, "npy"), depth, durable=False)
     truth = {
         "town": town, "style": scene.style["style"], "scene_seed": scene_seed, "episode": episode, "seed": seed,
         "size": size, "width": width, "height": size, "K": K.tolist(), "params": rig["params"],
@@ -144,7 +146,7 @@ def write_episode(out: Path, town: str, episode: int, frames: int, size: int, se
     }
     if look is not None:
         truth["appearance"] = look
-    (folder / "truth.json").write_text(json.dumps(truth, indent=1, sort_keys=True))
+    write_text_atomic(folder / "truth.json", json.dumps(truth, indent=1, sort_keys=True), durable=False)
     return folder
 
 

@@ -23,6 +23,7 @@ from model import camera
 from pipeline.synth import render
 from pipeline.synth import scene as sc
 from pipeline.shards.schema import encode_disparity
+from pipeline.shards.writer import write_image_atomic, write_text_atomic
 
 # Daimler-like rectified rigs, sampled once per city; each key is a range.
 RIG_RANGES = {
@@ -95,18 +96,20 @@ def write_daimler_frame(out: Path, i: int, frames: int, seed: int, width: int = 
         if kind != "right" or not no_right:
             path.parent.mkdir(parents=True, exist_ok=True)
     rgb, depth = render.render_view(scene, K, pose["left_rot"], pose["left_centre"], height, width, supersample)
-    cv2.imwrite(str(paths["left"]), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    write_image_atomic(paths["left"], cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), (cv2.IMWRITE_PNG_COMPRESSION, 3), False)
     if not no_right:
         rgb_r, _ = render.render_view(scene, K, pose["right_rot"], pose["right_centre"], height, width, supersample)
-        cv2.imwrite(str(paths["right"]), cv2.cvtColor(rgb_r, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        write_image_atomic(paths["right"], cv2.cvtColor(rgb_r, cv2.COLOR_RGB2BGR), (cv2.IMWRITE_PNG_COMPRESSION, 3),
+                           False)
     disparity = camera.depth_to_disparity(camera.as_float64(depth)[None], camera.as_float64([rig["intrinsic"]["fx"]]),
                                           camera.as_float64([rig["extrinsic"]["baseline"]]))[0].numpy()
     disparity[disparity * 256.0 + 1.0 > 65535] = np.nan   # nearer than the 16-bit range: invalid, not clipped
-    cv2.imwrite(str(paths["disparity"]), encode_disparity(disparity))
-    paths["camera"].write_text(json.dumps({k: rig[k] for k in ("extrinsic", "intrinsic")}, indent=2, sort_keys=True))
+    write_image_atomic(paths["disparity"], encode_disparity(disparity), durable=False)
+    write_text_atomic(paths["camera"], json.dumps({k: rig[k] for k in ("extrinsic", "intrinsic")}, indent=2,
+                                                  sort_keys=True), durable=False)
     truth = {"town": town, "scene_seed": scene_seed, "x_range": list(x_range), "K": K.tolist(), "size": [width, height],
              **{k: np.asarray(v).tolist() for k, v in pose.items()}}
-    paths["truth"].write_text(json.dumps(truth, indent=1, sort_keys=True))
+    write_text_atomic(paths["truth"], json.dumps(truth, indent=1, sort_keys=True), durable=False)
     return [stem]
 
 

@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from model import camera
+from pipeline.shards.writer import write_image_atomic, write_npy_atomic, write_text_atomic
 from pipeline.synth import appearance as ap
 from pipeline.synth import render
 from pipeline.synth import scene as sc
@@ -599,11 +600,11 @@ def write_rig(out: Path, index: int, preset: str, frames: int, width: int, heigh
                                            ap.image_rng(seed, index, k, side.title()))
             else:
                 image = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
-            cv2.imwrite(str(frame_dir / f"{side}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-                        [cv2.IMWRITE_PNG_COMPRESSION, 3])
-            np.save(frame_dir / f"{side}_depth.npy", depth)
+            write_image_atomic(frame_dir / f"{side}.png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+                               (cv2.IMWRITE_PNG_COMPRESSION, 3), durable=False)
+            write_npy_atomic(frame_dir / f"{side}_depth.npy", depth, durable=False)
     truth = truth_of(rig, poses, preset, seed, index, info)
     if look is not None:
         truth["appearance"] = look
-    (folder / "truth.json").write_text(json.dumps(truth, indent=1, sort_keys=True))
+    write_text_atomic(folder / "truth.json", json.dumps(truth, indent=1, sort_keys=True), durable=False)
     return folder

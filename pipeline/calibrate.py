@@ -56,7 +56,7 @@ from model.parameters import PARAMS
 from pipeline import matching, rig
 from pipeline.formats import text
 from pipeline.calibration import ANGLES, COVARIANCE_NAMES, FILES, Calibration, write_all
-from pipeline.cli import command_parser, out_folder, non_negative_int, positive_int, report_error
+from pipeline.cli import command_parser, non_negative_int, out_folder, positive_int, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards

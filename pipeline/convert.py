@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from pipeline.cli import command_parser, out_folder, report_error
+from pipeline.locks import LockError, out_lock
 from pipeline.shards.schema import encode_disparity
 from pipeline.shards.writer import write_image_atomic, write_text_atomic
 
@@ -75,8 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        paths = write_motorcycle(args.out, args.split, not args.no_right)
-    except RuntimeError as err:
+        with out_lock(args.out, "convert"):
+            paths = write_motorcycle(args.out, args.split, not args.no_right)
+    except (RuntimeError, LockError) as err:
         return report_error("convert", err)
     print(f"wrote the Middlebury Motorcycle pair to {args.out} ({', '.join(sorted(paths))})")
     return 0

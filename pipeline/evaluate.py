@@ -33,8 +33,9 @@ from model.losses import projection_proxies, reference_points
 from model.network import (ARCHITECTURE_KEYS, LEGACY_ARCHITECTURE, CheckpointError, build_model, load_weights,
                            read_checkpoint)
 from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
-from pipeline.cli import command_parser, out_folder, non_negative_int, positive_int, report_error
+from pipeline.cli import command_parser, non_negative_int, out_folder, positive_int, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards
+from pipeline.locks import LockError, out_lock
 from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.schema import DERIVED
@@ -419,15 +420,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.calibrations is not None:
             print(score_calibrations(args.calibrations))
             return 0
-        if args.score is None:
-            if not (args.run and args.shards and args.out):
-                raise EvalError("--run, --shards and --out are needed to predict (or --score PREDICTIONS)")
-            predictions = predict(args.run, args.shards, args.out, args.ckpt, args.split, args.batch_size,
-                                  args.workers, progress=not args.quiet, verify=args.verify)
-        else:
-            predictions = args.score
-        result = score(predictions, args.out)
-    except (EvalError, TrainError) as err:
+        if args.score is None and not (args.run and args.shards and args.out):
+            raise EvalError("--run, --shards and --out are needed to predict (or --score PREDICTIONS)")
+        with out_lock(args.out or args.score.parent, "eval"):   # one command at a time writes a folder
+            predictions = args.score or predict(args.run, args.shards, args.out, args.ckpt, args.split,
+                                                args.batch_size, args.workers, progress=not args.quiet,
+                                                verify=args.verify)
+            result = score(predictions, args.out)
+    except (EvalError, TrainError, LockError) as err:
         return report_error("eval", err)
     print(result["markdown"])
     print(f"written: {predictions}, {(args.out or predictions.parent) / 'scores.md'}, scores.csv, scores.json"

@@ -26,10 +26,11 @@ import webdataset as wds
 
 from model import camera
 from model.parameters import PARAMS, to_display
-from pipeline.cli import command_parser, out_folder, non_negative_int, report_error
+from pipeline.cli import command_parser, non_negative_int, out_folder, report_error
 from pipeline.decode import SampleError, decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
+from pipeline.locks import LockError, out_lock
 from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
@@ -276,10 +277,11 @@ def main(argv: list[str] | None = None) -> int:
     exit_on_sigterm("review")
     both = not (args.rrd or args.mcap)
     try:
-        summary = review(args.predictions, args.shards, args.out, rrd=args.rrd or both, mcap=args.mcap or both,
-                         progress=not args.quiet, keys=args.keys, worst=args.worst, by=args.by, limit=args.limit,
-                         budget=args.budget, verify=args.verify)
-    except (ReviewError, EvalError) as err:
+        with out_lock(args.out, "review"):   # one command at a time writes a folder
+            summary = review(args.predictions, args.shards, args.out, rrd=args.rrd or both, mcap=args.mcap or both,
+                             progress=not args.quiet, keys=args.keys, worst=args.worst, by=args.by,
+                             limit=args.limit, budget=args.budget, verify=args.verify)
+    except (ReviewError, EvalError, LockError) as err:
         return report_error("review", err)
     print(f"{plural_count(summary['samples'], 'sample')} ({summary['samples_without_cloud']} without a point cloud"
           + (f", {len(summary['skipped'])} skipped: review.json" if summary["skipped"] else "") + ") in "

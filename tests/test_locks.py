@@ -31,7 +31,14 @@ def test_commands_refuse_a_folder_another_one_is_writing(held, raw_cvgl, shards_
     before = sorted(p.name for p in held.iterdir())
     for args in (("ingest", "cvgl", "--root", str(raw_cvgl), "--out", str(held), "--quiet"),
                  ("train", "--shards", str(shards_cvgl), "--out", str(held), "--epochs", "1", "--quiet"),
-                 ("calibrate", str(raw_cvgl), "--out", str(held), "--quiet", "--limit", "1")):
+                 ("calibrate", str(raw_cvgl), "--out", str(held), "--quiet", "--limit", "1"),
+                 ("synth", "cvgl", "--out", str(held), "--episodes", "1", "--frames", "1", "--size", "16", "--quiet"),
+                 ("synth", "rig", "--out", str(held), "--rigs", "1", "--frames", "1", "--width", "16", "--height", "16",
+                  "--quiet"),
+                 ("convert", "middlebury", "--out", str(held)),
+                 ("eval", "--score", str(tmp_path / "p.parquet"), "--out", str(held)),
+                 ("review", "--predictions", str(tmp_path / "p.parquet"), "--shards", str(shards_cvgl), "--out",
+                  str(held))):
         r = cli(*args)
         assert r.returncode == 2 and "Traceback" not in r.stderr, (args[0], r.stderr)
         assert "in use by pipeline ingest (pid" in r.stderr and str(held) in r.stderr, (args[0], r.stderr)

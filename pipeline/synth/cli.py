@@ -13,6 +13,7 @@ import numpy as np
 
 from pipeline.cli import (add_quiet, command_parser, non_negative_float, non_negative_int, number_type, out_folder,
                           positive_int, report_error)
+from pipeline.locks import LockError, out_lock
 from pipeline.progress import plural_count, progress_bar
 from pipeline.synth import cvgl, daimler, rig
 from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
@@ -230,6 +231,14 @@ def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    try:
+        with out_lock(args.out, "synth"):   # one command at a time writes a folder
+            return _synth(args)
+    except LockError as err:
+        return report_error("synth", err)
+
+
+def _synth(args: argparse.Namespace) -> int:
     if args.dataset == "rig":
         return synth_rig(args)
     if args.dataset == "daimler":

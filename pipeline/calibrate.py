@@ -45,6 +45,7 @@ import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import torch
@@ -55,7 +56,7 @@ from model.config import merge_settings, read_toml
 from model.parameters import PARAMS
 from pipeline import matching, rig
 from pipeline.formats import text
-from pipeline.calibration import ANGLES, COVARIANCE_NAMES, FILES, Calibration, write_all
+from pipeline.calibration import ANGLES, COVARIANCE_NAMES, FILES, FORMAT, Calibration, write_all
 from pipeline.cli import command_parser, non_negative_int, out_folder, positive_int, report_error
 from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
@@ -126,25 +127,28 @@ def find_pairs(inputs: list[str]) -> list[Pair]:
     if len(paths) == 2 and all(p.is_file() for p in paths):
         return [Pair(_safe(paths[0].stem), paths[0], paths[1])]
     if len(paths) != 1 or not paths[0].is_dir():
+        usage = "give LEFT RIGHT image files or one folder of pairs"
         for path in paths:   # the system's own word: not found, a link loop, no permission
             try:
                 mode = path.stat().st_mode
             except OSError as err:
-                raise CalibrateError(f"{path}: {err.strerror} (give LEFT RIGHT image files or one folder of "
-                                     "pairs)") from None
+                raise CalibrateError(f"{path}: {err.strerror} ({usage})") from None
             if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):   # a FIFO or a device: reading it could block
-                raise CalibrateError(f"{path}: not a regular file (give LEFT RIGHT image files or one folder of "
-                                     "pairs)")
-        raise CalibrateError(f"{' '.join(inputs)}: give LEFT RIGHT image files or one folder of pairs")
+                raise CalibrateError(f"{path}: not a regular file ({usage})")
+        raise CalibrateError(f"{' '.join(inputs)}: {usage}")
     root = paths[0]
     images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    lefts = {left: partner(left.relative_to(root)) for left in images}
+    lefts = {left: other for left, other in lefts.items() if other is not None}
+    exact = {left: root / other for left, other in lefts.items() if (root / other).is_file()}
+    taken = set(exact.values())
     pairs, alone = [], []
-    for left in images:
-        other = partner(left.relative_to(root))
-        right = rig.casefold_file(root, other) if other is not None else None   # right.png beside left.PNG too
-        if right is not None:
+    for left, other in lefts.items():
+        right = exact.get(left) or rig.casefold_file(root, other)   # right.png beside left.PNG too ...
+        if right is not None and (left in exact or right not in taken):   # ... unless it is another's exact one
+            taken.add(right)
             pairs.append(Pair(_safe(str(left.relative_to(root).with_suffix(""))), left, right))
-        elif other is not None:   # a left image without its partner
+        else:   # a left image without its partner
             alone.append(f"{left} (no {root / other})")
     if not pairs:
         raise CalibrateError(f"{root}: no stereo pair found (left/ and right/ folders, or names with left/right or "
@@ -245,8 +249,9 @@ def check_pair(left: np.ndarray, right: np.ndarray, pair: Pair, config: dict) ->
         raise RejectError("size_mismatch", f"{pair.right}: {right.shape[1]}x{right.shape[0]}, but {pair.left} is "
                                            f"{left.shape[1]}x{left.shape[0]}: a stereo pair shares one image size")
     for path, image in ((pair.left, left), (pair.right, right)):
-        if float(image.std()) < config["min_contrast"]:
-            raise RejectError("blank_image", f"{path}: blank image (grey-level std {image.std():.2f})")
+        spread = float(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).std())   # of the grey levels: one colour is blank
+        if spread < config["min_contrast"]:
+            raise RejectError("blank_image", f"{path}: blank image (grey-level std {spread:.2f})")
     if np.array_equal(left, right):
         raise RejectError("identical_images", f"{pair.left} and {pair.right} are the same image: no stereo")
 
@@ -373,12 +378,13 @@ def _overwritten_input(inputs, out: Path) -> str | None:
 
 
 def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Path, user: UserPriors | None = None,
-                   allow_prior_only: bool = False) -> list[dict]:
+                   allow_prior_only: bool = False, inputs: tuple = ()) -> list[dict]:
     """Calibrate one pair, write its files to `out`; returns its rows of calibrations.parquet. user: what the user
     stated (flags, prior file), over the network's prior and the generic one. A pair with no geometric fit is a
-    RejectError (no_geometric_fit) unless allow_prior_only."""
+    RejectError (no_geometric_fit) unless allow_prior_only. inputs: every input of the run (a folder's other
+    pairs), which no output may overwrite either."""
     user = user or UserPriors()
-    clash = _overwritten_input((pair.left, pair.right), out)
+    clash = _overwritten_input((pair.left, pair.right, *inputs), out)
     if clash:
         raise RejectError("output_is_input", clash)
     left, right = read_image(pair.left), read_image(pair.right)
@@ -570,11 +576,12 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
     placeholder = prior is None and not user.states_baseline   # b is the generic prior's for every pair
     out.mkdir(parents=True, exist_ok=True)
     rows, rejects, shown = [], [], []
+    inputs = tuple(path for pair in pairs for path in (pair.left, pair.right))   # no output may overwrite one
     with progress_bar(total=len(pairs), desc="calibrate", unit="pair", enabled=progress) as bar:
         for pair in pairs:
             pair_out = out if len(pairs) == 1 else out / pair.name
             try:
-                rows += calibrate_pair(pair, prior, config, pair_out, user, allow_prior_only)
+                rows += calibrate_pair(pair, prior, config, pair_out, user, allow_prior_only, inputs)
                 if placeholder:   # once per run, at the first calibration written
                     print(f"pipeline calibrate: note: {PLACEHOLDER_NOTE}", file=sys.stderr)
                     placeholder = False
@@ -585,7 +592,7 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
                 rejects.append({"pair": pair.name, "left": str(pair.left), "right": str(pair.right),
                                 "kind": kind, "reason": reason})
                 if kind != "output_is_input":
-                    _drop_stale(pair, pair_out)
+                    _drop_stale(pair, pair_out, inputs)
             bar.update(1)
     if rows:
         write_parquet_atomic(out / "calibrations.parquet", pa.Table.from_pylist(rows))
@@ -597,19 +604,19 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
     return {"rows": len(rows), "calibrated": len({r["key"] for r in rows}), "rejects": rejects}
 
 
-def _drop_stale(pair: Pair, folder: Path) -> None:
+def _drop_stale(pair: Pair, folder: Path, inputs: tuple) -> None:
     """A rejected pair's calibration files in its folder (FILES' names: an earlier run's, or this run's partial
-    write), never one of its inputs: beside rejects.json they would say the pair is calibrated. Only where the
+    write), never one of the run's inputs: beside rejects.json they would say the pair is calibrated. Only where the
     folder's calibration.json is calibrate's own (its "format"): then the set of files is ours to remove."""
     try:
-        ours = json.loads((folder / FILES["json"]).read_text()).get("format") == "stereocal.calibration"
+        ours = json.loads((folder / FILES["json"]).read_text()).get("format") == FORMAT
     except (OSError, ValueError, AttributeError):
         ours = False
     if not ours:
         return
-    inputs = {Path(pair.left).resolve(), Path(pair.right).resolve()}
+    kept = {Path(p).resolve() for p in inputs}
     stale = [folder / name for name in FILES.values() if (folder / name).is_file()
-             and (folder / name).resolve() not in inputs]
+             and (folder / name).resolve() not in kept]
     for path in stale:
         path.unlink()
     if stale:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 
 import cv2
 import numpy as np
@@ -33,6 +34,10 @@ def decode_image(data: bytes, source: str) -> np.ndarray:
     """
     if data[:8] == PNG_SIGNATURE and PNG_END not in data[-16:]:
         raise RejectError("truncated_image", f"{source}: truncated PNG (no IEND chunk at the end)")
+    if tiff_has_extra_samples(data):
+        raise RejectError("unsupported_image", f"{source}: a TIFF with an alpha channel (tag ExtraSamples): OpenCV's "
+                                               "reader multiplies the colours by it and narrows 16-bit grey to 8 "
+                                               "bits; save the image without alpha")
     # ANYDEPTH | ANYCOLOR: 16-bit and grey as stored, like IMREAD_UNCHANGED, but turned upright by the EXIF
     # orientation tag (a phone's or a camera's portrait JPEG), which UNCHANGED ignores: read as stored, a turned
     # image is a 90-degree roll to the solver. The alpha channel, which they drop, is dropped below anyway.
@@ -55,6 +60,20 @@ def decode_image(data: bytes, source: str) -> np.ndarray:
     elif image.shape[2] == 4:
         image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
     return image
+
+
+def tiff_has_extra_samples(data: bytes) -> bool:
+    """Whether a TIFF's first image declares extra samples (tag 338: alpha), read from its first IFD; False for
+    anything that is not a readable TIFF header."""
+    order = {b"II": "<", b"MM": ">"}.get(data[:2])
+    if order is None or len(data) < 8 or struct.unpack(order + "H", data[2:4])[0] != 42:
+        return False
+    offset = struct.unpack(order + "I", data[4:8])[0]
+    if offset + 2 > len(data):
+        return False
+    count = struct.unpack(order + "H", data[offset:offset + 2])[0]
+    entries = data[offset + 2:offset + 2 + 12 * count]
+    return any(struct.unpack(order + "H", entries[i:i + 2])[0] == 338 for i in range(0, len(entries) - 11, 12))
 
 
 def is_plain_rgb_png(data: bytes) -> bool:

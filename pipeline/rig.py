@@ -107,11 +107,13 @@ def safe_name(text: str, fallback: str) -> str:
 
 
 def unique_names(names: list[str], sources: list) -> list[str]:
-    """names, each one that several sources share (after safe_name: "x y" and "x_y", "é" and "ü") followed by a
-    short hash of its own source: distinct folders and rows, the same on every run."""
-    counts = {n: names.count(n) for n in names}
-    return [n if counts[n] == 1 else f"{n}-{hashlib.sha1(str(s).encode('utf-8', 'surrogateescape')).hexdigest()[:8]}"
-            for n, s in zip(names, sources)]
+    """names, each one that several sources share (after safe_name: "x y" and "x_y", "é" and "ü"; or but for
+    case) followed by a short hash of its own source: distinct folders and rows, the same on every run."""
+    counts = {}
+    for n in names:   # case-blind: left_A and left_a are one folder on macOS and Windows
+        counts[n.casefold()] = counts.get(n.casefold(), 0) + 1
+    digest = lambda source: hashlib.sha1(str(source).encode("utf-8", "surrogateescape")).hexdigest()[:8]
+    return [n if counts[n.casefold()] == 1 else f"{n}-{digest(s)}" for n, s in zip(names, sources)]
 
 
 def casefold_file(root: Path, rel: Path) -> Path | None:
@@ -132,6 +134,14 @@ def casefold_file(root: Path, rel: Path) -> Path | None:
     return here if here.is_file() else None
 
 
+def _partners(rel: Path) -> list[tuple[int, Path]]:
+    """(part index, the right image's relative path) for each part of rel that names a left camera, the file name
+    first, then the folders (left/x.png)."""
+    parts = list(rel.parts)
+    found = [(i, _partner_name(parts[i])) for i in range(len(parts) - 1, -1, -1)]
+    return [(i, Path(*parts[:i], other, *parts[i + 1:])) for i, other in found if other is not None]
+
+
 def find_frames(root: Path) -> list[Frame]:
     """The frames of a rig folder, in name order: pair folders, left/ and right/ folders, or flat files."""
     from pipeline.calibrate import IMAGE_SUFFIXES   # one list of image types
@@ -139,20 +149,20 @@ def find_frames(root: Path) -> list[Frame]:
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: not a folder of frames (--rig takes a folder)")
     images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    exact = {root / other for left in images for _, other in _partners(left.relative_to(root))} & set(images)
     frames, seen = [], set()
     for left in images:
-        rel = left.relative_to(root)
-        parts = list(rel.parts)
-        for i in range(len(parts) - 1, -1, -1):   # the file name first, then the folders (left/x.png)
-            other = _partner_name(parts[i])
-            if other is not None:
-                right = casefold_file(root, Path(*parts[:i], other, *parts[i + 1:]))
-                if right is not None and right != left and right not in seen:
-                    seen.update((left, right))
-                    stems = [*parts[:-1], Path(parts[-1]).stem]
-                    name = "_".join(p for p in (*stems[:i], _TOKEN_WORD.sub("", stems[i]), *stems[i + 1:]) if p)
-                    frames.append(Frame(safe_name(name, "frame"), left, right))
-                    break
+        parts = list(left.relative_to(root).parts)
+        for i, other in _partners(left.relative_to(root)):
+            # the exact name, else one that differs by case (right.png beside left.PNG) unless another's exact one
+            right = root / other if root / other in exact else casefold_file(root, other)
+            if right is None or right == left or right in seen or (right != root / other and right in exact):
+                continue
+            seen.update((left, right))
+            stems = [*parts[:-1], Path(parts[-1]).stem]
+            name = "_".join(p for p in (*stems[:i], _TOKEN_WORD.sub("", stems[i]), *stems[i + 1:]) if p)
+            frames.append(Frame(safe_name(name, "frame"), left, right))
+            break
     if not frames:
         raise FileNotFoundError(f"{root}: no stereo frames found (pair folders with left/right, im0/im1, cam0/cam1 "
                                 "or L/R images, or files named so)")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import difflib
 import math
+import tomllib
+from pathlib import Path
 
 
 def unknown_keys_message(given, known, what: str) -> str:
@@ -43,14 +45,6 @@ def merge_settings(defaults: dict, overrides: dict | None, limits: dict, what: s
         if reason:
             raise error(f"{what + ' ' if what else ''}{key}: {reason}, got {config[key]!r}")
     return config
-
-
-def check_value(value, default, limit, name: str, error=ValueError):
-    """`value` as merge_settings checks a setting (for a command-line option: name is the option); returns it."""
-    reason = value_error(value, default, limit)
-    if reason:
-        raise error(f"{name}: {reason}, got {value!r}")
-    return value
 
 
 def value_error(value, default, limit) -> str:
@@ -109,8 +103,6 @@ def _in_interval(value, interval: str) -> bool:
 
 def read_toml(path) -> dict:
     """A TOML file's tables; a ValueError naming the file (and TOML's line and column) when it cannot be read."""
-    import tomllib
-    from pathlib import Path
     try:
         return tomllib.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:

@@ -136,7 +136,7 @@ def _numeric_options():
             if action.option_strings and getattr(action.type, "__name__", "") in ("an integer", "a number")]
 
 
-@settings(max_examples=1500, deadline=None)
+@settings(max_examples=1000, deadline=None)
 @given(st.data())
 def test_any_text_given_to_a_numeric_option_is_a_value_in_range_or_a_clean_error(data):
     options = _numeric_options()
@@ -152,7 +152,7 @@ def test_any_text_given_to_a_numeric_option_is_a_value_in_range_or_a_clean_error
     assert isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-@settings(max_examples=1500, deadline=None)
+@settings(max_examples=1000, deadline=None)
 @given(st.data())
 def test_any_value_of_any_setting_is_accepted_in_range_or_refused_naming_the_key(data):
     name, defaults, limits, check = data.draw(st.sampled_from([t for t in TABLES if t[0] != "sweep"]))

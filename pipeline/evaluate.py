@@ -177,7 +177,7 @@ def predict(run: Path, shards_spec: str, out: Path, ckpt: str = "best", split: s
     meta = {"checkpoint": str(path.resolve()), "checkpoint_sha256": sha256_file(path), "epoch": state["epoch"],
             "selection": state["selection"], "trained_image_size": state["trained_on"]["image_size"],
             "run": str(run.resolve()), "run_config": config, "architecture": state["architecture"],
-            "trained_on": state["dataset"], "dataset": shards.dataset, "manifest": str(shards.manifest_path.resolve()),
+            "trained_on": state["dataset"], "dataset": shards.dataset, "manifest": shards.manifest_name,
             "manifest_sha256": shards.manifest_sha256, "label_stats_train": train_stats,
             "constant_source": constant_source,
             "split": split, "skipped": skipped, "caveat": caveat}

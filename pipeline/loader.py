@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import io
 import itertools
 import json
 import math
 import multiprocessing
 import random
 import sys
+import urllib.parse
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +31,7 @@ from braceexpand import braceexpand
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from model.parameters import PARAMS
+from pipeline import remote
 from pipeline.decode import SampleError, decode_sample
 from pipeline.processes import die_with_parent
 from pipeline.shards import schema
@@ -41,8 +44,17 @@ class ShardError(Exception):
 @dataclass
 class ShardSet:
     manifest: dict
-    manifest_path: Path
-    splits: dict            # split -> [(url, samples)]
+    manifest_path: Path | str   # a Path, or the manifest's URL (pipeline/remote.py)
+    splits: dict                # split -> [(url, samples)]
+
+    def file(self, rel: str) -> Path | str:
+        """A file the manifest names (relative to its folder): a Path, or a URL beside the manifest's."""
+        return remote.join(remote.parent(self.manifest_path), rel)
+
+    @property
+    def manifest_name(self) -> str:
+        """The manifest as the run's metadata records it: its absolute path, or its URL."""
+        return self.manifest_path if remote.is_url(self.manifest_path) else str(Path(self.manifest_path).resolve())
 
     @property
     def dataset(self) -> str:
@@ -50,7 +62,7 @@ class ShardSet:
 
     @property
     def manifest_sha256(self) -> str:
-        return hashlib.sha256(self.manifest_path.read_bytes()).hexdigest()
+        return hashlib.sha256(remote.read_bytes(self.manifest_path)).hexdigest()
 
     @property
     def image_size(self) -> list[int]:
@@ -80,15 +92,16 @@ class ShardSet:
                 "extrinsic_semantics": self.manifest.get("extrinsic_semantics", ""),
                 "labelled_camera": self.manifest.get("labelled_camera", "")}
 
-    def index_path(self, split: str) -> Path:
-        return self.manifest_path.parent / self.manifest["splits"][split]["index"]
+    def index_path(self, split: str) -> Path | str:
+        return self.file(self.manifest["splits"][split]["index"])
 
     def index(self, split: str, columns: list[str] | None = None) -> pd.DataFrame:
         """The split's parquet index (schema.INDEX_COLUMNS), or those columns of it; ShardError naming the file
         when it cannot be read."""
         path = self.index_path(split)
         try:
-            return pd.read_parquet(path, columns=columns)
+            return pd.read_parquet(io.BytesIO(remote.read_bytes(path)) if remote.is_url(path) else path,
+                                   columns=columns)
         except (OSError, ValueError, KeyError) as err:   # pyarrow's ArrowInvalid is a ValueError
             raise ShardError(f"{path}: unreadable {split} index ({type(err).__name__}: {err})") from err
 
@@ -101,9 +114,9 @@ def _finite(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _read_manifest(path: Path) -> dict:
+def _read_manifest(path: Path | str) -> dict:
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(remote.read_bytes(path).decode())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ShardError(f"{path}: not a readable manifest ({err})") from err
     if not isinstance(manifest, dict):
@@ -132,7 +145,12 @@ def _read_manifest(path: Path) -> dict:
 
 
 def resolve_shards(spec: str) -> ShardSet:
-    """SHARDS folder, its manifest.json, or a brace/glob pattern of shard files beside their manifest."""
+    """SHARDS folder, its manifest.json, or a brace/glob pattern of shard files beside their manifest; or the URL
+    of the folder or of its manifest.json (http(s)://, file://, s3://, gs://: pipeline/remote.py)."""
+    if remote.is_url(spec):
+        if urllib.parse.urlsplit(spec).scheme == "file":
+            return resolve_shards(str(remote.local_path(spec)))
+        return _remote_shards(spec)
     path = Path(spec)
     if path.is_dir():
         manifest_path, chosen = path / schema.MANIFEST, None
@@ -156,6 +174,18 @@ def resolve_shards(spec: str) -> ShardSet:
     if not splits:
         raise ShardError(f"{spec}: no shard of {manifest_path} selected")
     return ShardSet(manifest, manifest_path, splits)
+
+
+def _remote_shards(url: str) -> ShardSet:
+    """The ShardSet of a manifest at a URL (or of a folder URL's manifest.json): every shard a URL beside it."""
+    manifest_url = url if url.endswith(".json") else remote.join(url, schema.MANIFEST)
+    manifest = _read_manifest(manifest_url)
+    shards = ShardSet(manifest, manifest_url, {})
+    shards.splits = {split: [(shards.file(s["path"]), s["samples"]) for s in info["shards"]]
+                     for split, info in manifest["splits"].items() if info["shards"]}
+    if not shards.splits:
+        raise ShardError(f"{manifest_url}: no shard in the manifest")
+    return shards
 
 
 def _log_and_continue(exn) -> bool:

@@ -136,7 +136,7 @@ def review_samples(predictions: Path, shards_spec: str, keys=None, worst: int = 
                            for split in shards.manifest["splits"]], ignore_index=True)
     except ShardError as err:
         raise ReviewError(str(err)) from err
-    where = {k: (str(shards.manifest_path.parent / shard), split)
+    where = {k: (str(shards.file(shard)), split)
              for k, shard, split in zip(index.key, index.shard, index.split)}
     missing = sorted(set(rows.key) - set(where))
     if missing:

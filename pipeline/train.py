@@ -322,8 +322,7 @@ def _split_rows(shards, split: str, urls: list[str]):
     try:
         rows = shards.index(split, ["key", "shard", "town", "episode"])
     except (OSError, ValueError, KeyError) as err:
-        index = shards.manifest_path.parent / shards.manifest["splits"][split]["index"]
-        raise TrainError(f"{index}: unreadable {split} index ({err})") from err
+        raise TrainError(f"{shards.index_path(split)}: unreadable {split} index ({err})") from err
     names = {Path(u).name for u in urls}
     return rows[rows.shard.isin(names)]
 

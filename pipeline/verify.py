@@ -24,10 +24,10 @@ import tarfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline import remote
 from pipeline.cli import command_parser, report_error
 from pipeline.loader import ShardError, ShardSet, resolve_shards
 from pipeline.progress import plural_count
-from pipeline.shards.writer import sha256_file
 
 _KEY = re.compile(r"^((?:.*/|)[^.]+)[.]([^/]*)$")   # webdataset's key.member split of a member name
 
@@ -49,20 +49,20 @@ def member_key(name: str) -> str:
     return match.group(1) if match else name
 
 
-def first_key(path: Path) -> str | None:
-    """The key of a tar's first member (its first 512 bytes only); None when there is no readable header."""
-    with open(path, "rb") as f:
-        block = f.read(tarfile.BLOCKSIZE)
+def first_key(path) -> str | None:
+    """The key of a tar's first member (its first 512 bytes only: a Range request over HTTP); None when there is
+    no readable header."""
+    block = remote.head_bytes(path, tarfile.BLOCKSIZE)
     try:
         return member_key(tarfile.TarInfo.frombuf(block, tarfile.ENCODING, "surrogateescape").name)
     except tarfile.HeaderError:
         return None
 
 
-def tar_keys(path: Path) -> int | str:
-    """How many distinct sample keys the tar holds, or why it cannot be read to the end."""
+def tar_keys(path) -> int | str:
+    """How many distinct sample keys the tar holds (streamed), or why it cannot be read to the end."""
     try:
-        with tarfile.open(path) as tar:
+        with remote.open_stream(path) as stream, tarfile.open(fileobj=stream, mode="r|") as tar:
             return len({member_key(m.name) for m in tar if m.isfile()})
     except (tarfile.TarError, OSError, EOFError) as err:
         return f"an unreadable tar ({err})"
@@ -71,11 +71,11 @@ def tar_keys(path: Path) -> int | str:
 def index_rows(shards: ShardSet, split: str, problems: list) -> dict | None:
     """{shard file name: set of keys} by the split's index; None (a mismatch recorded) when it is unusable."""
     info, path = shards.manifest["splits"][split], shards.index_path(split)
-    if not path.is_file():
+    if remote.size(path) is None:
         problems.append(Mismatch(path, f"splits.{split}.index", "a parquet file", "none"))
         return None
     expected = info.get("index_sha256")
-    found = sha256_file(path) if expected else None
+    found = remote.sha256(path) if expected else None
     if found != expected:
         problems.append(Mismatch(path, f"splits.{split}.index_sha256", expected[:16] + "...", found[:16] + "..."))
         return None
@@ -92,13 +92,15 @@ def index_rows(shards: ShardSet, split: str, problems: list) -> dict | None:
     return by_shard
 
 
-def check_shard(path: Path, entry: dict, keys: set | None, split: str, full: bool) -> list[Mismatch]:
-    """One shard against its manifest entry ({path, samples, bytes, sha256}) and its index rows `keys`."""
+def check_shard(path, entry: dict, keys: set | None, split: str, full: bool) -> list[Mismatch]:
+    """One shard (a Path or a URL) against its manifest entry ({path, samples, bytes, sha256}) and its index rows
+    `keys`."""
     where = f"splits.{split}.shards[{entry['path']}]"
-    if not path.is_file():
-        return [Mismatch(path, f"{where}.path", "a shard file", "none" if not path.exists() else "not a file")]
+    size = remote.size(path)
+    if size is None:
+        exists = remote.is_url(path) or Path(path).exists()
+        return [Mismatch(path, f"{where}.path", "a shard file", "not a file" if exists else "none")]
     problems = []
-    size = path.stat().st_size
     if size != entry["bytes"]:
         problems.append(Mismatch(path, f"{where}.bytes", entry["bytes"], size))
     if keys is not None:
@@ -113,7 +115,7 @@ def check_shard(path: Path, entry: dict, keys: set | None, split: str, full: boo
         if found != entry["samples"]:
             problems.append(Mismatch(path, f"{where}.samples", entry["samples"],
                                      f"{found} samples in the tar" if isinstance(found, int) else found))
-        digest = sha256_file(path)
+        digest = remote.sha256(path)
         if digest != entry.get("sha256"):
             problems.append(Mismatch(path, f"{where}.sha256", str(entry.get("sha256"))[:16] + "...",
                                      digest[:16] + "..."))
@@ -124,7 +126,7 @@ def check_split(shards: ShardSet, split: str, full: bool, only: set | None = Non
     """Every shard of a split that `shards` selected (or only the files named in `only`)."""
     problems: list = []
     by_shard = index_rows(shards, split, problems)
-    selected = {Path(u).resolve() for u, _ in shards.splits.get(split, [])}
+    selected = {_same(u) for u, _ in shards.splits.get(split, [])}
     entries = shards.manifest["splits"][split]["shards"]
     if only is None and len(selected) == len(entries):   # the whole split: its total is the sum of its shards
         total = sum(e["samples"] for e in entries)
@@ -132,28 +134,33 @@ def check_split(shards: ShardSet, split: str, full: bool, only: set | None = Non
             problems.append(Mismatch(shards.manifest_path, f"splits.{split}.samples",
                                      shards.manifest["splits"][split].get("samples"), f"{total} over its shards"))
     for entry in entries:
-        path = shards.manifest_path.parent / entry["path"]
-        if path.resolve() not in selected or (only is not None and path.resolve() not in only):
+        path = shards.file(entry["path"])
+        if _same(path) not in selected or (only is not None and _same(path) not in only):
             continue
         keys = None if by_shard is None else by_shard.get(Path(entry["path"]).name, set())
         problems += check_shard(path, entry, keys, split, full)
     return problems
 
 
+def _same(location):
+    """One form of a shard's location for comparisons: its resolved Path, or its URL."""
+    return location if remote.is_url(location) else Path(location).resolve()
+
+
 def check_shards(shards: ShardSet, splits, full: bool = False, only=None) -> None:
     """The check at the start of train / eval / review: ShardError listing every mismatch of the shards of
     `splits` they read (only: those files). full: the sha256 and the tar's sample count too (--verify)."""
-    only = None if only is None else {Path(u).resolve() for u in only}
+    only = None if only is None else {_same(u) for u in only}
     problems = [m for split in splits for m in check_split(shards, split, full, only)]
     if problems:
         listed = "\n  ".join(str(m) for m in problems[:20]) + ("\n  ..." if len(problems) > 20 else "")
         raise ShardError(f"{shards.manifest_path}: {len(problems)} shard file(s) or field(s) do not match the "
-                         f"manifest (pipeline verify {shards.manifest_path.parent} checks them all):\n  {listed}")
+                         f"manifest (pipeline verify {shards.manifest_path} checks them all):\n  {listed}")
 
 
 def build_parser():
     parser = command_parser("verify", __doc__)
-    parser.add_argument("shards", help="SHARDS folder or its manifest.json")
+    parser.add_argument("shards", help="SHARDS folder or its manifest.json, or their URL (http(s)://, file://, s3://, gs://)")
     return parser
 
 
@@ -176,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     if problems:
         return report_error("verify", f"{shards.manifest_path}: {len(problems)} mismatch(es):\n  "
                             + "\n  ".join(str(m) for m in problems))
-    print(f"{shards.manifest_path.parent}: every shard and index matches {shards.manifest_path.name}")
+    print(f"{shards.manifest_path}: every shard and index matches it")
     return 0
 
 

@@ -10,18 +10,23 @@ Figures:
 - loader_samples_per_s (workers 0 and 2) beside decode_bound_samples_per_s: reading the same tars with tarfile
   and decoding both PNGs and calib.json in one loop, no pipeline;
 - loader_peak_rss_mib for 1x and 10x the shards (a manifest listing every shard ten times), each in a fresh
-  process with workers 0: flat when nothing accumulates.
+  process with workers 0: flat when nothing accumulates;
+- the same training and loader figures with --shards the URL of the shards served over HTTP on 127.0.0.1
+  (http.server in a thread; pipeline/remote.py streams them), in the same run: *_url.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import http.server
 import json
 import resource
 import subprocess
 import sys
 import tarfile
 import tempfile
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -73,6 +78,22 @@ def loader_rss(manifest: Path) -> float:
     return round(float(out[1]), 1), int(out[0])
 
 
+def serve(folder: Path) -> tuple[http.server.ThreadingHTTPServer, str]:
+    """A static HTTP server of folder on 127.0.0.1 in a thread, and its URL."""
+    handler = type("Quiet", (http.server.SimpleHTTPRequestHandler,), {"log_message": lambda *a: None})
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(handler, directory=str(folder)))
+    server.handle_error = lambda *args: None   # a client that read a shard's first header and left, not an error
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server, f"http://127.0.0.1:{server.server_address[1]}/"
+
+
+def train_rates(config: dict, shards: str, out: Path) -> tuple[dict, float]:
+    """The second epoch's metrics row of a training from `shards`, and the training's wall time."""
+    start = time.perf_counter()
+    train.train(train.make_config({**config, "shards": shards, "out": str(out)}), progress=False)
+    return train.read_metrics(out)[-1], time.perf_counter() - start
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--shards", type=Path, help="existing shards (default: render and ingest a fresh set)")
@@ -94,10 +115,10 @@ def main(argv=None) -> int:
                    "val_split": ""})
     if args.fusion:
         config["fusion"] = args.fusion
-    start = time.perf_counter()
-    train.train(train.make_config(config), progress=False)
-    wall = time.perf_counter() - start
-    rows = train.read_metrics(work / "run")
+    last, wall = train_rates(config, str(shards), work / "run")
+    server, url = serve(shards)
+    last_url, wall_url = train_rates(config, url, work / "run-url")
+    urls_http, total_http = resolve_shards(url).urls("train")
     s = resolve_shards(str(shards))
     urls, total = s.urls("train")
     manifest = json.loads((shards / "manifest.json").read_text())
@@ -109,13 +130,18 @@ def main(argv=None) -> int:
     rss10, n10 = loader_rss(ten)
     bound = decode_bound(urls)
     rate0, rate2 = loader_rate(urls, total, 0), loader_rate(urls, total, 2)
+    http0, http2 = loader_rate(urls_http, total_http, 0), loader_rate(urls_http, total_http, 2)
+    server.shutdown()
     report = {
         "recipe": recipe, "backbone": config.get("backbone"), "fusion": config.get("fusion", "late"),
         "image_size": manifest["config"]["size"],
         "batch_size": config.get("batch_size"), "device": "cuda" if __import__("torch").cuda.is_available() else "cpu",
-        "train_samples_per_s": round(rows[-1]["samples_per_s"], 1),
-        "data_wait_fraction": round(rows[-1]["data_wait_fraction"], 4),
+        "train_samples_per_s": round(last["samples_per_s"], 1),
+        "data_wait_fraction": round(last["data_wait_fraction"], 4),
         "train_wall_s": round(wall, 1),
+        "train_samples_per_s_url": round(last_url["samples_per_s"], 1),
+        "data_wait_fraction_url": round(last_url["data_wait_fraction"], 4), "train_wall_s_url": round(wall_url, 1),
+        "loader_samples_per_s_workers0_url": round(http0, 1), "loader_samples_per_s_workers2_url": round(http2, 1),
         "loader_samples_per_s_workers0": round(rate0, 1), "loader_samples_per_s_workers2": round(rate2, 1),
         "decode_bound_samples_per_s": round(bound, 1), "loader_over_bound_workers0": round(rate0 / bound, 3),
         "loader_peak_rss_mib_1x": rss1, "loader_peak_rss_mib_10x": rss10, "samples_1x": n1, "samples_10x": n10,

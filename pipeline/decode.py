@@ -34,10 +34,11 @@ def decode_image(data: bytes, source: str) -> np.ndarray:
     """
     if data[:8] == PNG_SIGNATURE and PNG_END not in data[-16:]:
         raise RejectError("truncated_image", f"{source}: truncated PNG (no IEND chunk at the end)")
-    if tiff_has_extra_samples(data):
-        raise RejectError("unsupported_image", f"{source}: a TIFF with an alpha channel (tag ExtraSamples): OpenCV's "
-                                               "reader multiplies the colours by it and narrows 16-bit grey to 8 "
-                                               "bits; save the image without alpha")
+    if tiff_extra_samples(data) == UNASSOCIATED_ALPHA:
+        raise RejectError("unsupported_image", f"{source}: a TIFF with an unassociated alpha channel (tag "
+                                               "ExtraSamples 2, as PIL and tifffile write RGBA): OpenCV's reader "
+                                               "multiplies the colours by it and narrows 16-bit grey to 8 bits; save "
+                                               "the image without alpha")
     # ANYDEPTH | ANYCOLOR: 16-bit and grey as stored, like IMREAD_UNCHANGED, but turned upright by the EXIF
     # orientation tag (a phone's or a camera's portrait JPEG), which UNCHANGED ignores: read as stored, a turned
     # image is a 90-degree roll to the solver. The alpha channel, which they drop, is dropped below anyway.
@@ -62,18 +63,24 @@ def decode_image(data: bytes, source: str) -> np.ndarray:
     return image
 
 
-def tiff_has_extra_samples(data: bytes) -> bool:
-    """Whether a TIFF's first image declares extra samples (tag 338: alpha), read from its first IFD; False for
-    anything that is not a readable TIFF header."""
+UNASSOCIATED_ALPHA = 2   # TIFF ExtraSamples value of an alpha channel not premultiplied into the colours
+
+
+def tiff_extra_samples(data: bytes) -> int | None:
+    """The first value of a TIFF's ExtraSamples tag (338) in its first IFD (0 unspecified, 1 associated alpha,
+    2 unassociated alpha), or None: no such tag, or not a readable TIFF header."""
     order = {b"II": "<", b"MM": ">"}.get(data[:2])
     if order is None or len(data) < 8 or struct.unpack(order + "H", data[2:4])[0] != 42:
-        return False
+        return None
     offset = struct.unpack(order + "I", data[4:8])[0]
     if offset + 2 > len(data):
-        return False
+        return None
     count = struct.unpack(order + "H", data[offset:offset + 2])[0]
     entries = data[offset + 2:offset + 2 + 12 * count]
-    return any(struct.unpack(order + "H", entries[i:i + 2])[0] == 338 for i in range(0, len(entries) - 11, 12))
+    for i in range(0, len(entries) - 11, 12):
+        if struct.unpack(order + "H", entries[i:i + 2])[0] == 338:
+            return struct.unpack(order + "H", entries[i + 8:i + 10])[0]   # a SHORT: the value field's first two
+    return None
 
 
 def is_plain_rgb_png(data: bytes) -> bool:

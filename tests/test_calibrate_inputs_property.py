@@ -155,8 +155,8 @@ def test_a_valid_file_decodes_to_the_stored_image(a, fmt, source):
     passes: OpenCV's ANYCOLOR drops alpha itself, that branch is never reached by these files.)"""
     data, stored = encode(a, fmt)
     image = decoded_or_named_reject(data, source)
-    if image is None:
-        assert a.dtype == np.float32 and fmt == "tiff", (fmt, a.dtype, a.shape)
+    if image is None:   # float32, or unassociated alpha (tifffile's grey + alpha), which OpenCV misreads
+        assert fmt == "tiff" and (a.dtype == np.float32 or (a.ndim == 3 and a.shape[2] == 2)), (fmt, a.dtype, a.shape)
         return
     assert image.shape == (a.shape[0], a.shape[1], 3), (image.shape, a.shape)
     if stored is not None:

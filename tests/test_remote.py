@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from pipeline import evaluate, remote, review, train, verify
+from pipeline.loader import make_loader, resolve_shards
 
 
 class RangeHandler(http.server.SimpleHTTPRequestHandler):
@@ -80,18 +81,33 @@ def _same_weights(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-@pytest.mark.parametrize("workers", [0, 1])
-def test_training_from_a_url_gives_the_weights_of_the_local_path(shards_cvgl, served, tmp_path, workers):
-    local = _train(str(shards_cvgl), tmp_path / "local", workers)
-    assert _same_weights(local, _train(served, tmp_path / "url", workers))
-    assert _same_weights(local, _train(served + "manifest.json", tmp_path / "manifest", workers))
-    assert _same_weights(local, _train(Path(shards_cvgl).as_uri(), tmp_path / "file", workers))
+def _stream(shards: str, split: str = "train") -> list:
+    """Every sample of a split as the loader yields it (keys and decoded arrays), in order."""
+    urls, total = resolve_shards(shards).urls(split)
+    loader, _ = make_loader(urls, total, 4, 0, 0, 0, train=False)
+    return [(batch["keys"], {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}) for batch in loader]
+
+
+def _same_stream(a: list, b: list) -> bool:
+    return len(a) == len(b) and all(ka == kb and va.keys() == vb.keys() and all(torch.equal(va[k], vb[k]) for k in va)
+                                    for (ka, va), (kb, vb) in zip(a, b))
+
+
+def test_training_from_a_url_gives_the_weights_of_the_local_path(shards_cvgl, served, tmp_path):
+    """One epoch with a DataLoader worker (the opener registered in the worker process too)."""
+    assert _same_weights(_train(str(shards_cvgl), tmp_path / "local", 1), _train(served, tmp_path / "url", 1))
+
+
+def test_the_folder_the_manifest_and_a_file_url_stream_the_local_samples(shards_cvgl, served):
+    local = _stream(str(shards_cvgl))
+    for spec in (served, served + "manifest.json", Path(shards_cvgl).as_uri()):
+        assert _same_stream(local, _stream(spec)), spec
 
 
 def test_a_connection_dropped_mid_shard_is_resumed(shards_cvgl, tmp_path):
     server, url = serve(shards_cvgl, drop_once=True)
     try:
-        assert _same_weights(_train(str(shards_cvgl), tmp_path / "local"), _train(url, tmp_path / "url"))
+        assert _same_stream(_stream(str(shards_cvgl)), _stream(url))
         assert server.RequestHandlerClass.func.dropped   # the server did drop them
     finally:
         server.shutdown()

@@ -219,8 +219,11 @@ def _from_opencv_yaml(path: Path) -> PriorFile:
     def matrix(name: str, shape: tuple) -> np.ndarray:
         node = fs.getNode(name)
         # a sequence ([width, height], as calibration.yaml writes image_size) or a matrix (as cv2 writes arrays)
-        value = None if node.empty() else [node.at(i).real() for i in range(node.size())] if node.isSeq() \
-            else node.mat()
+        try:
+            value = None if node.empty() else [node.at(i).real() for i in range(node.size())] if node.isSeq() \
+                else node.mat()
+        except cv2.error:   # a number or a text where a matrix belongs: OpenCV asserts rather than returning None
+            raise PriorFileError(f"{path}: field '{name}' must be a matrix (!!opencv-matrix) or a sequence") from None
         if value is None:
             raise PriorFileError(f"{path}: field '{name}' is missing (K1, R, T and image_size are needed)")
         value = np.asarray(value, np.float64)

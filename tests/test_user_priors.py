@@ -249,3 +249,12 @@ def test_a_stated_focal_ratio_gives_the_right_camera_its_own_f(pairs, tmp_path):
         assert ratio[0] == pytest.approx(right["focal_ratio"]["value"], rel=1e-9) and ratio[1] > 0
     assert calibrate.main([*pairs["p0"], "--out", str(tmp_path / "one"), "--quiet"]) == 0
     assert read(tmp_path / "one" / "calibration.json")["right_camera"] is None
+
+
+def test_an_opencv_yaml_whose_matrix_is_a_number_names_the_field(tmp_path):
+    """'K1: 3' (a scalar where a matrix belongs): on main a cv2.error traceback (isMap assertion)."""
+    from pipeline.user_priors import PriorFileError, load_prior_file
+    path = tmp_path / "prior.yaml"
+    path.write_text("%YAML:1.0\n---\nK1: 3\n")
+    with pytest.raises(PriorFileError, match=f"{path}: field 'K1' must be a matrix"):
+        load_prior_file(path)

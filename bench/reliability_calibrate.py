@@ -92,8 +92,9 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from reliability_runtime import TAG, _comm, tagged_processes   # bench/: one home for the process tags
+
 ROOT = Path(__file__).resolve().parents[1]
-TAG = "STEREOCAL_BENCH_TAG"      # in each command's environment: its descendants inherit it
 CASE_TIMEOUT_S = 120             # a command still running after this is a hang
 ORPHAN_WAIT_S = 3.0              # a tagged process alive this long after the command ended is an orphan
 MEMORY_LIMIT = 12 << 30          # RLIMIT_AS of each command (two at once stay within a 24 GiB machine)
@@ -1480,31 +1481,11 @@ LAUNCH = ("import os, resource, signal, sys; resource.setrlimit(resource.RLIMIT_
           "os.execv(sys.executable, [sys.executable, '-m', 'pipeline.cli', 'calibrate'] + sys.argv[1:])")
 
 
-def tagged_processes(tag: str) -> list[int]:
-    """pids whose environment carries the tag (/proc/<pid>/environ)."""
-    needle, found = f"{TAG}={tag}".encode(), []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                if needle in (entry / "environ").read_bytes().split(b"\0"):
-                    found.append(int(entry.name))
-            except OSError:
-                continue
-    return found
-
-
 def _alive(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
-
-
-def _comm(pid: int) -> str:
-    try:
-        return Path(f"/proc/{pid}/comm").read_text().strip()
-    except OSError:
-        return "?"
 
 
 def fill_args(args: list, fill: dict) -> list:

@@ -7,7 +7,9 @@ the URL. file:// URLs are local paths. s3:// and gs:// go through fsspec where i
 gcsfs: the optional extra `remote`); otherwise the error names the package to install. Nothing is copied whole
 to disk: a shard is read once, as it streams.
 
-Locations are str URLs or Paths; `join` puts a manifest's relative names under its folder either way.
+Locations are str URLs or Paths; `join` puts a manifest's relative names under its folder either way. Only the
+URL a user gives to --shards (and the names its manifest lists beside it) is ever opened: no model, dataset or
+other download happens here or anywhere in the project.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ RETRIES = 3          # reopenings of a dropped connection (each from the byte re
 TIMEOUT_S = 30.0     # seconds without a byte before a connection counts as dropped
 BACKOFF_S = 0.5      # wait before the first retry, doubled for each further one
 FSSPEC_BACKENDS = {"s3": "s3fs", "gs": "gcsfs"}
-_DROPPED = (urllib.error.URLError, HTTPException, ConnectionError, TimeoutError, OSError)
+_DROPPED = (HTTPException, OSError)   # OSError: URLError, ConnectionError and TimeoutError are its kinds
 
 
 class RemoteError(OSError):

@@ -29,15 +29,16 @@ camchain.yaml (Kalibr), cameras.txt / rig_config.json (COLMAP), camera.json (Cit
 calib_cam_to_cam.txt (KITTI), left_rect.png / right_rect.png, calibration.rrd / calibration.mcap
 (docs/calibration-outputs.md). OUT/calibrations.parquet has a row per pair and
 method (geometry, and with --run also network and hybrid), with the ground truth when --shards gives it; `pipeline
-eval --calibrations OUT/calibrations.parquet` scores it. A pair that cannot be used is listed in OUT/rejects.json
-with the reason and the others go on; the exit status is 0 when every pair was calibrated, 1 when some were
-rejected, 2 when none was (or the inputs are unusable).
+eval --calibrations OUT/calibrations.parquet` scores it. A pair that cannot be used (a left image without its right one
+too) is listed in OUT/rejects.json with the reason and the others go on; the exit status is 0 when every pair was
+calibrated, 1 when some were rejected, 2 when none was (or the inputs are unusable).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import stat
 import sys
@@ -62,6 +63,7 @@ from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.locks import out_lock
+from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
 from pipeline.transforms import resize_image
@@ -93,7 +95,7 @@ class CalibrateError(Exception):
 class Pair:
     name: str                 # OUT/<name>/ for this pair; [A-Za-z0-9_-.]
     left: Path
-    right: Path
+    right: Path               # in a folder, where the right image should be: not there, the pair is a reject
     truth: dict | None = None  # the ten parameters (original pixels) when the pair comes from shards
     refs: list | None = None   # d's reference pixels (original pixels of the right image); None: the defaults
 
@@ -137,26 +139,31 @@ def find_pairs(inputs: list[str]) -> list[Pair]:
                 raise CalibrateError(f"{path}: not a regular file ({usage})")
         raise CalibrateError(f"{' '.join(inputs)}: {usage}")
     root = paths[0]
-    images = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-    lefts = {left: partner(left.relative_to(root)) for left in images}
-    lefts = {left: other for left, other in lefts.items() if other is not None}
-    exact = {left: root / other for left, other in lefts.items() if (root / other).is_file()}
+    entries = sorted(p for p in root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    lefts = {left: partner(left.relative_to(root)) for left in entries}
+    lefts = {left: other for left, other in lefts.items() if other is not None}   # a FIFO or a link too: its reject
+    exact = {left: root / other for left, other in lefts.items() if os.path.lexists(root / other)}
     taken = set(exact.values())
-    pairs, alone = [], []
+    pairs = []
     for left, other in lefts.items():
-        right = exact.get(left) or rig.casefold_file(root, other)   # right.png beside left.PNG too ...
-        if right is not None and (left in exact or right not in taken):   # ... unless it is another's exact one
+        right = exact.get(left) or _near_partner(root, other, taken)
+        if right is not None:
             taken.add(right)
-            pairs.append(Pair(_safe(str(left.relative_to(root).with_suffix(""))), left, right))
-        else:   # a left image without its partner
-            alone.append(f"{left} (no {root / other})")
-    if not pairs:
+        pairs.append(Pair(_safe(str(left.relative_to(root).with_suffix(""))), left, right or root / other))
+    if not any(os.path.lexists(p.right) for p in pairs):
+        alone = [f"{p.left} (no {p.right})" for p in pairs]
         raise CalibrateError(f"{root}: no stereo pair found (left/ and right/ folders, or names with left/right or "
                              "im0/im1)" + (f"; unpaired: {', '.join(alone[:3])}" if alone else ""))
-    for note in alone:
-        print(f"pipeline calibrate: note: not calibrated, no right image: {note}", file=sys.stderr)
     names = rig.unique_names([p.name for p in pairs], [p.left.relative_to(root) for p in pairs])
     return [Pair(name, p.left, p.right) for name, p in zip(names, pairs)]
+
+
+def _near_partner(root: Path, other: Path, taken: set) -> Path | None:
+    """The one image file that is other but for the case of its name (right.png beside left.PNG) or its image
+    extension (right.jpeg beside left.jpg), and not another left image's exact partner; else None."""
+    found = {rig.casefold_file(root, other.with_suffix(suffix)) for suffix in (other.suffix, *IMAGE_SUFFIXES)}
+    found = {path for path in found if path is not None and path not in taken}
+    return found.pop() if len(found) == 1 else None
 
 
 def shard_pairs(spec: str, split: str) -> list[Pair]:
@@ -370,9 +377,9 @@ def no_fit_reason(pair: Pair, matches, config: dict) -> str:
 def _overwritten_input(inputs, out: Path) -> str | None:
     """The first input (paths; None for a video's frames) that one of the files calibrate writes into `out` would
     overwrite (--out their folder, an input named left_rect.png), as an error message; None: none would."""
-    resolved = {Path(p).resolve() for p in inputs if p is not None}
+    resolved = {os.path.realpath(p) for p in inputs if p is not None}   # realpath: a link loop is no error
     clash = sorted(str(out / name) for name in (*FILES.values(), *RIG_FILES)
-                   if (Path(out) / name).resolve() in resolved)
+                   if os.path.realpath(Path(out) / name) in resolved)
     return f"{clash[0]}: an input would be overwritten by an output of the same name: give --out another folder" \
         if clash else None
 
@@ -387,6 +394,9 @@ def calibrate_pair(pair: Pair, prior: NetworkPrior | None, config: dict, out: Pa
     clash = _overwritten_input((pair.left, pair.right, *inputs), out)
     if clash:
         raise RejectError("output_is_input", clash)
+    if not os.path.lexists(pair.right):   # a folder's left image alone (a link that leads nowhere is unreadable)
+        raise RejectError("no_right_image", f"{pair.left}: no right image ({pair.right}, nor that name in another "
+                                            "case or with another image extension)")
     left, right = read_image(pair.left), read_image(pair.right)
     check_pair(left, right, pair, config)
     height, width = left.shape[:2]
@@ -460,8 +470,8 @@ RIG_FILES = ("rig.json", "rejects.json", "calibrations.parquet")   # rig mode's 
 def _frame_check(config: dict):
     """check_pair for rig.match_frames: a frame's images checked as a pair's (video frames: named by the frame)."""
     def check(left: np.ndarray, right: np.ndarray, frame: rig.Frame) -> None:
-        check_pair(left, right, Pair(frame.name, frame.left or Path(frame.name), frame.right or Path(frame.name)),
-                   config)
+        check_pair(left, right, Pair(frame.name, frame.left or Path(f"{frame.name} of the left video"),
+                                     frame.right or Path(f"{frame.name} of the right video")), config)
     return check
 
 
@@ -614,9 +624,9 @@ def _drop_stale(pair: Pair, folder: Path, inputs: tuple) -> None:
         ours = False
     if not ours:
         return
-    kept = {Path(p).resolve() for p in inputs}
+    kept = {os.path.realpath(p) for p in inputs}
     stale = [folder / name for name in FILES.values() if (folder / name).is_file()
-             and (folder / name).resolve() not in kept]
+             and os.path.realpath(folder / name) not in kept]
     for path in stale:
         path.unlink()
     if stale:
@@ -663,6 +673,7 @@ def build_parser():
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    exit_on_sigterm("calibrate")   # SIGTERM unwinds: the partial file and the lock go, as on Ctrl-C
     try:
         config = _config(args.config)
         rig_mode = any((args.rig, args.left, args.right, args.left_video, args.right_video))

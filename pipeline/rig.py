@@ -185,6 +185,9 @@ def video_frames(left: Path, right: Path, every: int, limit: int) -> list[Frame]
     """Every `every`-th frame of two synchronised videos (OpenCV), at most `limit`."""
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
+    for path in (left, right):   # OpenCV's FFmpeg opens a PNG as a video of one frame
+        if path.is_file() and cv2.haveImageReader(str(path)):
+            raise FileNotFoundError(f"{path}: an image, not a video (a rig's image files: --rig, or --left/--right)")
     captures = [cv2.VideoCapture(str(p)) for p in (left, right)]
     try:
         for path, cap in zip((left, right), captures):

@@ -42,7 +42,8 @@ def test_find_pairs_by_folder_name_and_by_file_name(tmp_path):
         (tmp_path / rel).write_bytes(b"")
     pairs = {p.left.relative_to(tmp_path).as_posix(): p.right.relative_to(tmp_path).as_posix()
              for p in calibrate.find_pairs([str(tmp_path)])}
-    assert pairs == {"a/left/x.png": "a/right/x.png", "b/LeftRGB_01.png": "b/RightRGB_01.png",
+    assert pairs == {"e/left_only.png": "e/right_only.png",   # not there: the pair is a reject (no_right_image)
+                     "a/left/x.png": "a/right/x.png", "b/LeftRGB_01.png": "b/RightRGB_01.png",
                      "c/im0.png": "c/im1.png", "d/s_leftImg8bit.png": "d/s_rightImg8bit.png",
                      "f/leftImg8bit/test/c/s_leftImg8bit.png": "f/rightImg8bit/test/c/s_rightImg8bit.png"}
     with pytest.raises(calibrate.CalibrateError, match="no stereo pair"):
@@ -54,7 +55,7 @@ def test_find_pairs_by_folder_name_and_by_file_name(tmp_path):
         calibrate.find_pairs([str(tmp_path / "loop.png"), str(tmp_path / "c/im1.png")])
 
 
-def test_pairs_whose_names_meet_after_sanitising_or_differ_by_case_are_all_found(tmp_path, capsys):
+def test_pairs_whose_names_meet_after_sanitising_or_differ_by_case_are_all_found(tmp_path):
     """On main "x y" and "x_y" (and "é", "ü") wrote 4 pairs into 2 folders, and right.png beside left.PNG was
     neither paired nor reported."""
     for rel in ("x y/left.png", "x y/right.png", "x_y/left.png", "x_y/right.png", "é/left.png", "é/right.png",
@@ -62,14 +63,13 @@ def test_pairs_whose_names_meet_after_sanitising_or_differ_by_case_are_all_found
                 "e/left.png"):
         (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / rel).write_bytes(b"")
-    pairs = calibrate.find_pairs([str(tmp_path)])
+    pairs = [p for p in calibrate.find_pairs([str(tmp_path)]) if p.right.exists()]
     found = {p.left.relative_to(tmp_path).as_posix(): p.right.relative_to(tmp_path).as_posix() for p in pairs}
     assert found == {f"{d}/left.png": f"{d}/right.png" for d in ("x y", "x_y", "é", "ü")} | \
         {"c/left.PNG": "c/right.png", "d/Left/a.png": "d/right/a.png"}
     names = [p.name for p in pairs]
     assert len(set(names)) == len(names) == 6 and "c_left" in names and "d_Left_a" in names, names
     assert calibrate.find_pairs([str(tmp_path)])[0].name == pairs[0].name   # the same on every run
-    assert f"no right image: {tmp_path / 'e/left.png'}" in capsys.readouterr().err
 
 
 def test_stored_to_original_undoes_the_ingest_resize():
@@ -235,6 +235,63 @@ def test_files_no_camera_writes_are_rejects_naming_them(rendered, tmp_path, caps
     assert {k: r["kind"] for k, r in rejects.items()} == {"huge_left": "image_too_large", "sparse_left": "image_too_large"}
     assert all(r["reason"].startswith(r["left"]) for r in rejects.values())
     assert (tmp_path / "out" / "ok_left" / "calibration.json").exists()
+
+
+def test_a_folder_s_pairs_that_cannot_be_read_are_rejects_not_dropped(rendered, tmp_path, capsys):
+    """On main a left image that is a folder or a FIFO, a right image that is a dangling link or a link loop, and
+    left.jpg beside right.jpeg were dropped without a word (a left alone was only a note on stderr); each is now
+    in rejects.json with its kind, and the .jpg / .jpeg pair is calibrated."""
+    good = sorted(rendered.glob("*/episode_*"))[0]
+    left, right = ((good / f"{side}RGB_000000.png").read_bytes() for side in ("Left", "Right"))
+    root = tmp_path / "in"
+    for name in ("folder", "fifo", "dangling", "loop", "alone", "ok"):
+        (root / name).mkdir(parents=True)
+    (root / "folder" / "left.png").mkdir()
+    os.mkfifo(root / "fifo" / "left.png")
+    (root / "dangling" / "right.png").symlink_to(root / "gone.png")
+    (root / "loop" / "right.png").symlink_to(root / "loop" / "right.png")
+    for name in ("folder", "fifo"):
+        (root / name / "right.png").write_bytes(right)
+    for name in ("dangling", "loop", "alone"):
+        (root / name / "left.png").write_bytes(left)
+    cv2.imwrite(str(root / "ok" / "left.jpg"), cv2.imdecode(np.frombuffer(left, np.uint8), cv2.IMREAD_COLOR))
+    cv2.imwrite(str(root / "ok" / "right.jpeg"), cv2.imdecode(np.frombuffer(right, np.uint8), cv2.IMREAD_COLOR))
+    assert calibrate.main([str(root), "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    rejects = {r["pair"]: r for r in json.loads((tmp_path / "out" / "rejects.json").read_text())}
+    assert {k: r["kind"] for k, r in rejects.items()} == {
+        "folder_left": "unreadable_image", "fifo_left": "unreadable_image", "dangling_left": "unreadable_image",
+        "loop_left": "unreadable_image", "alone_left": "no_right_image"}
+    assert rejects["dangling_left"]["reason"] == f"{root / 'dangling' / 'right.png'}: No such file or directory"
+    assert rejects["loop_left"]["reason"].endswith("right.png: Too many levels of symbolic links")
+    assert rejects["fifo_left"]["reason"] == f"{root / 'fifo' / 'left.png'}: not a regular file"
+    assert rejects["alone_left"]["reason"].startswith(f"{root / 'alone' / 'left.png'}: no right image")
+    assert (tmp_path / "out" / "ok_left" / "calibration.json").exists()
+    assert "1 of 6 pairs calibrated, 5 rejected" in capsys.readouterr().out
+
+
+def test_sigterm_stops_calibrate_cleanly_leaving_no_partial_file_and_no_lock(rendered, tmp_path):
+    """On main SIGTERM killed calibrate where it stood: a temporary file and the lock file stayed in OUT."""
+    good = sorted(rendered.glob("*/episode_*"))[0]
+    for n in range(40):
+        for side in ("left", "right"):
+            (tmp_path / "in" / f"p{n:02d}").mkdir(parents=True, exist_ok=True)
+            os.link(good / f"{side.capitalize()}RGB_000000.png", tmp_path / "in" / f"p{n:02d}" / f"{side}.png")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "calibrate", str(tmp_path / "in"), "--out",
+                             str(out), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and proc.poll() is None and not (out / "p00_left" / "calibration.json").exists():
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM and "stopped by SIGTERM" in err and "Traceback" not in err, err
+    left = [p.relative_to(out).as_posix() for p in out.rglob("*") if p.name == ".stereocal.lock"
+            or ".stereocal-partial-" in p.name]
+    assert not left, left
 
 
 def test_12_bit_data_in_a_16_bit_png_keeps_its_contrast():

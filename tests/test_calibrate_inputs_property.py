@@ -50,7 +50,7 @@ CONFIG = calibrate.make_config({})
 DECODE_KINDS = {"truncated_image", "corrupt_image", "image_too_large", "unsupported_image"}
 # docs/calibrate.md, "Inputs that cannot be calibrated": the reject kinds
 PAIR_KINDS = DECODE_KINDS | {"unreadable_image", "size_mismatch", "blank_image", "identical_images", "output_is_input",
-                             "no_geometric_fit", "unusable_input"}
+                             "no_geometric_fit", "unusable_input", "no_right_image"}
 EXIT_STATUSES = {0, 1, 2}
 FORMATS = {"png": ".png", "jpeg": ".jpg", "tiff": ".tif", "bmp": ".bmp"}
 LOSSLESS = ("png", "tiff", "bmp")
@@ -566,8 +566,8 @@ def build_tree(root: Path, pairs: list, drop: frozenset = frozenset()) -> None:
 
 
 def found_pairs(root: Path) -> list:
-    with contextlib.redirect_stderr(io.StringIO()):   # a left image without a right one is a note on stderr
-        return calibrate.find_pairs([str(root)])
+    """The pairs found whose right image is there (the others are rejects: no_right_image)."""
+    return [pair for pair in calibrate.find_pairs([str(root)]) if pair.right.exists()]
 
 
 @CHEAP

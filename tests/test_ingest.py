@@ -284,17 +284,22 @@ def test_rerun_is_byte_identical_and_repairs_damage(raw_cvgl, shards_cvgl, tmp_p
     assert tree_bytes(work) == {**before, "junk.tar.tmp": b"the user's"}
 
 
-def test_killed_ingest_resumes_to_identical_output(raw_cvgl, shards_cvgl, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_killed_ingest_resumes_to_identical_output(raw_cvgl, shards_cvgl, tmp_path, signum):
+    """SIGTERM stops it cleanly (on main it died where it stood, its lock file left in --out)."""
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "pipeline.cli", "ingest", "cvgl", "--root", str(raw_cvgl), "--out", str(out),
            "--shard-size", "4", "--quiet"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while time.time() < deadline and not list((out / "_parts").glob("*.json")):
         time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(signum)
+    err = proc.communicate()[1]
     assert not (out / "manifest.json").exists()  # killed before the end
+    if signum == signal.SIGTERM:
+        assert proc.returncode == 143 and "stopped by SIGTERM" in err and "Traceback" not in err, err
+        assert not (out / ".stereocal.lock").exists() and not list(out.rglob("*.stereocal-partial-*"))
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert tree_bytes(out) == tree_bytes(shards_cvgl)

@@ -51,6 +51,26 @@ def test_find_frames_reads_every_naming(tmp_path):
         rig.find_frames(tmp_path / "f")
 
 
+def test_video_frames_reads_every_nth_frame_and_refuses_what_is_not_a_video(tmp_path):
+    """Two 7-frame videos (each frame a grey level of its own): --every 3 gives frames 0, 3, 6 of both, in step.
+    On main a PNG given as a video was opened by FFmpeg as one frame, and its reject named frames, not files."""
+    for name, offset in (("left", 0), ("right", 5)):
+        writer = cv2.VideoWriter(str(tmp_path / f"{name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+        for i in range(7):
+            writer.write(np.full((48, 64, 3), 30 * i + offset, np.uint8))
+        writer.release()
+    frames = rig.video_frames(tmp_path / "left.avi", tmp_path / "right.avi", every=3, limit=10)
+    assert [f.name for f in frames] == ["frame_000000", "frame_000003", "frame_000006"]
+    for frame, i in zip(frames, (0, 3, 6)):
+        assert [int(np.median(image)) for image in frame.images] == pytest.approx([30 * i, 30 * i + 5], abs=2)
+    assert len(rig.video_frames(tmp_path / "left.avi", tmp_path / "right.avi", every=1, limit=2)) == 2
+    cv2.imwrite(str(tmp_path / "still.png"), np.zeros((48, 64, 3), np.uint8))
+    (tmp_path / "notes.txt").write_text("not a video")
+    for bad in ("still.png", "notes.txt"):
+        with pytest.raises(FileNotFoundError, match=f"{tmp_path / bad}: (an image, not a video|cannot be read)"):
+            rig.video_frames(tmp_path / "left.avi", tmp_path / bad, every=1, limit=10)
+
+
 def test_repeated_matches_count_once():
     frames = matched_frames(2)
     two, _ = rig.union(frames, {})

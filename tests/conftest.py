@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
+import subprocess
+import warnings
 from pathlib import Path
 
 import jsonschema
@@ -19,6 +23,21 @@ SCHEMA = Path(__file__).resolve().parents[1] / "docs" / "calibration.schema.json
 def validate_calibration_json(data: dict) -> None:
     """jsonschema's verdict on a written calibration.json against docs/calibration.schema.json (raises)."""
     jsonschema.validate(data, json.loads(SCHEMA.read_text()), cls=jsonschema.Draft202012Validator)
+
+
+def pipeline_in_process(*args) -> subprocess.CompletedProcess:
+    """`pipeline ARGS` through pipeline.cli.main in this process, its exit status, stdout and stderr as a
+    subprocess's (a torch import less per call); argparse's errors are its exit 2. Tests of the installed entry
+    point itself (signals, the interpreter's exit) run a process of their own."""
+    from pipeline import cli
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
+        warnings.simplefilter("default")   # shown on stderr, as in a process of its own
+        try:
+            code = cli.main([str(arg) for arg in args])
+        except SystemExit as stop:
+            code = stop.code
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 def render_tree(root: Path, episodes: int, frames: int, size: int = 150, seed: int = 7, overrides=None,

@@ -14,7 +14,7 @@ import jsonschema
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import validate_calibration_json
+from conftest import pipeline_in_process, validate_calibration_json
 
 from model import camera
 from model.parameters import PARAMS
@@ -23,8 +23,12 @@ from pipeline.decode import decode_image
 from pipeline.synth.cli import synth_cvgl
 
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "pipeline.cli", "calibrate", *args], capture_output=True, text=True)
+def run_cli(*args, own_process: bool = False):
+    """`pipeline calibrate ARGS` in this process, or in its own (own_process: the installed entry point)."""
+    if own_process:
+        return subprocess.run([sys.executable, "-m", "pipeline.cli", "calibrate", *args], capture_output=True,
+                              text=True)
+    return pipeline_in_process("calibrate", *args)
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +94,7 @@ def test_one_rendered_pair_end_to_end(rendered, tmp_path):
     episode = sorted(rendered.glob("*/episode_*"))[0]
     truth = json.loads((episode / "truth.json").read_text())
     result = run_cli(str(episode / "LeftRGB_000000.png"), str(episode / "RightRGB_000000.png"), "--out",
-                     str(tmp_path), "--quiet")
+                     str(tmp_path), "--quiet", own_process=True)
     assert result.returncode == 0, result.stderr
     assert "Traceback" not in result.stderr and "1 of 1 pair calibrated" in result.stdout
     for name in ("calibration.json", "calibration.yaml", "left_rect.png", "right_rect.png", "calibration.rrd",

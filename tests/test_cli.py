@@ -124,7 +124,7 @@ def test_unknown_command_fails():
     assert r.returncode == 2 and "unknown command" in r.stderr
 
 
-def test_an_out_that_is_a_file_is_refused_by_every_command(tmp_path):
+def test_an_out_that_is_a_file_is_refused_by_every_command(tmp_path, capsys):
     """On main eval, review, synth and convert ended in a FileExistsError traceback after their work (train and
     calibrate said '[Errno 17] File exists'); the file is left as it was."""
     (tmp_path / "f").write_text("mine")
@@ -133,9 +133,15 @@ def test_an_out_that_is_a_file_is_refused_by_every_command(tmp_path):
                 ["train", "--shards", "s"], ["calibrate", "a", "b"], ["experiment", "--config", "c.toml"],
                 ["demo"]]
     for n, command in enumerate(commands):
-        for out in (tmp_path / "f", tmp_path / "f" / "under")[n % 2:n % 2 + 1]:   # each command one of the two
+        out = (tmp_path / "f", tmp_path / "f" / "under")[n % 2]   # each command one of the two
+        if n == 0:   # one through the installed entry point; the others in this process (a second each)
             result = subprocess.run([sys.executable, "-m", "pipeline.cli", *command, "--out", str(out)],
                                     capture_output=True, text=True, timeout=120)
-            assert result.returncode == 2 and "Traceback" not in result.stderr, (command, result.stderr)
-            assert f"argument --out: {tmp_path / 'f'} exists and is not a folder" in result.stderr, result.stderr
+            code, err = result.returncode, result.stderr
+        else:
+            with pytest.raises(SystemExit) as stop:
+                cli.main([*command, "--out", str(out)])
+            code, err = stop.value.code, capsys.readouterr().err
+        assert code == 2 and "Traceback" not in err, (command, err)
+        assert f"argument --out: {tmp_path / 'f'} exists and is not a folder" in err, (command, err)
     assert (tmp_path / "f").read_text() == "mine"

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from conftest import pipeline_in_process
 from model.network import PARAMS
 from pipeline import evaluate, ingest, train
 from pipeline.synth.cli import synth_cvgl
@@ -172,8 +173,7 @@ def test_eval_end_to_end(trained, tmp_path):
     assert f"σ calibration: N = {len(test)} samples" in r.stdout and (tmp_path / "sparsification.png").exists()
     rows = train.read_metrics(trained / "run")
     assert rows[0]["val/selected_on"] == pytest.approx(rows[0]["val/total"] - rows[0]["val/sigma"])
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--score", str(tmp_path / "predictions.parquet")],
-                       capture_output=True, text=True)
+    r = pipeline_in_process("eval", "--score", tmp_path / "predictions.parquet")
     assert r.returncode == 0 and "N = " in r.stdout
     assert "chosen on the val split (" in r.stdout   # the header says what chose the checkpoint
 
@@ -181,9 +181,8 @@ def test_eval_end_to_end(trained, tmp_path):
 def test_eval_refuses_the_split_that_chose_the_checkpoint(trained, tmp_path):
     state = train.load_checkpoint(trained / "run" / "best.pt")
     assert state["selection"]["split"] == "val"       # the default ingest has a val split, and it selects
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "eval", "--run", str(trained / "run"), "--shards",
-                        str(trained / "shards"), "--out", str(tmp_path), "--split", "val"], capture_output=True,
-                       text=True)
+    r = pipeline_in_process("eval", "--run", trained / "run", "--shards", trained / "shards", "--out", tmp_path,
+                            "--split", "val")
     assert r.returncode == 2 and "chosen on the 'val' split" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "predictions.parquet").exists()
 

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from pipeline import locks
+from pipeline import cli as pipeline_cli, locks
 
 
 def cli(*args, cwd=None):
@@ -27,9 +27,9 @@ def held(tmp_path):
     holder.wait()
 
 
-def test_commands_refuse_a_folder_another_one_is_writing(held, raw_cvgl, shards_cvgl, tmp_path):
+def test_commands_refuse_a_folder_another_one_is_writing(held, raw_cvgl, shards_cvgl, tmp_path, capsys):
     before = sorted(p.name for p in held.iterdir())
-    for args in (("ingest", "cvgl", "--root", str(raw_cvgl), "--out", str(held), "--quiet"),
+    for n, args in enumerate((("ingest", "cvgl", "--root", str(raw_cvgl), "--out", str(held), "--quiet"),
                  ("train", "--shards", str(shards_cvgl), "--out", str(held), "--epochs", "1", "--quiet"),
                  ("calibrate", str(raw_cvgl), "--out", str(held), "--quiet", "--limit", "1"),
                  ("synth", "cvgl", "--out", str(held), "--episodes", "1", "--frames", "1", "--size", "16", "--quiet"),
@@ -38,10 +38,14 @@ def test_commands_refuse_a_folder_another_one_is_writing(held, raw_cvgl, shards_
                  ("convert", "middlebury", "--out", str(held)),
                  ("eval", "--score", str(tmp_path / "p.parquet"), "--out", str(held)),
                  ("review", "--predictions", str(tmp_path / "p.parquet"), "--shards", str(shards_cvgl), "--out",
-                  str(held))):
-        r = cli(*args)
-        assert r.returncode == 2 and "Traceback" not in r.stderr, (args[0], r.stderr)
-        assert "in use by pipeline ingest (pid" in r.stderr and str(held) in r.stderr, (args[0], r.stderr)
+                  str(held)))):
+        if n == 0:   # one through the entry point; the others in this process (the lock is another process's)
+            r = cli(*args)
+            code, err = r.returncode, r.stderr
+        else:
+            code, err = pipeline_cli.main(list(args)), capsys.readouterr().err
+        assert code == 2 and "Traceback" not in err, (args[0], err)
+        assert "in use by pipeline ingest (pid" in err and str(held) in err, (args[0], err)
     assert sorted(p.name for p in held.iterdir()) == before                      # nothing written there
 
 

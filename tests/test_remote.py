@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 import torch
 
-from pipeline import evaluate, remote, review, train, verify
+from pipeline import cli, evaluate, remote, review, train, verify
 from pipeline.loader import make_loader, resolve_shards
 
 
@@ -144,18 +144,19 @@ def test_verify_over_http_passes_and_catches_a_tampered_shard(shards_cvgl, tmp_p
         server.shutdown()
 
 
-def test_a_server_that_is_gone_is_a_clear_error(tmp_path):
+def test_a_server_that_is_gone_is_a_clear_error(tmp_path, monkeypatch, capsys):
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()   # nothing listens there now
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    for command in (["verify", f"http://127.0.0.1:{port}/"],
-                    ["train", "--shards", f"http://127.0.0.1:{port}/", "--out", str(tmp_path / "r"), "--quiet"]):
-        result = subprocess.run([sys.executable, "-m", "pipeline.cli", *command], capture_output=True, text=True,
-                                timeout=120, env=env)
-        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
-        assert f"http://127.0.0.1:{port}/manifest.json" in result.stderr and "retries" in result.stderr, result.stderr
+    result = subprocess.run([sys.executable, "-m", "pipeline.cli", "verify", f"http://127.0.0.1:{port}/"],
+                            capture_output=True, text=True, timeout=120, env=env)
+    monkeypatch.setattr(remote, "BACKOFF_S", 0.01)   # train in this process: its retries without the waits
+    code = cli.main(["train", "--shards", f"http://127.0.0.1:{port}/", "--out", str(tmp_path / "r"), "--quiet"])
+    for code, err in ((result.returncode, result.stderr), (code, capsys.readouterr().err)):
+        assert code == 2 and "Traceback" not in err, err
+        assert f"http://127.0.0.1:{port}/manifest.json" in err and "(after 3 retries)" in err, err
 
 
 def test_a_missing_backend_names_the_package(monkeypatch):

@@ -27,7 +27,7 @@ SIZE = 48
 def shards(tmp_path_factory):
     """150 short episodes (many rigs: calibration is learnt across rigs, not frames), 48 px."""
     root = tmp_path_factory.mktemp("train_data")
-    synth_cvgl(root / "raw", 150, 2, SIZE, seed=5, progress=False)
+    synth_cvgl(root / "raw", 150, 2, SIZE, seed=5, workers=2, progress=False)   # the same bytes as one worker
     ingest.ingest("cvgl", root / "raw", root / "shards",
                   ingest.make_config({"size": SIZE, "shard_size": 25, "workers": 2}), progress=False)
     return root / "shards"

@@ -68,11 +68,34 @@ def _watch_parent(parent_pid: int) -> None:
 
 def exit_on_sigterm(command: str) -> None:
     """SIGTERM -> SystemExit(143) in the main thread (after one line on stderr), so cleanup runs. A no-op off the
-    main thread, where Python cannot install signal handlers."""
+    main thread, where Python cannot install signal handlers. Only in this process: a forked child (a pool's
+    worker) gets SIGTERM's default back, since Pool.terminate() stops its workers with SIGTERM, and a worker that
+    raised SystemExit in the middle of reading the task queue left its lock taken and its sibling waiting for ever
+    (a hang seen in rig mode's forked pool)."""
+    owner = os.getpid()
+
     def handler(signum, frame):
+        if os.getpid() != owner:   # forked before the reset below took effect: die as by default
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
         sys.stderr.write(f"pipeline {command}: stopped by SIGTERM\n")
         raise SystemExit(128 + signum)
     try:
         signal.signal(signal.SIGTERM, handler)
     except ValueError:   # not the main thread (e.g. a command called from a thread of a test)
-        pass
+        return
+    global _RESET_REGISTERED
+    if not _RESET_REGISTERED:   # once per process: fork handlers cannot be removed
+        os.register_at_fork(after_in_child=_default_sigterm_if_ours)
+        _RESET_REGISTERED = True
+
+
+_RESET_REGISTERED = False
+
+
+def _default_sigterm_if_ours() -> None:
+    """In a forked child: SIGTERM's default action where the handler is exit_on_sigterm's (another is kept)."""
+    current = signal.getsignal(signal.SIGTERM)
+    if getattr(current, "__qualname__", "").startswith("exit_on_sigterm."):
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -6,6 +6,7 @@ import contextlib
 import io
 import json
 import shutil
+import signal
 import subprocess
 import warnings
 from pathlib import Path
@@ -31,12 +32,15 @@ def pipeline_in_process(*args) -> subprocess.CompletedProcess:
     point itself (signals, the interpreter's exit) run a process of their own."""
     from pipeline import cli
     out, err = io.StringIO(), io.StringIO()
+    sigterm = signal.getsignal(signal.SIGTERM)   # a command's exit_on_sigterm is its own process's
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), warnings.catch_warnings():
         warnings.simplefilter("default")   # shown on stderr, as in a process of its own
         try:
             code = cli.main([str(arg) for arg in args])
         except SystemExit as stop:
             code = stop.code
+        finally:
+            signal.signal(signal.SIGTERM, sigterm)
     return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 

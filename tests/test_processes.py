@@ -104,3 +104,15 @@ def test_a_pass_that_fails_joins_its_workers_before_the_error_is_raised(shards, 
     workers = [pid for pid in descendants(os.getpid()) if process_name(pid) == "pt_data_worker"]
     kill_all(workers)
     assert failure.value and not workers, workers
+
+
+def test_a_forked_pool_s_workers_stop_at_its_end_after_exit_on_sigterm():
+    """rig mode forks its pool in calibrate, whose SIGTERM handler raises SystemExit: on main the workers inherited
+    it, Pool.terminate()'s SIGTERM printed "stopped by SIGTERM" from each, and in the suite one worker's exit left
+    the task queue's lock taken and its sibling waiting for ever (the pool's end never came)."""
+    script = ("from pipeline import rig\nfrom pipeline.processes import exit_on_sigterm\nexit_on_sigterm('calibrate')\n"
+              "for _ in range(10):\n    with rig._pool(2) as pool:\n        assert pool.map(abs, range(-4, 4)) == "
+              "[4, 3, 2, 1, 0, 1, 2, 3]\nprint('done')")
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == "done", result.stderr
+    assert "SIGTERM" not in result.stderr, result.stderr

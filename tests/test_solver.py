@@ -294,6 +294,21 @@ def test_rendered_pair_end_to_end(tmp_path):
     assert direction_error_deg(r, t_true[0].numpy()) < 3.0
 
 
+def test_a_wrong_side_fit_does_not_set_the_noise_of_the_stated_side_s_fit(tmp_path):
+    """A 160 px render (34 matches, most on one plane, pitch 27 deg) whose free fit puts the right camera on the
+    left: on main its residuals (1.4 px against the matches' own 0.4 px) set the noise under which the stated
+    side's refit chose f 615 px for a true 127.5, sigma 49, unflagged (bench/reliability_calibrate.py's last
+    silent wrong result). The side is now settled at the matches' noise: f 135 +- 21, the truth inside 1 sigma."""
+    folder = cvgl.write_episode(tmp_path, "Town03", 2, 1, 160, seed=5)
+    left, right = (cv2.imread(str(folder / f"{side}RGB_000000.png")) for side in ("Left", "Right"))
+    p = cvgl_source.parse_params(folder / "params.txt")
+    _, pitch_true = camera.carla_to_world(torch.tensor([[p["x"], p["y"], p["z"]]], dtype=D), t64(p["pitch"]))
+    f_true = float(camera.horizontal_fov_to_focal(t64(math.radians(p["fov"])), t64(160.0)))
+    r = solver.solve(matching.match_pair(left, right))
+    assert r.model == "general" and abs(r.params["fx"] - f_true) < 1.5 * r.sigma["fx"], (r.params["fx"], r.sigma["fx"])
+    assert abs(r.params["fx"] / f_true - 1) < 0.15 and abs(math.degrees(r.params["pitch"] - float(pitch_true))) < 3.0
+
+
 def test_exact_correspondences_give_the_exact_rig():
     """No noise, no outliers: the fit lands on the truth (a half-pixel slip anywhere would show)."""
     r = solver.solve(synthetic_matches(f=210.0, pitch=-0.25, roll=0.02, yaw=0.04, t=(0.5, -0.4, 0.3), noise=0.0,

@@ -210,30 +210,37 @@ def _general(problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool, 
     auto = config["distortion"] == "auto"
     saved = (problem.used.copy(), problem.rotation_set.copy(), problem.noise)
     config = {**config, "distortion": 0 if auto else terms}
-    fit = _lens_fit(problem, prior, config)
+    fit, sided = _lens_fit(problem, prior, config)
     if auto and terms and _with_distortion(fit, problem, prior, {**config, "distortion": terms})[1]:
         problem.used, problem.rotation_set, problem.noise = saved
         config = {**config, "distortion": terms}
-        fit = _lens_fit(problem, prior, config)
+        fit, sided = _lens_fit(problem, prior, config)
     config = {**config, "distortion": fit["model"].distortion}
     fit = _framed(fit, problem)
     x1, x2, inliers = problem.rows()
-    return (*_on_stated_side(fit, x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config,
-                             problem.start, problem.weight[problem.used]), config)
+    fit, still = _on_stated_side(fit, x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config,
+                                 problem.start, problem.weight[problem.used])
+    return fit, sided or still, config
 
 
-def _lens_fit(problem: _Problem, prior: dict, config: dict) -> dict:
-    """The general fit from every start with config's terms of distortion (resolved: 0, 1, 2), again with the noise
-    of its own residuals, and (terms > 0) continued on every tentative match, its rows chosen anew (a distorted
-    lens's corner matches are outliers of every F)."""
-    fit = _fit_general(*problem.rows(), problem.F, prior, problem.pp, problem.whitening(), config, problem.start,
+def _lens_fit(problem: _Problem, prior: dict, config: dict) -> tuple[dict, bool]:
+    """(fit, side_from_order): the general fit from every start with config's terms of distortion (resolved: 0, 1,
+    2), on the stated side where the matches could not place the right camera, again with the noise of its own
+    residuals, and (terms > 0) continued on every tentative match, its rows chosen anew (a distorted lens's corner
+    matches are outliers of every F). The side is settled before the noise is measured on the fit: a fit on the
+    wrong side (a mirrored basin) has residuals too large, and under that noise the stated side's fit chose a
+    wrong basin too (a 160 px render: f 615 px for 127, the data's own 0.4 px residuals at 1.0 px)."""
+    x1, x2, inliers = problem.rows()
+    fit = _fit_general(x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config, problem.start,
                        problem.weight[problem.used])
+    fit, sided = _on_stated_side(fit, x1, x2, inliers, problem.F, prior, problem.pp, problem.whitening(), config,
+                                 problem.start, problem.weight[problem.used])
     e = np.sqrt(_squared_errors(fit, problem.x1, problem.x2))   # the fit's, every match (unused ones: not judged)
     problem.noise = _noise_per_match(e, problem.judged & problem.used, problem.frames, config)
     fit = _refit(fit, problem.whitening(), config)
     if config["distortion"]:
         fit = _with_distortion(fit, problem, prior, config, test=False)[0]
-    return fit
+    return fit, sided
 
 
 def _distortion_terms(problem: _Problem, config: dict) -> int:

@@ -166,6 +166,13 @@ def find_frames(root: Path) -> list[Frame]:
     if not frames:
         raise FileNotFoundError(f"{root}: no stereo frames found (pair folders with left/right, im0/im1, cam0/cam1 "
                                 "or L/R images, or files named so)")
+    # a left image without its right one: a frame whose read is its reject (named, in rejects.json), last, so
+    # that the frames' order (the rig's motion between consecutive frames) stays that of the pairs
+    for left in images:
+        partners = _partners(left.relative_to(root))
+        if left not in seen and partners:
+            frames.append(Frame(safe_name(str(left.relative_to(root).with_suffix("")), "frame"), left,
+                                root / partners[0][1]))
     for frame, name in zip(frames, unique_names([f.name for f in frames], [f.left.relative_to(root) for f in frames])):
         frame.name = name
     return frames

@@ -51,6 +51,20 @@ def test_find_frames_reads_every_naming(tmp_path):
         rig.find_frames(tmp_path / "f")
 
 
+def test_a_rig_folder_s_left_image_alone_is_a_reject_not_dropped(tmp_path):
+    """On main a left image without its right one was left out of rig mode without a word; now it is a frame
+    (after the pairs, whose order is the rig's motion) whose read is its reject, naming the missing file."""
+    from pipeline import calibrate
+    for name in ("0001_L.png", "0001_R.png", "0002_L.png", "0003_L.png", "0003_R.png"):
+        cv2.imwrite(str(tmp_path / name), np.full((8, 8, 3), 50, np.uint8))
+    frames = rig.find_frames(tmp_path)
+    assert [(f.left.name, f.right.name) for f in frames] == [("0001_L.png", "0001_R.png"), ("0003_L.png", "0003_R.png"),
+                                                             ("0002_L.png", "0002_R.png")]
+    kept, rejects = rig.match_frames(frames[2:], calibrate.read_image, lambda *a: None, rig.make_config({}), {}, False)
+    assert not kept and rejects == [{"frame": frames[2].name, "kind": "unreadable_image",
+                                     "reason": f"{tmp_path / '0002_R.png'}: No such file or directory"}]
+
+
 def test_video_frames_reads_every_nth_frame_and_refuses_what_is_not_a_video(tmp_path):
     """Two 7-frame videos (each frame a grey level of its own): --every 3 gives frames 0, 3, 6 of both, in step.
     On main a PNG given as a video was opened by FFmpeg as one frame, and its reject named frames, not files."""

@@ -146,7 +146,8 @@ def _read_manifest(path: Path | str) -> dict:
 
 def resolve_shards(spec: str) -> ShardSet:
     """SHARDS folder, its manifest.json, or a brace/glob pattern of shard files beside their manifest; or the URL
-    of the folder or of its manifest.json (http(s)://, file://, s3://, gs://: pipeline/remote.py)."""
+    of the folder, of its manifest.json or a brace pattern of its shards (http(s)://, file://, s3://, gs://:
+    pipeline/remote.py)."""
     if remote.is_url(spec):
         if urllib.parse.urlsplit(spec).scheme == "file":
             return resolve_shards(str(remote.local_path(spec)))
@@ -177,14 +178,33 @@ def resolve_shards(spec: str) -> ShardSet:
 
 
 def _remote_shards(url: str) -> ShardSet:
-    """The ShardSet of a manifest at a URL (or of a folder URL's manifest.json): every shard a URL beside it."""
-    manifest_url = url if url.endswith(".json") else remote.join(url, schema.MANIFEST)
+    """The ShardSet of a manifest at a URL (or of a folder URL's manifest.json): every shard a URL beside it; or
+    of a brace pattern of shard URLs ('URL/cvgl-train-{000000..000003}.tar', no glob: a server lists nothing),
+    the manifest beside them, those of its shards that the pattern names."""
+    chosen = None
+    if url.endswith(".json"):
+        manifest_url = url
+    elif url.endswith(".tar") or "{" in urllib.parse.urlsplit(url).path:
+        chosen = set(braceexpand(url))
+        parents = {remote.parent(u) for u in chosen}
+        if len(parents) != 1:
+            raise ShardError(f"{url}: the shard pattern names files in {len(parents)} folders (one manifest's)")
+        manifest_url = remote.join(parents.pop(), schema.MANIFEST)
+    else:
+        manifest_url = remote.join(url, schema.MANIFEST)
     manifest = _read_manifest(manifest_url)
     shards = ShardSet(manifest, manifest_url, {})
-    shards.splits = {split: [(shards.file(s["path"]), s["samples"]) for s in info["shards"]]
-                     for split, info in manifest["splits"].items() if info["shards"]}
+    splits = {split: [(shards.file(s["path"]), s["samples"]) for s in info["shards"]]
+              for split, info in manifest["splits"].items()}
+    unknown = sorted((chosen or set()) - {u for listed in splits.values() for u, _ in listed})
+    if unknown:   # a server cannot be listed as a folder is globbed: a name the manifest lacks is a typo
+        raise ShardError(f"{url}: {len(unknown)} of the shards it names are not in {manifest_url} "
+                         f"(first: {unknown[0]})")
+    shards.splits = {split: kept for split, listed in splits.items()
+                     if (kept := [(u, n) for u, n in listed if chosen is None or u in chosen])}
     if not shards.splits:
-        raise ShardError(f"{manifest_url}: no shard in the manifest")
+        raise ShardError(f"{url}: no shard of {manifest_url} selected" if chosen else
+                         f"{manifest_url}: no shard in the manifest")
     return shards
 
 

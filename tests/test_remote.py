@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from pipeline import cli, evaluate, remote, review, train, verify
-from pipeline.loader import make_loader, resolve_shards
+from pipeline.loader import ShardError, make_loader, resolve_shards
 
 
 class RangeHandler(http.server.SimpleHTTPRequestHandler):
@@ -102,6 +102,19 @@ def test_the_folder_the_manifest_and_a_file_url_stream_the_local_samples(shards_
     local = _stream(str(shards_cvgl))
     for spec in (served, served + "manifest.json", Path(shards_cvgl).as_uri()):
         assert _same_stream(local, _stream(spec)), spec
+
+
+def test_a_brace_pattern_of_shard_urls_streams_the_local_pattern_s_samples(shards_cvgl, served):
+    """On main a brace pattern was for local paths only (over HTTP: 'no manifest.json')."""
+    names = sorted(p.name for p in Path(shards_cvgl).glob("cvgl-train-*.tar"))
+    assert len(names) >= 3, names
+    first, last = names[1][len("cvgl-train-"):-4], names[2][len("cvgl-train-"):-4]
+    pattern = f"cvgl-train-{{{first}..{last}}}.tar"
+    local = _stream(str(Path(shards_cvgl) / pattern))
+    assert len(local) and _same_stream(local, _stream(served + pattern))
+    assert _same_stream(_stream(str(Path(shards_cvgl) / names[1])), _stream(served + names[1]))   # one shard
+    with pytest.raises(ShardError, match=r"1 of the shards it names are not in .*manifest.json \(first: .*999999"):
+        resolve_shards(served + f"cvgl-train-{{{first},999999}}.tar")
 
 
 def test_a_connection_dropped_mid_shard_is_resumed(shards_cvgl, tmp_path):

@@ -63,7 +63,6 @@ from pipeline.decode import RejectError, decode_image
 from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.locks import out_lock
-from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.writer import write_json_atomic, write_parquet_atomic
 from pipeline.transforms import resize_image
@@ -673,7 +672,6 @@ def build_parser():
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    exit_on_sigterm("calibrate")   # SIGTERM unwinds: the partial file and the lock go, as on Ctrl-C
     try:
         config = _config(args.config)
         rig_mode = any((args.rig, args.left, args.right, args.left_video, args.right_video))

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from model.config import value_error
 from pipeline import __version__
+from pipeline.processes import exit_on_sigterm
 
 # command -> (module with main(argv), one-line help)
 COMMANDS = {
@@ -109,6 +110,8 @@ def dispatch(argv: list[str]) -> int:
         print(f"pipeline: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
+    # every command: SIGTERM unwinds as Ctrl-C does (loaders join their workers, partial files and locks go)
+    exit_on_sigterm(name)
     return int(module.main(rest) or 0)
 
 

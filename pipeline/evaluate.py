@@ -36,7 +36,6 @@ from model.parameters import DISPLAY_UNITS, HEADERS, PARAMS, UNITS, to_display
 from pipeline.cli import command_parser, non_negative_int, out_folder, positive_int, report_error
 from pipeline.loader import ShardError, make_loader, resolve_shards
 from pipeline.locks import LockError, out_lock
-from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.schema import DERIVED
 from pipeline.shards.writer import sha256_file, write_atomic, write_json_atomic
@@ -415,7 +414,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    exit_on_sigterm("eval")   # SIGTERM unwinds through the loader's cleanup: no worker outlives the command
     try:
         if args.calibrations is not None:
             print(score_calibrations(args.calibrations))

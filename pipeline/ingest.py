@@ -30,7 +30,6 @@ from model.config import merge_settings, read_toml
 from model.parameters import PARAMS, UNITS
 from pipeline import __version__
 from pipeline.locks import LockError, out_lock
-from pipeline.processes import exit_on_sigterm
 from pipeline.processes import pool_initializer
 from pipeline.cli import add_quiet, command_parser, report_error, setting_type
 from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
@@ -589,7 +588,6 @@ def config_from_args(args) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    exit_on_sigterm("ingest")   # SIGTERM unwinds: the pool's workers, the partial file and the lock go
     try:
         manifest = ingest(args.dataset, args.root, args.out, config_from_args(args), progress=not args.quiet)
     except IngestError as err:

@@ -31,7 +31,6 @@ from pipeline.decode import SampleError, decode_sample
 from pipeline.evaluate import EvalError, check_image_size, read_predictions
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.locks import LockError, out_lock
-from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
 from pipeline.shards.writer import write_json_atomic
@@ -274,7 +273,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    exit_on_sigterm("review")
     both = not (args.rrd or args.mcap)
     try:
         with out_lock(args.out, "review"):   # one command at a time writes a folder

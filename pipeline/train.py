@@ -39,7 +39,6 @@ from pipeline.augment import augment_pair
 from pipeline.cli import command_parser, out_folder, report_error, setting_type
 from pipeline.loader import KeyFilter, ShardError, make_loader, resolve_shards
 from pipeline.locks import out_lock
-from pipeline.processes import exit_on_sigterm
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards.writer import write_atomic, write_json_atomic
 from pipeline.sources import hold_out
@@ -749,7 +748,6 @@ def read_recipe(path: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    exit_on_sigterm("train")   # SIGTERM unwinds through the loaders' cleanup: no worker outlives the run
     try:
         overrides = read_recipe(args.config) if args.config else {}
         if args.config:   # checked alone first, so that its errors name it

@@ -116,3 +116,43 @@ def test_a_forked_pool_s_workers_stop_at_its_end_after_exit_on_sigterm():
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0 and result.stdout.strip() == "done", result.stderr
     assert "SIGTERM" not in result.stderr, result.stderr
+
+
+@pytest.mark.parametrize("command", [["synth", "cvgl", "--episodes", "2000", "--frames", "1", "--size", "48",
+                                      "--workers", "2"], ["demo"]], ids=["synth", "demo"])
+def test_sigterm_stops_every_command_cleanly(tmp_path, command):
+    """SIGTERM is caught for every command (pipeline/cli.py): on main synth and demo died where they stood, their
+    lock file left in --out; now exit 143, one line, the pool's workers gone, no lock and no partial file left."""
+    out, tag = tmp_path / "out", uuid.uuid4().hex
+    with open(tmp_path / "stderr.txt", "w") as stderr:
+        proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *command, "--out", str(out)],
+                                stdout=subprocess.DEVNULL, stderr=stderr, env={**os.environ, TAG: tag})
+        try:
+            deadline = time.time() + 120
+            while time.time() < deadline and proc.poll() is None and not list(out.rglob("*.png")):
+                time.sleep(0.05)
+            assert proc.poll() is None, (tmp_path / "stderr.txt").read_text()[-2000:]
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=60)
+            left = left_after(tag, 5.0)
+        finally:
+            proc.kill()
+            kill_all(tagged_pids(tag, TAG))
+    err = (tmp_path / "stderr.txt").read_text()
+    assert proc.returncode == 128 + signal.SIGTERM and f"pipeline {command[0]}: stopped by SIGTERM" in err, err[-2000:]
+    assert "Traceback" not in err and not left, (err[-2000:], left)
+    assert not [p for p in out.rglob("*") if p.name == ".stereocal.lock" or ".stereocal-partial-" in p.name]
+
+
+def test_a_stopped_pool_s_temporary_files_go_and_nothing_else(tmp_path):
+    """pipeline/synth/cli.py's pool, stopped early, removes what its workers were writing (their pids'
+    temporary files) and nothing else: another writer's, a user's *.tmp and finished files stay."""
+    from pipeline.shards.writer import remove_temps_of
+    names = ["a.png.stereocal-partial-101-0123abcd.tmp", "sub/b.npy.stereocal-partial-102-89abcdef.tmp",
+             "c.png.stereocal-partial-555-0123abcd.tmp", "mine.tmp", "d.png", "e.stereocal-partial-101.tmp"]
+    for name in names:
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"x")
+    remove_temps_of(tmp_path, {101, 102})
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()) == \
+        sorted(names[2:])

@@ -49,6 +49,15 @@ def own_temp_target(name: str) -> tuple[str, int] | None:
     return (m["final"], int(m["pid"])) if m else None
 
 
+def remove_temps_of(root: Path, pids: set) -> None:
+    """Delete, anywhere under root, the temporary files (temp_path's) that the processes `pids` were writing: a
+    pool's workers stopped mid-write (Pool.terminate), never to finish them. Nothing else is touched."""
+    for path in Path(root).rglob(f"*{TMP_TAG}*"):
+        own = own_temp_target(path.name)
+        if own is not None and own[1] in pids:
+            path.unlink(missing_ok=True)
+
+
 def commit_temp(tmp: Path, path: Path) -> None:
     """Rename a finished temporary file (temp_path) to its final name and fsync the folder."""
     os.replace(tmp, path)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing as mp
 import os
 import sys
@@ -15,6 +16,7 @@ from pipeline.cli import (add_quiet, command_parser, non_negative_float, non_neg
                           positive_int, report_error)
 from pipeline.locks import LockError, out_lock
 from pipeline.progress import plural_count, progress_bar
+from pipeline.shards.writer import remove_temps_of
 from pipeline.synth import cvgl, daimler, rig
 from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
 
@@ -147,6 +149,21 @@ def _one_rig(index: int, out: Path, preset: str, frames: int, width: int, height
     return str(rig.write_rig(out, index, preset, frames, width, height, seed, supersample, overrides))
 
 
+@contextlib.contextmanager
+def _pool(workers: int, out: Path):
+    """A spawned pool of render workers; where the pool ends early (an error, SIGTERM: Pool.terminate stops its
+    workers mid-write) their temporary files under out go with it."""
+    with mp.get_context("spawn").Pool(workers) as pool:
+        pids = {p.pid for p in pool._pool}
+        try:
+            yield pool
+        except BaseException:
+            pool.terminate()
+            pool.join()
+            remove_temps_of(out, pids)
+            raise
+
+
 def synth_rig(args: argparse.Namespace) -> int:
     """`pipeline synth rig`: every rig's options checked by drawing the first rig before anything is written."""
     overrides = {key: getattr(args, key) for key in RIG_FLAGS if getattr(args, key) is not None}
@@ -161,7 +178,7 @@ def synth_rig(args: argparse.Namespace) -> int:
     try:
         with progress_bar(total=args.rigs * args.frames, desc="synth rig", unit="pair", enabled=not args.quiet) as bar:
             if args.workers > 1 and args.rigs > 1:
-                with mp.get_context("spawn").Pool(min(args.workers, args.rigs)) as pool:
+                with _pool(min(args.workers, args.rigs), args.out) as pool:
                     for _ in pool.imap(job, range(args.rigs)):
                         bar.update(args.frames)
             else:
@@ -217,7 +234,7 @@ def synth_cvgl(out: Path, episodes: int, frames: int, size: int = 150, seed: int
     folders = []
     with progress_bar(total=episodes * frames, desc="synth cvgl", unit="pair", enabled=progress) as bar:
         if workers > 1 and episodes > 1:
-            with mp.get_context("spawn").Pool(min(workers, episodes)) as pool:
+            with _pool(min(workers, episodes), out) as pool:
                 for folder in pool.imap(job, range(episodes)):
                     folders.append(folder)
                     bar.update(frames)

@@ -79,10 +79,15 @@ def test_video_frames_reads_every_nth_frame_and_refuses_what_is_not_a_video(tmp_
         assert [int(np.median(image)) for image in frame.images] == pytest.approx([30 * i, 30 * i + 5], abs=2)
     assert len(rig.video_frames(tmp_path / "left.avi", tmp_path / "right.avi", every=1, limit=2)) == 2
     cv2.imwrite(str(tmp_path / "still.png"), np.zeros((48, 64, 3), np.uint8))
-    (tmp_path / "notes.txt").write_text("not a video")
-    for bad in ("still.png", "notes.txt"):
-        with pytest.raises(FileNotFoundError, match=f"{tmp_path / bad}: (an image, not a video|cannot be read)"):
-            rig.video_frames(tmp_path / "left.avi", tmp_path / bad, every=1, limit=10)
+    (tmp_path / "short.txt").write_text("not a video")
+    (tmp_path / "notes.txt").write_text("hello\n" * 100)   # FFmpeg's tty demuxer opens this as a 640x400 video
+    writer = cv2.VideoWriter(str(tmp_path / "small.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
+    writer.write(np.zeros((24, 32, 3), np.uint8))
+    writer.release()
+    for bad in ("still.png", "short.txt", "notes.txt", "small.avi"):
+        with pytest.raises(FileNotFoundError, match=f"{tmp_path / bad}: (an image, not a video|cannot be read|a text "
+                                                    "file, not a video|32x24 frames)"):
+            rig.video_frames(tmp_path / bad, tmp_path / "right.avi", every=1, limit=10)
 
 
 def test_repeated_matches_count_once():

@@ -200,7 +200,7 @@ def video_frames(left: Path, right: Path, every: int, limit: int) -> list[Frame]
         for path, cap in zip((left, right), captures):
             if not cap.isOpened():
                 raise FileNotFoundError(f"{path}: cannot be read as a video (OpenCV)")
-            if False:   # FFmpeg draws text as video
+            if int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little") == b"ansi":   # FFmpeg draws text as video
                 raise FileNotFoundError(f"{path}: a text file, not a video (OpenCV's FFmpeg would draw its text)")
         sizes = [(int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))) for cap in captures]
         if sizes[0] != sizes[1]:   # every frame would be a size_mismatch reject naming frames, not the files

@@ -21,6 +21,7 @@ distortion included (the rectified images are distortion-free).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -36,7 +37,7 @@ from matplotlib.path import Path as MplPath
 from model import camera
 from model.config import merge_settings
 from model.parameters import PARAMS, UNITS
-from pipeline.shards.writer import write_atomic
+from pipeline.shards.writer import remove_temps_of, write_atomic
 from pipeline.transforms import block_matching_disparity, stereo_rectify
 
 FORMAT, VERSION = "stereocal.calibration", 1
@@ -716,13 +717,18 @@ def write_review(cal: Calibration, left: np.ndarray, right: np.ndarray, out: Pat
                 **{p: summary["parameters"][p]["value"] for p in PARAMS}, "yaw": cal.yaw, "roll": cal.roll}
     for opened in (lambda: RerunCalibration(out / FILES["rrd"], recording_id),
                    lambda: McapCalibration(out / FILES["mcap"], metadata)):
-        writer = opened()
+        writer = None
         try:
+            writer = opened()
             writer.write(rig)
-        except BaseException:   # SIGTERM's SystemExit too: the partial file goes, nothing stands under its name
-            writer.close(commit=False)
+            writer.close()
+        except BaseException:   # SIGTERM's SystemExit too, at any point (the writer's own set-up or close
+            # included): nothing stands under the final name and the partial file goes
+            if writer is not None:
+                with contextlib.suppress(Exception):
+                    writer.close(commit=False)
+            remove_temps_of(out, {os.getpid()}, recursive=False)   # one opened before the writer was returned
             raise
-        writer.close()
     return {"rrd": out / FILES["rrd"], "mcap": out / FILES["mcap"]}
 
 

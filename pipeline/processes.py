@@ -10,8 +10,9 @@ its initializer before it imports anything heavy. The pieces:
   worker_init_fn: killing the command kills the fork server, which kills the workers. (A fork server
   stays up for as long as any of its children holds its pipe, so without this a worker and the fork
   server kept each other alive, orphaned, after the command had gone.)
-- `exit_on_sigterm(command)`: SIGTERM becomes SystemExit in the command's main thread, so the
-  `finally` blocks run and the loaders join their workers before the process exits.
+- `exit_on_sigterm(command)` (pipeline/cli.py installs it for every command): SIGTERM becomes SystemExit in
+  the command's main thread, so the `finally` blocks run and the loaders join their workers before the
+  process exits.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import os
 import sys
 import time
 import uuid
@@ -33,7 +34,7 @@ from pipeline.loader import ShardError, resolve_shards
 from pipeline.locks import LockError, out_lock
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
-from pipeline.shards.writer import write_json_atomic
+from pipeline.shards.writer import remove_temps_of, write_json_atomic
 from pipeline.verify import check_shards
 
 DEFAULT_BUDGET = 0   # points per cloud per sample; 0: every valid pixel of the disparity map
@@ -221,8 +222,12 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
             contextlib.ExitStack() as closing:   # the writers are closed whatever ends the loop
         def close(exc_type, exc, tb) -> None:
             # committed only when the pass ends well: a stopped or failed review leaves no partial file there
-            for w in writers:
-                w.close(commit=exc_type is None)
+            try:
+                for w in writers:
+                    w.close(commit=exc_type is None)
+            finally:   # also one whose writer was stopped while it opened, or a close stopped midway
+                if exc_type is not None or sys.exc_info()[0] is not None:
+                    remove_temps_of(out, {os.getpid()}, recursive=False)
         closing.push(close)
         for sample in samples:
             bar.update(1)

@@ -664,16 +664,24 @@ def test_a_converged_rig_is_rectified_to_keep_the_image(tmp_path):
         C.write_all(cal, left, left.copy(), tmp_path / "out")
 
 
+@pytest.mark.parametrize("where", ["write", "init", "close"])
 @pytest.mark.parametrize("fails", ["RerunCalibration", "McapCalibration"])
-def test_a_viewer_file_stopped_midway_never_stands_under_its_final_name(fails, monkeypatch, tmp_path):
+def test_a_viewer_file_stopped_midway_never_stands_under_its_final_name(fails, where, monkeypatch, tmp_path):
     """SIGTERM (SystemExit) while calibration.rrd or .mcap is written: neither is left under its final name half
-    written, and no temporary file stays behind."""
+    written, and no temporary file stays behind. On main a stop at the end of the writer's set-up (its temporary
+    file open, the writer not yet returned) or inside its close left the temporary file (bench/reliability_calibrate
+    .py's signal:SIGTERM_*_writing cases)."""
     from viz import mcap_writer, rerun_writer
     cls = getattr(rerun_writer if fails == "RerunCalibration" else mcap_writer, fails)
+    real = getattr(cls, {"write": "write", "init": "__init__", "close": "close"}[where])
 
-    def stopped(self, rig):
+    def stopped(self, *args, **kwargs):
+        if where == "init":
+            real(self, *args, **kwargs)   # the temporary file is open: then the signal
         raise SystemExit(143)
-    monkeypatch.setattr(cls, "write", stopped)
+    monkeypatch.setattr(cls, {"write": "write", "init": "__init__", "close": "close"}[where],
+                        stopped if where != "close" else
+                        lambda self, commit=True: stopped(self) if commit else real(self, commit=False))
     left = np.random.default_rng(2).integers(0, 255, (SIZE[1], SIZE[0], 3), dtype=np.uint8)
     with pytest.raises(SystemExit):
         C.write_review(make_cal(), left, left.copy(), tmp_path)

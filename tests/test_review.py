@@ -447,3 +447,24 @@ def test_bad_input(daimler, tmp_path):
             tar.addfile(m, io.BytesIO(data))
     summary = review.review(daimler / "predictions.parquet", str(shards), tmp_path / "c")
     assert summary["samples_without_cloud"] == 1 and summary["samples"] == 3
+
+
+@pytest.mark.parametrize("where", ["init", "write", "close"])
+def test_a_review_stopped_midway_leaves_no_file_under_a_final_name_and_no_partial_one(daimler, tmp_path, monkeypatch,
+                                                                                         where):
+    """SIGTERM (SystemExit) as review.rrd is opened, written or closed: on main a stop at the end of the writer's
+    set-up (its temporary file open, the writer not yet in the list) or inside its close left the temporary file."""
+    from viz.rerun_writer import RerunReview
+    name = {"init": "__init__", "write": "write", "close": "close"}[where]
+    real = getattr(RerunReview, name)
+
+    def stopped(self, *args, **kwargs):
+        if where == "init":
+            real(self, *args, **kwargs)
+        if where != "close" or kwargs.get("commit", args[0] if args else True):
+            raise SystemExit(143)
+        real(self, *args, **kwargs)
+    monkeypatch.setattr(RerunReview, name, stopped)
+    with pytest.raises(SystemExit):
+        review.review(daimler / "predictions.parquet", str(daimler / "shards"), tmp_path, mcap=False, limit=2)
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith("review.")], list(tmp_path.iterdir())

@@ -49,10 +49,11 @@ def own_temp_target(name: str) -> tuple[str, int] | None:
     return (m["final"], int(m["pid"])) if m else None
 
 
-def remove_temps_of(root: Path, pids: set) -> None:
-    """Delete, anywhere under root, the temporary files (temp_path's) that the processes `pids` were writing: a
-    pool's workers stopped mid-write (Pool.terminate), never to finish them. Nothing else is touched."""
-    for path in Path(root).rglob(f"*{TMP_TAG}*"):
+def remove_temps_of(root: Path, pids: set, recursive: bool = True) -> None:
+    """Delete under root (and its subfolders, unless not recursive) the temporary files (temp_path's) that the
+    processes `pids` were writing and will never finish: a pool's workers stopped mid-write (Pool.terminate), or
+    this process's own write stopped by SIGTERM. Nothing else is touched."""
+    for path in (Path(root).rglob if recursive else Path(root).glob)(f"*{TMP_TAG}*"):
         own = own_temp_target(path.name)
         if own is not None and own[1] in pids:
             path.unlink(missing_ok=True)

@@ -36,7 +36,7 @@ from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
 from pipeline.shards.schema import DERIVED, REF_FIELDS, VECTOR_LABELS
-from pipeline.shards.writer import (own_temp_target, sha256_bytes, sha256_file, write_json_atomic,
+from pipeline.shards.writer import (remove_dead_temps, sha256_bytes, sha256_file, write_json_atomic,
                                     write_parquet_atomic, write_tar_atomic)
 from pipeline.sources import cvgl, daimler, hold_out
 from pipeline.transforms import derived_labels
@@ -381,24 +381,11 @@ def _own_output(name: str, dataset: str) -> bool:
         shards, f"{shards}.json", schema.index_name(dataset, "*"), schema.MANIFEST, schema.REJECTS))
 
 
-def _running(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def remove_own_temps(out: Path, dataset: str) -> None:
     """Delete the temporary files of an earlier, killed ingest (writer.temp_path's pattern, for a file the ingest
     writes, its writer gone): never complete. Any other file, a user's *.tmp included, stays."""
     for folder in (out, out / PARTS):
-        for path in folder.iterdir():
-            own = own_temp_target(path.name)
-            if own is not None and _own_output(own[0], dataset) and not _running(own[1]):
-                path.unlink(missing_ok=True)
+        remove_dead_temps(folder, lambda final: _own_output(final, dataset))
 
 
 def remove_stale_shards(out: Path, dataset: str, planned: set) -> None:

@@ -298,6 +298,25 @@ def test_sigterm_stops_calibrate_cleanly_leaving_no_partial_file_and_no_lock(ren
     assert not left, left
 
 
+def test_a_killed_calibrate_s_temporary_files_go_with_the_next_run(rendered, tmp_path):
+    """SIGKILL leaves a temporary file (nothing can clean up after it); on main it stayed for ever. The next
+    calibrate into that folder removes those of a writer that is gone, for its own files only."""
+    good = sorted(rendered.glob("*/episode_*"))[0]
+    dead = subprocess.Popen([sys.executable, "-c", ""])
+    dead.wait()
+    out = tmp_path / "out"
+    out.mkdir()
+    names = {"gone": f"calibration.rrd.stereocal-partial-{dead.pid}-0123abcd.tmp",
+             "gone_table": f"calibrations.parquet.stereocal-partial-{dead.pid}-0123abcd.tmp",
+             "alive": f"calibration.mcap.stereocal-partial-{os.getpid()}-89abcdef.tmp",
+             "not_ours": f"notes.txt.stereocal-partial-{dead.pid}-0123abcd.tmp", "user": "mine.tmp"}
+    for name in names.values():
+        (out / name).write_bytes(b"partial")
+    result = run_cli(good / "LeftRGB_000000.png", good / "RightRGB_000000.png", "--out", out, "--quiet")
+    assert result.returncode == 0, result.stderr
+    assert {k for k, name in names.items() if (out / name).exists()} == {"alive", "not_ours", "user"}
+
+
 def test_12_bit_data_in_a_16_bit_png_keeps_its_contrast():
     """A 12-bit sensor's 0..4095 in a 16-bit PNG: on main its top byte (0..15) was taken, a 'blank' image."""
     ramp = np.tile(np.linspace(0, 4095, 64).astype(np.uint16), (8, 1))

@@ -59,6 +59,26 @@ def remove_temps_of(root: Path, pids: set, recursive: bool = True) -> None:
             path.unlink(missing_ok=True)
 
 
+def remove_dead_temps(folder: Path, ours) -> None:
+    """Delete the temporary files in folder (not below) of an earlier, killed writer: temp_path's pattern, for a
+    final name that ours(name) says this command writes, its writer's pid no longer running. Never complete; any
+    other file, a user's *.tmp included, stays."""
+    for path in Path(folder).glob(f"*{TMP_TAG}*"):
+        own = own_temp_target(path.name)
+        if own is not None and ours(own[0]) and not _running(own[1]):
+            path.unlink(missing_ok=True)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # another user's process
+        return True
+    return True
+
+
 def commit_temp(tmp: Path, path: Path) -> None:
     """Rename a finished temporary file (temp_path) to its final name and fsync the folder."""
     os.replace(tmp, path)

@@ -64,7 +64,7 @@ from pipeline.evaluate import EvalError, load_model
 from pipeline.loader import ShardError, resolve_shards
 from pipeline.locks import out_lock
 from pipeline.progress import plural_count, progress_bar
-from pipeline.shards.writer import remove_dead_temps, write_json_atomic, write_parquet_atomic
+from pipeline.shards.writer import remove_temps, write_json_atomic, write_parquet_atomic, writer_gone
 from pipeline.transforms import resize_image
 from pipeline.user_priors import PriorFileError, UserPriors, add_arguments
 
@@ -494,7 +494,7 @@ def calibrate_rig(frames: list, out: Path, run: Path | None, config: dict, progr
     matched, rejects = rig.match_frames(frames, read_image, _frame_check(config), stages, config["matching"],
                                         progress)
     out.mkdir(parents=True, exist_ok=True)
-    remove_dead_temps(out, set(RIG_FILES).__contains__)   # an earlier calibrate's, killed mid-write
+    remove_temps(out, writer_gone, lambda name: name in RIG_FILES)   # an earlier calibrate's, SIGKILLed
     if not matched:
         write_json_atomic(out / "rejects.json", rejects)
         return {"calibrated": 0, "frames": 0, "rejects": rejects}
@@ -585,7 +585,7 @@ def calibrate(pairs: list[Pair], out: Path, run: Path | None, config: dict, prog
     prior = NetworkPrior(run) if run is not None else None
     placeholder = prior is None and not user.states_baseline   # b is the generic prior's for every pair
     out.mkdir(parents=True, exist_ok=True)
-    remove_dead_temps(out, set(RIG_FILES).__contains__)   # an earlier calibrate's, killed mid-write
+    remove_temps(out, writer_gone, lambda name: name in RIG_FILES)   # an earlier calibrate's, SIGKILLed
     rows, rejects, shown = [], [], []
     inputs = tuple(path for pair in pairs for path in (pair.left, pair.right))   # no output may overwrite one
     with progress_bar(total=len(pairs), desc="calibrate", unit="pair", enabled=progress) as bar:

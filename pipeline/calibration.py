@@ -37,7 +37,7 @@ from matplotlib.path import Path as MplPath
 from model import camera
 from model.config import merge_settings
 from model.parameters import PARAMS, UNITS
-from pipeline.shards.writer import remove_dead_temps, remove_temps_of, write_atomic
+from pipeline.shards.writer import remove_temps, write_atomic, writer_gone
 from pipeline.transforms import block_matching_disparity, stereo_rectify
 
 FORMAT, VERSION = "stereocal.calibration", 1
@@ -727,7 +727,7 @@ def write_review(cal: Calibration, left: np.ndarray, right: np.ndarray, out: Pat
             if writer is not None:
                 with contextlib.suppress(Exception):
                     writer.close(commit=False)
-            remove_temps_of(out, {os.getpid()}, recursive=False)   # one opened before the writer was returned
+            remove_temps(out, {os.getpid()}.__contains__)   # also one opened before the writer was returned
             raise
     return {"rrd": out / FILES["rrd"], "mcap": out / FILES["mcap"]}
 
@@ -744,7 +744,7 @@ def write_all(cal: Calibration, left: np.ndarray, right: np.ndarray, out_dir: Pa
     rect = rectification(cal)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    remove_dead_temps(out, set(FILES.values()).__contains__)   # an earlier calibrate's, killed (SIGKILL) mid-write
+    remove_temps(out, writer_gone, lambda name: name in FILES.values())   # an earlier calibrate's, SIGKILLed
     writers = {"json": write_calibration_json, "yaml": opencv.write_opencv_yaml,
                "intrinsics": opencv.write_intrinsics, "extrinsics": opencv.write_extrinsics,
                "kalibr": kalibr.write_camchain, "colmap_cameras": colmap.write_cameras,

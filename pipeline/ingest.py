@@ -36,8 +36,8 @@ from pipeline.decode import RejectError, encode_png, is_plain_rgb_png
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
 from pipeline.shards.schema import DERIVED, REF_FIELDS, VECTOR_LABELS
-from pipeline.shards.writer import (remove_dead_temps, sha256_bytes, sha256_file, write_json_atomic,
-                                    write_parquet_atomic, write_tar_atomic)
+from pipeline.shards.writer import (remove_temps, sha256_bytes, sha256_file, write_json_atomic,
+                                    write_parquet_atomic, write_tar_atomic, writer_gone)
 from pipeline.sources import cvgl, daimler, hold_out
 from pipeline.transforms import derived_labels
 
@@ -385,7 +385,7 @@ def remove_own_temps(out: Path, dataset: str) -> None:
     """Delete the temporary files of an earlier, killed ingest (writer.temp_path's pattern, for a file the ingest
     writes, its writer gone): never complete. Any other file, a user's *.tmp included, stays."""
     for folder in (out, out / PARTS):
-        remove_dead_temps(folder, lambda final: _own_output(final, dataset))
+        remove_temps(folder, writer_gone, lambda final: _own_output(final, dataset))
 
 
 def remove_stale_shards(out: Path, dataset: str, planned: set) -> None:

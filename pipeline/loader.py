@@ -202,9 +202,8 @@ def _remote_shards(url: str) -> ShardSet:
                          f"(first: {unknown[0]})")
     shards.splits = {split: kept for split, listed in splits.items()
                      if (kept := [(u, n) for u, n in listed if chosen is None or u in chosen])}
-    if not shards.splits:
-        raise ShardError(f"{url}: no shard of {manifest_url} selected" if chosen else
-                         f"{manifest_url}: no shard in the manifest")
+    if not shards.splits:   # (a pattern names at least one listed shard: checked above)
+        raise ShardError(f"{manifest_url}: no shard in the manifest")
     return shards
 
 

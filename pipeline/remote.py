@@ -80,6 +80,7 @@ def _request(url: str, start: int = 0, method: str = "GET", end: int | None = No
     headers = {"Range": f"bytes={start}-{'' if end is None else end}"} if start or end is not None else {}
     for attempt in range(RETRIES + 1):
         try:
+            # the user's --shards URL (or a name its manifest lists): never a model or dataset download
             response = urllib.request.urlopen(urllib.request.Request(url, headers=headers, method=method),
                                               timeout=TIMEOUT_S)
             if start and response.status != 206:   # (a first-bytes request answered whole is fine: read less)

@@ -34,7 +34,7 @@ from pipeline.loader import ShardError, resolve_shards
 from pipeline.locks import LockError, out_lock
 from pipeline.progress import plural_count, progress_bar
 from pipeline.shards import schema
-from pipeline.shards.writer import remove_temps_of, write_json_atomic
+from pipeline.shards.writer import remove_temps, write_json_atomic
 from pipeline.verify import check_shards
 
 DEFAULT_BUDGET = 0   # points per cloud per sample; 0: every valid pixel of the disparity map
@@ -225,9 +225,11 @@ def review(predictions: Path, shards_spec: str, out: Path, rrd: bool = True, mca
             try:
                 for w in writers:
                     w.close(commit=exc_type is None)
-            finally:   # also one whose writer was stopped while it opened, or a close stopped midway
-                if exc_type is not None or sys.exc_info()[0] is not None:
-                    remove_temps_of(out, {os.getpid()}, recursive=False)
+            except BaseException:   # a close stopped midway
+                remove_temps(out, {os.getpid()}.__contains__)
+                raise
+            if exc_type is not None:   # also the file of a writer stopped while it opened (not in the list)
+                remove_temps(out, {os.getpid()}.__contains__)
         closing.push(close)
         for sample in samples:
             bar.update(1)

@@ -147,12 +147,12 @@ def test_sigterm_stops_every_command_cleanly(tmp_path, command):
 def test_a_stopped_pool_s_temporary_files_go_and_nothing_else(tmp_path):
     """pipeline/synth/cli.py's pool, stopped early, removes what its workers were writing (their pids'
     temporary files) and nothing else: another writer's, a user's *.tmp and finished files stay."""
-    from pipeline.shards.writer import remove_temps_of
+    from pipeline.shards.writer import remove_temps
     names = ["a.png.stereocal-partial-101-0123abcd.tmp", "sub/b.npy.stereocal-partial-102-89abcdef.tmp",
              "c.png.stereocal-partial-555-0123abcd.tmp", "mine.tmp", "d.png", "e.stereocal-partial-101.tmp"]
     for name in names:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_bytes(b"x")
-    remove_temps_of(tmp_path, {101, 102})
+    remove_temps(tmp_path, {101, 102}.__contains__, recursive=True)
     assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()) == \
         sorted(names[2:])

@@ -49,34 +49,26 @@ def own_temp_target(name: str) -> tuple[str, int] | None:
     return (m["final"], int(m["pid"])) if m else None
 
 
-def remove_temps_of(root: Path, pids: set, recursive: bool = True) -> None:
-    """Delete under root (and its subfolders, unless not recursive) the temporary files (temp_path's) that the
-    processes `pids` were writing and will never finish: a pool's workers stopped mid-write (Pool.terminate), or
-    this process's own write stopped by SIGTERM. Nothing else is touched."""
+def remove_temps(root: Path, writer, ours=None, recursive: bool = False) -> None:
+    """Delete in root (and below, where recursive) our temporary files (temp_path's pattern) whose writer's pid
+    writer(pid) says will never finish them (a pool's workers stopped mid-write, this process's write stopped by
+    SIGTERM, an earlier run killed: writer_gone), and whose final name ours(name) accepts (default: any). Any
+    other file, a user's *.tmp included, stays."""
     for path in (Path(root).rglob if recursive else Path(root).glob)(f"*{TMP_TAG}*"):
         own = own_temp_target(path.name)
-        if own is not None and own[1] in pids:
+        if own is not None and writer(own[1]) and (ours is None or ours(own[0])):
             path.unlink(missing_ok=True)
 
 
-def remove_dead_temps(folder: Path, ours) -> None:
-    """Delete the temporary files in folder (not below) of an earlier, killed writer: temp_path's pattern, for a
-    final name that ours(name) says this command writes, its writer's pid no longer running. Never complete; any
-    other file, a user's *.tmp included, stays."""
-    for path in Path(folder).glob(f"*{TMP_TAG}*"):
-        own = own_temp_target(path.name)
-        if own is not None and ours(own[0]) and not _running(own[1]):
-            path.unlink(missing_ok=True)
-
-
-def _running(pid: int) -> bool:
+def writer_gone(pid: int) -> bool:
+    """Whether no process `pid` runs any more (its temporary files are a killed writer's)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
-        return False
-    except PermissionError:   # another user's process
         return True
-    return True
+    except PermissionError:   # another user's process
+        return False
+    return False
 
 
 def commit_temp(tmp: Path, path: Path) -> None:

@@ -16,7 +16,7 @@ from pipeline.cli import (add_quiet, command_parser, non_negative_float, non_neg
                           positive_int, report_error)
 from pipeline.locks import LockError, out_lock
 from pipeline.progress import plural_count, progress_bar
-from pipeline.shards.writer import remove_temps_of
+from pipeline.shards.writer import remove_temps
 from pipeline.synth import cvgl, daimler, rig
 from pipeline.synth.scene import HELDOUT_STYLES, TOWN_STYLES
 
@@ -160,7 +160,7 @@ def _pool(workers: int, out: Path):
         except BaseException:
             pool.terminate()
             pool.join()
-            remove_temps_of(out, pids)
+            remove_temps(out, pids.__contains__, recursive=True)
             raise
 
 
